@@ -1,0 +1,1 @@
+"""Code every service shares: labels and remapping, topics, wire schemas, settings, bus."""

@@ -1,0 +1,555 @@
+"""Wire schemas: every message that crosses the bus, with its encoder and decoder.
+
+Array messages (Frame, Latent) are safetensors blobs whose scalars travel as strings in
+`__metadata__`; small messages are JSON objects. Each carries its schema id (`slr.Name/version`)
+in the payload and in the Zenoh encoding, so a tool that never imports slr decodes any message
+with `safetensors` or `json` alone. Schemas only ever gain fields; a breaking change bumps the
+version. Decoding never trusts the sender: every problem raises `DecodeError` with a `kind`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+from functools import lru_cache
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import orjson
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from services.core.labels import NUM_CARLA_LABELS
+
+SAFETENSORS = "application/safetensors"
+JSON = "application/json"
+MAX_HEADER_BYTES = 1 << 20
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message. `kind` groups errors for counting and logging."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(f"{kind}: {message}")
+        self.kind = kind
+        self.detail = message
+
+
+def split_schema(schema: str) -> tuple[str, int]:
+    """'slr.Frame/1' -> ('slr.Frame', 1)."""
+    name, sep, version = schema.rpartition("/")
+    if not sep or not name or not version.isdigit():
+        raise DecodeError("schema", f"{schema!r} is not a schema id of the form slr.Name/N")
+    return name, int(version)
+
+
+def check_schema(found: Any, expected: str) -> None:
+    if found == expected:
+        return
+    if not isinstance(found, str):
+        raise DecodeError("schema", f"no schema id (expected {expected!r})")
+    name, version = split_schema(found)
+    expected_name, expected_version = split_schema(expected)
+    if name != expected_name:
+        raise DecodeError("schema", f"got {found!r}, expected {expected!r}")
+    if version != expected_version:
+        raise DecodeError("version", f"got {found!r}, this decoder reads {expected!r}")
+
+
+def check_steer(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise DecodeError("steer_range", f"{name} is {value}, not a finite number")
+    if not -1.0 <= value <= 1.0:
+        raise DecodeError("steer_range", f"{name}={value} is outside [-1, 1]")
+    return value
+
+
+# ---------------------------------------------------------------- safetensors plumbing
+# The format is an 8-byte little-endian header length, a JSON header, then the raw tensor bytes.
+# safetensors' Python API copies every tensor on save and on load; at camera rates that copy
+# costs a third of the bus throughput (bench_wire), so we write and read the same bytes with
+# one join and zero-copy views. Tests check both directions against safetensors itself.
+
+DTYPES = {
+    np.dtype(np.uint8): "U8",
+    np.dtype(np.float32): "F32",
+    np.dtype(np.int64): "I64",
+    np.dtype(np.float64): "F64",
+    np.dtype(np.int32): "I32",
+    np.dtype(np.uint16): "U16",
+    np.dtype(np.float16): "F16",
+    np.dtype(np.int8): "I8",
+    np.dtype(np.int16): "I16",
+    np.dtype(np.bool_): "BOOL",
+}
+NUMPY_DTYPES = {code: dtype for dtype, code in DTYPES.items()}
+
+
+def pack_safetensors(tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> bytes:
+    header: dict[str, Any] = {"__metadata__": metadata}
+    offset = 0
+    arrays = []
+    for name, array in tensors.items():
+        array = np.ascontiguousarray(array)
+        header[name] = {
+            "dtype": DTYPES[array.dtype],
+            "shape": list(array.shape),
+            "data_offsets": [offset, offset + array.nbytes],
+        }
+        offset += array.nbytes
+        arrays.append(memoryview(array).cast("B"))
+    head = orjson.dumps(header)
+    head += b" " * (-len(head) % 8)  # keep tensor data 8-byte aligned, as safetensors does
+    return b"".join([len(head).to_bytes(8, "little"), head, *arrays])
+
+
+def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, dict], int]:
+    """(metadata, tensor table, data start) of a safetensors blob, checked against its size."""
+    if len(payload) < 8:
+        raise DecodeError("truncated", f"{len(payload)} bytes, shorter than a safetensors header")
+    header_len = int.from_bytes(payload[:8], "little")
+    if header_len > MAX_HEADER_BYTES:
+        raise DecodeError("garbage", f"header length {header_len} is not plausible")
+    if 8 + header_len > len(payload):
+        raise DecodeError("truncated", f"header of {header_len} bytes, payload {len(payload)}")
+    try:
+        header = orjson.loads(memoryview(payload)[8 : 8 + header_len])
+    except orjson.JSONDecodeError as err:
+        raise DecodeError("garbage", f"header is not JSON ({err})") from None
+    if not isinstance(header, dict):
+        raise DecodeError("garbage", "header is not a JSON object")
+    metadata = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict):
+        raise DecodeError("garbage", "__metadata__ is not an object")
+    data_len = len(payload) - 8 - header_len
+    for name, info in header.items():
+        offsets = info.get("data_offsets") if isinstance(info, dict) else None
+        if not (isinstance(offsets, list) and len(offsets) == 2):
+            raise DecodeError("garbage", f"tensor {name!r} has no data offsets")
+        if int(offsets[1]) > data_len:
+            raise DecodeError(
+                "truncated",
+                f"tensor {name!r} needs {offsets[1]} data bytes, payload has {data_len}",
+            )
+    return metadata, header, 8 + header_len
+
+
+def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dict[str, np.ndarray]:
+    """Read-only zero-copy views of every tensor."""
+    tensors = {}
+    for name, info in table.items():
+        dtype = NUMPY_DTYPES.get(info.get("dtype"))
+        if dtype is None:
+            raise DecodeError("dtype", f"{name} has unsupported dtype {info.get('dtype')!r}")
+        try:
+            shape = tuple(int(n) for n in info["shape"])
+            begin, end = (int(n) for n in info["data_offsets"])
+        except (KeyError, TypeError, ValueError):
+            raise DecodeError("garbage", f"tensor {name!r} has no valid shape") from None
+        if end - begin != dtype.itemsize * math.prod(shape) or begin < 0:
+            raise DecodeError("garbage", f"tensor {name!r}: shape {shape} does not fit its bytes")
+        count = end - begin
+        tensors[name] = np.frombuffer(
+            payload, dtype=dtype, count=count // dtype.itemsize, offset=data_start + begin
+        ).reshape(shape)
+    return tensors
+
+
+def expect_array(
+    tensors: dict[str, np.ndarray], name: str, dtype: np.dtype, ndim: int
+) -> np.ndarray:
+    if name not in tensors:
+        raise DecodeError("shape", f"tensor {name!r} is missing")
+    array = tensors[name]
+    if array.dtype != dtype:
+        raise DecodeError("dtype", f"{name} is {array.dtype}, expected {np.dtype(dtype)}")
+    if array.ndim != ndim:
+        raise DecodeError("shape", f"{name} has shape {array.shape}, expected {ndim} dimensions")
+    return array
+
+
+class Meta:
+    """Typed reads of string metadata, each failure a DecodeError naming the field."""
+
+    def __init__(self, metadata: dict[str, str]):
+        self.metadata = metadata
+
+    def text(self, key: str, default: str | None = None) -> str:
+        value = self.metadata.get(key, default)
+        if value is None:
+            raise DecodeError("field", f"metadata field {key!r} is missing")
+        return str(value)
+
+    def number(self, key: str, default: float | None = None) -> float:
+        raw = self.metadata.get(key)
+        if raw is None:
+            if default is None:
+                raise DecodeError("field", f"metadata field {key!r} is missing")
+            return default
+        try:
+            return float(raw)
+        except ValueError:
+            raise DecodeError("field", f"metadata field {key!r}={raw!r} is not a number") from None
+
+    def integer(self, key: str, default: int | None = None) -> int:
+        raw = self.metadata.get(key)
+        if raw is None:
+            if default is None:
+                raise DecodeError("field", f"metadata field {key!r} is missing")
+            return default
+        try:
+            return int(raw)
+        except ValueError:
+            raise DecodeError(
+                "field", f"metadata field {key!r}={raw!r} is not an integer"
+            ) from None
+
+
+def as_text(value: float | int | str) -> str:
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+# ---------------------------------------------------------------- array messages
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera mounted on the ego vehicle (CoRL2017 mount by default)."""
+
+    width: int = 200
+    height: int = 88
+    fov_deg: float = 100.0
+    x_m: float = 2.0
+    z_m: float = 1.4
+    pitch_deg: float = -15.0
+
+    @property
+    def focal_px(self) -> float:
+        return self.width / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
+
+    def to_json(self) -> str:
+        return camera_json(self)
+
+    @classmethod
+    def from_json(cls, text: str) -> Camera:
+        return camera_from_json(text)
+
+
+# A stream carries one camera for its whole life: cache both directions.
+@lru_cache(maxsize=64)
+def camera_json(camera: Camera) -> str:
+    return json.dumps(asdict(camera), separators=(",", ":"))
+
+
+@lru_cache(maxsize=64)
+def camera_from_json(text: str) -> Camera:
+    try:
+        return Camera(**json.loads(text))
+    except (json.JSONDecodeError, TypeError) as err:
+        raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame: RGB and the CARLA 0.8 semantic map of the same pose and instant."""
+
+    SCHEMA = "slr.Frame/1"
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    semantic: np.ndarray  # (H, W) uint8, CARLA 0.8 ids 0..12
+    sim: str
+    seq: int
+    sim_time_s: float
+    steer_expert: float = 0.0  # clean expert command in [-1, 1]: the label
+    steer_applied: float = 0.0  # what drove the car (noisy or learned) in [-1, 1]
+    speed_mps: float = 0.0
+    weather: int = 1
+    town: str = ""
+    pose_x_m: float = 0.0
+    pose_y_m: float = 0.0
+    pose_yaw_rad: float = 0.0
+    camera: Camera = field(default_factory=Camera)
+
+    SCALARS = (
+        "sim",
+        "seq",
+        "sim_time_s",
+        "steer_expert",
+        "steer_applied",
+        "speed_mps",
+        "weather",
+        "town",
+        "pose_x_m",
+        "pose_y_m",
+        "pose_yaw_rad",
+    )
+
+    def encode(self) -> bytes:
+        metadata = {"schema": self.SCHEMA, "camera": self.camera.to_json()}
+        metadata.update({k: as_text(getattr(self, k)) for k in self.SCALARS})
+        return pack_safetensors(
+            {
+                "rgb": self.rgb.astype(np.uint8, copy=False),
+                "semantic": self.semantic.astype(np.uint8, copy=False),
+            },
+            metadata,
+        )
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Frame:
+        metadata, table, data_start = read_safetensors_header(payload)
+        check_schema(metadata.get("schema"), cls.SCHEMA)
+        meta = Meta(metadata)
+        tensors = load_tensors(payload, table, data_start)
+        rgb = expect_array(tensors, "rgb", np.uint8, 3)
+        semantic = expect_array(tensors, "semantic", np.uint8, 2)
+        if rgb.shape[2] != 3:
+            raise DecodeError("shape", f"rgb has shape {rgb.shape}, expected (H, W, 3)")
+        if rgb.shape[:2] != semantic.shape:
+            raise DecodeError(
+                "size_mismatch", f"rgb is {rgb.shape[:2]} but semantic is {semantic.shape}"
+            )
+        check_label_range(semantic, NUM_CARLA_LABELS)
+        return cls(
+            rgb=rgb,
+            semantic=semantic,
+            sim=meta.text("sim"),
+            seq=meta.integer("seq"),
+            sim_time_s=meta.number("sim_time_s"),
+            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
+            steer_applied=check_steer("steer_applied", meta.number("steer_applied", 0.0)),
+            speed_mps=meta.number("speed_mps", 0.0),
+            weather=meta.integer("weather", 1),
+            town=meta.text("town", ""),
+            pose_x_m=meta.number("pose_x_m", 0.0),
+            pose_y_m=meta.number("pose_y_m", 0.0),
+            pose_yaw_rad=meta.number("pose_yaw_rad", 0.0),
+            camera=Camera.from_json(metadata["camera"]) if "camera" in metadata else Camera(),
+        )
+
+
+def check_label_range(label_map: np.ndarray, num_classes: int) -> None:
+    if label_map.size and int(label_map.max()) >= num_classes:
+        raise DecodeError(
+            "label_range",
+            f"label id {int(label_map.max())} in semantic map; valid ids are 0..{num_classes - 1}",
+        )
+
+
+@dataclass(frozen=True)
+class Latent:
+    """Perception output for one frame: the latent vector and, optionally, its decoded map."""
+
+    SCHEMA = "slr.Latent/1"
+
+    latent: np.ndarray  # (D,) float32
+    sim: str
+    seq: int
+    sim_time_s: float
+    model: str
+    remapping: str
+    num_classes: int = NUM_CARLA_LABELS  # size of the label set the map is in
+    semantic: np.ndarray | None = None  # (H, W) uint8 in the remapping's compact ids
+    steer_expert: float = 0.0  # passed through from the frame, for evaluation
+
+    def encode(self) -> bytes:
+        tensors = {"latent": np.ascontiguousarray(self.latent, dtype=np.float32)}
+        if self.semantic is not None:
+            tensors["semantic"] = np.ascontiguousarray(self.semantic, dtype=np.uint8)
+        metadata = {
+            "schema": self.SCHEMA,
+            "sim": self.sim,
+            "seq": str(self.seq),
+            "sim_time_s": as_text(float(self.sim_time_s)),
+            "model": self.model,
+            "remapping": self.remapping,
+            "num_classes": str(self.num_classes),
+            "steer_expert": as_text(float(self.steer_expert)),
+        }
+        return pack_safetensors(tensors, metadata)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Latent:
+        metadata, table, data_start = read_safetensors_header(payload)
+        check_schema(metadata.get("schema"), cls.SCHEMA)
+        meta = Meta(metadata)
+        tensors = load_tensors(payload, table, data_start)
+        latent = expect_array(tensors, "latent", np.float32, 1)
+        if not np.isfinite(latent).all():
+            raise DecodeError("nan", "latent holds NaN or infinite values")
+        num_classes = meta.integer("num_classes", NUM_CARLA_LABELS)
+        if not 1 <= num_classes <= NUM_CARLA_LABELS:
+            raise DecodeError("field", f"num_classes={num_classes} is outside 1..13")
+        semantic = None
+        if "semantic" in tensors:
+            semantic = expect_array(tensors, "semantic", np.uint8, 2)
+            check_label_range(semantic, num_classes)
+        return cls(
+            latent=latent,
+            sim=meta.text("sim"),
+            seq=meta.integer("seq"),
+            sim_time_s=meta.number("sim_time_s"),
+            model=meta.text("model", ""),
+            remapping=meta.text("remapping", ""),
+            num_classes=num_classes,
+            semantic=semantic,
+            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
+        )
+
+
+# ---------------------------------------------------------------- JSON messages
+
+
+class JsonMessage(BaseModel):
+    """Base of the JSON messages: `schema` is the first field; unknown fields are ignored so
+    newer senders (schemas only gain fields) stay readable."""
+
+    model_config = ConfigDict(populate_by_name=True, extra="ignore", frozen=True)
+    SCHEMA: ClassVar[str] = ""
+
+    def encode(self) -> bytes:
+        body = {"schema": self.SCHEMA, **self.model_dump(mode="json")}
+        return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+
+    @classmethod
+    def decode(cls, payload: bytes) -> JsonMessage:
+        try:
+            body = json.loads(payload)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            kind = "truncated" if payload[:1] == b"{" and not payload.endswith(b"}") else "garbage"
+            raise DecodeError(kind, f"not a JSON object ({err})") from None
+        if not isinstance(body, dict):
+            raise DecodeError("garbage", "not a JSON object")
+        check_schema(body.pop("schema", None), cls.SCHEMA)
+        try:
+            return cls.model_validate(body)
+        except ValidationError as err:
+            problem = err.errors()[0]
+            where = ".".join(str(p) for p in problem["loc"])
+            kind = "steer_range" if where == "steer" else "field"
+            raise DecodeError(kind, f"{where}: {problem['msg']}") from None
+
+
+SteerValue = Field(ge=-1.0, le=1.0, allow_inf_nan=False)
+
+
+class Steering(JsonMessage):
+    """A steering command for frame `seq` of simulator `sim`."""
+
+    SCHEMA = "slr.Steering/1"
+
+    sim: str
+    seq: int = Field(ge=0)
+    steer: float = SteerValue
+    sim_time_s: float = Field(default=0.0, allow_inf_nan=False)
+    model: str = ""  # which control model produced it ("expert" for the simulator's own)
+
+
+class DriveState(JsonMessage):
+    """Ego state and lane-keeping metrics, published by the simulator each tick."""
+
+    SCHEMA = "slr.DriveState/1"
+
+    sim: str
+    seq: int = Field(ge=0)
+    sim_time_s: float = Field(allow_inf_nan=False)
+    town: str = ""
+    weather: int = 1
+    x_m: float = 0.0
+    y_m: float = 0.0
+    yaw_rad: float = 0.0
+    speed_mps: float = 0.0
+    steer_applied: float = SteerValue
+    driver: str = "expert"  # expert | bus (closed loop on received steering)
+    lateral_deviation_m: float = 0.0
+    in_lane: bool = True
+    distance_m: float = 0.0
+    lane_departures: int = 0
+    offroad_events: int = 0
+    expert_takeovers: int = 0
+
+
+class JobStatus(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    DONE = "done"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+    INTERRUPTED = "interrupted"
+
+
+class JobEvent(JsonMessage):
+    """Status and progress of a long job of the analysis service."""
+
+    SCHEMA = "slr.JobEvent/1"
+
+    job: str
+    kind: str
+    status: JobStatus
+    progress: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
+    message: str = ""
+    result: dict[str, Any] | None = None
+
+
+# ---------------------------------------------------------------- registry of codecs
+
+
+@dataclass(frozen=True)
+class Codec:
+    schema: str
+    format: Literal["application/safetensors", "application/json"]
+    decode: Callable[[bytes], Any]
+
+    @property
+    def encoding(self) -> str:
+        """The Zenoh encoding string: format and schema."""
+        return f"{self.format};{self.schema}"
+
+
+MESSAGE_TYPES: tuple[type, ...] = (Frame, Latent, Steering, DriveState, JobEvent)
+CODECS: dict[str, Codec] = {
+    t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in (Frame, Latent) else JSON, t.decode)
+    for t in MESSAGE_TYPES
+}
+
+
+def codec_for(message: Any) -> Codec:
+    return CODECS[type(message).SCHEMA]
+
+
+def schema_of_encoding(encoding: str) -> str | None:
+    """'application/json;slr.Steering/1' -> 'slr.Steering/1'."""
+    _, sep, schema = encoding.partition(";")
+    return schema if sep and schema else None
+
+
+def sniff_schema(payload: bytes) -> str:
+    """The schema id written inside a payload (JSON field or safetensors metadata)."""
+    if payload[:1] == b"{":
+        try:
+            body = json.loads(payload)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise DecodeError("garbage", f"not a JSON object ({err})") from None
+        schema = body.get("schema") if isinstance(body, dict) else None
+    else:
+        schema = read_safetensors_header(payload)[0].get("schema")
+    if not isinstance(schema, str):
+        raise DecodeError("schema", "payload names no schema")
+    return schema
+
+
+def decode(payload: bytes, encoding: str | None = None, expected: str | None = None) -> Any:
+    """Decode any slr message. The schema comes from `expected`, else the Zenoh encoding, else
+    the payload itself; the payload's own schema id must agree."""
+    schema = expected or (schema_of_encoding(encoding) if encoding else None)
+    if schema is None:
+        schema = sniff_schema(payload)
+    codec = CODECS.get(schema)
+    if codec is not None:
+        return codec.decode(payload)
+    name, _ = split_schema(schema)
+    known = [s for s in CODECS if split_schema(s)[0] == name]
+    kind = "version" if known else "schema"
+    raise DecodeError(kind, f"no decoder for {schema!r}; known: {', '.join(CODECS)}")

@@ -1,0 +1,78 @@
+"""The one settings class. Every value comes from an `SLR_*` environment variable (or `.env`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from services.core.topics import CHUNK
+
+Endpoints = Annotated[list[str], NoDecode]
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def default_instance() -> str:
+    host = "".join(c if CHUNK.match(c) else "-" for c in socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SLR_", env_file=".env", extra="ignore")
+
+    zenoh_mode: Literal["client", "peer", "router"] = "client"
+    zenoh_connect: Endpoints = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    zenoh_listen: Endpoints = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
+    zenoh_connect_timeout_ms: int = -1  # -1: a client waits for the router instead of failing
+    zenoh_multicast_scouting: bool = False  # off: cross-talk, and it does not cross Docker nets
+    namespace: str = "slr"
+    instance: str = Field(default_factory=default_instance)
+    sim_id: str = "sim0"
+    data_dir: Path = Path("~/.local/share/slr")
+    api_host: str = "127.0.0.1"
+    api_port: int = Field(default=8000, ge=1, le=65535)
+    live_depth: int = Field(default=2, ge=1, le=1024)  # samples a latest-only stream keeps
+    log_level: str = "INFO"
+
+    @field_validator("zenoh_connect", "zenoh_listen", mode="before")
+    @classmethod
+    def split_endpoints(cls, value: object) -> object:
+        """Accept `tcp/a:1,tcp/b:2` or a JSON list."""
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [e.strip() for e in text.split(",") if e.strip()]
+        return value
+
+    @field_validator("zenoh_connect", "zenoh_listen")
+    @classmethod
+    def check_endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            proto, sep, address = endpoint.partition("/")
+            if not sep or not proto or not address:
+                raise ValueError(f"endpoint {endpoint!r} is not of the form proto/host:port")
+        return value
+
+    @field_validator("namespace", "sim_id", "instance")
+    @classmethod
+    def check_chunk(cls, value: str) -> str:
+        if not CHUNK.match(value):
+            raise ValueError(f"{value!r} must be one key chunk: letters, digits, '_', '-', '.'")
+        return value
+
+    @field_validator("data_dir")
+    @classmethod
+    def expand(cls, value: Path) -> Path:
+        return value.expanduser()
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

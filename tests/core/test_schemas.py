@@ -1,0 +1,254 @@
+import json
+
+import numpy as np
+import pytest
+import safetensors.numpy
+
+from services.core.schemas import (
+    CODECS,
+    Camera,
+    DecodeError,
+    DriveState,
+    Frame,
+    JobEvent,
+    JobStatus,
+    Latent,
+    Steering,
+    decode,
+    schema_of_encoding,
+)
+
+
+def make_frame(h: int = 88, w: int = 200, seq: int = 7) -> Frame:
+    rng = np.random.default_rng(seq)
+    return Frame(
+        rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        semantic=rng.integers(0, 13, (h, w), dtype=np.uint8),
+        sim="sim0",
+        seq=seq,
+        sim_time_s=0.7,
+        steer_expert=-0.25,
+        steer_applied=0.125,
+        speed_mps=5.5,
+        weather=3,
+        town="Town01",
+        pose_x_m=12.5,
+        pose_y_m=-3.0,
+        pose_yaw_rad=1.5,
+        camera=Camera(width=w, height=h),
+    )
+
+
+def frame_blob(rgb, semantic, **metadata) -> bytes:
+    meta = {"schema": "slr.Frame/1", "sim": "s", "seq": "1", "sim_time_s": "0.0"}
+    meta.update(metadata)
+    return safetensors.numpy.save({"rgb": rgb, "semantic": semantic}, metadata=meta)
+
+
+def assert_rejected(payload: bytes, kind: str, match: str | None = None, **kwargs) -> DecodeError:
+    with pytest.raises(DecodeError, match=match) as err:
+        decode(payload, **kwargs)
+    assert err.value.kind == kind, err.value
+    return err.value
+
+
+@pytest.mark.parametrize("size", [(88, 200), (600, 800)])
+def test_frame_round_trip(size):
+    frame = make_frame(*size)
+    back = decode(frame.encode(), CODECS[Frame.SCHEMA].encoding)
+    assert isinstance(back, Frame)
+    assert np.array_equal(back.rgb, frame.rgb) and np.array_equal(back.semantic, frame.semantic)
+    for name in Frame.SCALARS:
+        assert getattr(back, name) == getattr(frame, name), name
+    assert back.camera == frame.camera
+
+
+def test_frame_is_plain_safetensors_with_schema_metadata():
+    blob = make_frame().encode()
+    header_len = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + header_len])
+    assert header["__metadata__"]["schema"] == "slr.Frame/1"
+    assert all(isinstance(v, str) for v in header["__metadata__"].values())
+    arrays = safetensors.numpy.load(blob)
+    assert arrays["rgb"].shape == (88, 200, 3) and arrays["semantic"].dtype == np.uint8
+
+
+def test_latent_round_trip_with_and_without_map():
+    vec = np.linspace(-1, 1, 64, dtype=np.float32)
+    plain = Latent(
+        latent=vec, sim="s", seq=1, sim_time_s=0.1, model="m1", remapping="paper", num_classes=7
+    )
+    back = decode(plain.encode())
+    assert np.array_equal(back.latent, vec) and back.semantic is None and back.num_classes == 7
+    with_map = Latent(
+        latent=vec,
+        sim="s",
+        seq=2,
+        sim_time_s=0.2,
+        model="m1",
+        remapping="paper",
+        num_classes=7,
+        semantic=np.full((88, 200), 6, np.uint8),
+        steer_expert=0.5,
+    )
+    back = decode(with_map.encode())
+    assert back.semantic.max() == 6 and back.remapping == "paper" and back.steer_expert == 0.5
+
+
+@pytest.mark.parametrize(
+    "message",
+    [
+        Steering(sim="sim0", seq=3, steer=-0.75, sim_time_s=0.3, model="ctl"),
+        DriveState(
+            sim="sim0",
+            seq=3,
+            sim_time_s=0.3,
+            steer_applied=0.1,
+            lateral_deviation_m=0.4,
+            distance_m=10.0,
+            lane_departures=1,
+        ),
+        JobEvent(
+            job="j1", kind="label_removal", status=JobStatus.RUNNING, progress=0.5, result={"a": 1}
+        ),
+    ],
+)
+def test_json_round_trips_and_carry_schema(message):
+    payload = message.encode()
+    assert json.loads(payload)["schema"] == message.SCHEMA
+    codec = CODECS[message.SCHEMA]
+    assert codec.encoding == f"application/json;{message.SCHEMA}"
+    assert schema_of_encoding(codec.encoding) == message.SCHEMA
+    assert decode(payload, codec.encoding) == message
+    assert decode(payload) == message  # sniffed from the payload alone
+
+
+def test_json_ignores_fields_a_newer_sender_added():
+    body = {"schema": "slr.Steering/1", "sim": "a", "seq": 1, "steer": 0.0, "brand_new": 3}
+    assert decode(json.dumps(body).encode()).steer == 0.0
+
+
+def test_rejects_another_schema():
+    assert_rejected(make_frame().encode(), "schema", "slr.Latent/1", expected="slr.Latent/1")
+    body = json.dumps({"schema": "slr.Steering/1", "sim": "a", "seq": 1, "steer": 0.0}).encode()
+    assert_rejected(body, "schema", "expected 'slr.DriveState/1'", expected="slr.DriveState/1")
+    assert_rejected(b'{"schema": "other.Thing/1"}', "schema")
+
+
+def test_rejects_another_version():
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    assert_rejected(frame_blob(rgb, sem, schema="slr.Frame/2"), "version", "slr.Frame/2")
+    with pytest.raises(DecodeError) as err:
+        Frame.decode(frame_blob(rgb, sem, schema="slr.Frame/2"))
+    assert err.value.kind == "version"
+    body = b'{"schema": "slr.Steering/9", "sim": "a", "seq": 1, "steer": 0}'
+    assert_rejected(body, "version")
+
+
+def test_rejects_truncated_and_garbage_bytes():
+    blob = make_frame().encode()
+    assert_rejected(blob[:5], "truncated", expected=Frame.SCHEMA)
+    assert_rejected(blob[:60], "truncated", expected=Frame.SCHEMA)
+    assert_rejected(blob[:-1], "truncated", expected=Frame.SCHEMA)
+    garbage = np.random.default_rng(1).integers(0, 256, 5000, dtype=np.uint8).tobytes()
+    assert_rejected(garbage, "garbage", expected=Frame.SCHEMA)
+    assert_rejected(
+        b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!", "garbage", expected=Frame.SCHEMA
+    )
+    assert_rejected(b'{"schema": "slr.Steering/1", "sim"', "truncated", expected=Steering.SCHEMA)
+    assert_rejected(b"\xff\xfe", "garbage", expected=Steering.SCHEMA)
+
+
+def test_rejects_wrong_dtype_and_shape():
+    sem = np.zeros((4, 4), np.uint8)
+    assert_rejected(frame_blob(np.zeros((4, 4, 3), np.float32), sem), "dtype", "float32")
+    assert_rejected(frame_blob(np.zeros((4, 4), np.uint8), sem), "shape", "rgb")
+    assert_rejected(frame_blob(np.zeros((4, 4, 4), np.uint8), sem), "shape", "rgb")
+    assert_rejected(frame_blob(np.zeros((4, 4, 3), np.uint8), sem.astype(np.int64)), "dtype")
+    no_map = safetensors.numpy.save(
+        {"rgb": np.zeros((4, 4, 3), np.uint8)},
+        metadata={"schema": "slr.Frame/1", "sim": "s", "seq": "1", "sim_time_s": "0"},
+    )
+    assert_rejected(no_map, "shape", "semantic")
+    bad_latent = safetensors.numpy.save(
+        {"latent": np.zeros((2, 3), np.float32)},
+        metadata={"schema": "slr.Latent/1", "sim": "s", "seq": "1", "sim_time_s": "0"},
+    )
+    assert_rejected(bad_latent, "shape", "latent")
+
+
+def test_rejects_rgb_and_semantic_of_different_sizes():
+    err = assert_rejected(
+        frame_blob(np.zeros((88, 200, 3), np.uint8), np.zeros((600, 800), np.uint8)),
+        "size_mismatch",
+    )
+    assert "(88, 200)" in str(err) and "(600, 800)" in str(err)
+
+
+def test_rejects_label_ids_above_12():
+    sem = np.zeros((4, 4), np.uint8)
+    sem[2, 3] = 13
+    assert_rejected(frame_blob(np.zeros((4, 4, 3), np.uint8), sem), "label_range", "13")
+    latent = Latent(
+        latent=np.zeros(4, np.float32),
+        sim="s",
+        seq=1,
+        sim_time_s=0,
+        model="m",
+        remapping="paper",
+        num_classes=7,
+        semantic=np.full((2, 2), 7, np.uint8),
+    )
+    assert_rejected(latent.encode(), "label_range", "0..6")
+
+
+@pytest.mark.parametrize("steer", ["nan", "inf", "1.5", "-1.01"])
+def test_rejects_nan_or_out_of_range_steering(steer):
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    assert_rejected(frame_blob(rgb, sem, steer_expert=steer), "steer_range", "steer_expert")
+    value = {"nan": "NaN", "inf": "Infinity"}.get(steer, steer)
+    body = f'{{"schema":"slr.Steering/1","sim":"a","seq":1,"steer":{value}}}'.encode()
+    assert_rejected(body, "steer_range", "steer")
+
+
+def test_rejects_nan_latent_and_bad_fields():
+    nan = Latent(
+        latent=np.array([0.0, np.nan], np.float32),
+        sim="s",
+        seq=1,
+        sim_time_s=0,
+        model="m",
+        remapping="identity",
+    )
+    assert_rejected(nan.encode(), "nan")
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    assert_rejected(frame_blob(rgb, sem, seq="seven"), "field", "seq")
+    assert_rejected(b'{"schema":"slr.Steering/1","sim":"a","seq":-1,"steer":0}', "field", "seq")
+
+
+def test_encoding_refuses_to_write_nan_json():
+    with pytest.raises(ValueError):
+        Steering(sim="a", seq=1, steer=float("nan"))
+
+
+def test_blobs_interoperate_with_the_safetensors_library():
+    frame = make_frame()
+    theirs = safetensors.numpy.load(frame.encode())  # ours -> safetensors
+    assert np.array_equal(theirs["rgb"], frame.rgb)
+    assert np.array_equal(theirs["semantic"], frame.semantic)
+    blob = frame_blob(frame.rgb, frame.semantic, steer_expert="0.5")  # safetensors -> ours
+    back = decode(blob)
+    assert np.array_equal(back.rgb, frame.rgb) and back.steer_expert == 0.5
+    vec = np.arange(5, dtype=np.float32)
+    latent = Latent(latent=vec, sim="s", seq=0, sim_time_s=0, model="m", remapping="identity")
+    assert np.array_equal(safetensors.numpy.load(latent.encode())["latent"], vec)
+
+
+def test_rejects_unsupported_dtypes_and_inconsistent_shapes():
+    blob = bytearray(frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8)))
+    header_len = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + header_len])
+    header["rgb"]["shape"] = [4, 4, 4]
+    text = json.dumps(header).encode()
+    forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
+    assert_rejected(forged, "garbage", "does not fit")
