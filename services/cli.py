@@ -1,0 +1,126 @@
+"""The `slr` command line."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from services.core.settings import Settings
+
+app = typer.Typer(
+    help="slr: which semantic labels does a driving policy need? (Zenoh pipeline + studies)",
+    no_args_is_help=True,
+    add_completion=False,
+)
+console = Console(highlight=False)
+errors = Console(stderr=True, highlight=False)
+
+
+def fail(message: str, code: int = 1) -> typer.Exit:
+    errors.print(f"[bold red]error:[/] {message}")
+    return typer.Exit(code)
+
+
+def load_settings() -> Settings:
+    try:
+        return Settings()
+    except Exception as err:  # pydantic ValidationError: say which SLR_ variable is wrong
+        raise fail(f"bad settings (SLR_* environment): {err}", 2) from None
+
+
+@app.command()
+def up(
+    services: Annotated[
+        str | None,
+        typer.Option(help="comma-separated services to run (default: all); the router always runs"),
+    ] = None,
+) -> None:
+    """Run the router and every service on this machine until Ctrl-C."""
+    from services.core.runtime import shutdown_event
+    from services.launcher import StartupError, Supervisor
+    from services.processes import by_name
+
+    settings = load_settings()
+    try:
+        specs = by_name([s.strip() for s in services.split(",")] if services else None)
+        supervisor = Supervisor(
+            settings, specs, lambda line: print(line, flush=True), shutdown_event()
+        )
+    except (ValueError, StartupError) as err:
+        raise fail(str(err), 2) from None
+    started = time.monotonic()
+    try:
+        supervisor.start()
+    except StartupError as err:
+        supervisor.shutdown()
+        raise fail(f"{err}\nstopped the other services.") from None
+    table = Table(title=f"slr is running ({time.monotonic() - started:.1f} s to start)")
+    for column in ("service", "pid", "module", "where"):
+        table.add_column(column)
+    for child in supervisor.children:
+        where = (
+            ", ".join(settings.zenoh_listen)
+            if child.spec.name == "router"
+            else f"client of {supervisor.connect}"
+        )
+        table.add_row(child.spec.name, str(child.pid), child.spec.module, where)
+    console.print(table)
+    console.print(
+        f"namespace [bold]{settings.namespace}[/]; watch it with "
+        f"`slr tap '{settings.namespace}/**'`; Ctrl-C stops everything."
+    )
+    dead = supervisor.watch()
+    if dead is not None:
+        errors.print(f"[bold red]{dead.spec.name} died:[/] {dead.why()}")
+    took = supervisor.shutdown()
+    console.print(f"stopped {len(supervisor.children)} process(es) in {took:.1f} s")
+    if dead is not None:
+        raise typer.Exit(1)
+
+
+@app.command()
+def tap(
+    key_expr: Annotated[
+        str | None,
+        typer.Argument(help="Zenoh key expression (default: every key under the namespace)"),
+    ] = None,
+    count: Annotated[int | None, typer.Option(help="exit after this many samples")] = None,
+    timeout: Annotated[float | None, typer.Option(help="exit after this many seconds")] = None,
+) -> None:
+    """Print every slr message on matching keys; arrays by shape, dtype, min and max."""
+    from services.core.bus import Bus
+    from services.core.runtime import shutdown_event
+    from services.tap import describe
+
+    settings = load_settings()
+    key_expr = key_expr or f"{settings.namespace}/**"
+    stop = shutdown_event()
+    seen = malformed = 0
+    deadline = None if timeout is None else time.monotonic() + timeout
+    with Bus.connect(settings, "tap") as bus:
+        subscription = bus.subscribe(key_expr=key_expr, decode_messages=False)
+        errors.print(f"tapping {key_expr} via {', '.join(settings.zenoh_connect)}")
+        while not stop.is_set() and (count is None or seen < count):
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            received = subscription.recv(timeout=0.2)
+            if received is None:
+                continue
+            ok, line = describe(received.key, received.message, received.encoding)
+            seen += 1
+            malformed += not ok
+            print(line, flush=True)
+    errors.print(f"{seen} sample(s), {malformed} malformed")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,334 @@
+"""The Zenoh bus: session factory, typed publishers and subscriptions, liveliness.
+
+Practice (DESIGN.md section 2): client mode against explicit router endpoints, multicast
+scouting off, connect timeout -1, sessions always closed. Callbacks never block on the consumer
+nor call Zenoh: they only queue the raw sample. Live streams keep the newest `depth` samples;
+reliable streams are published with blocking congestion control and queue without loss.
+Malformed samples are counted per kind, logged once per kind, and dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from services.core.schemas import CODECS, DecodeError, codec_for, decode
+from services.core.settings import Settings
+from services.core.topics import ALIVE, Delivery, Topic
+
+log = logging.getLogger(__name__)
+RELIABLE_QUEUE_BYTES = 256 * 2**20  # a reliable subscription holds this much, then pushes back
+
+
+def zenoh_config(settings: Settings, mode: str | None = None) -> zenoh.Config:
+    mode = mode or settings.zenoh_mode
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", json.dumps(settings.zenoh_multicast_scouting))
+    if mode == "router":
+        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
+        config.insert_json5("connect/endpoints", json.dumps([]))
+    else:
+        config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
+        config.insert_json5("connect/timeout_ms", json.dumps(settings.zenoh_connect_timeout_ms))
+        listen = settings.zenoh_listen if mode == "peer" else []
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+    return config
+
+
+def open_session(settings: Settings, mode: str | None = None) -> zenoh.Session:
+    """Open a session; use it as a context manager so it is always closed."""
+    return zenoh.open(zenoh_config(settings, mode))
+
+
+class MalformedCounter:
+    """Counts malformed samples per kind and logs the first of each kind."""
+
+    def __init__(self, where: str):
+        self.where = where
+        self.counts: collections.Counter[str] = collections.Counter()
+        self._lock = threading.Lock()
+
+    def add(self, key: str, error: DecodeError) -> None:
+        with self._lock:
+            self.counts[error.kind] += 1
+            first = self.counts[error.kind] == 1
+        if first:
+            log.warning(
+                "%s: dropped malformed sample on %s (%s); further ones of this kind "
+                "are counted silently",
+                self.where,
+                key,
+                error,
+            )
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class SequenceGapError(RuntimeError):
+    """A reliable stream skipped sequence numbers: samples were lost."""
+
+
+@dataclass(frozen=True)
+class Received:
+    key: str
+    message: Any
+    encoding: str
+
+
+class Publisher:
+    """Publishes messages of one topic's schema, with the topic's encoding and QoS."""
+
+    def __init__(self, publisher: zenoh.Publisher, topic: Topic | None, schema: str | None):
+        self._publisher = publisher
+        self.topic = topic
+        self.schema = schema
+        self.key = str(publisher.key_expr)
+
+    def put(self, message: Any) -> None:
+        codec = codec_for(message)
+        if self.schema is not None and codec.schema != self.schema:
+            raise TypeError(f"{self.key} carries {self.schema}, not {codec.schema}")
+        self._publisher.put(message.encode(), encoding=codec.encoding)
+
+    def put_raw(self, payload: bytes, encoding: str = "zenoh/bytes") -> None:
+        """Publish bytes as they are (benchmarks and fault-injection tests)."""
+        self._publisher.put(payload, encoding=encoding)
+
+    @property
+    def has_subscribers(self) -> bool:
+        return self._publisher.matching_status
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+class Subscription:
+    """Queues raw samples from a callback and decodes them in the consumer's thread.
+
+    `Delivery.LATEST`: a ring of `depth` samples; older ones are overwritten (`dropped` counts
+    them), so a slow consumer keeps bounded memory and sees the newest data.
+    `Delivery.RELIABLE`: a FIFO that never drops; past RELIABLE_QUEUE_BYTES the callback waits,
+    which pushes back on a publisher using blocking congestion control. With `check_sequence`, a gap
+    in the `seq` field raises `SequenceGapError` from `recv`.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key_expr: str,
+        delivery: Delivery,
+        depth: int,
+        expected_schema: str | None,
+        malformed: MalformedCounter,
+        check_sequence: bool = False,
+        decode_messages: bool = True,
+    ):
+        self.key_expr = key_expr
+        self.delivery = delivery
+        self.depth = depth
+        self.expected_schema = expected_schema
+        self.malformed = malformed
+        self.check_sequence = check_sequence
+        self.decode_messages = decode_messages
+        self.dropped = 0
+        self.received = 0
+        self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
+        self._queued_bytes = 0
+        self._cond = threading.Condition()
+        self._closed = False
+        self._last_seq: dict[str, int] = {}
+        self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+        with self._cond:
+            if self.delivery is Delivery.LATEST:
+                if len(self._queue) >= self.depth:
+                    self._queued_bytes -= len(self._queue.popleft()[1])
+                    self.dropped += 1
+            else:
+                while self._queue and self._full(len(item[1])) and not self._closed:
+                    self._cond.wait(0.1)
+            self.received += 1
+            self._queue.append(item)
+            self._queued_bytes += len(item[1])
+            self._cond.notify_all()
+
+    def _full(self, incoming: int) -> bool:
+        return self._queued_bytes + incoming > RELIABLE_QUEUE_BYTES
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def _take(self, timeout: float | None) -> tuple[str, bytes, str] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while not self._queue:
+                if self._closed:
+                    return None
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._cond.wait(remaining if remaining is not None else 0.5)
+            item = self._queue.popleft()
+            self._queued_bytes -= len(item[1])
+            self._cond.notify_all()
+            return item
+
+    def recv(self, timeout: float | None = None) -> Received | None:
+        """The next valid message, or None once `timeout` seconds pass without one."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            item = self._take(remaining)
+            if item is None:
+                return None
+            key, payload, encoding = item
+            if not self.decode_messages:
+                return Received(key, payload, encoding)
+            try:
+                message = decode(payload, encoding, self.expected_schema)
+            except DecodeError as error:
+                self.malformed.add(key, error)
+                continue
+            if self.check_sequence:
+                self._check_seq(message)
+            return Received(key, message, encoding)
+
+    def _check_seq(self, message: Any) -> None:
+        sim, seq = getattr(message, "sim", ""), message.seq
+        last = self._last_seq.get(sim)
+        self._last_seq[sim] = seq
+        if last is None or seq == last + 1:
+            return
+        if seq > last:
+            problem = f"jumped from {last} to {seq}: {seq - last - 1} sample(s) lost"
+        else:
+            problem = f"went back from {last} to {seq}"
+        raise SequenceGapError(f"{self.key_expr}: sequence of {sim!r} {problem}")
+
+    def try_recv(self) -> Received | None:
+        return self.recv(timeout=0.0)
+
+    def __iter__(self) -> Iterator[Received]:
+        while not self._closed:
+            received = self.recv(timeout=0.5)
+            if received is not None:
+                yield received
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._subscriber.undeclare()
+
+
+class Bus:
+    """One Zenoh session plus the slr conventions: namespace, topics, codecs, liveliness."""
+
+    def __init__(self, session: zenoh.Session, settings: Settings, service: str = "tool"):
+        self.session = session
+        self.settings = settings
+        self.namespace = settings.namespace
+        self.service = service
+        self.malformed = MalformedCounter(service)
+        self._owned: list[Any] = []
+
+    @classmethod
+    def connect(cls, settings: Settings, service: str = "tool") -> Bus:
+        return cls(open_session(settings), settings, service)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def key(self, topic: Topic, **parts: str) -> str:
+        return topic.key(self.namespace, **parts)
+
+    def publisher(self, topic: Topic, delivery: Delivery | None = None, **parts: str) -> Publisher:
+        delivery = delivery or topic.delivery
+        reliable = delivery is Delivery.RELIABLE
+        publisher = self.session.declare_publisher(
+            self.key(topic, **parts),
+            encoding=CODECS[topic.schema].encoding if topic.schema else None,
+            congestion_control=(
+                zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+            ),
+            reliability=zenoh.Reliability.RELIABLE,
+            express=topic.express,
+        )
+        wrapped = Publisher(publisher, topic, topic.schema)
+        self._owned.append(wrapped)
+        return wrapped
+
+    def subscribe(
+        self,
+        topic: Topic | None = None,
+        *,
+        key_expr: str | None = None,
+        delivery: Delivery | None = None,
+        depth: int | None = None,
+        check_sequence: bool = False,
+        decode_messages: bool = True,
+        **parts: str,
+    ) -> Subscription:
+        """Subscribe to a topic (parts not given match anything) or to a raw key expression."""
+        if key_expr is None:
+            if topic is None:
+                raise ValueError("subscribe needs a topic or a key expression")
+            key_expr = topic.wildcard(self.namespace, **parts)
+        subscription = Subscription(
+            self.session,
+            key_expr,
+            delivery or (topic.delivery if topic else Delivery.RELIABLE),
+            depth or self.settings.live_depth,
+            topic.schema if topic else None,
+            self.malformed,
+            check_sequence=check_sequence,
+            decode_messages=decode_messages,
+        )
+        self._owned.append(subscription)
+        return subscription
+
+    def declare_alive(self, service: str | None = None) -> zenoh.LivelinessToken:
+        key = ALIVE.key(
+            self.namespace, service=service or self.service, instance=self.settings.instance
+        )
+        token = self.session.liveliness().declare_token(key)
+        self._owned.append(token)
+        return token
+
+    def alive(self, timeout_s: float = 1.0) -> list[dict[str, str]]:
+        """Services whose liveliness tokens are visible now."""
+        found: set[tuple[str, str]] = set()
+        for reply in self.session.liveliness().get(
+            ALIVE.wildcard(self.namespace), timeout=timeout_s
+        ):
+            if reply.ok is not None:
+                parts = ALIVE.match(self.namespace, str(reply.ok.key_expr))
+                if parts:
+                    found.add((parts["service"], parts["instance"]))
+        return [{"service": s, "instance": i} for s, i in sorted(found)]
+
+    def close(self) -> None:
+        for owned in reversed(self._owned):
+            # already released with the session: nothing left to free
+            with contextlib.suppress(Exception):
+                owned.close() if hasattr(owned, "close") else owned.undeclare()
+        self._owned.clear()
+        if not self.session.is_closed():
+            self.session.close()

@@ -1,0 +1,29 @@
+"""The one table of slr processes that `slr up` (and docker-compose.yml) runs, in start order."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    name: str
+    module: str  # started as `python -m <module>`
+    description: str
+
+
+PROCESSES: tuple[ProcessSpec, ...] = (
+    ProcessSpec("router", "services.router", "Zenoh router every service connects to"),
+)
+
+
+def by_name(names: list[str] | None) -> list[ProcessSpec]:
+    """The processes to run, in table order; the router always comes first."""
+    if not names:
+        return list(PROCESSES)
+    known = {p.name: p for p in PROCESSES}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"unknown service {unknown[0]!r}; known: {', '.join(known)}")
+    wanted = {"router", *names}
+    return [p for p in PROCESSES if p.name in wanted]

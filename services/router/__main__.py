@@ -1,0 +1,3 @@
+from services.router import main
+
+main()

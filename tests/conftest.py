@@ -1,0 +1,38 @@
+"""Shared fixtures: a real Zenoh router on a free loopback port, and settings that use it."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from services.core.settings import Settings
+from services.launcher import free_port, router_process
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def bus_env(endpoint: str, **extra: str) -> dict[str, str]:
+    """Environment for a child process that joins the test's router."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}
+    env.update(SLR_ZENOH_CONNECT=endpoint, SLR_ZENOH_LISTEN=endpoint, PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = str(REPO)
+    env.update(extra)
+    return env
+
+
+@pytest.fixture
+def router_endpoint() -> Iterator[str]:
+    """A real router (`python -m services.router`) on a free loopback port."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with router_process(endpoint, bus_env(endpoint)):
+        yield endpoint
+
+
+@pytest.fixture
+def bus_settings(router_endpoint: str) -> Settings:
+    return Settings(
+        zenoh_connect=[router_endpoint], zenoh_listen=[router_endpoint], instance="pytest"
+    )
