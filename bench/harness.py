@@ -1,0 +1,47 @@
+"""Small timing helpers shared by the benchmarks; results print as rich tables."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+from rich.console import Console
+from rich.table import Table
+
+console = Console(highlight=False)
+
+
+def time_per_call(fn: Callable[[], object], min_time_s: float = 0.5, repeats: int = 5) -> float:
+    """Median seconds per call over `repeats` batches of at least `min_time_s` each."""
+    fn()  # warm-up
+    calls = 1
+    while True:
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        if time.perf_counter() - start >= min_time_s / repeats:
+            break
+        calls *= 2
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        samples.append((time.perf_counter() - start) / calls)
+    return statistics.median(samples)
+
+
+def table(title: str, columns: list[str], rows: list[list[object]]) -> None:
+    out = Table(title=title, title_justify="left")
+    for column in columns:
+        out.add_column(column, justify="right" if column != columns[0] else "left")
+    for row in rows:
+        out.add_row(*(f"{v:.3g}" if isinstance(v, float) else str(v) for v in row))
+    console.print(out)
+
+
+def verdict(name: str, ratio: float, goal: float, higher_is_better: bool = True) -> str:
+    ok = ratio >= goal if higher_is_better else ratio <= goal
+    sign = ">=" if higher_is_better else "<="
+    return f"{name}: ratio {ratio:.3f} (goal {sign} {goal}) {'MET' if ok else 'NOT MET'}"
