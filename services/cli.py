@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -116,6 +117,110 @@ def tap(
             malformed += not ok
             print(line, flush=True)
     errors.print(f"{seen} sample(s), {malformed} malformed")
+
+
+def progress_bar(total: int, description: str):
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn(description),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=errors,
+        transient=False,
+    )
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    width, sep, height = text.lower().partition("x")
+    if not sep or not width.isdigit() or not height.isdigit():
+        raise fail(f"--size {text!r} is not WIDTHxHEIGHT, e.g. 200x88", 2)
+    return int(width), int(height)
+
+
+@app.command()
+def simulate(
+    frames: Annotated[int, typer.Option(help="frames to write")] = 1000,
+    seed: Annotated[int, typer.Option(help="seed: same seed, same dataset")] = 0,
+    town: Annotated[str, typer.Option(help="Town01, Town02 or procedural:<seed>")] = "Town01",
+    weather: Annotated[str, typer.Option(help="weather ids or names, e.g. 1,3,6,8")] = "1",
+    out: Annotated[Path, typer.Option(help="HDF5 file to write")] = Path("dataset.h5"),
+    preview: Annotated[Path | None, typer.Option(help="also write a Fig. 1 style PNG")] = None,
+    noise: Annotated[float, typer.Option(help="fraction of episodes with steering noise")] = 0.2,
+    episode_frames: Annotated[int, typer.Option(help="frames per episode")] = 200,
+    size: Annotated[str, typer.Option(help="camera WIDTHxHEIGHT, 200x88 .. 800x600")] = "200x88",
+    speed: Annotated[float, typer.Option(help="ego speed, m/s")] = 6.0,
+) -> None:
+    """Drive episodes in the embedded simulator and write them to an HDF5 dataset."""
+    from services.core.datasets import DatasetWriter
+    from services.simulator.collect import CollectSpec, collect, parse_weathers
+
+    width, height = parse_size(size)
+    try:
+        spec = CollectSpec(
+            frames=frames,
+            seed=seed,
+            town=town,
+            weathers=parse_weathers(weather),
+            noise=noise,
+            episode_frames=episode_frames,
+            width=width,
+            height=height,
+            speed_mps=speed,
+        )
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    if out.exists() and out.is_dir():
+        raise fail(f"--out {out} is a directory", 2)
+    partial = out.with_name(out.name + ".partial")
+    started = time.monotonic()
+    try:
+        with (
+            progress_bar(frames, f"simulating {town}") as bar,
+            DatasetWriter(
+                partial,
+                spec.camera,
+                seed=seed,
+                source="slr simulate",
+                extra_attrs={"spec": spec.__dict__},
+            ) as writer,
+        ):
+            task = bar.add_task("frames", total=frames)
+            result = collect(
+                spec,
+                lambda frame, episode: writer.append_frame(frame, episode),
+                progress=lambda done: bar.update(task, completed=done),
+                snapshot_every=max(1, frames // 3) if preview else 0,
+            )
+    except (FileNotFoundError, ValueError) as err:
+        partial.unlink(missing_ok=True)
+        raise fail(str(err), 2) from None
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    partial.replace(out)
+    took = time.monotonic() - started
+    console.print(
+        f"wrote {result.frames} frames ({result.episodes} episodes, "
+        f"{result.noisy_episodes} with noise) to {out} in {took:.1f} s "
+        f"({result.frames / took:.0f} frames/s)"
+    )
+    if preview:
+        from services.simulator.preview import write_preview
+
+        write_preview(
+            preview, result.world.renderer, result.snapshots, title=f"{town}, seed {seed}"
+        )
+        console.print(f"preview: {preview}")
 
 
 def main() -> None:

@@ -1,0 +1,297 @@
+"""The one dataset format: HDF5 (h5py), chunked and compressed, one row per frame.
+
+Datasets: `rgb` (N, H, W, 3) uint8, `semantic` (N, H, W) uint8 CARLA 0.8 ids, `steer` (clean
+expert label), `steer_applied`, `speed`, `episode`, `weather`, `town`, `seq`, `sim_time_s`,
+`pose_x`, `pose_y`, `pose_yaw`, and `split` (train | val | test, empty when unassigned).
+Attributes: `format`, `camera` (JSON), `label_set`, `seed`, `source`, `versions` (JSON),
+`created`. A file may lack semantic maps (CoRL2017 imports): then `has_semantic` is false.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
+from services.core.schemas import Camera, Frame
+
+FORMAT = "slr.dataset/1"
+SCALARS: dict[str, Any] = {
+    "steer": np.float32,
+    "steer_applied": np.float32,
+    "speed": np.float32,
+    "episode": np.int32,
+    "weather": np.int16,
+    "seq": np.int64,
+    "sim_time_s": np.float64,
+    "pose_x": np.float32,
+    "pose_y": np.float32,
+    "pose_yaw": np.float32,
+}
+TEXT = h5py.string_dtype("utf-8")
+CHUNK_FRAMES = 16
+
+
+class DatasetError(ValueError):
+    """A dataset file that slr cannot use; the message says which file and why."""
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "numpy": np.__version__, "h5py": h5py.__version__}
+    try:
+        out["slr"] = version("slr")
+    except PackageNotFoundError:
+        out["slr"] = "unknown"
+    return out
+
+
+class DatasetWriter:
+    """Appends frames to a new HDF5 file; use as a context manager so the file is closed."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        camera: Camera,
+        *,
+        seed: int | None = None,
+        source: str = "slr simulate",
+        semantic: bool = True,
+        extra_attrs: dict[str, Any] | None = None,
+    ):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.camera = camera
+        self.file = h5py.File(self.path, "w")
+        h, w = camera.height, camera.width
+        f = self.file
+        f.attrs.update(
+            format=FORMAT,
+            camera=json.dumps(asdict(camera)),
+            label_set=CARLA_LABELS.name,
+            source=source,
+            versions=json.dumps(versions()),
+            created=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            has_semantic=semantic,
+        )
+        if seed is not None:
+            f.attrs["seed"] = seed
+        for key, value in (extra_attrs or {}).items():
+            f.attrs[key] = value if isinstance(value, str | int | float) else json.dumps(value)
+        opts = dict(compression="gzip", compression_opts=1, shuffle=False)
+        f.create_dataset(
+            "rgb",
+            (0, h, w, 3),
+            np.uint8,
+            maxshape=(None, h, w, 3),
+            chunks=(CHUNK_FRAMES, h, w, 3),
+            **opts,
+        )
+        if semantic:
+            f.create_dataset(
+                "semantic",
+                (0, h, w),
+                np.uint8,
+                maxshape=(None, h, w),
+                chunks=(CHUNK_FRAMES, h, w),
+                **opts,
+            )
+        for name, dtype in SCALARS.items():
+            f.create_dataset(name, (0,), dtype, maxshape=(None,), chunks=(1024,))
+        for name in ("town", "split"):
+            f.create_dataset(name, (0,), TEXT, maxshape=(None,), chunks=(1024,))
+        self.count = 0
+        self._buffer: list[dict[str, Any]] = []
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def append_frame(self, frame: Frame, episode: int, split: str = "") -> None:
+        self.append(
+            rgb=frame.rgb,
+            semantic=frame.semantic,
+            steer=frame.steer_expert,
+            steer_applied=frame.steer_applied,
+            speed=frame.speed_mps,
+            episode=episode,
+            weather=frame.weather,
+            seq=frame.seq,
+            sim_time_s=frame.sim_time_s,
+            pose_x=frame.pose_x_m,
+            pose_y=frame.pose_y_m,
+            pose_yaw=frame.pose_yaw_rad,
+            town=frame.town,
+            split=split,
+        )
+
+    def append(self, **row: Any) -> None:
+        rgb = np.asarray(row["rgb"])
+        expected = (self.camera.height, self.camera.width, 3)
+        if rgb.shape != expected or rgb.dtype != np.uint8:
+            raise DatasetError(
+                f"{self.path}: rgb {rgb.shape} {rgb.dtype}, expected {expected} uint8"
+            )
+        if "semantic" in self.file:
+            semantic = np.asarray(row["semantic"])
+            if semantic.shape != expected[:2] or semantic.dtype != np.uint8:
+                raise DatasetError(f"{self.path}: semantic {semantic.shape} does not match rgb")
+            if semantic.size and semantic.max() >= NUM_CARLA_LABELS:
+                raise DatasetError(f"{self.path}: label id {semantic.max()} is above 12")
+        self._buffer.append(row)
+        if len(self._buffer) >= CHUNK_FRAMES:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._buffer:
+            return
+        rows, self._buffer = self._buffer, []
+        n, start = len(rows), self.count
+        f = self.file
+        names = ["rgb", *(["semantic"] if "semantic" in f else []), *SCALARS, "town", "split"]
+        for name in names:
+            data = f[name]
+            data.resize(start + n, axis=0)
+            values = [r.get(name, "" if name in ("town", "split") else 0) for r in rows]
+            data[start : start + n] = (
+                np.asarray(values, dtype=data.dtype) if name not in ("town", "split") else values
+            )
+        self.count += n
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.flush()
+            self.file.attrs["frames"] = self.count
+            self.file.close()
+
+
+class Dataset:
+    """Read access to one dataset file (metadata in memory, pixels streamed from disk)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.file = h5py.File(self.path, "r")
+        except (OSError, FileNotFoundError) as err:
+            raise DatasetError(f"cannot open {self.path} as HDF5: {err}") from None
+        f = self.file
+        if f.attrs.get("format") != FORMAT:
+            raise DatasetError(
+                f"{self.path} is not an slr dataset (format attribute "
+                f"{f.attrs.get('format')!r}, expected {FORMAT!r})"
+            )
+        missing = [k for k in ("rgb", *SCALARS, "town") if k not in f]
+        if missing:
+            raise DatasetError(f"{self.path}: missing datasets {', '.join(missing)}")
+        self.camera = Camera(**json.loads(f.attrs["camera"]))
+        self.has_semantic = "semantic" in f
+
+    def __len__(self) -> int:
+        return int(self.file["rgb"].shape[0])
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.file.attrs)
+
+    def column(self, name: str) -> np.ndarray:
+        data = self.file[name][:]
+        return data.astype(str) if name in ("town", "split") else data
+
+    def info(self) -> dict[str, Any]:
+        attrs = self.attrs
+        out = {
+            "path": str(self.path),
+            "frames": len(self),
+            "camera": asdict(self.camera),
+            "has_semantic": self.has_semantic,
+            "source": attrs.get("source"),
+            "seed": attrs.get("seed"),
+        }
+        if len(self):
+            out["towns"] = sorted(set(self.column("town")))
+            out["weathers"] = sorted(int(w) for w in np.unique(self.column("weather")))
+            out["episodes"] = int(len(np.unique(self.column("episode"))))
+            splits = self.column("split")
+            out["splits"] = {s: int((splits == s).sum()) for s in np.unique(splits) if s}
+        return out
+
+    def frames(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
+        stop = len(self) if stop is None else stop
+        for i in range(start, stop):
+            yield self.row(i)
+
+    def row(self, i: int) -> dict[str, Any]:
+        f = self.file
+        out = {"rgb": f["rgb"][i]}
+        if self.has_semantic:
+            out["semantic"] = f["semantic"][i]
+        for name in SCALARS:
+            out[name] = f[name][i]
+        out["town"] = f["town"][i].decode() if isinstance(f["town"][i], bytes) else f["town"][i]
+        return out
+
+
+class TorchFrames:
+    """A PyTorch Dataset over one file that reads each item from disk when asked, so a file
+    larger than memory still trains. The HDF5 handle opens lazily in each worker process."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        indices: np.ndarray | None = None,
+        fields: tuple[str, ...] = ("rgb", "semantic", "steer"),
+    ):
+        self.path = Path(path)
+        with Dataset(self.path) as ds:
+            self.length = len(ds)
+            if "semantic" in fields and not ds.has_semantic:
+                raise DatasetError(f"{self.path} has no semantic maps")
+        self.indices = np.arange(self.length) if indices is None else np.asarray(indices)
+        self.fields = fields
+        self._file: h5py.File | None = None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        import torch
+
+        if self._file is None:
+            self._file = h5py.File(self.path, "r")
+        j = int(self.indices[i])
+        out = {}
+        for name in self.fields:
+            value = self._file[name][j]
+            if name == "rgb":
+                out[name] = torch.from_numpy(np.ascontiguousarray(value)).permute(2, 0, 1)
+            elif name == "semantic":
+                out[name] = torch.from_numpy(value.astype(np.int64))
+            else:
+                out[name] = torch.tensor(float(value), dtype=torch.float32)
+        return out
+
+    def __getstate__(self) -> dict[str, Any]:  # DataLoader workers reopen the file themselves
+        state = dict(self.__dict__)
+        state["_file"] = None
+        return state
