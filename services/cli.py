@@ -140,13 +140,6 @@ def progress_bar(total: int, description: str):
     )
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    width, sep, height = text.lower().partition("x")
-    if not sep or not width.isdigit() or not height.isdigit():
-        raise fail(f"--size {text!r} is not WIDTHxHEIGHT, e.g. 200x88", 2)
-    return int(width), int(height)
-
-
 @app.command()
 def simulate(
     frames: Annotated[int, typer.Option(help="frames to write")] = 1000,
@@ -162,10 +155,10 @@ def simulate(
 ) -> None:
     """Drive episodes in the embedded simulator and write them to an HDF5 dataset."""
     from services.core.datasets import DatasetWriter
-    from services.simulator.collect import CollectSpec, collect, parse_weathers
+    from services.simulator.collect import CollectSpec, collect, parse_size, parse_weathers
 
-    width, height = parse_size(size)
     try:
+        width, height = parse_size(size)
         spec = CollectSpec(
             frames=frames,
             seed=seed,
@@ -221,6 +214,88 @@ def simulate(
             preview, result.world.renderer, result.snapshots, title=f"{town}, seed {seed}"
         )
         console.print(f"preview: {preview}")
+
+
+@app.command("record")
+def record_command(
+    frames: Annotated[int, typer.Option(help="frames to record")] = 1000,
+    out: Annotated[Path, typer.Option(help="HDF5 file to write")] = Path("recording.h5"),
+    sim: Annotated[str | None, typer.Option(help="simulator id (default SLR_SIM_ID)")] = None,
+    collect: Annotated[
+        bool, typer.Option(help="ask the simulator for collection episodes (else: live stream)")
+    ] = False,
+    seed: Annotated[int | None, typer.Option(help="with --collect: episode seed")] = None,
+    town: Annotated[str | None, typer.Option(help="with --collect: town")] = None,
+    weather: Annotated[str | None, typer.Option(help="with --collect: weathers")] = None,
+    noise: Annotated[float | None, typer.Option(help="with --collect: noisy fraction")] = None,
+    episode_frames: Annotated[int | None, typer.Option(help="with --collect")] = None,
+    size: Annotated[str | None, typer.Option(help="with --collect: WIDTHxHEIGHT")] = None,
+    timeout: Annotated[float, typer.Option(help="seconds to wait for a frame")] = 30.0,
+) -> None:
+    """Record frames from a running simulator over the bus; a sequence gap is an error."""
+    from services.core.bus import Bus
+    from services.core.runtime import shutdown_event
+    from services.simulator.record import RecordError, record
+
+    settings = load_settings()
+    sim = sim or settings.sim_id
+    options = dict(
+        seed=seed,
+        town=town,
+        weathers=weather,
+        noise=noise,
+        episode_frames=episode_frames,
+        size=size,
+    )
+    spec = {k: v for k, v in options.items() if v is not None}
+    if spec and not collect:
+        raise fail("--seed/--town/--weather/--noise/--episode-frames/--size need --collect", 2)
+    stop = shutdown_event()
+    try:
+        with (
+            Bus.connect(settings, "recorder") as bus,
+            progress_bar(frames, f"recording {sim}") as bar,
+        ):
+            task = bar.add_task("frames", total=frames)
+            result = record(
+                bus,
+                sim,
+                frames,
+                out,
+                collect_spec=spec if collect else None,
+                timeout_s=timeout,
+                stop=stop,
+                progress=lambda n: bar.update(task, completed=n),
+            )
+    except RecordError as err:
+        raise fail(str(err)) from None
+    start = f" from seq {result.first_seq}" if result.first_seq is not None else ""
+    console.print(f"recorded {result.frames} frames{start} to {out}")
+
+
+@app.command("import")
+def import_command(
+    kind: Annotated[str, typer.Argument(help="cil | collector | lyft")],
+    source: Annotated[Path, typer.Argument(help="file or folder to convert")],
+    out: Annotated[Path, typer.Option(help="HDF5 file to write")] = Path("imported.h5"),
+    size: Annotated[str | None, typer.Option(help="resize to WIDTHxHEIGHT, e.g. 200x88")] = None,
+) -> None:
+    """Convert real CARLA data (CoRL2017 HDF5, data-collector episodes, Lyft) to a dataset."""
+    from services.core.importers import FORMATS, ImportFailed, import_dataset
+    from services.simulator.collect import parse_size
+
+    if kind not in FORMATS:
+        raise fail(f"unknown format {kind!r}; known: {', '.join(FORMATS)}", 2)
+    try:
+        target = parse_size(size) if size else None
+        with progress_bar(0, f"importing {kind}") as bar:
+            task = bar.add_task("frames", total=None)
+            count = import_dataset(
+                kind, source, out, target, progress=lambda n: bar.update(task, completed=n)
+            )
+    except (ImportFailed, ValueError) as err:
+        raise fail(str(err), 2) from None
+    console.print(f"imported {count} frames from {source} to {out}")
 
 
 def main() -> None:

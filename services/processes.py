@@ -14,6 +14,7 @@ class ProcessSpec:
 
 PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("router", "services.router", "Zenoh router every service connects to"),
+    ProcessSpec("simulator", "services.simulator", "embedded driving simulator: frames, state"),
 )
 
 

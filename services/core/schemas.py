@@ -271,6 +271,7 @@ class Frame:
     pose_y_m: float = 0.0
     pose_yaw_rad: float = 0.0
     camera: Camera = field(default_factory=Camera)
+    episode: int = 0  # data-collection episode (gained field: absent reads as 0)
 
     SCALARS = (
         "sim",
@@ -284,6 +285,7 @@ class Frame:
         "pose_x_m",
         "pose_y_m",
         "pose_yaw_rad",
+        "episode",
     )
 
     def encode(self) -> bytes:
@@ -327,6 +329,7 @@ class Frame:
             pose_y_m=meta.number("pose_y_m", 0.0),
             pose_yaw_rad=meta.number("pose_yaw_rad", 0.0),
             camera=Camera.from_json(metadata["camera"]) if "camera" in metadata else Camera(),
+            episode=meta.integer("episode", 0),
         )
 
 
@@ -493,6 +496,26 @@ class JobEvent(JsonMessage):
     result: dict[str, Any] | None = None
 
 
+class SimCommand(JsonMessage):
+    """A request to a simulator: `collect` runs data-collection episodes (spec: frames, seed,
+    town, weathers, noise, episode_frames, size, speed_mps), published reliably; `status`."""
+
+    SCHEMA = "slr.SimCommand/1"
+
+    action: Literal["collect", "status"]
+    spec: dict[str, Any] = Field(default_factory=dict)
+
+
+class SimReply(JsonMessage):
+    SCHEMA = "slr.SimReply/1"
+
+    ok: bool
+    message: str = ""
+    first_seq: int | None = None  # collected frames carry seq first_seq .. first_seq+frames-1
+    frames: int = 0
+    status: dict[str, Any] = Field(default_factory=dict)
+
+
 # ---------------------------------------------------------------- registry of codecs
 
 
@@ -508,7 +531,15 @@ class Codec:
         return f"{self.format};{self.schema}"
 
 
-MESSAGE_TYPES: tuple[type, ...] = (Frame, Latent, Steering, DriveState, JobEvent)
+MESSAGE_TYPES: tuple[type, ...] = (
+    Frame,
+    Latent,
+    Steering,
+    DriveState,
+    JobEvent,
+    SimCommand,
+    SimReply,
+)
 CODECS: dict[str, Codec] = {
     t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in (Frame, Latent) else JSON, t.decode)
     for t in MESSAGE_TYPES

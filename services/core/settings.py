@@ -38,6 +38,16 @@ class Settings(BaseSettings):
     api_host: str = "127.0.0.1"
     api_port: int = Field(default=8000, ge=1, le=65535)
     live_depth: int = Field(default=2, ge=1, le=1024)  # samples a latest-only stream keeps
+    # simulator service
+    sim_town: str = "Town01"
+    sim_weathers: str = "1"  # ids or names, comma-separated; cycled per episode
+    sim_seed: int = 0
+    sim_size: str = "200x88"  # camera WIDTHxHEIGHT
+    sim_rate_hz: float = Field(default=10.0, ge=0.0)  # 0: as fast as subscribers take frames
+    sim_speed_mps: float = Field(default=6.0, gt=0.0)
+    sim_closed_loop: bool = False  # drive by received steering, frame N waits for steering N
+    sim_steer_timeout_s: float = Field(default=0.5, gt=0.0)  # then the expert takes over
+    sim_episode_frames: int = Field(default=600, ge=1)
     log_level: str = "INFO"
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")

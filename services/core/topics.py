@@ -121,7 +121,19 @@ ALIVE = Topic(
     description="liveliness token: health and discovery",
 )
 
-TOPICS: dict[str, Topic] = {t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE)}
+COMMAND = Topic(
+    "command",
+    "sim/{sim}/command",
+    "slr.SimCommand/1",
+    "simulator (queryable; replies slr.SimReply/1)",
+    rate_hz=None,
+    delivery=Delivery.RELIABLE,
+    description="ask a simulator for data-collection episodes or its status",
+)
+
+TOPICS: dict[str, Topic] = {
+    t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND)
+}
 
 
 def topic_for_key(namespace: str, key: str) -> Topic | None:

@@ -1,3 +1,3 @@
-from services.router import main
+from services.router.service import main
 
 main()

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.core.schemas import Camera, Frame
-from services.simulator.town import Props, load_town
+from services.simulator.town import Props, check_town_name, load_town
 from services.simulator.weather import WEATHERS, weather_by
 from services.simulator.world import World
 
@@ -34,6 +34,7 @@ class CollectSpec:
     def __post_init__(self) -> None:
         if self.frames < 1:
             raise ValueError(f"frames must be at least 1, not {self.frames}")
+        check_town_name(self.town)
         if self.episode_frames < 1:
             raise ValueError(f"episode_frames must be at least 1, not {self.episode_frames}")
         if not self.weathers:
@@ -76,6 +77,14 @@ class CollectResult:
     noisy_episodes: int = 0
     snapshots: list[Snapshot] = field(default_factory=list)
     world: World | None = None
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'200x88' -> (200, 88)."""
+    width, sep, height = str(text).lower().partition("x")
+    if not sep or not width.strip().isdigit() or not height.strip().isdigit():
+        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 200x88")
+    return int(width), int(height)
 
 
 def parse_weathers(text: str) -> tuple[int, ...]:

@@ -603,6 +603,18 @@ class Dresser:
                 )
 
 
+def check_town_name(name: str) -> str:
+    """The name if it is a town we can build; ValueError naming the choices otherwise."""
+    if name in CARLA_TOWNS:
+        return name
+    kind, sep, seed = name.partition(":")
+    if kind == "procedural" and sep and seed.isdigit():
+        return name
+    raise ValueError(
+        f"unknown town {name!r}: expected {', '.join(CARLA_TOWNS)} or procedural:<seed>"
+    )
+
+
 def town_path(name: str) -> Path:
     path = TOWNS_DIR / f"{name}.xodr"
     if not path.exists():
@@ -620,13 +632,9 @@ def build_town(network: OpenDrive, seed: int = 0, name: str | None = None) -> To
 
 def load_town(name: str, seed: int = 0) -> Town:
     """`Town01`, `Town02` (CARLA's road networks) or `procedural:<seed>`."""
-    if name.startswith("procedural"):
+    check_town_name(name)
+    if name.startswith("procedural:"):
         from services.simulator.procedural import procedural_network
 
-        _, _, town_seed = name.partition(":")
-        if not town_seed.isdigit():
-            raise ValueError(
-                f"procedural town needs a numeric seed, e.g. procedural:7, not {name!r}"
-            )
-        return build_town(procedural_network(int(town_seed)), seed, name)
+        return build_town(procedural_network(int(name.partition(":")[2])), seed, name)
     return build_town(read_opendrive(town_path(name)), seed, name)

@@ -1,5 +1,9 @@
 """The ego vehicle: a kinematic bicycle, a route through the lane graph, the pure-pursuit expert
-and the data collector's steering noise, all in simulation time."""
+and the data collector's steering noise, all in simulation time.
+
+Steer follows CARLA: in [-1, 1], positive turns right, 1.0 is a 70 degree wheel angle. Our map
+frame is right-handed (yaw counter-clockwise), so a positive steer lowers the yaw.
+"""
 
 from __future__ import annotations
 
@@ -16,11 +20,13 @@ CAR_LENGTH_M, CAR_WIDTH_M = 4.5, 1.85
 
 
 def steer_to_angle(steer: float) -> float:
+    """CARLA steer -> wheel angle, positive to the right."""
     return float(np.clip(steer, -1.0, 1.0)) * math.radians(MAX_STEER_DEG)
 
 
-def angle_to_steer(delta_rad: float) -> float:
-    return float(np.clip(delta_rad / math.radians(MAX_STEER_DEG), -1.0, 1.0))
+def angle_to_steer(right_rad: float) -> float:
+    """Wheel angle to the right -> CARLA steer, clipped to [-1, 1]."""
+    return float(np.clip(right_rad / math.radians(MAX_STEER_DEG), -1.0, 1.0))
 
 
 @dataclass
@@ -39,9 +45,10 @@ class Pose:
 
 
 def bicycle_step(pose: Pose, speed_mps: float, steer: float, dt: float) -> Pose:
-    """x' = v cos th, y' = v sin th, th' = v tan(delta) / L, about the rear axle."""
+    """x' = v cos th, y' = v sin th, th' = v tan(delta) / L, about the rear axle; delta is the
+    wheel angle to the left (CARLA's steer is to the right, hence the sign)."""
     rx, ry = pose.rear_axle()
-    delta = steer_to_angle(steer)
+    delta = -steer_to_angle(steer)
     yaw = pose.yaw + speed_mps * math.tan(delta) / WHEELBASE_M * dt
     mid = (pose.yaw + yaw) / 2
     rx += speed_mps * math.cos(mid) * dt
@@ -127,8 +134,8 @@ def pure_pursuit(pose: Pose, route: Route, speed_mps: float) -> float:
     lookahead = float(np.clip(0.4 * speed_mps, 3.0, 20.0))
     target = route.point_ahead(i, lookahead)
     alpha = math.atan2(target[1] - ry, target[0] - rx) - pose.yaw
-    alpha = math.atan2(math.sin(alpha), math.cos(alpha))
-    return angle_to_steer(math.atan2(2 * WHEELBASE_M * math.sin(alpha), lookahead))
+    alpha = math.atan2(math.sin(alpha), math.cos(alpha))  # target to the left is positive
+    return angle_to_steer(-math.atan2(2 * WHEELBASE_M * math.sin(alpha), lookahead))
 
 
 @dataclass

@@ -48,9 +48,9 @@ class DriveMetrics:
         km = self.distance_m / 1000.0
         return {
             "distance_km": km,
-            "mean_abs_lateral_m": self.abs_deviation_sum / n,
+            "mean_abs_lateral_m": float(self.abs_deviation_sum / n),
             "rms_lateral_m": math.sqrt(self.sq_deviation_sum / n),
-            "time_in_lane": self.in_lane_samples / n,
+            "time_in_lane": float(self.in_lane_samples / n),
             "lane_departures": self.lane_departures,
             "offroad_events": self.offroad_events,
             "km_per_departure": km / self.lane_departures if self.lane_departures else None,
@@ -233,11 +233,14 @@ class World:
 
     # ------------------------------------------------------------ ticking
 
-    def observe(self) -> Frame:
-        """Render the current instant; the label is the clean expert steer for this pose."""
+    def observe(self, render: bool = True) -> Frame | None:
+        """Render the current instant; the label is the clean expert steer for this pose.
+        With render=False only the expert's steer is computed (fast expert drives)."""
         assert self.route is not None, "start_episode first"
         self._expert = pure_pursuit(self.pose, self.route, self.speed_mps)
         self._noise = self.noiser.noise(self.sim_time_s, self.speed_mps) if self.noiser else 0.0
+        if not render:
+            return None
         rgb, semantic = self.renderer.render(
             self.pose.x, self.pose.y, self.pose.yaw, self.weather, self.dynamic_props(), self.seq
         )
@@ -256,6 +259,7 @@ class World:
             pose_y_m=self.pose.y,
             pose_yaw_rad=self.pose.yaw,
             camera=self.camera,
+            episode=max(0, self.episode),
         )
 
     @property

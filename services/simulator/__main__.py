@@ -1,0 +1,3 @@
+from services.simulator.service import main
+
+main()

@@ -1,0 +1,121 @@
+"""Recording frames from the bus into a dataset: reliable delivery, sequence checked, so a lost
+frame is an error and never a silent gap."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.core.bus import Bus
+from services.core.datasets import DatasetWriter
+from services.core.schemas import CODECS, Frame, SimCommand, SimReply, decode
+from services.core.topics import COMMAND, FRAME, Delivery
+
+
+class RecordError(RuntimeError):
+    pass
+
+
+@dataclass
+class RecordResult:
+    frames: int
+    first_seq: int | None
+    path: Path
+
+
+def request_collection(bus: Bus, sim: str, spec: dict, timeout_s: float = 30.0) -> SimReply:
+    """Ask simulator `sim` to run collection episodes; its reply names the first seq."""
+    key = bus.key(COMMAND, sim=sim)
+    command = SimCommand(action="collect", spec=spec)
+    replies = bus.session.get(
+        key,
+        payload=command.encode(),
+        encoding=CODECS[SimCommand.SCHEMA].encoding,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            answer = decode(reply.ok.payload.to_bytes(), expected=SimReply.SCHEMA)
+            if not answer.ok:
+                raise RecordError(f"simulator {sim} refused the collection: {answer.message}")
+            return answer
+    raise RecordError(
+        f"no simulator {sim!r} answered on {key} within {timeout_s:.0f} s "
+        "(is it running? see `slr up`)"
+    )
+
+
+def record(
+    bus: Bus,
+    sim: str,
+    frames: int,
+    out: Path,
+    *,
+    collect_spec: dict | None = None,
+    timeout_s: float = 30.0,
+    progress: Callable[[int], None] | None = None,
+    stop: threading.Event | None = None,
+    source: str = "slr record",
+) -> RecordResult:
+    """Record `frames` consecutive frames of simulator `sim` into `out` (HDF5).
+
+    Writes to `out.partial` and renames at the end; on a gap or a timeout the frames recorded
+    so far stay in `out.partial` and RecordError says so."""
+    if frames < 1:
+        raise RecordError(f"frames must be at least 1, not {frames}")
+    partial = out.with_name(out.name + ".partial")
+    subscription = bus.subscribe(FRAME, delivery=Delivery.RELIABLE, sim=sim)
+    first_seq = None
+    if collect_spec is not None:
+        time.sleep(0.3)  # our subscription reaches the router before the first frame
+        reply = request_collection(bus, sim, {**collect_spec, "frames": frames})
+        first_seq = reply.first_seq
+    writer: DatasetWriter | None = None
+    expected = first_seq
+    count = 0
+    try:
+        while count < frames:
+            if stop is not None and stop.is_set():
+                raise RecordError("interrupted")
+            received = subscription.recv(timeout=timeout_s)
+            if received is None:
+                raise RecordError(f"no frame from {sim!r} for {timeout_s:.0f} s")
+            frame: Frame = received.message
+            if expected is not None and frame.seq < expected:
+                continue  # live frames from before the collection started
+            if expected is not None and frame.seq != expected:
+                raise RecordError(
+                    f"sequence gap: expected frame {expected}, got {frame.seq} "
+                    f"({frame.seq - expected} lost)"
+                )
+            if writer is None:
+                meta = {"sim": sim, "collect_spec": json.dumps(collect_spec or {})}
+                writer = DatasetWriter(
+                    partial,
+                    frame.camera,
+                    source=source,
+                    extra_attrs=meta,
+                    seed=(collect_spec or {}).get("seed"),
+                )
+            writer.append_frame(frame, frame.episode)
+            expected = frame.seq + 1
+            count += 1
+            if progress is not None:
+                progress(count)
+    except RecordError as err:
+        if writer is not None:
+            writer.close()
+            raise RecordError(
+                f"{err}; the {count} frame(s) recorded so far are in {partial}"
+            ) from None
+        raise
+    finally:
+        subscription.close()
+    assert writer is not None
+    writer.close()
+    partial.replace(out)
+    return RecordResult(count, first_seq, out)

@@ -1,0 +1,167 @@
+"""Simulator service shell: config, session, publishers, the command queryable, the loop."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import fields
+
+import zenoh
+
+from services.core.bus import Bus
+from services.core.runtime import configure_logging, shutdown_event
+from services.core.schemas import CODECS, Camera, DecodeError, SimCommand, SimReply, decode
+from services.core.settings import Settings
+from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
+from services.simulator.collect import CollectSpec, parse_size, parse_weathers
+from services.simulator.loop import LiveLoop, Pacer, run_collection
+from services.simulator.town import load_town
+from services.simulator.world import World
+
+SERVICE = "simulator"
+
+
+def spec_from(command: SimCommand, settings: Settings) -> CollectSpec:
+    """A collection spec from a command, defaults from the service's settings."""
+    spec = dict(command.spec)
+    known = {f.name for f in fields(CollectSpec)}
+    unknown = sorted(set(spec) - known - {"size", "weather"})
+    if unknown:
+        raise ValueError(
+            f"unknown spec field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
+        )
+    if "size" in spec:
+        spec["width"], spec["height"] = parse_size(str(spec.pop("size")))
+    if "weather" in spec:
+        spec["weathers"] = spec.pop("weather")
+    if isinstance(spec.get("weathers"), str):
+        spec["weathers"] = parse_weathers(spec["weathers"])
+    elif "weathers" in spec:
+        spec["weathers"] = tuple(int(w) for w in spec["weathers"])
+    width, height = parse_size(settings.sim_size)
+    defaults = dict(
+        town=settings.sim_town,
+        weathers=parse_weathers(settings.sim_weathers),
+        seed=settings.sim_seed,
+        width=width,
+        height=height,
+        speed_mps=settings.sim_speed_mps,
+    )
+    return CollectSpec(**{**defaults, **spec})
+
+
+def main() -> None:
+    settings = Settings()
+    log = configure_logging(settings, SERVICE)
+    stop = shutdown_event()
+    sim = settings.sim_id
+    width, height = parse_size(settings.sim_size)
+    weathers = parse_weathers(settings.sim_weathers)
+    started = time.monotonic()
+    town = load_town(settings.sim_town, settings.sim_seed)
+    world = World(
+        town,
+        Camera(width=width, height=height),
+        sim_id=sim,
+        seed=settings.sim_seed,
+        speed_mps=settings.sim_speed_mps,
+    )
+    log.info(
+        "loaded %s (seed %d, %d props) in %.1f s",
+        town.name,
+        settings.sim_seed,
+        len(town.props),
+        time.monotonic() - started,
+    )
+    with Bus.connect(settings, SERVICE) as bus:
+        live_frames = bus.publisher(FRAME, sim=sim)
+        reliable_frames = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=sim)
+        states = bus.publisher(STATE, sim=sim)
+        steering = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim=sim)
+        command_key = bus.key(COMMAND, sim=sim)
+        commands = bus.session.declare_queryable(command_key)
+
+        def wait_steering(seq: int, timeout_s: float) -> float | None:
+            deadline = time.monotonic() + timeout_s
+            while (left := deadline - time.monotonic()) > 0:
+                received = steering.recv(timeout=left)
+                if received is None:
+                    return None
+                if received.message.seq == seq:
+                    return received.message.steer
+            return None
+
+        loop = LiveLoop(
+            world,
+            weathers,
+            settings.sim_episode_frames,
+            settings.sim_closed_loop,
+            settings.sim_steer_timeout_s,
+            live_frames.put,
+            states.put,
+            wait_steering,
+        )
+        bus.declare_alive()
+        mode = "closed loop (lockstep)" if settings.sim_closed_loop else "open loop (expert)"
+        log.info(
+            "simulator %s: %s %dx%d, %s, %s Hz",
+            sim,
+            town.name,
+            width,
+            height,
+            mode,
+            settings.sim_rate_hz or "max",
+        )
+        pacer = Pacer(settings.sim_rate_hz)
+        while not stop.is_set():
+            query = commands.try_recv()
+            if query is not None:
+                handle(query, command_key, world, settings, reliable_frames.put, stop, log)
+                continue
+            loop.tick()
+            pacer.wait()
+        commands.undeclare()
+        log.info("simulator stopping after %d frames", world.seq)
+
+
+def handle(
+    query: zenoh.Query, key: str, world: World, settings: Settings, publish, stop, log
+) -> None:
+    """Answer one command; a collection is answered first, then published reliably."""
+    reply_encoding = CODECS[SimReply.SCHEMA].encoding
+
+    def answer(reply: SimReply) -> None:
+        query.reply(key, reply.encode(), encoding=reply_encoding)
+        query.drop()
+
+    try:
+        if query.payload is None:
+            raise DecodeError("field", "a command needs a slr.SimCommand/1 payload")
+        command = decode(query.payload.to_bytes(), expected=SimCommand.SCHEMA)
+        if command.action == "status":
+            answer(
+                SimReply(
+                    ok=True,
+                    status={
+                        "seq": world.seq,
+                        "town": world.town.name,
+                        "episode": world.episode,
+                        "metrics": world.metrics.summary(),
+                    },
+                )
+            )
+            return
+        spec = spec_from(command, settings)
+    except (DecodeError, ValueError, TypeError) as err:
+        answer(SimReply(ok=False, message=str(err)))
+        return
+    first = world.seq
+    answer(SimReply(ok=True, message="collecting", first_seq=first, frames=spec.frames))
+    log.info(
+        "collecting %d frames from seq %d (%s, seed %d)", spec.frames, first, spec.town, spec.seed
+    )
+    try:
+        done = run_collection(world, spec, publish, stop)
+    except Exception:  # a failed collection must not take the live simulator down
+        log.exception("collection failed")
+        return
+    log.info("collected %d frames", done)

@@ -1,0 +1,86 @@
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from services.core.datasets import Dataset, DatasetError, DatasetWriter, TorchFrames
+from services.core.schemas import Camera
+
+
+def write(path, n=40, camera=Camera()):
+    rng = np.random.default_rng(0)
+    with DatasetWriter(path, camera, seed=7) as writer:
+        for i in range(n):
+            writer.append(
+                rgb=rng.integers(0, 256, (camera.height, camera.width, 3), np.uint8),
+                semantic=np.full((camera.height, camera.width), i % 13, np.uint8),
+                steer=i / n,
+                steer_applied=0.0,
+                speed=5.0,
+                episode=i // 20,
+                weather=1 + i % 2,
+                seq=i,
+                sim_time_s=i * 0.1,
+                town="Town01",
+                split="train" if i < 30 else "val",
+            )
+    return path
+
+
+def test_format_datasets_chunked_compressed_and_attributes(tmp_path):
+    path = write(tmp_path / "d.h5")
+    with h5py.File(path) as f:
+        assert f["rgb"].shape == (40, 88, 200, 3) and f["rgb"].dtype == np.uint8
+        assert f["semantic"].shape == (40, 88, 200) and f["rgb"].compression == "gzip"
+        assert f["rgb"].chunks[0] == 16
+        for name in (
+            "steer",
+            "steer_applied",
+            "speed",
+            "episode",
+            "weather",
+            "town",
+            "seq",
+            "split",
+        ):
+            assert f[name].shape == (40,), name
+        assert f.attrs["format"] == "slr.dataset/1" and f.attrs["seed"] == 7
+        assert "camera" in f.attrs and "versions" in f.attrs and f.attrs["label_set"] == "carla08"
+    with Dataset(path) as ds:
+        info = ds.info()
+        assert info["frames"] == 40 and info["episodes"] == 2 and info["weathers"] == [1, 2]
+        assert info["splits"] == {"train": 30, "val": 10}
+        assert ds.row(13)["semantic"].max() == 0 and ds.column("steer")[20] == pytest.approx(0.5)
+
+
+def test_writer_refuses_bad_rows(tmp_path):
+    with DatasetWriter(tmp_path / "d.h5", Camera()) as writer:
+        with pytest.raises(DatasetError, match="rgb"):
+            writer.append(rgb=np.zeros((10, 10, 3), np.uint8), semantic=np.zeros((10, 10)))
+        with pytest.raises(DatasetError, match="above 12"):
+            writer.append(
+                rgb=np.zeros((88, 200, 3), np.uint8), semantic=np.full((88, 200), 13, np.uint8)
+            )
+
+
+def test_reader_refuses_what_is_not_a_dataset(tmp_path):
+    (tmp_path / "text.h5").write_text("hello")
+    with pytest.raises(DatasetError, match="cannot open"):
+        Dataset(tmp_path / "text.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = [1]
+    with pytest.raises(DatasetError, match="not an slr dataset"):
+        Dataset(tmp_path / "other.h5")
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_torch_dataset_streams_from_disk(tmp_path, workers):
+    path = write(tmp_path / "d.h5")
+    frames = TorchFrames(path, indices=np.arange(0, 40, 2))
+    loader = torch.utils.data.DataLoader(frames, batch_size=8, num_workers=workers)
+    batches = list(loader)
+    assert sum(len(b["steer"]) for b in batches) == 20
+    first = batches[0]
+    assert first["rgb"].shape == (8, 3, 88, 200) and first["rgb"].dtype == torch.uint8
+    assert first["semantic"].dtype == torch.int64 and first["semantic"][1].max() == 2
+    assert frames._file is None or workers == 0  # workers opened their own handles

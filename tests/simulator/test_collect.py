@@ -1,0 +1,77 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.core.datasets import Dataset
+from services.simulator.collect import CollectSpec, parse_size, parse_weathers
+from tests.conftest import REPO
+
+
+def simulate(tmp_path, name, *args):
+    out = tmp_path / f"{name}.h5"
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "simulate", "--out", str(out), *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    return run, out
+
+
+@pytest.mark.slow
+def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
+    common = [
+        "--frames",
+        "40",
+        "--town",
+        "Town02",
+        "--weather",
+        "1,WetNoon",
+        "--episode-frames",
+        "20",
+        "--noise",
+        "0.5",
+    ]
+    run_a, a = simulate(
+        tmp_path, "a", "--seed", "11", *common, "--preview", str(tmp_path / "fig1.png")
+    )
+    run_b, b = simulate(tmp_path, "b", "--seed", "11", *common)
+    run_c, c = simulate(tmp_path, "c", "--seed", "12", *common)
+    for run in (run_a, run_b, run_c):
+        assert run.returncode == 0, run.stderr
+    assert "wrote 40 frames (2 episodes" in run_a.stdout
+    with Dataset(a) as da, Dataset(b) as db, Dataset(c) as dc:
+        assert len(da) == 40 and da.info()["weathers"] == [1, 3] and da.info()["episodes"] == 2
+        for name in ("rgb", "semantic", "steer", "steer_applied", "pose_x"):
+            assert np.array_equal(da.column(name), db.column(name)), name
+        assert not np.array_equal(da.column("pose_x"), dc.column("pose_x"))
+        assert da.attrs["seed"] == 11 and "spec" in da.attrs
+    png = (tmp_path / "fig1.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--frames", "0"], "frames must be at least 1"),
+        (["--weather", "Snow"], "unknown weather"),
+        (["--size", "100x50"], "outside 200x88..800x600"),
+        (["--size", "big"], "not WIDTHxHEIGHT"),
+        (["--town", "Atlantis"], "unknown town"),
+        (["--noise", "2"], "noise is a fraction"),
+    ],
+)
+def test_simulate_refuses_bad_input_clearly(tmp_path, args, message):
+    run, out = simulate(tmp_path, "x", "--frames", "5", *args)
+    assert run.returncode == 2 and message in run.stderr
+    assert not out.exists() and not out.with_name("x.h5.partial").exists()
+
+
+def test_spec_parsing():
+    assert parse_weathers("1, WetNoon,14") == (1, 3, 14)
+    assert parse_size("800x600") == (800, 600)
+    spec = CollectSpec(frames=450, episode_frames=200)
+    assert spec.episodes == 3 and spec.camera.width == 200

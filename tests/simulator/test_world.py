@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from services.core.schemas import Frame
+from services.simulator.weather import WEATHERS
+from services.simulator.world import World
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("town", ["town01", "town02"])
+def test_expert_keeps_its_lane_through_junctions(town, request):
+    world = World(request.getfixturevalue(town), seed=3)
+    world.start_episode(WEATHERS[1], noisy=False)
+    for _ in range(2500):  # 1.5 km at 6 m/s
+        world.observe(render=False)
+        world.advance()
+    summary = world.metrics.summary()
+    assert summary["distance_km"] == pytest.approx(1.5, abs=0.02)
+    assert summary["time_in_lane"] == 1.0 and summary["lane_departures"] == 0
+    assert summary["offroad_events"] == 0 and summary["rms_lateral_m"] < 0.2
+    assert world.route.turns >= 5  # it chose at forks along the way
+
+
+def test_noise_drives_while_the_label_stays_clean(town02):
+    world = World(town02, seed=4)
+    world.start_episode(WEATHERS[1], noisy=True)
+    labels, applied = [], []
+    for _ in range(300):
+        frame = world.observe()
+        labels.append(frame.steer_expert)
+        applied.append(frame.steer_applied)
+        world.advance()
+    labels, applied = np.array(labels), np.array(applied)
+    assert (np.abs(applied - labels) > 1e-3).sum() > 20  # the car was pushed off course
+    assert world.metrics.summary()["mean_abs_lateral_m"] > 0.05  # and it felt it
+    assert world.metrics.resets == 0  # yet the expert recovered every time
+
+
+def test_frames_carry_pose_time_and_sequence(town02):
+    world = World(town02, seed=5)
+    world.start_episode(WEATHERS[3], noisy=False)
+    frames = []
+    for _ in range(3):
+        frames.append(world.observe())
+        world.advance()
+    assert [f.seq for f in frames] == [0, 1, 2]
+    assert [f.sim_time_s for f in frames] == pytest.approx([0.0, 0.1, 0.2])
+    assert all(isinstance(f, Frame) and f.weather == 3 and f.town == "Town02" for f in frames)
+    assert frames[1].pose_x_m != frames[0].pose_x_m
+    Frame.decode(frames[0].encode())  # valid on the wire
+
+
+def test_driving_by_outside_steering_counts_departures(town02):
+    world = World(town02, seed=6)
+    world.start_episode(WEATHERS[1], noisy=False)
+    for _ in range(60):
+        world.observe(render=False)
+        world.advance(steer=0.3)  # a bad driver, hard right
+    summary = world.metrics.summary()
+    assert summary["lane_departures"] >= 1 and summary["km_to_first_departure"] is not None
+    assert summary["offroad_events"] >= 1
