@@ -7,7 +7,8 @@ from services.core.datasets import Dataset, DatasetError, DatasetWriter, TorchFr
 from services.core.schemas import Camera
 
 
-def write(path, n=40, camera=Camera()):
+def write(path, n=40, camera: Camera | None = None):
+    camera = camera or Camera()
     rng = np.random.default_rng(0)
     with DatasetWriter(path, camera, seed=7) as writer:
         for i in range(n):
