@@ -61,7 +61,7 @@ def test_slr_up_starts_reports_and_stops_cleanly(sig):
     finally:
         process.kill()
     assert process.returncode == 0, rest
-    assert took < 5.0 and "stopped 1 process(es)" in rest
+    assert took < 5.0 and f"stopped {len(PROCESSES)} process(es)" in rest
     with socket.socket() as probe:  # the router is gone too
         assert probe.connect_ex(("127.0.0.1", port)) != 0
 

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from services.core.schemas import Camera
+from services.simulator.kernels import build_faces, composite, empty_images, fill_polygons
 from services.simulator.town import RES_M, Material, Props, Town
 from services.simulator.weather import Weather
 
@@ -145,21 +146,6 @@ class CameraRays:
         )
 
 
-def clip_near(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-space polygon (N, 3) to z >= NEAR_M."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        a_in, b_in = a[2] >= NEAR_M, b[2] >= NEAR_M
-        if a_in:
-            out.append(a)
-        if a_in != b_in:
-            t = (NEAR_M - a[2]) / (b[2] - a[2])
-            out.append(a + t * (b - a))
-    return np.array(out) if out else np.zeros((0, 3))
-
-
 @dataclass
 class Surfaces:
     """Per-frame table of the surfaces drawn into the id image (row 0 is 'nothing')."""
@@ -176,107 +162,82 @@ class Surfaces:
     size: np.ndarray  # (K, 2) face width and height
 
 
-NO_SURFACE = Surfaces(
-    label=np.zeros(1, np.uint8),
-    material=np.zeros(1, np.uint8),
-    color=np.zeros((1, 3), np.float32),
-    shade=np.zeros(1, np.float32),
-    normal=np.array([[0.0, 0.0, 1.0]]),
-    offset=np.zeros(1),
-    tangent=np.array([[1.0, 0.0, 0.0]]),
-    origin_u=np.zeros(1),
-    z0=np.zeros(1),
-    size=np.ones((1, 2)),
-)
-
-
-def concat_surfaces(parts: list[Surfaces]) -> Surfaces:
-    """One table, row 0 being 'no surface', then the parts in order."""
-    fields = Surfaces.__dataclass_fields__
-    return Surfaces(
-        *(np.concatenate([getattr(NO_SURFACE, f)] + [getattr(p, f) for p in parts]) for f in fields)
-    )
-
-
 @dataclass
 class Look:
-    """A weather's per-camera constants: lit ground textures, per-pixel fog and reflection
-    factors for the ground, the sky's colours, rain layers. Built once, reused every frame."""
+    """A weather's per-camera constants, as full images so the kernel indexes them per pixel:
+    lit ground textures, fog and wet-road reflection factors, the sky, rain. Built once."""
 
     lit: np.ndarray  # (2, materials, TILE, TILE, 3) uint8: in sun / in shadow
-    shadow: np.ndarray | None  # (rows, cols) uint8 raster, None without direct sun
+    ground: np.ndarray  # (rows, cols) uint8: the town's materials, bit 7 set in shadow
     wet: bool
-    ground_fog_a: np.ndarray  # (G,) for every ground pixel of the camera
-    ground_fog_b: np.ndarray  # (G, 3)
-    ground_a: np.ndarray  # wet road: fog and reflection folded together
-    ground_b: np.ndarray
-    ground_a_puddle: np.ndarray
-    ground_b_puddle: np.ndarray
-    sky: np.ndarray  # (S, 3) for every sky pixel
-    cloud_delta: np.ndarray  # (S, 3) what full cloud cover adds
-    sky_row: np.ndarray
+    fog_a: np.ndarray  # (H, W): ground colour = lit * a + b
+    fog_b: np.ndarray  # (H, W, 3)
+    wet_a: np.ndarray  # wet road: fog and reflection folded together
+    wet_b: np.ndarray
+    puddle_a: np.ndarray
+    puddle_b: np.ndarray
+    sky: np.ndarray  # (H, W, 3)
+    cloud_delta: np.ndarray  # (H, W, 3): what full cloud cover adds
+    sky_row: np.ndarray  # (H, W) int
     sky_col: np.ndarray
     cloud_cover: np.ndarray  # (256, 256)
     tint: np.ndarray
     fog_colour: np.ndarray
-    rain_a: list[np.ndarray]
-    rain_b: list[np.ndarray]
+    glass: np.ndarray  # windows mirror the sky
+    rain: list[np.ndarray]  # (H, W) alpha layers, empty when dry
 
     @classmethod
     def build(cls, renderer: Renderer, weather: Weather) -> Look:
         rays = renderer.rays
-        tint = weather.tint.astype(np.float32)
+        h, w = rays.ground.shape
+        tint = weather.tint.astype(np.float64)
         sun_ground = weather.sun_light * max(0.0, weather.sun_direction[2])
         tex = renderer.textures.astype(np.float32)
         wet_dim = np.where(ROAD_MATERIALS, 1 - 0.35 * weather.wetness, 1.0)[:, None, None, None]
         lit = np.stack(
             [tex * (weather.ambient + sun_ground * k) * wet_dim * tint for k in (1.0, 0.25)]
         )
-        shadow = renderer.shadow_mask(weather) if sun_ground > 0.05 else None
-        fog_colour = (weather.fog_colour * tint).astype(np.float32)
-        fog = (1 - np.exp(-weather.fog_per_m * rays.gd)).astype(np.float32)
-        mirror = (weather.sky(np.full(len(rays.gd), 0.1)) * tint).astype(np.float32)
+        ground = renderer.ground_raster(weather) if sun_ground > 0.05 else renderer.town.material
+        fog_colour = weather.fog_colour * tint
+        dist = np.where(rays.ground, rays.ground_dist, MAX_GROUND_M)
+        fog = 1 - np.exp(-weather.fog_per_m * dist)
+        mirror = weather.sky(np.full((h, w), 0.1)) * tint
 
         def reflect(strength: float):
-            r = (np.clip(0.15 + rays.gd / 60.0, 0, 0.85) * weather.wetness * strength).astype(
-                np.float32
-            )
-            return (1 - r) * (1 - fog), (mirror * r[:, None]) * (1 - fog)[:, None] + (
-                fog_colour * fog[:, None]
-            )
+            r = np.clip(0.15 + dist / 60.0, 0, 0.85) * weather.wetness * strength
+            b = mirror * (r * (1 - fog))[..., None] + fog_colour * fog[..., None]
+            return (1 - r) * (1 - fog), b
 
-        a, b = reflect(0.55)
-        ap, bp = reflect(1.0)
-        sky_mask = ~rays.ground
-        elevation = rays.elevation[sky_mask]
-        sky = weather.sky(elevation) * tint
+        wet_a, wet_b = reflect(0.55)
+        puddle_a, puddle_b = reflect(1.0)
+        sky = weather.sky(rays.elevation) * tint
         cloud_rgb = np.array([235.0, 235, 238]) * (0.75 + 0.25 * (1 - weather.rain)) * tint
         cover = np.clip((renderer.clouds - (0.75 - 0.6 * weather.cloudiness)) * 3, 0, 1) * 0.8
-        rain_a, rain_b = [], []
-        if weather.rain > 0:
-            for layer in renderer.rain_layers:
-                alpha = (layer * weather.rain)[..., None]
-                rain_a.append((1 - alpha).astype(np.float32))
-                rain_b.append((210.0 * alpha).astype(np.float32))
+        rain = (
+            [(layer * weather.rain).astype(np.float32) for layer in renderer.rain_layers]
+            if weather.rain > 0
+            else []
+        )
+        f32 = np.float32
         return cls(
             lit=np.clip(lit, 0, 255).astype(np.uint8),
-            shadow=shadow,
+            ground=ground,
             wet=weather.wetness > 0,
-            ground_fog_a=(1 - fog),
-            ground_fog_b=fog_colour * fog[:, None],
-            ground_a=a,
-            ground_b=b,
-            ground_a_puddle=ap,
-            ground_b_puddle=bp,
-            sky=sky.astype(np.float32),
-            cloud_delta=(cloud_rgb - sky).astype(np.float32),
-            sky_row=np.clip((elevation * 400).astype(int), 0, 255),
-            sky_col=((rays.azimuth[sky_mask] / (2 * math.pi) * 1024).astype(int) % 256),
-            cloud_cover=cover.astype(np.float32),
+            fog_a=(1 - fog).astype(f32),
+            fog_b=(fog_colour * fog[..., None]).astype(f32),
+            wet_a=wet_a.astype(f32),
+            wet_b=wet_b.astype(f32),
+            puddle_a=puddle_a.astype(f32),
+            puddle_b=puddle_b.astype(f32),
+            sky=sky.astype(f32),
+            cloud_delta=(cloud_rgb - sky).astype(f32),
+            sky_row=np.clip((rays.elevation * 400).astype(np.int64), 0, 255),
+            sky_col=(rays.azimuth / (2 * math.pi) * 1024).astype(np.int64) % 256,
+            cloud_cover=cover.astype(f32),
             tint=tint,
             fog_colour=fog_colour,
-            rain_a=rain_a,
-            rain_b=rain_b,
+            glass=weather.sky(np.array(0.3)) * 0.55,
+            rain=rain,
         )
 
 
@@ -288,7 +249,9 @@ class Renderer:
         self.textures = ground_textures(seed)
         self.rng_seed = seed
         self._shadows: dict[tuple[float, float], np.ndarray] = {}
+        self._no_rain = np.zeros((camera.height, camera.width), np.float32)
         self._looks: dict[int, Look] = {}
+        self._grounds: dict[tuple[float, float], np.ndarray] = {}
         self.static = town.props
 
     # ------------------------------------------------------------ shadows and sky
@@ -314,6 +277,14 @@ class Renderer:
                 cv2.fillConvexPoly(mask, np.round(hull[:, 0] * 16).astype(np.int32), 1, shift=4)
             self._shadows[key] = mask
         return self._shadows[key]
+
+    def ground_raster(self, weather: Weather) -> np.ndarray:
+        """Materials with bit 7 set where shadowed: one read per pixel gives both. Cached per
+        sun position (noon and sunset), not per weather."""
+        key = (weather.sun_elevation_deg, weather.sun_azimuth_deg)
+        if key not in self._grounds:
+            self._grounds[key] = self.town.material | (self.shadow_mask(weather) << 7)
+        return self._grounds[key]
 
     @cached_property
     def clouds(self) -> np.ndarray:
@@ -355,172 +326,51 @@ class Renderer:
 
     # ------------------------------------------------------------ surfaces
 
+    def _buffers(self, n_props: int) -> None:
+        capacity = 5 * n_props + 1
+        if getattr(self, "_capacity", 0) >= capacity:
+            return
+        self._capacity = capacity
+        self._verts = np.zeros((capacity, 12, 2))
+        self._counts = np.zeros(capacity, np.int64)
+        self._keys = np.zeros(capacity)
+        k = capacity + 1
+        self._table = Surfaces(
+            label=np.zeros(k, np.uint8),
+            material=np.zeros(k, np.uint8),
+            color=np.zeros((k, 3), np.float32),
+            shade=np.zeros(k, np.float32),
+            normal=np.zeros((k, 3)),
+            offset=np.zeros(k),
+            tangent=np.zeros((k, 3)),
+            origin_u=np.zeros(k),
+            z0=np.zeros(k),
+            size=np.ones((k, 2)),
+        )
+        self._table.normal[0, 2] = 1.0
+
     def surfaces(
         self, props: Props, ego_x: float, ego_y: float, yaw: float, weather: Weather
     ) -> tuple[np.ndarray, Surfaces]:
-        """Fill every visible prop face, far to near, into an id image (0 = no prop)."""
+        """Every visible prop face, filled far to near into an id image (0 = no prop), and
+        the table of those surfaces (row k describes id k)."""
         cam = self.camera
+        self._buffers(len(props))
+        t = self._table
+        n = build_faces(
+            props.x, props.y, props.yaw, props.half_length, props.half_width, props.z0,
+            props.height, props.label, props.material, props.color, props.billboard,
+            ego_x, ego_y, yaw, cam.x_m, cam.z_m, math.radians(cam.pitch_deg), cam.focal_px,
+            cam.width, cam.height, PROP_RANGE_M, math.radians(cam.fov_deg / 2 + 4), NEAR_M,
+            weather.sun_direction, weather.ambient, weather.sun_light,
+            self._verts, self._counts, self._keys,
+            t.label, t.material, t.color, t.shade, t.normal, t.offset, t.tangent, t.origin_u,
+            t.z0, t.size,
+        )  # fmt: skip
         ids = np.zeros((cam.height, cam.width), np.int32)
-        c, s = math.cos(yaw), math.sin(yaw)
-        ox, oy = ego_x + c * cam.x_m, ego_y + s * cam.x_m
-        cam_world = np.array([ox, oy, cam.z_m])
-        dx, dy = props.x - ox, props.y - oy
-        X, Y = c * dx + s * dy, -s * dx + c * dy
-        radius = np.hypot(props.half_length, props.half_width)
-        half_fov = math.radians(cam.fov_deg / 2 + 4)
-        keep = (
-            (np.hypot(dx, dy) - radius < PROP_RANGE_M)
-            & (X + radius > 0.0)
-            & (np.abs(Y) - radius < (X + radius) * math.tan(half_fov) + 1.0)
-        )
-        index = np.nonzero(keep)[0]
-        # nearest distance from the camera to each footprint orders the painter, far first
-        pc, ps = np.cos(props.yaw[index]), np.sin(props.yaw[index])
-        lx = pc * (ox - props.x[index]) + ps * (oy - props.y[index])
-        ly = -ps * (ox - props.x[index]) + pc * (oy - props.y[index])
-        near = np.hypot(
-            np.maximum(np.abs(lx) - props.half_length[index], 0),
-            np.maximum(np.abs(ly) - props.half_width[index], 0),
-        )
-        boxes = index[~props.billboard[index]]
-        crowns = index[props.billboard[index]]
-        box_key = near[~props.billboard[index]]
-        crown_key = near[props.billboard[index]]
-
-        faces = self._box_faces(props, boxes, cam_world, ego_x, ego_y, yaw, weather)
-        crowns_ = self._crowns(props, crowns, cam_world, ego_x, ego_y, yaw, weather)
-        table = concat_surfaces([faces[0], crowns_[0]])
-        face_box, face_pts, face_clip = faces[1], faces[2], faces[3]
-        centres, axes, crown_ok = crowns_[1], crowns_[2], crowns_[3]
-        keys = np.concatenate([box_key[face_box], crown_key])
-        order = np.argsort(-keys, kind="stable")
-        n_faces = len(face_box)
-        for item in order:
-            sid = item + 1
-            if item < n_faces:
-                pts = face_pts[item]
-                if face_clip[item]:
-                    pts = self._clipped(item, faces[4], ego_x, ego_y, yaw)
-                    if pts is None:
-                        continue
-                cv2.fillConvexPoly(ids, pts, int(sid), cv2.LINE_8, 4)
-            else:
-                k = item - n_faces
-                if crown_ok[k]:
-                    cv2.ellipse(ids, centres[k], axes[k], 0, 0, 360, int(sid), -1, cv2.LINE_8, 4)
-        return ids, table
-
-    def _clipped(self, item: int, world_quads: np.ndarray, ego_x, ego_y, yaw):
-        clipped = clip_near(self.rays.to_camera(world_quads[item], ego_x, ego_y, yaw))
-        if len(clipped) < 3:
-            return None
-        return np.round(self.rays.project(clipped) * 16).astype(np.int32)
-
-    def _box_faces(
-        self, props: Props, boxes: np.ndarray, cam_world, ego_x, ego_y, yaw, weather: Weather
-    ):
-        """Surfaces of the camera-facing sides and tops of boxes, vectorised over boxes."""
-        corners = self._corners(props, boxes)  # (B, 8, 3)
-        quads = np.concatenate([corners[:, SIDES], corners[:, TOP][:, None]], 1)  # (B, 5, 4, 3)
-        pc, ps = np.cos(props.yaw[boxes]), np.sin(props.yaw[boxes])
-        zero, one = np.zeros_like(pc), np.ones_like(pc)
-        normals = np.stack(
-            [
-                np.stack([pc, ps, zero], -1),
-                np.stack([ps, -pc, zero], -1),
-                np.stack([-pc, -ps, zero], -1),
-                np.stack([-ps, pc, zero], -1),
-                np.stack([zero, zero, one], -1),
-            ],
-            1,
-        )  # (B, 5, 3)
-        centre = quads.mean(2)
-        facing = np.einsum("bfk,bfk->bf", normals, cam_world - centre) > 0
-        face_box, face = np.nonzero(facing)
-        world_quads = quads[face_box, face]  # (F, 4, 3)
-        normal = normals[face_box, face]
-        cam_pts = self.rays.to_camera(world_quads, ego_x, ego_y, yaw)
-        clip = (cam_pts[..., 2] < NEAR_M).any(1)
-        safe = np.where(cam_pts[..., 2:3] < NEAR_M, 1.0, cam_pts)
-        pts = np.round(self.rays.project(safe) * 16).astype(np.int32)
-        b = boxes[face_box]
-        tangent = world_quads[:, 1] - world_quads[:, 0]
-        width = np.linalg.norm(tangent, axis=1)
-        tangent = tangent / np.maximum(width, 1e-9)[:, None]
-        lambert = np.maximum(0.0, normal @ weather.sun_direction)
-        height = np.where(face == 4, 2 * props.half_width[b], props.height[b])
-        table = Surfaces(
-            label=props.label[b],
-            material=props.material[b],
-            color=props.color[b].astype(np.float32),
-            shade=(weather.ambient + weather.sun_light * (0.25 + 0.75 * lambert)).astype(
-                np.float32
-            ),
-            normal=normal,
-            offset=np.einsum("fk,fk->f", normal, world_quads[:, 0]),
-            tangent=tangent,
-            origin_u=np.einsum("fk,fk->f", tangent, world_quads[:, 0]),
-            z0=props.z0[b],
-            size=np.stack([width, height], 1),
-        )
-        return table, face_box, pts, clip, world_quads
-
-    def _crowns(
-        self, props: Props, crowns: np.ndarray, cam_world, ego_x, ego_y, yaw, weather: Weather
-    ):
-        """Camera-facing discs for tree crowns."""
-        centre = np.stack(
-            [props.x[crowns], props.y[crowns], props.z0[crowns] + props.height[crowns] / 2], 1
-        )
-        cc = self.rays.to_camera(centre, ego_x, ego_y, yaw)
-        ok = cc[:, 2] > NEAR_M + props.half_length[crowns]
-        z = np.where(ok, cc[:, 2], 1.0)
-        uv = self.rays.project(np.where(ok[:, None], cc, 1.0))
-        f = self.camera.focal_px
-        axes = np.stack(
-            [
-                np.maximum(1, np.round(f * props.half_length[crowns] / z * 16)),
-                np.maximum(1, np.round(f * props.height[crowns] / 2 / z * 16)),
-            ],
-            1,
-        )
-        to_cam = cam_world[None, :2] - centre[:, :2]
-        flat = to_cam / np.maximum(np.linalg.norm(to_cam, axis=1), 1e-9)[:, None]
-        normal = np.concatenate([flat, np.zeros((len(crowns), 1))], 1)
-        tangent = np.stack([normal[:, 1], -normal[:, 0], np.zeros(len(crowns))], 1)
-        left = centre - tangent * props.half_length[crowns][:, None]
-        shade = weather.ambient + weather.sun_light * (
-            0.45 + 0.3 * max(0.0, weather.sun_direction[2])
-        )
-        table = Surfaces(
-            label=props.label[crowns],
-            material=props.material[crowns],
-            color=props.color[crowns].astype(np.float32),
-            shade=np.full(len(crowns), shade, np.float32),
-            normal=normal,
-            offset=np.einsum("fk,fk->f", normal, centre),
-            tangent=tangent,
-            origin_u=np.einsum("fk,fk->f", tangent, left),
-            z0=props.z0[crowns],
-            size=np.stack([2 * props.half_length[crowns], props.height[crowns]], 1),
-        )
-        centres = [(int(a), int(b)) for a, b in np.round(uv * 16).astype(np.int64)]
-        axes_ = [(int(a), int(b)) for a, b in axes.astype(np.int64)]
-        return table, centres, axes_, ok
-
-    @staticmethod
-    def _corners(props: Props, index: np.ndarray) -> np.ndarray:
-        c, s = np.cos(props.yaw[index])[:, None], np.sin(props.yaw[index])[:, None]
-        dx = FOOTPRINT[:, 0][None] * props.half_length[index][:, None]
-        dy = FOOTPRINT[:, 1][None] * props.half_width[index][:, None]
-        x = props.x[index][:, None] + c * dx - s * dy
-        y = props.y[index][:, None] + s * dx + c * dy
-        z0 = np.repeat(props.z0[index][:, None], 4, 1)
-        z1 = z0 + props.height[index][:, None]
-        return np.stack(
-            [np.concatenate([x, x], 1), np.concatenate([y, y], 1), np.concatenate([z0, z1], 1)],
-            axis=-1,
-        )
+        order = np.argsort(-self._keys[:n], kind="stable")
+        fill_polygons(ids, self._verts, self._counts, order)
+        return ids, t
 
     # ------------------------------------------------------------ the frame
 
@@ -544,132 +394,20 @@ class Renderer:
         look = self.look(weather)
         props = self.static if dynamic is None or len(dynamic) == 0 else self.static.concat(dynamic)
         ids, surf = self.surfaces(props, ego_x, ego_y, yaw, weather)
-        h, w = cam.height, cam.width
-        semantic = np.zeros((h, w), np.uint8)
-        rgb = np.empty((h, w, 3), np.float32)
-        free = ids == 0
-
-        # ground, where no prop stands in front of it: one gather of the lit texture
-        c, s = math.cos(yaw), math.sin(yaw)
-        ground = rays.ground & free
-        gsel = free[rays.ground]
-        gx = ego_x + c * rays.gx[gsel] - s * rays.gy[gsel]
-        gy = ego_y + s * rays.gx[gsel] + c * rays.gy[gsel]
-        row, col = town.cell(gx, gy)
-        material = town.material[row, col]
-        semantic[ground] = town.ground_label[material]
-        tr, tc = row % TILE, col % TILE
-        shaded = look.shadow[row, col] if look.shadow is not None else 0
-        base = look.lit[shaded, material, tr, tc].astype(np.float32)
-        if look.wet:
-            puddle = self.puddles[tr, tc] & ROAD_MATERIALS[material]
-            a = np.where(puddle, look.ground_a_puddle[gsel], look.ground_a[gsel])
-            b = np.where(puddle[:, None], look.ground_b_puddle[gsel], look.ground_b[gsel])
-            road = ROAD_MATERIALS[material][:, None]
-            rgb[ground] = np.where(
-                road,
-                base * a[:, None] + b,
-                base * look.ground_fog_a[gsel, None] + look.ground_fog_b[gsel],
-            )
-        else:
-            rgb[ground] = base * look.ground_fog_a[gsel, None] + look.ground_fog_b[gsel]
-
-        # sky, clouds drifting over the azimuth as the car turns
-        sky = ~rays.ground & free
-        if sky.any():
-            ssel = free[~rays.ground]
-            shift = int(yaw / (2 * math.pi) * 1024)
-            cover = look.cloud_cover[look.sky_row[ssel], (look.sky_col[ssel] + shift) % 256]
-            rgb[sky] = look.sky[ssel] + cover[:, None] * look.cloud_delta[ssel]
-
-        # props: each pixel's ray meets its face's plane: depth for fog, face coordinates
-        obj = ~free
-        if obj.any():
-            sid = ids[obj]
-            semantic[obj] = surf.label[sid]
-            dirs = rays.dirs[obj]
-            wdir = np.stack(
-                [c * dirs[:, 0] - s * dirs[:, 1], s * dirs[:, 0] + c * dirs[:, 1], dirs[:, 2]], 1
-            )
-            origin = np.array([ego_x + c * cam.x_m, ego_y + s * cam.x_m, cam.z_m])
-            n = surf.normal[sid]
-            denom = np.einsum("ij,ij->i", n, wdir)
-            t = (surf.offset[sid] - n @ origin) / np.where(np.abs(denom) < 1e-6, 1e-6, denom)
-            t = np.clip(t, NEAR_M, MAX_GROUND_M)
-            hit = origin + t[:, None] * wdir
-            depth = t * rays.norm[obj]
-            u = np.einsum("ij,ij->i", hit, surf.tangent[sid]) - surf.origin_u[sid]
-            v = hit[:, 2] - surf.z0[sid]
-            fog = (1.0 - np.exp(-weather.fog_per_m * depth))[:, None]
-            colour = self._shade_props(surf, sid, u, v, weather) * look.tint
-            rgb[obj] = colour * (1 - fog) + look.fog_colour * fog
-
-        if look.rain_a:
-            k = frame_index % len(look.rain_a)
-            rgb *= look.rain_a[k]
-            rgb += look.rain_b[k]
-        return cv2.convertScaleAbs(rgb), semantic
-
-    def _shade_props(
-        self, surf: Surfaces, sid: np.ndarray, u: np.ndarray, v: np.ndarray, weather: Weather
-    ) -> np.ndarray:
-        material = surf.material[sid]
-        colour = surf.color[sid].copy()
-        width, height = surf.size[sid, 0], surf.size[sid, 1]
-        top = surf.normal[sid, 2] > 0.5
-        pattern = np.ones(len(sid), np.float32)
-        m = material == Material.FACADE
-        if m.any():  # windows on floors of 3 m, bays of 2.5 m, none on the roof
-            window = (
-                (v[m] % 3.0 > 0.9)
-                & (v[m] % 3.0 < 2.2)
-                & (u[m] % 2.5 > 0.6)
-                & (u[m] % 2.5 < 1.9)
-                & (v[m] > 1.0)
-                & ~top[m]
-            )
-            facade = colour[m]
-            facade[window] = weather.sky(np.full(int(window.sum()), 0.3)) * 0.55
-            colour[m] = facade
-            pattern[m] = np.where(top[m], 0.7, 1.0)
-        m = material == Material.WALL
-        if m.any():  # brick courses with mortar
-            course = (v[m] / 0.25).astype(int)
-            joint = ((v[m] % 0.25) < 0.03) | (((u[m] + 0.2 * (course % 2)) % 0.4) < 0.03)
-            pattern[m] = np.where(joint, 0.75, 1.0)
-        m = material == Material.FENCE
-        if m.any():  # vertical slats and a top rail
-            pattern[m] = np.where(((u[m] % 0.18) < 0.04) | (v[m] > height[m] - 0.1), 0.6, 1.0)
-        m = (material == Material.FOLIAGE) | (material == Material.BARK)
-        if m.any():
-            leaf = self.clouds[(v[m] * 12).astype(int) % 256, (u[m] * 12).astype(int) % 256]
-            pattern[m] = 0.7 + 0.6 * leaf
-        m = material == Material.CAR
-        if m.any():  # glass band, dark wheels and sills
-            glass = (v[m] > 0.95) & (v[m] < 1.35) & (u[m] > 0.15) & (u[m] < width[m] - 0.15)
-            low = v[m] < 0.3
-            colour[m] = np.where(
-                glass[:, None],
-                np.array([45.0, 55, 65]),
-                np.where(low[:, None], np.array([25.0, 25, 25]), colour[m]),
-            )
-            pattern[m] = np.where(top[m], 1.1, 1.0)
-        m = material == Material.PERSON
-        if m.any():  # trousers, shirt, head
-            skin = np.array([210.0, 170, 140])
-            legs = v[m] < 0.85
-            head = v[m] > height[m] - 0.25
-            shirt = colour[m]
-            colour[m] = np.where(
-                head[:, None], skin, np.where(legs[:, None], shirt * 0.45 + 20, shirt)
-            )
-        m = material == Material.SIGN
-        if m.any():  # a red ring on a white disc, grey back and edges
-            r = np.hypot(u[m] - width[m] / 2, v[m] - height[m] / 2) / np.maximum(width[m], 1e-3)
-            face = width[m] > 0.3
-            colour[m] = np.where(
-                (face & (r < 0.3))[:, None],
-                np.array([235.0, 235, 235]),
-                np.where(face[:, None], np.array([200.0, 30, 30]), np.array([150.0, 150, 150])),
-            )
-        return colour * (surf.shade[sid] * pattern)[:, None]
+        rgb, semantic = empty_images(cam.height, cam.width)
+        rain = look.rain[frame_index % len(look.rain)] if look.rain else self._no_rain
+        composite(
+            rgb, semantic, ids,
+            rays.ground, rays.ground_x, rays.ground_y, rays.dirs, rays.norm,
+            ego_x, ego_y, math.cos(yaw), math.sin(yaw), cam.x_m, cam.z_m,
+            look.ground, town.origin[0], town.origin[1], 1.0 / RES_M, town.ground_label,
+            look.lit, self.puddles, ROAD_MATERIALS, look.wet,
+            look.fog_a, look.fog_b, look.wet_a, look.wet_b, look.puddle_a, look.puddle_b,
+            look.sky, look.cloud_delta, look.sky_row, look.sky_col, look.cloud_cover,
+            int(yaw / (2 * math.pi) * 1024),
+            surf.label, surf.material, surf.color, surf.shade, surf.normal, surf.offset,
+            surf.tangent, surf.origin_u, surf.z0, surf.size,
+            weather.fog_per_m, look.tint, look.fog_colour, look.glass, self.clouds, rain,
+            bool(look.rain),
+        )  # fmt: skip
+        return rgb, semantic

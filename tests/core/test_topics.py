@@ -27,7 +27,11 @@ def test_every_design_key_is_registered():
         "slr/analysis/jobs/{job}",
         "slr/alive/{service}/{instance}",
     }
-    assert {f"slr/{t.pattern}" for t in TOPICS.values()} == design
+    registered = {f"slr/{t.pattern}" for t in TOPICS.values()}
+    assert design <= registered  # the registry may only gain keys (documented in README)
+    readme = (REPO / "README.md").read_text()
+    for extra in registered - design:
+        assert f"`{extra}`" in readme, f"{extra} is not documented in README.md"
 
 
 def test_key_building_and_matching():

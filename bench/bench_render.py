@@ -1,0 +1,90 @@
+"""Simulator render rate: RGB + semantic map on one core, at 200x88 and 800x600.
+
+Goal (issue 3): at least 1000 frames/s at 200x88 and 40 at 800x600. Poses follow a real route
+through Town01 with its traffic, under a dry, a wet and a rainy weather, interleaved.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+import numpy as np
+
+from bench.harness import table, verdict
+from services.core.schemas import Camera
+from services.simulator.town import load_town
+from services.simulator.weather import WEATHERS
+from services.simulator.world import World
+
+SIZES = {"200x88": (200, 88, 1000.0), "800x600": (800, 600, 40.0)}
+WEATHER_IDS = (1, 3, 6)
+POSES = 150
+
+
+def route_poses(world: World) -> list[tuple[float, float, float, object]]:
+    poses = []
+    for _ in range(POSES):
+        world.observe(render=False)
+        poses.append((world.pose.x, world.pose.y, world.pose.yaw, world.dynamic_props()))
+        for _ in range(3):
+            world.advance()
+    return poses
+
+
+def one_core() -> None:
+    """Pin to one core and keep numpy/numba single-threaded, as the goal says."""
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
+def stages(renderer, x, y, yaw, weather, dynamic, repeats=30) -> dict[str, float]:
+    """Where the time goes for one pose: prop faces and their fill, then the pixel kernel."""
+    props = renderer.static.concat(dynamic)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        renderer.surfaces(props, x, y, yaw, weather)
+    faces = (time.perf_counter() - start) / repeats
+    start = time.perf_counter()
+    for _ in range(repeats):
+        renderer.render(x, y, yaw, weather, dynamic)
+    return {"faces": faces, "total": (time.perf_counter() - start) / repeats}
+
+
+def run() -> list[str]:
+    one_core()
+    town = load_town("Town01", seed=0)
+    verdicts, rows, where = [], [], []
+    for name, (w, h, goal) in SIZES.items():
+        world = World(town, Camera(width=w, height=h), seed=1)
+        world.start_episode(WEATHERS[1], noisy=False)
+        poses = route_poses(world)
+        renderer = world.renderer
+        for wid in WEATHER_IDS:  # warm-up: compile the kernels, build each weather's look
+            renderer.render(*poses[0][:3], WEATHERS[wid], poses[0][3])
+        rates = {wid: [] for wid in WEATHER_IDS}
+        for _ in range(3):
+            for wid in WEATHER_IDS:
+                start = time.perf_counter()
+                for x, y, yaw, dynamic in poses:
+                    renderer.render(x, y, yaw, WEATHERS[wid], dynamic)
+                rates[wid].append(len(poses) / (time.perf_counter() - start))
+        medians = {wid: statistics.median(r) for wid, r in rates.items()}
+        overall = statistics.median(medians.values())
+        rows.append([name, *(medians[wid] for wid in WEATHER_IDS), overall, goal,
+                     overall / goal])
+        verdicts.append(verdict(f"render {name} frames/s vs goal {goal:.0f}", overall / goal,
+                                1.0))
+        split = [stages(renderer, *poses[k][:3], WEATHERS[1], poses[k][3])
+                 for k in range(0, POSES, 30)]
+        faces = statistics.median(s["faces"] for s in split)
+        total = statistics.median(s["total"] for s in split)
+        where.append([name, total * 1e3, faces * 1e3, (total - faces) * 1e3,
+                      float(np.mean([len(p[3]) for p in poses]))])
+    table("render rate, frames/s (one core, median of 3 interleaved passes over 150 poses)",
+          ["size", *(WEATHERS[w].name for w in WEATHER_IDS), "median", "goal", "ratio"], rows)
+    table("where the time goes (ClearNoon, ms per frame)",
+          ["size", "total", "prop faces + fill", "pixel kernel + rest", "moving actors"], where)
+    return verdicts
