@@ -73,18 +73,30 @@ def run() -> list[str]:
                 rates[wid].append(len(poses) / (time.perf_counter() - start))
         medians = {wid: statistics.median(r) for wid, r in rates.items()}
         overall = statistics.median(medians.values())
-        rows.append([name, *(medians[wid] for wid in WEATHER_IDS), overall, goal,
-                     overall / goal])
-        verdicts.append(verdict(f"render {name} frames/s vs goal {goal:.0f}", overall / goal,
-                                1.0))
-        split = [stages(renderer, *poses[k][:3], WEATHERS[1], poses[k][3])
-                 for k in range(0, POSES, 30)]
+        rows.append([name, *(medians[wid] for wid in WEATHER_IDS), overall, goal, overall / goal])
+        verdicts.append(verdict(f"render {name} frames/s vs goal {goal:.0f}", overall / goal, 1.0))
+        split = [
+            stages(renderer, *poses[k][:3], WEATHERS[1], poses[k][3]) for k in range(0, POSES, 30)
+        ]
         faces = statistics.median(s["faces"] for s in split)
         total = statistics.median(s["total"] for s in split)
-        where.append([name, total * 1e3, faces * 1e3, (total - faces) * 1e3,
-                      float(np.mean([len(p[3]) for p in poses]))])
-    table("render rate, frames/s (one core, median of 3 interleaved passes over 150 poses)",
-          ["size", *(WEATHERS[w].name for w in WEATHER_IDS), "median", "goal", "ratio"], rows)
-    table("where the time goes (ClearNoon, ms per frame)",
-          ["size", "total", "prop faces + fill", "pixel kernel + rest", "moving actors"], where)
+        where.append(
+            [
+                name,
+                total * 1e3,
+                faces * 1e3,
+                (total - faces) * 1e3,
+                float(np.mean([len(p[3]) for p in poses])),
+            ]
+        )
+    table(
+        "render rate, frames/s (one core, median of 3 interleaved passes over 150 poses)",
+        ["size", *(WEATHERS[w].name for w in WEATHER_IDS), "median", "goal", "ratio"],
+        rows,
+    )
+    table(
+        "where the time goes (ClearNoon, ms per frame)",
+        ["size", "total", "prop faces + fill", "pixel kernel + rest", "moving actors"],
+        where,
+    )
     return verdicts
