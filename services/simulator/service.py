@@ -90,13 +90,15 @@ def main() -> None:
                     return received.message.steer
             return None
 
+        # rate 0: frames go out as fast as subscribers take them, so block rather than drop
+        live = reliable_frames if settings.sim_rate_hz == 0 else live_frames
         loop = LiveLoop(
             world,
             weathers,
             settings.sim_episode_frames,
             settings.sim_closed_loop,
             settings.sim_steer_timeout_s,
-            live_frames.put,
+            live.put,
             states.put,
             wait_steering,
         )

@@ -529,9 +529,19 @@ class Dresser:
         self.place(box_row(x, y, yaw, 4.5, 1.85, 1.45, "Vehicles", Material.CAR, colour))
 
     def street_furniture(self, road, s, edge, normal, heading, side) -> None:
-        """Lamps along the curb side of the sidewalk; a sign near each road end."""
+        """Lamps along the curb side of the sidewalk, benches, bins and boxes (CARLA's Other)
+        at its back, a sign near each road end."""
         rng = self.rng
         curb = edge - normal * 3.4  # 0.6 m inside the 4 m sidewalk, from the road
+        back = edge - normal * 0.5
+        for i in range(int(rng.integers(5, 20)), len(s), int(rng.integers(15, 40))):
+            x, y = back[i]
+            kind = int(rng.integers(3))
+            size = ((1.6, 0.5, 0.8), (0.5, 0.5, 1.0), (0.8, 0.6, 1.3))[kind]  # bench, bin, box
+            colour = ((120, 85, 60), (60, 90, 60), (70, 70, 140))[kind]
+            self.place(
+                box_row(x, y, heading[i], *size, "Other", Material.METAL, colour), on_sidewalk=True
+            )
         for i in range(int(rng.integers(0, 10)), len(s), int(rng.integers(22, 32))):
             x, y = curb[i]
             if self.place(

@@ -15,7 +15,16 @@ def test_ground_has_roads_lines_sidewalks_and_grass(town01):
 
 def test_dressing_has_every_kind_of_prop(town01):
     counts = town01.props.counts()
-    for name in ("Buildings", "Walls", "Fences", "Vegetation", "Poles", "TrafficSigns", "Vehicles"):
+    for name in (
+        "Buildings",
+        "Walls",
+        "Fences",
+        "Vegetation",
+        "Poles",
+        "TrafficSigns",
+        "Vehicles",
+        "Other",
+    ):
         assert counts.get(name, 0) > 0, name
 
 
