@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.simulator.opendrive import OpenDrive, parse_opendrive
+from services.simulator.opendrive import Geometry, OpenDrive, parse_opendrive
 
 JUNCTION_M = 10.0  # distance from a junction's centre to where its approaches end
 LANES = [  # (id, type, width, road mark)
@@ -50,12 +50,7 @@ class Road:
                 f'<geometry s="{s!r}" x="{x!r}" y="{y!r}" hdg="{h!r}" '
                 f'length="{length!r}">{inner}</geometry>'
             )
-            if kind == "line":
-                x, y = x + length * math.cos(h), y + length * math.sin(h)
-            else:
-                h2 = h + k * length
-                x, y = x + (math.sin(h2) - math.sin(h)) / k, y - (math.cos(h2) - math.cos(h)) / k
-                h = h2
+            x, y, h = advance(x, y, h, length, k)
             s += length
         link = "".join(
             f'<{end} elementType="{kind}" elementId="{eid}"'
@@ -84,6 +79,12 @@ class Road:
             f'</planView><lanes><laneSection s="0"><left>{left}</left>{centre}'
             f"<right>{right}</right></laneSection></lanes></road>"
         )
+
+
+def advance(x: float, y: float, h: float, length: float, k: float) -> tuple[float, float, float]:
+    """Where a line (k = 0) or an arc from (x, y, h) ends, with the reader's own geometry."""
+    ex, ey, eh = Geometry(0.0, x, y, h, length, k).at(np.array([length]))
+    return float(np.asarray(ex).ravel()[0]), float(np.asarray(ey).ravel()[0]), float(eh[0])
 
 
 def s_bend_geometry(length: float, rng: np.random.Generator) -> list[tuple[str, float, float]]:
@@ -277,13 +278,8 @@ def point_of(road: Road, end: str) -> tuple[float, float, float]:
     x, y, h = road.start
     if end == "start":
         return x, y, h + math.pi
-    for kind, length, k in road.geometry:
-        if kind == "line":
-            x, y = x + length * math.cos(h), y + length * math.sin(h)
-        else:
-            h2 = h + k * length
-            x, y = x + (math.sin(h2) - math.sin(h)) / k, y - (math.cos(h2) - math.cos(h)) / k
-            h = h2
+    for _, length, k in road.geometry:
+        x, y, h = advance(x, y, h, length, k)
     return x, y, h
 
 
