@@ -6,6 +6,7 @@ through Town01 with its traffic, under a dry, a wet and a rainy weather, interle
 
 from __future__ import annotations
 
+import contextlib
 import os
 import statistics
 import time
@@ -33,11 +34,19 @@ def route_poses(world: World) -> list[tuple[float, float, float, object]]:
     return poses
 
 
-def one_core() -> None:
-    """Pin to one core and keep numpy/numba single-threaded, as the goal says."""
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+@contextlib.contextmanager
+def one_core():
+    """Pin this process to one core while rendering (the goal is per core), then restore the
+    affinity, so benchmarks that run after this one get every core back."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(before)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
 
 
 def stages(renderer, x, y, yaw, weather, dynamic, repeats=30) -> dict[str, float]:
@@ -54,7 +63,11 @@ def stages(renderer, x, y, yaw, weather, dynamic, repeats=30) -> dict[str, float
 
 
 def run() -> list[str]:
-    one_core()
+    with one_core():
+        return measure()
+
+
+def measure() -> list[str]:
     town = load_town("Town01", seed=0)
     verdicts, rows, where = [], [], []
     for name, (w, h, goal) in SIZES.items():

@@ -5,6 +5,7 @@ Goal (issue 2): the schema keeps at least 0.8 of raw throughput between two proc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
@@ -21,12 +22,12 @@ from services.core.settings import Settings
 from services.core.topics import FRAME, Delivery
 from services.launcher import free_port, router_process
 
-SIZES = {"200x88": (88, 200, 2000), "800x600": (600, 800, 200)}  # (H, W, messages per round)
+SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messages per round)
 # raw: one prebuilt payload put again and again (transport alone, the issue's baseline);
 # raw-copy: the pixels copied into fresh bytes per message, no header and no decoding (the least
 # any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
 MODES = ("raw", "raw-copy", "frame")
-ROUNDS = 5
+ROUNDS = 7
 
 
 def sample_frame(h: int, w: int, seq: int = 0) -> Frame:
@@ -101,7 +102,7 @@ def one_round(endpoint: str, h: int, w: int, count: int, mode: str) -> dict:
             if mode == "frame":
                 for seq in range(count):
                     base = frames[seq % 4]
-                    publisher.put(Frame(**{**base.__dict__, "seq": seq}))
+                    publisher.put(dataclasses.replace(base, seq=seq))
             elif mode == "raw-copy":
                 for seq in range(count):
                     base = frames[seq % 4]

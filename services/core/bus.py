@@ -97,14 +97,21 @@ class Publisher:
         self.key = str(publisher.key_expr)
 
     def put(self, message: Any) -> None:
-        codec = codec_for(message)
-        if self.schema is not None and codec.schema != self.schema:
-            raise TypeError(f"{self.key} carries {self.schema}, not {codec.schema}")
-        self._publisher.put(message.encode(), encoding=codec.encoding)
+        schema = type(message).SCHEMA
+        if self.schema is None:  # an untyped key: name the schema on each sample
+            self._publisher.put(message.encode(), encoding=codec_for(message).encoding)
+        elif schema != self.schema:
+            raise TypeError(f"{self.key} carries {self.schema}, not {schema}")
+        else:  # the publisher was declared with this schema's encoding
+            self._publisher.put(message.encode())
 
-    def put_raw(self, payload: bytes, encoding: str = "zenoh/bytes") -> None:
-        """Publish bytes as they are (benchmarks and fault-injection tests)."""
-        self._publisher.put(payload, encoding=encoding)
+    def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
+        """Publish bytes as they are (benchmarks and fault-injection tests); without an
+        encoding the sample carries the publisher's."""
+        if encoding is None:
+            self._publisher.put(payload)
+        else:
+            self._publisher.put(payload, encoding=encoding)
 
     @property
     def has_subscribers(self) -> bool:

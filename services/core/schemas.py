@@ -251,7 +251,7 @@ def camera_from_json(text: str) -> Camera:
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen init costs a setattr per field
 class Frame:
     """One camera frame: RGB and the CARLA 0.8 semantic map of the same pose and instant."""
 
@@ -341,7 +341,7 @@ def check_label_range(label_map: np.ndarray, num_classes: int) -> None:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen init costs a setattr per field
 class Latent:
     """Perception output for one frame: the latent vector and, optionally, its decoded map."""
 
