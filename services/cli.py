@@ -142,7 +142,9 @@ def progress_bar(total: int, description: str):
 
 @app.command()
 def simulate(
-    frames: Annotated[int, typer.Option(help="frames to write")] = 1000,
+    frames: Annotated[
+        int, typer.Option(help="frames to write (Town01 frames with --split)")
+    ] = 1000,
     seed: Annotated[int, typer.Option(help="seed: same seed, same dataset")] = 0,
     town: Annotated[str, typer.Option(help="Town01, Town02 or procedural:<seed>")] = "Town01",
     weather: Annotated[str, typer.Option(help="weather ids or names, e.g. 1,3,6,8")] = "1",
@@ -152,48 +154,78 @@ def simulate(
     episode_frames: Annotated[int, typer.Option(help="frames per episode")] = 200,
     size: Annotated[str, typer.Option(help="camera WIDTHxHEIGHT, 200x88 .. 800x600")] = "200x88",
     speed: Annotated[float, typer.Option(help="ego speed, m/s")] = 6.0,
+    split: Annotated[
+        str | None,
+        typer.Option(help="corl2017: Town01 train/val (training weathers) + Town02 test"),
+    ] = None,
+    test_frames: Annotated[
+        int | None, typer.Option(help="with --split corl2017: Town02 frames (default frames/4)")
+    ] = None,
 ) -> None:
     """Drive episodes in the embedded simulator and write them to an HDF5 dataset."""
     from services.core.datasets import DatasetWriter
-    from services.simulator.collect import CollectSpec, collect, parse_size, parse_weathers
+    from services.simulator.collect import (
+        CollectSpec,
+        collect,
+        corl2017_specs,
+        corl2017_split,
+        parse_size,
+        parse_weathers,
+    )
 
     try:
         width, height = parse_size(size)
-        spec = CollectSpec(
-            frames=frames,
-            seed=seed,
-            town=town,
-            weathers=parse_weathers(weather),
-            noise=noise,
-            episode_frames=episode_frames,
-            width=width,
-            height=height,
-            speed_mps=speed,
+        common = dict(
+            noise=noise, episode_frames=episode_frames, width=width, height=height, speed_mps=speed
         )
+        if split is None:
+            specs = [
+                CollectSpec(
+                    frames=frames, seed=seed, town=town, weathers=parse_weathers(weather), **common
+                )
+            ]
+        elif split == "corl2017":
+            specs = corl2017_specs(frames, test_frames or max(1, frames // 4), seed, **common)
+        else:
+            raise ValueError(f"unknown --split {split!r}; known: corl2017")
     except ValueError as err:
         raise fail(str(err), 2) from None
     if out.exists() and out.is_dir():
         raise fail(f"--out {out} is a directory", 2)
+    total = sum(s.frames for s in specs)
     partial = out.with_name(out.name + ".partial")
     started = time.monotonic()
+    results = []
     try:
         with (
-            progress_bar(frames, f"simulating {town}") as bar,
+            progress_bar(total, "simulating") as bar,
             DatasetWriter(
                 partial,
-                spec.camera,
+                specs[0].camera,
                 seed=seed,
                 source="slr simulate",
-                extra_attrs={"spec": spec.__dict__},
+                extra_attrs={"specs": [s.__dict__ for s in specs], "split_rule": split or ""},
             ) as writer,
         ):
-            task = bar.add_task("frames", total=frames)
-            result = collect(
-                spec,
-                lambda frame, episode: writer.append_frame(frame, episode),
-                progress=lambda done: bar.update(task, completed=done),
-                snapshot_every=max(1, frames // 3) if preview else 0,
-            )
+            task = bar.add_task("frames", total=total)
+            offset_frames, offset_episodes = 0, 0
+            for spec in specs:
+                label = (lambda f, e: corl2017_split(f.town, e)) if split else (lambda f, e: "")
+                base_e, base_f = offset_episodes, offset_frames
+                results.append(
+                    collect(
+                        spec,
+                        lambda frame, episode, base_e=base_e, label=label: writer.append_frame(
+                            frame, base_e + episode, label(frame, episode)
+                        ),
+                        progress=lambda done, base_f=base_f: bar.update(
+                            task, completed=base_f + done
+                        ),
+                        snapshot_every=max(1, spec.frames // 3) if preview else 0,
+                    )
+                )
+                offset_frames += spec.frames
+                offset_episodes += spec.episodes
     except (FileNotFoundError, ValueError) as err:
         partial.unlink(missing_ok=True)
         raise fail(str(err), 2) from None
@@ -202,16 +234,18 @@ def simulate(
         raise
     partial.replace(out)
     took = time.monotonic() - started
+    frames_done = sum(r.frames for r in results)
     console.print(
-        f"wrote {result.frames} frames ({result.episodes} episodes, "
-        f"{result.noisy_episodes} with noise) to {out} in {took:.1f} s "
-        f"({result.frames / took:.0f} frames/s)"
+        f"wrote {frames_done} frames ({sum(r.episodes for r in results)} episodes, "
+        f"{sum(r.noisy_episodes for r in results)} with noise) to {out} in "
+        f"{took:.1f} s ({frames_done / took:.0f} frames/s)"
     )
     if preview:
         from services.simulator.preview import write_preview
 
+        first = results[0]
         write_preview(
-            preview, result.world.renderer, result.snapshots, title=f"{town}, seed {seed}"
+            preview, first.world.renderer, first.snapshots, title=f"{specs[0].town}, seed {seed}"
         )
         console.print(f"preview: {preview}")
 
@@ -296,6 +330,79 @@ def import_command(
     except (ImportFailed, ValueError) as err:
         raise fail(str(err), 2) from None
     console.print(f"imported {count} frames from {source} to {out}")
+
+
+@app.command("train")
+def train_command(
+    kind: Annotated[
+        str, typer.Argument(help="steering-rgb | steering-semantic | perception | control")
+    ],
+    data: Annotated[Path, typer.Option(help="dataset (HDF5) with train/val splits")] = Path(
+        "dataset.h5"
+    ),
+    remapping: Annotated[str, typer.Option(help="label table: identity or paper")] = "identity",
+    epochs: Annotated[int, typer.Option()] = 10,
+    batch_size: Annotated[int, typer.Option()] = 32,
+    lr: Annotated[float, typer.Option()] = 1e-3,
+    patience: Annotated[int, typer.Option(help="epochs without improvement before stopping")] = 3,
+    seed: Annotated[int, typer.Option()] = 0,
+    max_train: Annotated[int | None, typer.Option(help="cap on training frames")] = None,
+    device: Annotated[str, typer.Option(help="auto (cuda when present), cpu or cuda")] = "auto",
+    out: Annotated[Path | None, typer.Option(help="checkpoint path (default: model store)")] = None,
+    perception: Annotated[
+        Path | None, typer.Option(help="control: perception checkpoint (default: model store)")
+    ] = None,
+) -> None:
+    """Train a model; the best weights are saved as a checkpoint with config and provenance."""
+    from services.core.datasets import DatasetError
+    from services.core.labels import BUILTIN_TABLES
+    from services.models.checkpoint import CheckpointError, load_checkpoint
+    from services.models.store import ModelStore
+    from services.models.train import KINDS, TrainConfig, train
+
+    if kind not in KINDS:
+        raise fail(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}", 2)
+    table = BUILTIN_TABLES.get(remapping)
+    if table is None:
+        raise fail(f"unknown remapping {remapping!r}; known: {', '.join(BUILTIN_TABLES)}", 2)
+    settings = load_settings()
+    store = ModelStore(settings.data_dir / "models")
+    target = out or store.path(kind, remapping)
+    try:
+        config = TrainConfig(
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=lr,
+            patience=patience,
+            seed=seed,
+            device=device,
+            max_train=max_train,
+        )
+        encoder = None
+        if kind == "control":
+            encoder = (
+                load_checkpoint(perception) if perception else store.load("perception", remapping)
+            )
+        with progress_bar(epochs, f"training {kind}") as bar:
+            task = bar.add_task("epochs", total=epochs)
+
+            def on_progress(epoch: int, step: int, info: dict) -> None:
+                bar.update(
+                    task,
+                    completed=epoch + step / info["steps"],
+                    description=f"training {kind} (epoch {epoch + 1}, loss {info['loss']:.4f})",
+                )
+
+            checkpoint, history = train(kind, data, target, config, table, encoder, on_progress)
+    except (DatasetError, CheckpointError, ValueError) as err:
+        raise fail(str(err), 2) from None
+    metrics = {k: v for k, v in checkpoint.metrics.items() if k != "iou"}
+    console.print(
+        f"saved {target} (best epoch {history.best_epoch + 1} of "
+        f"{len(history.val_loss)}, {history.samples_per_s:.0f} samples/s)"
+    )
+    for key, value in metrics.items():
+        console.print(f"  {key}: {value:.5g}" if isinstance(value, float) else f"  {key}: {value}")
 
 
 def main() -> None:

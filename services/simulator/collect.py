@@ -79,6 +79,34 @@ class CollectResult:
     world: World | None = None
 
 
+CORL2017_TRAIN_TOWN, CORL2017_TEST_TOWN = "Town01", "Town02"
+
+
+def corl2017_split(town: str, episode: int) -> str:
+    """CoRL2017: train on Town01 (every fifth episode held out for validation), test on Town02."""
+    if town == CORL2017_TEST_TOWN:
+        return "test"
+    return "val" if episode % 5 == 4 else "train"
+
+
+def corl2017_specs(frames: int, test_frames: int, seed: int, **common) -> list[CollectSpec]:
+    """Town01 under the training weathers, then Town02 under the test weathers."""
+    from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS
+
+    return [
+        CollectSpec(
+            frames=frames, seed=seed, town=CORL2017_TRAIN_TOWN, weathers=TRAIN_WEATHERS, **common
+        ),
+        CollectSpec(
+            frames=test_frames,
+            seed=seed + 1,
+            town=CORL2017_TEST_TOWN,
+            weathers=TEST_WEATHERS,
+            **common,
+        ),
+    ]
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """'200x88' -> (200, 88)."""
     width, sep, height = str(text).lower().partition("x")

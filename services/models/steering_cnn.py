@@ -1,0 +1,66 @@
+"""The end-to-end steering CNN of the paper's Fig. 2.
+
+Layers are numbered as in the figure, so layer 7 (the third convolution, Grad-CAM's target) is
+`model.layer(7)`: conv F1 (1), relu (2), pool (3), conv F2 (4), relu (5), pool (6), conv F3 (7),
+relu (8), pool (9), fully connected F4 (10), relu (11), fully connected 1 (12). Convolutions have
+kernel 5, stride 1 and no padding; pools kernel 2, stride 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class SteeringCNNConfig:
+    in_channels: int
+    f1: int
+    f2: int
+    f3: int
+    f4: int
+    height: int = 88
+    width: int = 200
+
+    @classmethod
+    def rgb(cls, height: int = 88, width: int = 200) -> SteeringCNNConfig:
+        return cls(3, 3, 3, 13, 4, height, width)
+
+    @classmethod
+    def semantic(cls, num_classes: int = 13, height: int = 88, width: int = 200):
+        return cls(num_classes, 5, 4, 14, 5, height, width)
+
+    def feature_shape(self) -> tuple[int, int, int]:
+        """(channels, H, W) after layer 9."""
+        h, w = self.height, self.width
+        for _ in range(3):
+            h, w = (h - 4) // 2, (w - 4) // 2
+        if h < 1 or w < 1:
+            raise ValueError(f"input {self.width}x{self.height} is too small for Fig. 2's net")
+        return self.f3, h, w
+
+
+class SteeringCNN(nn.Module):
+    def __init__(self, config: SteeringCNNConfig):
+        super().__init__()
+        self.config = config
+        c, h, w = config.feature_shape()
+        self.layers = nn.ModuleDict({
+            "1": nn.Conv2d(config.in_channels, config.f1, 5), "2": nn.ReLU(), "3": nn.MaxPool2d(2),
+            "4": nn.Conv2d(config.f1, config.f2, 5), "5": nn.ReLU(), "6": nn.MaxPool2d(2),
+            "7": nn.Conv2d(config.f2, config.f3, 5), "8": nn.ReLU(), "9": nn.MaxPool2d(2),
+            "10": nn.Linear(c * h * w, config.f4), "11": nn.ReLU(), "12": nn.Linear(config.f4, 1),
+        })  # fmt: skip
+
+    def layer(self, number: int) -> nn.Module:
+        return self.layers[str(number)]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) float -> (N,) steer."""
+        for number in range(1, 13):
+            if number == 10:
+                x = x.flatten(1)
+            x = self.layers[str(number)](x)
+        return x.squeeze(1)

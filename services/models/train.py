@@ -1,0 +1,402 @@
+"""One training loop for every model: seeded and deterministic on the CPU, validation every
+epoch, early stopping, the best weights kept and saved as a checkpoint carrying its config,
+label set and data provenance. Device: cuda when present, else cpu."""
+
+from __future__ import annotations
+
+import copy
+import random
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.core.datasets import Dataset, DatasetError
+from services.core.labels import IDENTITY, RemappingTable
+from services.models.checkpoint import Checkpoint, save_checkpoint
+from services.models.control import ControlConfig, ControlNet
+from services.models.perception import PerceptionConfig, PerceptionNet
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+
+KINDS = ("steering-rgb", "steering-semantic", "perception", "control")
+MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    patience: int = 3
+    seed: int = 0
+    device: str = "auto"
+    max_train: int | None = None  # cap on training frames (smoke runs)
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
+            raise ValueError("epochs, batch size and patience must be >= 1 and lr > 0")
+
+
+@dataclass
+class History:
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    seconds: float = 0.0
+    samples_per_s: float = 0.0
+    val_metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def pick_device(name: str = "auto") -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+
+
+def code_version() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).parent,
+        )
+        if out.returncode == 0:
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from services.core.datasets import versions
+
+    return versions().get("slr", "unknown")
+
+
+# ---------------------------------------------------------------- data
+
+
+@dataclass
+class Split:
+    """In-memory arrays of one split: rgb (N, H, W, 3) uint8, semantic (N, H, W), steer (N,)."""
+
+    rgb: np.ndarray
+    semantic: np.ndarray | None
+    steer: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.steer)
+
+
+def split_indices(ds: Dataset, name: str) -> np.ndarray:
+    """Rows of a split. A file without split labels uses every fifth episode for validation
+    (and has no test split)."""
+    splits = ds.column("split")
+    if (splits != "").any():
+        return np.flatnonzero(splits == name)
+    episodes = ds.column("episode")
+    held_out = episodes % 5 == 4
+    if name == "val":
+        return np.flatnonzero(held_out)
+    if name == "train":
+        return np.flatnonzero(~held_out)
+    return np.zeros(0, dtype=np.int64)
+
+
+def load_split(path: str | Path, name: str, needs_semantic: bool, cap: int | None = None) -> Split:
+    with Dataset(path) as ds:
+        rows = split_indices(ds, name)
+        if cap is not None:
+            rows = rows[:cap]
+        if len(rows) == 0:
+            raise DatasetError(f"{path} has no {name!r} frames")
+        if needs_semantic and not ds.has_semantic:
+            raise DatasetError(f"{path} has no semantic maps (needed here)")
+        steer = ds.column("steer")[rows]
+        if not np.isfinite(steer).all():
+            raise DatasetError(f"{path} has no steering labels for its {name!r} frames")
+        bytes_needed = len(rows) * ds.camera.width * ds.camera.height * 4
+        if bytes_needed > MEMORY_BUDGET_BYTES:
+            raise DatasetError(
+                f"the {name!r} split of {path} needs {bytes_needed / 2**30:.1f} GiB in memory; "
+                "train on fewer frames (--max-train) or use services.core.datasets.TorchFrames"
+            )
+        f = ds.file
+        # read contiguous runs: h5py is fast on slices, slow on scattered indices
+        breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+        runs = np.split(rows, breaks)
+        rgb = np.concatenate([f["rgb"][r[0] : r[-1] + 1] for r in runs])
+        semantic = (
+            np.concatenate([f["semantic"][r[0] : r[-1] + 1] for r in runs])
+            if ds.has_semantic
+            else None
+        )
+    return Split(rgb, semantic, steer.astype(np.float32))
+
+
+def batches(n: int, batch_size: int, rng: np.random.Generator | None) -> Iterator[np.ndarray]:
+    order = rng.permutation(n) if rng is not None else np.arange(n)
+    for start in range(0, n, batch_size):
+        yield order[start : start + batch_size]
+
+
+def rgb_tensor(rgb: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(rgb).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def one_hot_tensor(ids: np.ndarray, num_classes: int, device) -> torch.Tensor:
+    t = torch.from_numpy(ids.astype(np.int64)).to(device)
+    return F.one_hot(t, num_classes).permute(0, 3, 1, 2).float()
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def fit(
+    model: nn.Module,
+    step: Callable[[np.ndarray, bool], torch.Tensor],  # (batch rows, training) -> loss
+    n_train: int,
+    n_val: int,
+    config: TrainConfig,
+    on_progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> History:
+    """Train with Adam, validate every epoch, stop early, keep the best weights in `model`."""
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    history = History()
+    best, best_state, waited = float("inf"), None, 0
+    started = time.monotonic()
+    seen = 0
+    steps_per_epoch = -(-n_train // config.batch_size)
+    for epoch in range(config.epochs):
+        model.train()
+        rng = np.random.default_rng(config.seed + epoch)
+        total = 0.0
+        for k, rows in enumerate(batches(n_train, config.batch_size, rng)):
+            optimiser.zero_grad()
+            loss = step(rows, True)
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) * len(rows)
+            seen += len(rows)
+            if on_progress is not None:
+                on_progress(epoch, k + 1, {"loss": float(loss), "steps": steps_per_epoch})
+        history.train_loss.append(total / n_train)
+        model.eval()
+        with torch.no_grad():
+            val = (
+                sum(
+                    float(step(rows, False)) * len(rows)
+                    for rows in batches(n_val, config.batch_size, None)
+                )
+                / n_val
+            )
+        history.val_loss.append(val)
+        if val < best - 1e-9:
+            best, best_state, waited = val, copy.deepcopy(model.state_dict()), 0
+            history.best_epoch = epoch
+        else:
+            waited += 1
+            if waited >= config.patience:
+                break
+    history.seconds = time.monotonic() - started
+    history.samples_per_s = seen / max(history.seconds, 1e-9)
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    return history
+
+
+# ---------------------------------------------------------------- the four tasks
+
+
+def provenance(
+    data: Path,
+    kind: str,
+    config: TrainConfig,
+    remapping: RemappingTable,
+    counts: dict[str, int],
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    with Dataset(data) as ds:
+        attrs = ds.attrs
+    return {
+        "dataset": str(data),
+        "dataset_created": str(attrs.get("created", "")),
+        "dataset_seed": str(attrs.get("seed", "")),
+        "dataset_source": str(attrs.get("source", "")),
+        "split_frames": counts,
+        "train_config": asdict(config),
+        "remapping": remapping.name,
+        "command": " ".join(sys.argv),
+        "code_version": code_version(),
+        "kind": kind,
+        **(extra or {}),
+    }
+
+
+def train(
+    kind: str,
+    data: str | Path,
+    out: str | Path,
+    config: TrainConfig,
+    remapping: RemappingTable = IDENTITY,
+    perception: Checkpoint | None = None,
+    on_progress: Callable[[int, int, dict[str, float]], None] | None = None,
+    latent_dim: int = 64,
+) -> tuple[Checkpoint, History]:
+    """Train one model of `kind` on `data` and save it to `out`."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}")
+    data = Path(data)
+    device = pick_device(config.device)
+    seed_everything(config.seed)
+    needs_semantic = kind in ("steering-semantic", "perception")
+    train_split = load_split(data, "train", needs_semantic, config.max_train)
+    val_split = load_split(data, "val", needs_semantic)
+    h, w = train_split.rgb.shape[1:3]
+    lut = torch.from_numpy(remapping.lut.astype(np.int64)).to(device)
+    k = len(remapping.target_labels)
+
+    if kind == "steering-rgb":
+        model = SteeringCNN(SteeringCNNConfig.rgb(h, w)).to(device)
+
+        def inputs(split: Split, rows):
+            return rgb_tensor(split.rgb[rows], device)
+    elif kind == "steering-semantic":
+        model = SteeringCNN(SteeringCNNConfig.semantic(k, h, w)).to(device)
+
+        def inputs(split: Split, rows):
+            return one_hot_tensor(remapping.apply(split.semantic[rows]), k, device)
+    elif kind == "perception":
+        model = PerceptionNet(PerceptionConfig(k, latent_dim, 16, h, w)).to(device)
+    else:
+        if perception is None:
+            raise ValueError("control needs a trained perception checkpoint for its latents")
+        if perception.remapping.name != remapping.name:
+            raise ValueError(
+                f"perception was trained for {perception.remapping.name!r}, not {remapping.name!r}"
+            )
+        encoder = perception.model.to(device)
+        model = ControlNet(ControlConfig(perception.config.latent_dim)).to(device)
+        latents = {
+            name: encode_all(encoder, split, device, config.batch_size)
+            for name, split in (("train", train_split), ("val", val_split))
+        }
+
+    splits = {"train": train_split, "val": val_split}
+
+    def step(rows: np.ndarray, training: bool) -> torch.Tensor:
+        split = splits["train" if training else "val"]
+        if kind == "perception":
+            target = lut[torch.from_numpy(split.semantic[rows].astype(np.int64)).to(device)]
+            _, logits = model(rgb_tensor(split.rgb[rows], device))
+            return F.cross_entropy(logits, target)
+        target = torch.from_numpy(split.steer[rows]).to(device)
+        if kind == "control":
+            prediction = model(latents["train" if training else "val"][rows])
+        else:
+            prediction = model(inputs(split, rows))
+        return F.mse_loss(prediction, target)
+
+    history = fit(model, step, len(train_split), len(val_split), config, on_progress)
+    metrics: dict[str, Any] = {
+        "train_loss": history.train_loss[history.best_epoch],
+        "val_loss": history.val_loss[history.best_epoch],
+        "best_epoch": history.best_epoch,
+        "samples_per_s": history.samples_per_s,
+    }
+    if kind == "perception":
+        metrics |= segmentation_metrics(model, val_split, remapping, device, config.batch_size)
+    with Dataset(data) as ds:
+        has_test = len(split_indices(ds, "test")) > 0
+    if has_test and kind != "control":  # control's test loss needs latents: see evaluate()
+        test_split = load_split(data, "test", needs_semantic)
+        splits["val"] = test_split
+        model.eval()
+        with torch.no_grad():
+            metrics["test_loss"] = sum(
+                float(step(rows, False)) * len(rows)
+                for rows in batches(len(test_split), config.batch_size, None)
+            ) / len(test_split)
+        metrics["test_frames"] = len(test_split)
+    elif has_test:
+        test_split = load_split(data, "test", False)
+        test_latents = encode_all(encoder, test_split, device, config.batch_size)
+        with torch.no_grad():
+            prediction = torch.cat(
+                [
+                    model(test_latents[rows])
+                    for rows in batches(len(test_split), config.batch_size, None)
+                ]
+            )
+        metrics["test_loss"] = float(
+            F.mse_loss(prediction.cpu(), torch.from_numpy(test_split.steer))
+        )
+        metrics["test_frames"] = len(test_split)
+    history.val_metrics = metrics
+    extra = {"perception": str(perception.path)} if perception is not None else None
+    path = save_checkpoint(
+        out,
+        kind,
+        model.cpu(),
+        remapping,
+        provenance(
+            data, kind, config, remapping, {"train": len(train_split), "val": len(val_split)}, extra
+        ),
+        metrics,
+    )
+    from services.models.checkpoint import load_checkpoint
+
+    return load_checkpoint(path), history
+
+
+@torch.no_grad()
+def encode_all(model: PerceptionNet, split: Split, device, batch_size: int) -> torch.Tensor:
+    model.eval()
+    out = [
+        model.encode(rgb_tensor(split.rgb[rows], device))
+        for rows in batches(len(split), batch_size, None)
+    ]
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def segmentation_metrics(
+    model: PerceptionNet, split: Split, remapping: RemappingTable, device, batch_size: int
+) -> dict[str, Any]:
+    """Pixel accuracy and per-class IoU of the reconstructed maps."""
+    k = len(remapping.target_labels)
+    confusion = torch.zeros((k, k), dtype=torch.int64)
+    for rows in batches(len(split), batch_size, None):
+        target = torch.from_numpy(remapping.apply(split.semantic[rows]).astype(np.int64))
+        _, logits = model(rgb_tensor(split.rgb[rows], device))
+        predicted = logits.argmax(1).cpu()
+        confusion += torch.bincount(
+            target.flatten() * k + predicted.flatten(), minlength=k * k
+        ).view(k, k)
+    tp = confusion.diag().double()
+    union = confusion.sum(0).double() + confusion.sum(1).double() - tp
+    iou = {
+        remapping.target_labels[i].name: (float(tp[i] / union[i]) if union[i] > 0 else None)
+        for i in range(k)
+    }
+    present = [v for v in iou.values() if v is not None]
+    return {
+        "pixel_accuracy": float(tp.sum() / confusion.sum()),
+        "iou": iou,
+        "miou": float(np.mean(present)) if present else 0.0,
+    }

@@ -1,0 +1,55 @@
+import torch
+from torch import nn
+
+from services.models.control import ControlConfig, ControlNet
+from services.models.perception import PerceptionConfig, PerceptionNet
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+
+
+def test_fig2_rgb_network_layers_and_shapes():
+    model = SteeringCNN(SteeringCNNConfig.rgb())
+    convs = {n: model.layer(n) for n in (1, 4, 7)}
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs.values()] == [
+        (3, 3, (5, 5), (1, 1)),
+        (3, 3, (5, 5), (1, 1)),
+        (3, 13, (5, 5), (1, 1)),
+    ]
+    assert all(isinstance(model.layer(n), nn.MaxPool2d) for n in (3, 6, 9))
+    assert model.layer(3).kernel_size == 2 and model.layer(3).stride == 2
+    assert (model.layer(10).in_features, model.layer(10).out_features) == (13 * 7 * 21, 4)
+    assert model.layer(12).out_features == 1
+    seen = {}
+
+    def hook(module, inputs, output) -> None:
+        seen["out"] = output.shape
+
+    model.layer(7).register_forward_hook(hook)
+    out = model(torch.zeros(2, 3, 88, 200))
+    assert out.shape == (2,) and seen["out"] == (2, 13, 15, 43)
+
+
+def test_fig2_semantic_network_parameters():
+    model = SteeringCNN(SteeringCNNConfig.semantic())
+    assert model.layer(1).in_channels == 13
+    assert [model.layer(n).out_channels for n in (1, 4, 7)] == [5, 4, 14]
+    assert model.layer(10).out_features == 5
+    assert model(torch.zeros(1, 13, 88, 200)).shape == (1,)
+    remapped = SteeringCNN(SteeringCNNConfig.semantic(num_classes=7))
+    assert remapped(torch.zeros(1, 7, 88, 200)).shape == (1,)
+
+
+def test_perception_has_no_skips_everything_goes_through_the_latent():
+    model = PerceptionNet(PerceptionConfig(num_classes=7, latent_dim=32)).eval()
+    rgb = torch.rand(2, 3, 88, 200)
+    latent, logits = model(rgb)
+    assert latent.shape == (2, 32) and logits.shape == (2, 7, 88, 200)
+    assert torch.allclose(logits, model.decode(model.encode(rgb)))
+    # two different images with the same latent decode identically
+    other = torch.rand(2, 3, 88, 200)
+    assert torch.allclose(model.decode(latent), model.decode(model.encode(rgb)))
+    assert not torch.allclose(model.encode(other), latent)
+
+
+def test_control_maps_latent_to_steer():
+    model = ControlNet(ControlConfig(latent_dim=32))
+    assert model(torch.zeros(5, 32)).shape == (5,)

@@ -1,0 +1,105 @@
+import numpy as np
+import pytest
+import torch
+
+from services.core.labels import PAPER
+from services.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.store import ModelStore
+from services.models.train import TrainConfig, train
+
+
+def test_training_lowers_the_loss(tiny_dataset, tmp_path):
+    checkpoint, history = train(
+        "steering-rgb",
+        tiny_dataset,
+        tmp_path / "rgb.safetensors",
+        TrainConfig(epochs=4, batch_size=16, seed=0, patience=4),
+    )
+    assert history.train_loss[-1] < history.train_loss[0]
+    assert checkpoint.metrics["val_loss"] == min(history.val_loss)  # the best epoch was kept
+
+
+def test_same_seed_same_weights(tiny_dataset, tmp_path):
+    config = TrainConfig(epochs=2, batch_size=16, seed=7)
+    a, _ = train("steering-semantic", tiny_dataset, tmp_path / "a.safetensors", config)
+    b, _ = train("steering-semantic", tiny_dataset, tmp_path / "b.safetensors", config)
+    c, _ = train(
+        "steering-semantic",
+        tiny_dataset,
+        tmp_path / "c.safetensors",
+        TrainConfig(epochs=2, batch_size=16, seed=8),
+    )
+    sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+@pytest.mark.slow
+def test_perception_on_remapped_labels_then_control_on_its_latents(tiny_dataset, tmp_path):
+    perception, history = train(
+        "perception",
+        tiny_dataset,
+        tmp_path / "p.safetensors",
+        TrainConfig(epochs=2, batch_size=16),
+        remapping=PAPER,
+    )
+    assert perception.config.num_classes == 7 and perception.remapping.name == "paper"
+    assert history.train_loss[-1] < history.train_loss[0]
+    metrics = perception.metrics
+    assert 0 < metrics["pixel_accuracy"] <= 1 and set(metrics["iou"]) == set(
+        PAPER.target_labels.names
+    )
+    control, _ = train(
+        "control",
+        tiny_dataset,
+        tmp_path / "c.safetensors",
+        TrainConfig(epochs=2),
+        remapping=PAPER,
+        perception=perception,
+    )
+    assert control.config.latent_dim == perception.config.latent_dim
+    assert control.provenance["perception"].endswith("p.safetensors")
+    with pytest.raises(ValueError, match="needs a trained perception"):
+        train(
+            "control",
+            tiny_dataset,
+            tmp_path / "x.safetensors",
+            TrainConfig(epochs=1),
+            remapping=PAPER,
+        )
+
+
+def test_checkpoint_round_trip_carries_config_labels_and_provenance(tmp_path):
+    model = SteeringCNN(SteeringCNNConfig.semantic(7)).eval()
+    path = save_checkpoint(
+        tmp_path / "m.safetensors",
+        "steering-semantic",
+        model,
+        PAPER,
+        {"dataset": "d.h5", "command": "slr train"},
+        {"val_loss": 0.01},
+    )
+    loaded = load_checkpoint(path)
+    assert loaded.kind == "steering-semantic" and loaded.config == model.config
+    assert loaded.remapping.name == "paper" and loaded.provenance["command"] == "slr train"
+    x = torch.rand(2, 7, 88, 200)
+    assert torch.equal(loaded.model(x), model(x))
+    assert "torch" in loaded.versions
+
+
+def test_checkpoint_errors_are_clear(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "none.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"junk" * 10)
+    with pytest.raises(CheckpointError, match="not a safetensors"):
+        load_checkpoint(tmp_path / "junk.safetensors")
+    import safetensors.torch
+
+    safetensors.torch.save_file({"x": torch.zeros(1)}, str(tmp_path / "plain.safetensors"))
+    with pytest.raises(CheckpointError, match="not an slr checkpoint"):
+        load_checkpoint(tmp_path / "plain.safetensors")
+    store = ModelStore(tmp_path / "store")
+    with pytest.raises(CheckpointError, match="no perception model is trained for remapping"):
+        store.load("perception", "paper")
+    np.testing.assert_equal(store.remappings("perception"), [])
