@@ -366,7 +366,7 @@ def train_command(
     if table is None:
         raise fail(f"unknown remapping {remapping!r}; known: {', '.join(BUILTIN_TABLES)}", 2)
     settings = load_settings()
-    store = ModelStore(settings.data_dir / "models")
+    store = ModelStore.default(settings.data_dir, settings.shipped_models)
     target = out or store.path(kind, remapping)
     try:
         config = TrainConfig(
@@ -403,6 +403,88 @@ def train_command(
     )
     for key, value in metrics.items():
         console.print(f"  {key}: {value:.5g}" if isinstance(value, float) else f"  {key}: {value}")
+
+
+@app.command()
+def drive(
+    km: Annotated[float, typer.Option(help="distance for each driver")] = 1.0,
+    town: Annotated[str, typer.Option(help="town (CoRL2017 tests on Town02)")] = "Town02",
+    weather: Annotated[str, typer.Option(help="weather id or name")] = "4",
+    remapping: Annotated[str, typer.Option(help="label table of the models")] = "paper",
+    seed: Annotated[int, typer.Option()] = 0,
+    speed: Annotated[float, typer.Option(help="m/s")] = 6.0,
+) -> None:
+    """Closed loop over Zenoh: the learned pipeline drives, then the expert; both measured."""
+    from services.core.runtime import shutdown_event
+    from services.drive import DriveSpec, drive_expert, drive_learned
+    from services.launcher import StartupError
+    from services.simulator.weather import weather_by
+
+    settings = load_settings()
+    try:
+        spec = DriveSpec(
+            km=km,
+            town=town,
+            weather=weather_by(weather).id,
+            seed=seed,
+            speed_mps=speed,
+            remapping=remapping,
+        )
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    stop = shutdown_event()
+    log_lines: list[str] = []
+    try:
+        with progress_bar(0, "learned pipeline driving") as bar:
+            task = bar.add_task("km", total=km)
+            learned = drive_learned(
+                spec,
+                settings,
+                log_lines.append,
+                progress=lambda d: bar.update(task, completed=min(d, km)),
+                stop=stop,
+            )
+    except StartupError as err:
+        raise fail(str(err)) from None
+    expert = drive_expert(spec)
+    table = Table(title=f"{km:g} km on {town}, weather {spec.weather}, remapping {remapping}")
+    for column in ("metric", "learned (over Zenoh)", "expert"):
+        table.add_column(column)
+    for key in learned:
+
+        def show(value):
+            return (
+                "-"
+                if value is None
+                else (f"{value:.3f}" if isinstance(value, float) else str(value))
+            )
+
+        table.add_row(key, show(learned[key]), show(expert.get(key)))
+    console.print(table)
+
+
+@app.command()
+def remap(
+    name: Annotated[str, typer.Argument(help="remapping table the live pipeline switches to")],
+) -> None:
+    """Switch the running perception and control to the models trained for a table."""
+    from services.core.bus import Bus
+    from services.core.schemas import RemapCommand, RemapReply
+    from services.core.topics import REMAP
+
+    settings = load_settings()
+    with Bus.connect(settings, "remap") as bus:
+        replies = bus.ask(REMAP, RemapCommand(name=name), RemapReply.SCHEMA, timeout_s=10)
+    if not replies:
+        raise fail("no perception or control service answered (is `slr up` running?)")
+    for reply in replies:
+        state = "switched to" if reply.ok else "kept"
+        console.print(
+            f"{reply.service}: {state} {reply.model}"
+            + (f" ({reply.message})" if reply.message else "")
+        )
+    if not all(r.ok for r in replies):
+        raise typer.Exit(1)
 
 
 def main() -> None:

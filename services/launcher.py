@@ -84,6 +84,7 @@ class Supervisor:
         self.echo = echo
         self.children: list[Child] = []
         self.stop = stop
+        self.extra_env: dict[str, str] = {}
         router = tcp_endpoint(settings.zenoh_listen)
         if router is None:
             raise StartupError("SLR_ZENOH_LISTEN names no tcp endpoint for the router")
@@ -92,6 +93,9 @@ class Supervisor:
 
     def child_env(self) -> dict[str, str]:
         env = dict(os.environ)
+        if any(s.name == "control" for s in self.specs):  # the learned pipeline drives
+            env.setdefault("SLR_SIM_CLOSED_LOOP", "true")
+        env.update(self.extra_env)
         env.update(
             SLR_ZENOH_CONNECT=self.connect,
             SLR_ZENOH_LISTEN=",".join(self.settings.zenoh_listen),

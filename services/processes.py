@@ -15,6 +15,8 @@ class ProcessSpec:
 PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("router", "services.router", "Zenoh router every service connects to"),
     ProcessSpec("simulator", "services.simulator", "embedded driving simulator: frames, state"),
+    ProcessSpec("perception", "services.perception", "encoder-decoder: frames -> latents"),
+    ProcessSpec("control", "services.control", "latents -> steering (closes the loop)"),
 )
 
 

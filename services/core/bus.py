@@ -311,6 +311,46 @@ class Bus:
         self._owned.append(subscription)
         return subscription
 
+    def queryable(self, topic: Topic, **parts: str) -> tuple[zenoh.Queryable, str]:
+        """A queryable (polled with try_recv, so no callback ever blocks) and its key."""
+        key = self.key(topic, **parts)
+        queryable = self.session.declare_queryable(key)
+        self._owned.append(queryable)
+        return queryable, key
+
+    @staticmethod
+    def reply(query: zenoh.Query, key: str, message: Any) -> None:
+        query.reply(key, message.encode(), encoding=codec_for(message).encoding)
+        query.drop()
+
+    @staticmethod
+    def request_of(query: zenoh.Query, schema: str) -> Any:
+        """The decoded payload of a query; DecodeError when it is missing or malformed."""
+        if query.payload is None:
+            raise DecodeError("field", f"the request needs a {schema} payload")
+        return decode(query.payload.to_bytes(), expected=schema)
+
+    def ask(
+        self, topic: Topic, message: Any, reply_schema: str, timeout_s: float = 10.0, **parts: str
+    ) -> list[Any]:
+        """Send a request to every queryable matching the topic; the decoded replies."""
+        key = topic.wildcard(self.namespace, **parts)
+        answers = []
+        replies = self.session.get(
+            key,
+            payload=message.encode(),
+            encoding=codec_for(message).encoding,
+            timeout=timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    answers.append(decode(reply.ok.payload.to_bytes(), expected=reply_schema))
+                except DecodeError as error:
+                    self.malformed.add(str(reply.ok.key_expr), error)
+        return answers
+
     def declare_alive(self, service: str | None = None) -> zenoh.LivelinessToken:
         key = ALIVE.key(
             self.namespace, service=service or self.service, instance=self.settings.instance

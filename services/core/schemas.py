@@ -516,6 +516,24 @@ class SimReply(JsonMessage):
     status: dict[str, Any] = Field(default_factory=dict)
 
 
+class RemapCommand(JsonMessage):
+    """Switch perception and control to the models trained for remapping table `name`."""
+
+    SCHEMA = "slr.RemapCommand/1"
+
+    name: str
+
+
+class RemapReply(JsonMessage):
+    SCHEMA = "slr.RemapReply/1"
+
+    ok: bool
+    service: str
+    remapping: str  # the table in use after the request
+    model: str = ""
+    message: str = ""
+
+
 # ---------------------------------------------------------------- registry of codecs
 
 
@@ -539,6 +557,8 @@ MESSAGE_TYPES: tuple[type, ...] = (
     JobEvent,
     SimCommand,
     SimReply,
+    RemapCommand,
+    RemapReply,
 )
 CODECS: dict[str, Codec] = {
     t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in (Frame, Latent) else JSON, t.decode)

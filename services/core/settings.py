@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     sim_closed_loop: bool = False  # drive by received steering, frame N waits for steering N
     sim_steer_timeout_s: float = Field(default=0.5, gt=0.0)  # then the expert takes over
     sim_episode_frames: int = Field(default=600, ge=1)
+    # perception and control services
+    remapping: str = "paper"  # the label table the live pipeline starts with
+    perception_reconstruct: bool = True  # also decode and publish the semantic map
+    shipped_models: bool = True  # fall back to the checkpoints shipped with slr
     log_level: str = "INFO"
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")

@@ -131,8 +131,18 @@ COMMAND = Topic(
     description="ask a simulator for data-collection episodes or its status",
 )
 
+REMAP = Topic(
+    "remap",
+    "pipeline/{service}/remapping",
+    "slr.RemapCommand/1",
+    "perception and control (queryables; reply slr.RemapReply/1)",
+    rate_hz=None,
+    delivery=Delivery.RELIABLE,
+    description="switch the live pipeline to the models trained for a remapping table",
+)
+
 TOPICS: dict[str, Topic] = {
-    t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND)
+    t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND, REMAP)
 }
 
 

@@ -193,7 +193,7 @@ def fit(
             total += float(loss.detach()) * len(rows)
             seen += len(rows)
             if on_progress is not None:
-                on_progress(epoch, k + 1, {"loss": float(loss), "steps": steps_per_epoch})
+                on_progress(epoch, k + 1, {"loss": float(loss.detach()), "steps": steps_per_epoch})
         history.train_loss.append(total / n_train)
         model.eval()
         with torch.no_grad():

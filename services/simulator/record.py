@@ -12,7 +12,7 @@ from pathlib import Path
 
 from services.core.bus import Bus
 from services.core.datasets import DatasetWriter
-from services.core.schemas import CODECS, Frame, SimCommand, SimReply, decode
+from services.core.schemas import Frame, SimCommand, SimReply
 from services.core.topics import COMMAND, FRAME, Delivery
 
 
@@ -29,23 +29,14 @@ class RecordResult:
 
 def request_collection(bus: Bus, sim: str, spec: dict, timeout_s: float = 30.0) -> SimReply:
     """Ask simulator `sim` to run collection episodes; its reply names the first seq."""
-    key = bus.key(COMMAND, sim=sim)
     command = SimCommand(action="collect", spec=spec)
-    replies = bus.session.get(
-        key,
-        payload=command.encode(),
-        encoding=CODECS[SimCommand.SCHEMA].encoding,
-        timeout=timeout_s,
-    )
-    for reply in replies:
-        if reply.ok is not None:
-            answer = decode(reply.ok.payload.to_bytes(), expected=SimReply.SCHEMA)
-            if not answer.ok:
-                raise RecordError(f"simulator {sim} refused the collection: {answer.message}")
-            return answer
+    for answer in bus.ask(COMMAND, command, SimReply.SCHEMA, timeout_s, sim=sim):
+        if not answer.ok:
+            raise RecordError(f"simulator {sim} refused the collection: {answer.message}")
+        return answer
     raise RecordError(
-        f"no simulator {sim!r} answered on {key} within {timeout_s:.0f} s "
-        "(is it running? see `slr up`)"
+        f"no simulator {sim!r} answered on {bus.key(COMMAND, sim=sim)} within "
+        f"{timeout_s:.0f} s (is it running? see `slr up`)"
     )
 
 

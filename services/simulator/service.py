@@ -9,7 +9,7 @@ import zenoh
 
 from services.core.bus import Bus
 from services.core.runtime import configure_logging, shutdown_event
-from services.core.schemas import CODECS, Camera, DecodeError, SimCommand, SimReply, decode
+from services.core.schemas import Camera, DecodeError, SimCommand, SimReply
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
 from services.simulator.collect import CollectSpec, parse_size, parse_weathers
@@ -77,8 +77,7 @@ def main() -> None:
         reliable_frames = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=sim)
         states = bus.publisher(STATE, sim=sim)
         steering = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim=sim)
-        command_key = bus.key(COMMAND, sim=sim)
-        commands = bus.session.declare_queryable(command_key)
+        commands, command_key = bus.queryable(COMMAND, sim=sim)
 
         def wait_steering(seq: int, timeout_s: float) -> float | None:
             deadline = time.monotonic() + timeout_s
@@ -121,7 +120,6 @@ def main() -> None:
                 continue
             loop.tick()
             pacer.wait()
-        commands.undeclare()
         log.info("simulator stopping after %d frames", world.seq)
 
 
@@ -129,35 +127,25 @@ def handle(
     query: zenoh.Query, key: str, world: World, settings: Settings, publish, stop, log
 ) -> None:
     """Answer one command; a collection is answered first, then published reliably."""
-    reply_encoding = CODECS[SimReply.SCHEMA].encoding
-
-    def answer(reply: SimReply) -> None:
-        query.reply(key, reply.encode(), encoding=reply_encoding)
-        query.drop()
-
     try:
-        if query.payload is None:
-            raise DecodeError("field", "a command needs a slr.SimCommand/1 payload")
-        command = decode(query.payload.to_bytes(), expected=SimCommand.SCHEMA)
+        command = Bus.request_of(query, SimCommand.SCHEMA)
         if command.action == "status":
-            answer(
-                SimReply(
-                    ok=True,
-                    status={
-                        "seq": world.seq,
-                        "town": world.town.name,
-                        "episode": world.episode,
-                        "metrics": world.metrics.summary(),
-                    },
-                )
-            )
+            status = {
+                "seq": world.seq,
+                "town": world.town.name,
+                "episode": world.episode,
+                "metrics": world.metrics.summary(),
+            }
+            Bus.reply(query, key, SimReply(ok=True, status=status))
             return
         spec = spec_from(command, settings)
     except (DecodeError, ValueError, TypeError) as err:
-        answer(SimReply(ok=False, message=str(err)))
+        Bus.reply(query, key, SimReply(ok=False, message=str(err)))
         return
     first = world.seq
-    answer(SimReply(ok=True, message="collecting", first_seq=first, frames=spec.frames))
+    Bus.reply(
+        query, key, SimReply(ok=True, message="collecting", first_seq=first, frames=spec.frames)
+    )
     log.info(
         "collecting %d frames from seq %d (%s, seed %d)", spec.frames, first, spec.town, spec.seed
     )

@@ -43,6 +43,19 @@ class DriveMetrics:
     sq_deviation_sum: float = 0.0
     first_departure_m: float | None = None
 
+    def add_state(self, state: DriveState, previous: DriveState | None) -> None:
+        """Accumulate a DriveState from the bus (the same measures the world keeps itself)."""
+        self.samples += 1
+        self.in_lane_samples += state.in_lane
+        self.abs_deviation_sum += abs(state.lateral_deviation_m)
+        self.sq_deviation_sum += state.lateral_deviation_m**2
+        self.distance_m = state.distance_m
+        if state.lane_departures > self.lane_departures and self.first_departure_m is None:
+            self.first_departure_m = state.distance_m
+        self.lane_departures = state.lane_departures
+        self.offroad_events = state.offroad_events
+        self.expert_takeovers = state.expert_takeovers
+
     def summary(self) -> dict[str, float | int | None]:
         n = max(1, self.samples)
         km = self.distance_m / 1000.0

@@ -1,0 +1,1 @@
+"""Control service: latent vectors in, steering out."""

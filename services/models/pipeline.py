@@ -1,0 +1,89 @@
+"""The live pipeline's model logic, apart from the bus: perception turns a Frame into a Latent
+(with its reconstructed map), control turns a Latent into Steering. Both switch remapping as a
+pair: a table is accepted only when both models are trained for it."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.core.schemas import Frame, Latent, Steering
+from services.models.checkpoint import Checkpoint, CheckpointError
+from services.models.store import ModelStore
+
+
+def check_pair(store: ModelStore, remapping: str) -> None:
+    missing = [k for k in ("perception", "control") if not store.has(k, remapping)]
+    if missing:
+        raise CheckpointError(
+            f"no {' and '.join(missing)} model is trained for remapping {remapping!r}; trained "
+            f"pairs: {', '.join(trained_pairs(store)) or 'none'}"
+        )
+
+
+def trained_pairs(store: ModelStore) -> list[str]:
+    return sorted(set(store.remappings("perception")) & set(store.remappings("control")))
+
+
+class PerceptionRuntime:
+    def __init__(self, store: ModelStore, remapping: str, reconstruct: bool = True):
+        self.store = store
+        self.reconstruct = reconstruct
+        self.checkpoint: Checkpoint = self._load(remapping)
+
+    def _load(self, remapping: str) -> Checkpoint:
+        check_pair(self.store, remapping)
+        return self.store.load("perception", remapping)
+
+    def switch(self, remapping: str) -> Checkpoint:
+        self.checkpoint = self._load(remapping)
+        return self.checkpoint
+
+    @torch.no_grad()
+    def process(self, frame: Frame) -> Latent:
+        model = self.checkpoint.model
+        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float()
+        latent = model.encode(rgb / 255.0)
+        semantic = None
+        if self.reconstruct:
+            semantic = model.decode(latent).argmax(1)[0].to(torch.uint8).numpy()
+        return Latent(
+            latent=latent[0].numpy().astype(np.float32),
+            sim=frame.sim,
+            seq=frame.seq,
+            sim_time_s=frame.sim_time_s,
+            model=self.checkpoint.id,
+            remapping=self.checkpoint.remapping.name,
+            num_classes=model.config.num_classes,
+            semantic=semantic,
+            steer_expert=frame.steer_expert,
+        )
+
+
+class ControlRuntime:
+    def __init__(self, store: ModelStore, remapping: str):
+        self.store = store
+        self.checkpoint: Checkpoint = self._load(remapping)
+        self.mismatched = 0  # latents of another remapping (during a switch), skipped
+
+    def _load(self, remapping: str) -> Checkpoint:
+        check_pair(self.store, remapping)
+        return self.store.load("control", remapping)
+
+    def switch(self, remapping: str) -> Checkpoint:
+        self.checkpoint = self._load(remapping)
+        return self.checkpoint
+
+    @torch.no_grad()
+    def process(self, latent: Latent) -> Steering | None:
+        if latent.remapping != self.checkpoint.remapping.name:
+            self.mismatched += 1
+            return None
+        steer = float(self.checkpoint.model(torch.from_numpy(latent.latent)[None])[0])
+        return Steering(
+            sim=latent.sim,
+            seq=latent.seq,
+            steer=float(np.clip(steer, -1, 1)),
+            sim_time_s=latent.sim_time_s,
+            model=self.checkpoint.id,
+        )

@@ -1,0 +1,88 @@
+"""The shell both pipeline stages share: subscribe to one topic (newest sample only), run the
+model, publish to the next topic per simulator, and answer remapping switches on the bus."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any, Protocol
+
+from services.core.bus import Bus
+from services.core.schemas import DecodeError, RemapCommand, RemapReply
+from services.core.topics import REMAP, Topic
+from services.models.checkpoint import Checkpoint, CheckpointError
+
+
+class Runtime(Protocol):
+    checkpoint: Checkpoint
+
+    def process(self, message: Any) -> Any | None: ...
+
+    def switch(self, remapping: str) -> Checkpoint: ...
+
+
+def run_stage(
+    bus: Bus,
+    service: str,
+    runtime: Runtime,
+    source: Topic,
+    target: Topic,
+    stop: threading.Event,
+    log: logging.Logger,
+) -> int:
+    """Loop until `stop`; returns the number of messages published."""
+    inputs = bus.subscribe(source, depth=1)
+    publishers: dict[str, Any] = {}
+    remaps, remap_key = bus.queryable(REMAP, service=service)
+    bus.declare_alive(service)
+    log.info(
+        "%s ready with %s; %s -> %s",
+        service,
+        runtime.checkpoint.id,
+        source.wildcard(bus.namespace),
+        target.wildcard(bus.namespace),
+    )
+    published = 0
+    while not stop.is_set():
+        query = remaps.try_recv()
+        if query is not None:
+            answer_switch(query, remap_key, service, runtime, log)
+        received = inputs.recv(timeout=0.05)
+        if received is None:
+            continue
+        out = runtime.process(received.message)
+        if out is None:
+            continue
+        publisher = publishers.get(out.sim)
+        if publisher is None:
+            publisher = publishers[out.sim] = bus.publisher(target, sim=out.sim)
+        publisher.put(out)
+        published += 1
+    return published
+
+
+def answer_switch(query, key: str, service: str, runtime: Runtime, log) -> None:
+    try:
+        command = Bus.request_of(query, RemapCommand.SCHEMA)
+        checkpoint = runtime.switch(command.name)
+    except (DecodeError, CheckpointError) as err:
+        Bus.reply(
+            query,
+            key,
+            RemapReply(
+                ok=False,
+                service=service,
+                remapping=runtime.checkpoint.remapping.name,
+                model=runtime.checkpoint.id,
+                message=str(err),
+            ),
+        )
+        return
+    log.info("%s switched to %s", service, checkpoint.id)
+    Bus.reply(
+        query,
+        key,
+        RemapReply(
+            ok=True, service=service, remapping=checkpoint.remapping.name, model=checkpoint.id
+        ),
+    )

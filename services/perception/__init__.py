@@ -1,0 +1,1 @@
+"""Perception service: frames in, latent vectors (and reconstructed maps) out."""

@@ -1,0 +1,3 @@
+from services.perception.service import main
+
+main()

@@ -1,0 +1,133 @@
+"""Perception and control as real services over a real router: they exchange real messages,
+switch remapping on request (or say clearly why not), and close the loop with the simulator."""
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from services.core.bus import Bus
+from services.core.labels import IDENTITY, PAPER
+from services.core.schemas import Frame, Latent, RemapCommand, RemapReply, Steering
+from services.core.settings import Settings
+from services.core.topics import FRAME, LATENT, REMAP, STEERING
+from services.drive import DriveSpec, drive_learned
+from services.launcher import stop_process
+from services.models.pipeline import ControlRuntime, PerceptionRuntime
+from services.models.store import ModelStore
+from services.models.train import TrainConfig, train
+from tests.conftest import REPO, bus_env
+
+pytestmark = [pytest.mark.bus, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tiny_dataset, tmp_path_factory):
+    """A model store with a tiny perception + control pair for `paper` (and only perception
+    for `identity`, to see the refusal)."""
+    root = tmp_path_factory.mktemp("slr")
+    store = ModelStore(root / "models")
+    config = TrainConfig(epochs=1, batch_size=16)
+    perception, _ = train(
+        "perception", tiny_dataset, store.path("perception", "paper"), config, remapping=PAPER
+    )
+    train(
+        "control",
+        tiny_dataset,
+        store.path("control", "paper"),
+        config,
+        remapping=PAPER,
+        perception=perception,
+    )
+    train(
+        "perception", tiny_dataset, store.path("perception", "identity"), config, remapping=IDENTITY
+    )
+    return root
+
+
+def start(endpoint, module, data_dir, **env):
+    variables = {
+        "SLR_DATA_DIR": str(data_dir),
+        "SLR_REMAPPING": "paper",
+        "SLR_SHIPPED_MODELS": "false",
+        **{f"SLR_{k.upper()}": v for k, v in env.items()},
+    }
+    return subprocess.Popen(
+        [sys.executable, "-m", module],
+        env=bus_env(endpoint, **variables),
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def frame(seq):
+    rng = np.random.default_rng(seq)
+    return Frame(
+        rgb=rng.integers(0, 256, (88, 200, 3), dtype=np.uint8),
+        semantic=np.zeros((88, 200), np.uint8),
+        sim="t",
+        seq=seq,
+        sim_time_s=seq / 10,
+    )
+
+
+def test_runtimes_in_process(data_dir):
+    store = ModelStore(data_dir / "models")
+    perception = PerceptionRuntime(store, "paper")
+    latent = perception.process(frame(3))
+    assert latent.seq == 3 and latent.remapping == "paper" and latent.num_classes == 7
+    assert latent.semantic.shape == (88, 200) and latent.semantic.max() < 7
+    Latent.decode(latent.encode())
+    steering = ControlRuntime(store, "paper").process(latent)
+    assert steering.seq == 3 and -1 <= steering.steer <= 1
+    with pytest.raises(Exception, match="no control model is trained for remapping 'identity'"):
+        perception.switch("identity")
+    assert perception.checkpoint.remapping.name == "paper"  # unchanged after a refusal
+
+
+def test_services_exchange_messages_and_switch_on_request(router_endpoint, bus_settings, data_dir):
+    perception = start(router_endpoint, "services.perception", data_dir)
+    control = start(router_endpoint, "services.control", data_dir)
+    try:
+        with Bus.connect(bus_settings, "pytest") as bus:
+            frames = bus.publisher(FRAME, sim="t")
+            latents = bus.subscribe(LATENT, sim="t")
+            steers = bus.subscribe(STEERING, sim="t")
+            got_latent = got_steer = None
+            deadline = time.monotonic() + 60
+            seq = 0
+            while (got_latent is None or got_steer is None) and time.monotonic() < deadline:
+                frames.put(frame(seq))
+                seq += 1
+                r = latents.recv(timeout=0.5)
+                got_latent = got_latent or (r and r.message)
+                s = steers.recv(timeout=0.5)
+                got_steer = got_steer or (s and s.message)
+            assert isinstance(got_latent, Latent) and got_latent.remapping == "paper"
+            assert isinstance(got_steer, Steering) and got_steer.model.startswith("control:paper")
+            refusals = bus.ask(REMAP, RemapCommand(name="identity"), RemapReply.SCHEMA)
+            assert {r.service for r in refusals} == {"perception", "control"}
+            assert not any(r.ok for r in refusals)
+            assert all(
+                "no control model is trained for remapping 'identity'" in r.message
+                for r in refusals
+            )
+            accepted = bus.ask(REMAP, RemapCommand(name="paper"), RemapReply.SCHEMA)
+            assert len(accepted) == 2 and all(r.ok and r.remapping == "paper" for r in accepted)
+    finally:
+        stop_process(perception)
+        stop_process(control)
+
+
+def test_a_short_closed_loop_run_reports_its_metrics(data_dir):
+    settings = Settings(data_dir=data_dir, shipped_models=False)
+    lines: list[str] = []
+    metrics = drive_learned(DriveSpec(km=0.05, seed=1, timeout_s=5.0), settings, lines.append)
+    assert metrics["distance_km"] >= 0.05
+    assert 0.0 <= metrics["time_in_lane"] <= 1.0 and metrics["rms_lateral_m"] >= 0
+    assert metrics["expert_takeovers"] == 0  # the learned pipeline steered every tick
+    assert any("[control]" in line for line in lines)
