@@ -436,12 +436,12 @@ def drive(
     log_lines: list[str] = []
     try:
         with progress_bar(0, "learned pipeline driving") as bar:
-            task = bar.add_task("km", total=km)
+            task = bar.add_task("metres", total=round(km * 1000))
             learned = drive_learned(
                 spec,
                 settings,
                 log_lines.append,
-                progress=lambda d: bar.update(task, completed=min(d, km)),
+                progress=lambda d: bar.update(task, completed=min(d * 1000, km * 1000)),
                 stop=stop,
             )
     except StartupError as err:

@@ -69,6 +69,7 @@ def drive_learned(
         "SLR_REMAPPING": spec.remapping,
         "SLR_DATA_DIR": str(settings.data_dir),
         "SLR_SHIPPED_MODELS": str(settings.shipped_models).lower(),
+        "SLR_PERCEPTION_RECONSTRUCT": "false",  # driving needs only the latent
     }
     metrics = DriveMetrics()
     try:

@@ -48,10 +48,12 @@ class Settings(BaseSettings):
     sim_closed_loop: bool = False  # drive by received steering, frame N waits for steering N
     sim_steer_timeout_s: float = Field(default=0.5, gt=0.0)  # then the expert takes over
     sim_episode_frames: int = Field(default=600, ge=1)
+    sim_driver_wait_s: float = Field(default=30.0, ge=0.0)  # closed loop: wait for slr's pipeline
     # perception and control services
     remapping: str = "paper"  # the label table the live pipeline starts with
     perception_reconstruct: bool = True  # also decode and publish the semantic map
     shipped_models: bool = True  # fall back to the checkpoints shipped with slr
+    torch_threads: int = Field(default=1, ge=1)  # per pipeline process: they share the cores
     log_level: str = "INFO"
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")

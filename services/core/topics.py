@@ -72,6 +72,7 @@ FRAME = Topic(
     "simulator",
     rate_hz=10.0,
     delivery=Delivery.LATEST,
+    express=True,
     description="camera frame: RGB and the CARLA 0.8 semantic map of the same pose",
 )
 STATE = Topic(
@@ -90,6 +91,7 @@ LATENT = Topic(
     "perception",
     rate_hz=10.0,
     delivery=Delivery.LATEST,
+    express=True,
     description="perception latent vector and its reconstructed semantic map",
 )
 STEERING = Topic(

@@ -7,6 +7,8 @@ import logging
 import threading
 from typing import Any, Protocol
 
+import torch
+
 from services.core.bus import Bus
 from services.core.schemas import DecodeError, RemapCommand, RemapReply
 from services.core.topics import REMAP, Topic
@@ -31,6 +33,7 @@ def run_stage(
     log: logging.Logger,
 ) -> int:
     """Loop until `stop`; returns the number of messages published."""
+    torch.set_num_threads(bus.settings.torch_threads)
     inputs = bus.subscribe(source, depth=1)
     publishers: dict[str, Any] = {}
     remaps, remap_key = bus.queryable(REMAP, service=service)

@@ -112,6 +112,8 @@ def main() -> None:
             mode,
             settings.sim_rate_hz or "max",
         )
+        if settings.sim_closed_loop:
+            wait_for_drivers(bus, live, stop, log, settings.sim_driver_wait_s)
         pacer = Pacer(settings.sim_rate_hz)
         while not stop.is_set():
             query = commands.try_recv()
@@ -121,6 +123,23 @@ def main() -> None:
             loop.tick()
             pacer.wait()
         log.info("simulator stopping after %d frames", world.seq)
+
+
+def wait_for_drivers(bus: Bus, frames, stop, log, patience_s: float = 30.0) -> None:
+    """Closed loop: start once slr's perception and control are up (their liveliness tokens
+    come after their subscriptions), so frame 0 is not steered by the expert for want of them.
+    Another driver (no such tokens) is waited for only until something subscribes to frames
+    and `patience_s` has passed."""
+    log.info("closed loop: waiting for perception and control")
+    deadline = time.monotonic() + patience_s
+    while not stop.is_set():
+        services = {p["service"] for p in bus.alive(timeout_s=0.3)}
+        if {"perception", "control"} <= services:
+            return
+        if frames.has_subscribers and time.monotonic() > deadline:
+            log.info("closed loop: starting without slr's pipeline (someone else steers)")
+            return
+        time.sleep(0.1)
 
 
 def handle(

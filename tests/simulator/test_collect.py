@@ -48,7 +48,7 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
         for name in ("rgb", "semantic", "steer", "steer_applied", "pose_x"):
             assert np.array_equal(da.column(name), db.column(name)), name
         assert not np.array_equal(da.column("pose_x"), dc.column("pose_x"))
-        assert da.attrs["seed"] == 11 and "spec" in da.attrs
+        assert da.attrs["seed"] == 11 and "specs" in da.attrs
     png = (tmp_path / "fig1.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 

@@ -1,0 +1,222 @@
+"""Models and the live pipeline: training samples/s per model at 200x88, and frame -> steering
+latency (p50/p99) and throughput through perception and control over the router, side by side
+with the same models called in one process in a plain loop.
+
+Goal (issue 4): the bus adds at most 10% latency and keeps at least 90% of the throughput.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.harness import table, verdict
+from services.core.bus import Bus
+from services.core.labels import PAPER
+from services.core.schemas import Frame
+from services.core.settings import Settings
+from services.core.topics import FRAME, STEERING, Delivery
+from services.launcher import free_port, router_process, stop_process
+from services.models.checkpoint import save_checkpoint
+from services.models.control import ControlConfig, ControlNet
+from services.models.perception import PerceptionConfig, PerceptionNet
+from services.models.pipeline import ControlRuntime, PerceptionRuntime
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.store import ModelStore
+
+FRAMES = 300
+BATCH = 32
+
+
+def frames(n: int) -> list[Frame]:
+    rng = np.random.default_rng(0)
+    return [
+        Frame(
+            rgb=rng.integers(0, 256, (88, 200, 3), dtype=np.uint8),
+            semantic=rng.integers(0, 13, (88, 200), dtype=np.uint8),
+            sim="bench",
+            seq=i,
+            sim_time_s=i / 10,
+        )
+        for i in range(n)
+    ]
+
+
+def training_rates() -> list[list[object]]:
+    """Samples/s of one optimisation step (forward, backward, Adam) per model, batch 32."""
+    torch.manual_seed(0)
+    rgb = torch.rand(BATCH, 3, 88, 200)
+    onehot = torch.rand(BATCH, 13, 88, 200)
+    target = torch.rand(BATCH)
+    labels = torch.randint(0, 7, (BATCH, 88, 200))
+    perception = PerceptionNet(PerceptionConfig(7))
+    cases = {
+        "steering-rgb": (
+            SteeringCNN(SteeringCNNConfig.rgb()),
+            lambda m: ((m(rgb) - target) ** 2).mean(),
+        ),
+        "steering-semantic": (
+            SteeringCNN(SteeringCNNConfig.semantic()),
+            lambda m: ((m(onehot) - target) ** 2).mean(),
+        ),
+        "perception": (perception, lambda m: torch.nn.functional.cross_entropy(m(rgb)[1], labels)),
+        "control": (
+            ControlNet(ControlConfig()),
+            lambda m: ((m(torch.rand(BATCH, 64)) - target) ** 2).mean(),
+        ),
+    }
+    rows = []
+    for name, (model, loss_of) in cases.items():
+        optimiser = torch.optim.Adam(model.parameters())
+        steps = 0
+        start = time.perf_counter()
+        while time.perf_counter() - start < 3.0 or steps < 3:
+            optimiser.zero_grad()
+            loss_of(model).backward()
+            optimiser.step()
+            steps += 1
+        rows.append([name, steps * BATCH / (time.perf_counter() - start)])
+    return rows
+
+
+def store_with_models(root: Path) -> ModelStore:
+    """Untrained perception + control for `paper`: latency does not depend on the weights."""
+    store = ModelStore(root / "models")
+    save_checkpoint(
+        store.path("perception", "paper"), "perception", PerceptionNet(PerceptionConfig(7)), PAPER
+    )
+    save_checkpoint(store.path("control", "paper"), "control", ControlNet(ControlConfig()), PAPER)
+    return store
+
+
+def in_process(store: ModelStore, inputs: list[Frame]) -> tuple[list[float], float]:
+    """The same two models in one process, with the thread count each service gets."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(Settings().torch_threads)
+    try:
+        return plain_loop(store, inputs)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def plain_loop(store: ModelStore, inputs: list[Frame]) -> tuple[list[float], float]:
+    perception, control = PerceptionRuntime(store, "paper"), ControlRuntime(store, "paper")
+    for frame in inputs[:10]:
+        control.process(perception.process(frame))
+    latencies = []
+    start = time.perf_counter()
+    for frame in inputs:
+        t0 = time.perf_counter()
+        control.process(perception.process(frame))
+        latencies.append(time.perf_counter() - t0)
+    return latencies, len(inputs) / (time.perf_counter() - start)
+
+
+def over_the_bus(root: Path, inputs: list[Frame]) -> tuple[list[float], float]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(
+        os.environ,
+        SLR_ZENOH_CONNECT=endpoint,
+        SLR_DATA_DIR=str(root),
+        SLR_SHIPPED_MODELS="false",
+        SLR_REMAPPING="paper",
+        PYTHONUNBUFFERED="1",
+    )
+    with router_process(endpoint, env):
+        services = [
+            subprocess.Popen(
+                [sys.executable, "-m", f"services.{name}"],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            for name in ("perception", "control")
+        ]
+        try:
+            with Bus.connect(Settings(zenoh_connect=[endpoint]), "bench") as bus:
+                publisher = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim="bench")
+                steering = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim="bench")
+                deadline = time.monotonic() + 120
+                warm = 0
+                while warm < 10 and time.monotonic() < deadline:  # both services are up
+                    publisher.put(inputs[warm])
+                    if steering.recv(timeout=1.0) is not None:
+                        warm += 1
+                while steering.try_recv() is not None:
+                    pass
+                latencies = []
+                for frame in inputs:  # one frame in flight, like the lockstep closed loop
+                    t0 = time.perf_counter()
+                    publisher.put(frame)
+                    while True:
+                        got = steering.recv(timeout=10)
+                        if got is None:
+                            raise RuntimeError(f"no steering for frame {frame.seq}")
+                        if got.message.seq == frame.seq:
+                            break
+                    latencies.append(time.perf_counter() - t0)
+                return latencies, stream_rate(publisher, steering, inputs)
+        finally:
+            for process in services:
+                stop_process(process)
+
+
+def stream_rate(publisher, steering, inputs: list[Frame], seconds: float = 5.0) -> float:
+    """Steering messages per second while frames stream in as fast as they are taken (the
+    stages keep the newest frame, so this is what the pipeline processes, not what it drops)."""
+    while steering.try_recv() is not None:
+        pass
+    stop = time.monotonic() + seconds
+    count, seq = 0, 10_000
+    start = time.perf_counter()
+    while time.monotonic() < stop:
+        frame = inputs[seq % len(inputs)]
+        publisher.put(Frame(**{**{f: getattr(frame, f) for f in frame.__slots__}, "seq": seq}))
+        seq += 1
+        while steering.try_recv() is not None:
+            count += 1
+        time.sleep(0.001)
+    elapsed = time.perf_counter() - start
+    return count / elapsed
+
+
+def run() -> list[str]:
+    table("training samples/s at 200x88 (batch 32, CPU)", ["model", "samples/s"], training_rates())
+    inputs = frames(FRAMES)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        store = store_with_models(root)
+        local_lat, local_rate = in_process(store, inputs)
+        bus_lat, bus_rate = over_the_bus(root, inputs)
+        local_lat2, local_rate2 = in_process(store, inputs)  # again: drift hits both alike
+    local_lat += local_lat2
+    local_rate = statistics.median([local_rate, local_rate2])
+
+    def ms(values, q):
+        return float(np.percentile(values, q)) * 1e3
+
+    rows = [
+        ["in one process", ms(local_lat, 50), ms(local_lat, 99), local_rate],
+        ["over Zenoh (3 processes)", ms(bus_lat, 50), ms(bus_lat, 99), bus_rate],
+    ]
+    table(
+        f"frame -> steering at 200x88: p50/p99 with one frame in flight ({FRAMES} frames); "
+        "frames/s on a 5 s stream (bus) or a plain loop (one process)",
+        ["path", "p50 ms", "p99 ms", "frames/s"],
+        rows,
+    )
+    latency_ratio = ms(bus_lat, 50) / ms(local_lat, 50)
+    return [
+        verdict(
+            "pipeline latency p50 (bus / in-process)", latency_ratio, 1.1, higher_is_better=False
+        ),
+        verdict("pipeline throughput (bus / in-process)", bus_rate / local_rate, 0.9),
+    ]

@@ -1,0 +1,36 @@
+"""The checkpoints shipped with slr (so `make up` drives at once) load, say how they were made,
+and drive the closed loop."""
+
+import pytest
+
+from services.core.settings import Settings
+from services.drive import DriveSpec, drive_learned
+from services.models.checkpoint import load_checkpoint
+from services.models.pipeline import trained_pairs
+from services.models.store import SHIPPED, ModelStore
+
+SHIPPED_FILES = sorted(SHIPPED.glob("*.safetensors"))
+
+
+def test_a_pair_is_shipped_for_the_paper_table_and_for_identity():
+    assert set(trained_pairs(ModelStore(SHIPPED))) >= {"paper", "identity"}
+
+
+@pytest.mark.parametrize("path", SHIPPED_FILES, ids=[p.stem for p in SHIPPED_FILES])
+def test_shipped_checkpoints_record_how_they_were_made(path):
+    checkpoint = load_checkpoint(path)
+    provenance = checkpoint.provenance
+    assert "slr train" in provenance["command"] or "train" in provenance["command"]
+    assert provenance["dataset_seed"] and provenance["code_version"]
+    assert provenance["split_frames"]["train"] > 1000
+    assert checkpoint.metrics["val_loss"] > 0
+
+
+@pytest.mark.bus
+@pytest.mark.slow
+def test_shipped_models_drive_the_closed_loop(tmp_path):
+    settings = Settings(data_dir=tmp_path)  # an empty user store: the shipped pair is used
+    metrics = drive_learned(
+        DriveSpec(km=0.1, remapping="paper", timeout_s=5.0), settings, lambda line: None
+    )
+    assert metrics["distance_km"] >= 0.1 and metrics["expert_takeovers"] == 0
