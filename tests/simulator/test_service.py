@@ -166,7 +166,12 @@ def test_a_sequence_gap_is_an_error_and_keeps_what_was_recorded(bus_settings, tm
 
 def test_closed_loop_lockstep_and_expert_takeover(bus_settings, router_endpoint):
     process = start_simulator(
-        router_endpoint, "loop", sim_closed_loop="true", sim_steer_timeout_s="1.0", sim_rate_hz="0"
+        router_endpoint,
+        "loop",
+        sim_closed_loop="true",
+        sim_steer_timeout_s="1.0",
+        sim_rate_hz="0",
+        sim_driver_wait_s="1",
     )
     try:
         with Bus.connect(bus_settings, "pytest") as bus:
