@@ -42,7 +42,8 @@ class PerceptionRuntime:
     @torch.no_grad()
     def process(self, frame: Frame) -> Latent:
         model = self.checkpoint.model
-        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float()
+        # decoded frames are read-only views of the payload: copy before torch takes them
+        rgb = torch.from_numpy(np.array(frame.rgb)).permute(2, 0, 1)[None].float()
         latent = model.encode(rgb / 255.0)
         semantic = None
         if self.reconstruct:
@@ -79,7 +80,7 @@ class ControlRuntime:
         if latent.remapping != self.checkpoint.remapping.name:
             self.mismatched += 1
             return None
-        steer = float(self.checkpoint.model(torch.from_numpy(latent.latent)[None])[0])
+        steer = float(self.checkpoint.model(torch.tensor(latent.latent)[None])[0])
         return Steering(
             sim=latent.sim,
             seq=latent.seq,

@@ -40,9 +40,8 @@ class LiveLoop:
         steer = None
         if self.closed_loop:  # lockstep: frame N waits for steering N
             steer = self.wait_steering(frame.seq, self.steer_timeout_s)
-            if steer is None:
+            if steer is None:  # past the timeout the expert steers this tick (counted)
                 world.metrics.expert_takeovers += 1
-                steer = world.expert_steer
         state = world.advance(steer)
         self.frames_in_episode += 1
         self.publish_state(state)

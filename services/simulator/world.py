@@ -294,9 +294,9 @@ class World:
         self.metrics.distance_m += math.hypot(self.pose.x - before.x, self.pose.y - before.y)
         self.sim_time_s += self.dt_s
         self.seq += 1
-        return self._measure(applied)
+        return self._measure(applied, "expert" if steer is None else "bus")
 
-    def _measure(self, applied: float) -> DriveState:
+    def _measure(self, applied: float, driver: str) -> DriveState:
         assert self.route is not None
         i, lateral = self.route.locate(*self.pose.rear_axle())
         _, lateral = self._lateral_at_centre(i)
@@ -336,6 +336,7 @@ class World:
             yaw_rad=self.pose.yaw,
             speed_mps=self.speed_mps,
             steer_applied=applied,
+            driver=driver,
             lateral_deviation_m=lateral,
             in_lane=in_lane,
             distance_m=m.distance_m,

@@ -187,10 +187,12 @@ def test_closed_loop_lockstep_and_expert_takeover(bus_settings, router_endpoint)
                     state = first(states)
                 applied.append(state.steer_applied)
             assert applied == [0.25] * 8 and state.expert_takeovers == 0
+            assert state.driver == "bus"
             started = time.monotonic()  # we stop answering: after the timeout the expert drives
             state = first(states, timeout=30)
             while state.expert_takeovers < 2:
                 state = first(states, timeout=30)
+            assert state.driver == "expert"
             assert time.monotonic() - started >= 1.0
     finally:
         stop_process(process)
