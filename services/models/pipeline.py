@@ -25,19 +25,27 @@ def trained_pairs(store: ModelStore) -> list[str]:
     return sorted(set(store.remappings("perception")) & set(store.remappings("control")))
 
 
-class PerceptionRuntime:
-    def __init__(self, store: ModelStore, remapping: str, reconstruct: bool = True):
-        self.store = store
-        self.reconstruct = reconstruct
-        self.checkpoint: Checkpoint = self._load(remapping)
+class PairedRuntime:
+    """A stage's model, loaded and switched only when its partner stage's model exists too."""
 
-    def _load(self, remapping: str) -> Checkpoint:
-        check_pair(self.store, remapping)
-        return self.store.load("perception", remapping)
+    kind = ""
+
+    def __init__(self, store: ModelStore, remapping: str):
+        self.store = store
+        self.checkpoint: Checkpoint = self.switch(remapping)
 
     def switch(self, remapping: str) -> Checkpoint:
-        self.checkpoint = self._load(remapping)
+        check_pair(self.store, remapping)
+        self.checkpoint = self.store.load(self.kind, remapping)
         return self.checkpoint
+
+
+class PerceptionRuntime(PairedRuntime):
+    kind = "perception"
+
+    def __init__(self, store: ModelStore, remapping: str, reconstruct: bool = True):
+        self.reconstruct = reconstruct
+        super().__init__(store, remapping)
 
     @torch.no_grad()
     def process(self, frame: Frame) -> Latent:
@@ -61,19 +69,12 @@ class PerceptionRuntime:
         )
 
 
-class ControlRuntime:
+class ControlRuntime(PairedRuntime):
+    kind = "control"
+
     def __init__(self, store: ModelStore, remapping: str):
-        self.store = store
-        self.checkpoint: Checkpoint = self._load(remapping)
         self.mismatched = 0  # latents of another remapping (during a switch), skipped
-
-    def _load(self, remapping: str) -> Checkpoint:
-        check_pair(self.store, remapping)
-        return self.store.load("control", remapping)
-
-    def switch(self, remapping: str) -> Checkpoint:
-        self.checkpoint = self._load(remapping)
-        return self.checkpoint
+        super().__init__(store, remapping)
 
     @torch.no_grad()
     def process(self, latent: Latent) -> Steering | None:

@@ -4,6 +4,7 @@ model, publish to the next topic per simulator, and answer remapping switches on
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from typing import Any, Protocol
 
@@ -21,6 +22,26 @@ class Runtime(Protocol):
     def process(self, message: Any) -> Any | None: ...
 
     def switch(self, remapping: str) -> Checkpoint: ...
+
+
+def serve(service: str, make_runtime, source: Topic, target: Topic) -> None:
+    """A stage service's main: settings, logging, the runtime (exit with the reason when its
+    models are missing), the session, the loop."""
+    from services.core.runtime import configure_logging, shutdown_event
+    from services.core.settings import Settings
+    from services.models.store import ModelStore
+
+    settings = Settings()
+    log = configure_logging(settings, service)
+    stop = shutdown_event()
+    try:
+        runtime = make_runtime(
+            ModelStore.default(settings.data_dir, settings.shipped_models), settings
+        )
+    except CheckpointError as err:
+        sys.exit(f"{service} cannot start: {err}")
+    with Bus.connect(settings, service) as bus:
+        run_stage(bus, service, runtime, source, target, stop, log)
 
 
 def run_stage(

@@ -1,32 +1,14 @@
-"""Perception service shell: load the model pair for SLR_REMAPPING, then run the stage."""
+"""Perception service shell: frames in, latents (and reconstructed maps) out."""
 
-from __future__ import annotations
-
-import sys
-
-from services.core.bus import Bus
-from services.core.runtime import configure_logging, shutdown_event
-from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT
-from services.models.checkpoint import CheckpointError
 from services.models.pipeline import PerceptionRuntime
-from services.models.stage import run_stage
-from services.models.store import ModelStore
-
-SERVICE = "perception"
+from services.models.stage import serve
 
 
 def main() -> None:
-    settings = Settings()
-    log = configure_logging(settings, SERVICE)
-    stop = shutdown_event()
-    try:
-        runtime = PerceptionRuntime(
-            ModelStore.default(settings.data_dir, settings.shipped_models),
-            settings.remapping,
-            reconstruct=settings.perception_reconstruct,
-        )
-    except CheckpointError as err:
-        sys.exit(f"perception cannot start: {err}")
-    with Bus.connect(settings, SERVICE) as bus:
-        run_stage(bus, SERVICE, runtime, FRAME, LATENT, stop, log)
+    serve(
+        "perception",
+        lambda store, s: PerceptionRuntime(store, s.remapping, s.perception_reconstruct),
+        FRAME,
+        LATENT,
+    )
