@@ -1,0 +1,1 @@
+"""The analysis service: sensitivity studies, remapping tables, comparisons (issue 5)."""

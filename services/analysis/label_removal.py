@@ -1,0 +1,109 @@
+"""Label removal (the paper's Fig. 4) and camouflage (its Discussion) on the semantic steering
+CNN: per label, how much the steering MSE rises when that label's channel is zeroed, or when its
+pixels are folded into another label's channel. Batched over labels: one forward pass per batch
+of frames covers every perturbation."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.core.labels import CARLA_LABELS, LabelSet
+
+# Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
+DEFAULT_CAMOUFLAGE = {
+    "RoadLines": "Roads",
+    "Poles": "Fences",
+    "TrafficSigns": "Poles",
+    "Sidewalks": "Roads",
+    "Walls": "Buildings",
+    "Fences": "Walls",
+    "Vegetation": "None",
+    "Buildings": "None",
+    "Vehicles": "Roads",
+    "Pedestrians": "Sidewalks",
+    "Other": "None",
+    "Roads": "Sidewalks",
+    "None": "Buildings",
+}
+
+
+@dataclass(frozen=True)
+class LabelResult:
+    label: str
+    mse: float
+    increase: float
+
+
+@dataclass(frozen=True)
+class RemovalResult:
+    baseline_mse: float
+    labels: list[LabelResult]  # sorted by increase, descending
+
+    def to_dict(self) -> dict:
+        return {"baseline_mse": self.baseline_mse, "labels": [r.__dict__ for r in self.labels]}
+
+
+def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """(N, H, W) int64 -> (N, K, H, W) float."""
+    return F.one_hot(ids, num_classes).permute(0, 3, 1, 2).float()
+
+
+def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
+    """Zero `channel`; with `into`, move its pixels into that channel (camouflage)."""
+    out = x.clone()
+    if into is not None:
+        out[:, into] = torch.clamp(out[:, into] + out[:, channel], max=1.0)
+    out[:, channel] = 0.0
+    return out
+
+
+def batches(n: int, size: int) -> Iterator[slice]:
+    for start in range(0, n, size):
+        yield slice(start, min(n, start + size))
+
+
+@torch.no_grad()
+def label_removal(
+    model: nn.Module,
+    semantic: np.ndarray,  # (N, H, W) label ids in `labels`
+    steer: np.ndarray,  # (N,)
+    labels: LabelSet = CARLA_LABELS,
+    camouflage: dict[str, str] | None = None,
+    batch_size: int = 64,
+) -> RemovalResult:
+    """Zero each label's channel in turn (or fold it into `camouflage[label]`) over the data."""
+    model.eval()
+    k = len(labels)
+    into = [None] * k
+    if camouflage is not None:
+        for name, target in camouflage.items():
+            if name in labels and target in labels and target != name:
+                into[labels.by_name(name).id] = labels.by_name(target).id
+    target = torch.from_numpy(np.asarray(steer, dtype=np.float32))
+    ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
+    sq_base = torch.zeros(())
+    sq = torch.zeros(k)
+    for part in batches(len(ids), batch_size):
+        x = one_hot(ids[part], k)
+        t = target[part]
+        n = len(t)
+        # every perturbation of this batch in one forward pass: (k + 1) * n inputs
+        stacked = torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])
+        out = model(stacked).view(k + 1, n)
+        err = (out - t[None]) ** 2
+        sq_base += err[0].sum()
+        sq += err[1:].sum(1)
+    n_total = len(ids)
+    baseline = float(sq_base / n_total)
+    results = [
+        LabelResult(labels[c].name, float(sq[c] / n_total), float(sq[c] / n_total) - baseline)
+        for c in range(k)
+    ]
+    results.sort(key=lambda r: r.increase, reverse=True)
+    return RemovalResult(baseline, results)
