@@ -24,29 +24,47 @@ def gradcam(
     target: Target = "signed",
     relu: bool = True,
 ) -> torch.Tensor:
-    """(N, C, H, W) -> (N, H, W) heat maps: relu(sum_k mean(dY/dA_k) A_k), bilinear upsampled."""
+    """(N, C, H, W) -> (N, H, W) heat maps: relu(sum_k mean(dY/dA_k) A_k), bilinear upsampled.
+
+    For the Fig. 2 network (`SteeringCNN`) the layers up to `layer` run without autograd and
+    only the head is differentiated; any other model goes through a forward hook."""
     model.eval()
-    store: dict[str, torch.Tensor] = {}
+    numbered = getattr(model, "layers", None)
+    names = list(numbered.keys()) if numbered is not None else []
+    split = next((n for n in names if numbered[n] is layer), None)
+    if split is not None:
+        with torch.inference_mode():
+            x = inputs
+            for name in names[: names.index(split) + 1]:
+                x = numbered[name](x)
+        activation = x.clone().requires_grad_(True)
+        x = activation
+        for name in names[names.index(split) + 1 :]:
+            if name == "10":
+                x = x.flatten(1)
+            x = numbered[name](x)
+        out = x.squeeze(1)
+    else:
+        store: dict[str, torch.Tensor] = {}
 
-    def keep(module, args, output):
-        output.retain_grad()
-        store["activation"] = output
+        def keep(module: nn.Module, args: object, output: torch.Tensor) -> None:
+            store["a"] = output
 
-    handle = layer.register_forward_hook(keep)
-    try:
-        inputs = inputs.detach().requires_grad_(False)
-        out = model(inputs)
-        score = out.abs() if target == "magnitude" else out
-        activation = store["activation"]
-        grads = torch.autograd.grad(score.sum(), activation)[0]
-    finally:
-        handle.remove()
-    weights = grads.mean(dim=(2, 3), keepdim=True)
-    cam = (weights * activation).sum(1, keepdim=True)
-    if relu:
-        cam = F.relu(cam)
-    cam = F.interpolate(cam, size=inputs.shape[2:], mode="bilinear", align_corners=False)
-    return cam[:, 0].detach()
+        handle = layer.register_forward_hook(keep)
+        try:
+            out = model(inputs)
+        finally:
+            handle.remove()
+        activation = store["a"]
+    score = out.abs() if target == "magnitude" else out
+    grads = torch.autograd.grad(score.sum(), activation)[0]
+    with torch.no_grad():
+        weights = grads.mean(dim=(2, 3), keepdim=True)
+        cam = (weights * activation).sum(1, keepdim=True)
+        if relu:
+            cam = F.relu(cam)
+        cam = F.interpolate(cam, size=inputs.shape[2:], mode="bilinear", align_corners=False)
+    return cam[:, 0]
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,16 @@ def test_gradcam_equals_captum_layer_gradcam(target):
     assert (ours >= 0).all()
 
 
+def test_any_model_through_a_forward_hook():
+    torch.manual_seed(0)
+    model = SteeringCNN(SteeringCNNConfig.rgb()).eval()
+    wrapped = torch.nn.Sequential(model)  # not the Fig. 2 class: the generic path
+    x = torch.rand(2, 3, 88, 200)
+    assert torch.allclose(
+        gradcam(wrapped, model.layer(7), x), gradcam(model, model.layer(7), x), atol=1e-6
+    )
+
+
 def test_heat_per_label_is_mean_heat_and_share():
     semantic = np.zeros((4, 4), np.uint8)
     semantic[:, 2:] = 7  # right half is road

@@ -1,0 +1,83 @@
+"""Studies against Captum: label removal vs FeatureAblation (with the best batching Captum
+allows: every channel's perturbation in one forward pass) and Grad-CAM vs LayerGradCam, on the
+same model and data. Goal (issue 5): identical numbers, at least 2x faster."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import torch
+from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
+
+from bench.harness import table, verdict
+from services.analysis.gradcam import gradcam
+from services.analysis.label_removal import label_removal, one_hot
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+
+FRAMES = 128
+
+
+def timed(fn, repeats: int = 3) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), out
+
+
+def run() -> list[str]:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    semantic = rng.integers(0, 13, (FRAMES, 88, 200)).astype(np.uint8)
+    steer = rng.uniform(-0.5, 0.5, FRAMES).astype(np.float32)
+    semantic_model = SteeringCNN(SteeringCNNConfig.semantic()).eval()
+    x = one_hot(torch.from_numpy(semantic.astype(np.int64)), 13)
+    t = torch.from_numpy(steer)
+    mask = torch.arange(13).view(1, 13, 1, 1).expand(1, 13, 88, 200)
+
+    def captum_removal():
+        def squared_error(inputs):  # captum stacks perturbations along the batch
+            return (semantic_model(inputs) - t.repeat(len(inputs) // len(t))) ** 2
+
+        with torch.no_grad():
+            return FeatureAblation(squared_error).attribute(
+                x, baselines=0.0, feature_mask=mask, perturbations_per_eval=13
+            )
+
+    ours_s, ours = timed(lambda: label_removal(semantic_model, semantic, steer, batch_size=16))
+    theirs_s, attribution = timed(captum_removal)
+    ours_by = {r.label: r.increase for r in ours.labels}
+    from services.core.labels import CARLA_LABELS
+
+    removal_diff = max(
+        abs(ours_by[CARLA_LABELS[c].name] + float(attribution[:, c, 0, 0].mean()))
+        for c in range(13)
+    )
+
+    rgb_model = SteeringCNN(SteeringCNNConfig.rgb()).eval()
+    images = torch.rand(FRAMES, 3, 88, 200)
+    ours_g_s, heat = timed(lambda: gradcam(rgb_model, rgb_model.layer(7), images))
+
+    def captum_gradcam():
+        attr = LayerGradCam(rgb_model, rgb_model.layer(7)).attribute(images, relu_attributions=True)
+        return LayerAttribution.interpolate(attr, (88, 200), "bilinear")[:, 0]
+
+    theirs_g_s, heat_captum = timed(captum_gradcam)
+    gradcam_diff = float((heat - heat_captum.detach()).abs().max())
+    table(
+        f"studies on {FRAMES} frames at 200x88 (median of 3)",
+        ["study", "slr s", "Captum s", "speed-up", "max |difference|"],
+        [
+            ["label removal (13 labels)", ours_s, theirs_s, theirs_s / ours_s, removal_diff],
+            ["Grad-CAM layer 7", ours_g_s, theirs_g_s, theirs_g_s / ours_g_s, gradcam_diff],
+        ],
+    )
+    return [
+        verdict("label removal speed-up over Captum FeatureAblation", theirs_s / ours_s, 2.0)
+        + f" (max difference {removal_diff:.1e})",
+        verdict("Grad-CAM speed-up over Captum LayerGradCam", theirs_g_s / ours_g_s, 2.0)
+        + f" (max difference {gradcam_diff:.1e})",
+    ]
