@@ -67,6 +67,8 @@ def up(
         where = (
             ", ".join(settings.zenoh_listen)
             if child.spec.name == "router"
+            else f"http://{settings.api_host}:{settings.api_port} (OpenAPI at /docs)"
+            if child.spec.name == "analysis"
             else f"client of {supervisor.connect}"
         )
         table.add_row(child.spec.name, str(child.pid), child.spec.module, where)

@@ -17,6 +17,7 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("simulator", "services.simulator", "embedded driving simulator: frames, state"),
     ProcessSpec("perception", "services.perception", "encoder-decoder: frames -> latents"),
     ProcessSpec("control", "services.control", "latents -> steering (closes the loop)"),
+    ProcessSpec("analysis", "services.analysis", "REST API: labels, remapping tables, health"),
 )
 
 

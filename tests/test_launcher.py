@@ -20,7 +20,7 @@ pytestmark = pytest.mark.bus
 def slr_up(endpoint: str) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up"],
-        env=bus_env(endpoint),
+        env=bus_env(endpoint, SLR_API_PORT=str(free_port())),
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -1,0 +1,3 @@
+from services.analysis.service import main
+
+main()
