@@ -48,3 +48,12 @@ class Health(BaseModel):
     bus: str
     services: list[dict[str, str]]
     database: str
+
+
+class PipelineRemap(BaseModel):
+    name: str
+
+
+class PipelineState(BaseModel):
+    remapping: str
+    services: list[dict]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
-from services.analysis.routes import health, labels, remappings
+from services.analysis.routes import health, labels, pipeline, remappings
 from services.analysis.store import Store
 from services.core.settings import Settings
 
@@ -18,6 +18,6 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
     app.state.settings = settings
     app.state.store = Store(settings.data_dir / "analysis.sqlite")
     app.state.bus = bus
-    for module in (health, labels, remappings):
+    for module in (health, labels, remappings, pipeline):
         app.include_router(module.router)
     return app

@@ -131,3 +131,30 @@ def test_a_short_closed_loop_run_reports_its_metrics(data_dir):
     assert 0.0 <= metrics["time_in_lane"] <= 1.0 and metrics["rms_lateral_m"] >= 0
     assert metrics["expert_takeovers"] == 0  # the learned pipeline steered every tick
     assert any("[control]" in line for line in lines)
+
+
+def test_rest_switches_the_live_pipeline(router_endpoint, bus_settings, data_dir):
+    from fastapi.testclient import TestClient
+
+    from services.analysis.app import create_app
+
+    perception = start(router_endpoint, "services.perception", data_dir)
+    control = start(router_endpoint, "services.control", data_dir)
+    try:
+        with Bus.connect(bus_settings, "pytest") as bus:
+            deadline = time.monotonic() + 60
+            while {"perception", "control"} - {p["service"] for p in bus.alive(0.5)}:
+                assert time.monotonic() < deadline
+                time.sleep(0.3)
+            app = create_app(Settings(data_dir=data_dir / "rest"), bus)
+            with TestClient(app) as client:
+                ok = client.put("/pipeline/remapping", json={"name": "paper"})
+                assert ok.status_code == 200 and len(ok.json()["services"]) == 2
+                refused = client.put("/pipeline/remapping", json={"name": "identity"})
+                assert refused.status_code == 409
+                assert "no control model is trained" in refused.json()["detail"]["message"]
+                unknown = client.put("/pipeline/remapping", json={"name": "nope"})
+                assert unknown.status_code == 404
+    finally:
+        stop_process(perception)
+        stop_process(control)
