@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 
@@ -57,3 +59,30 @@ class PipelineRemap(BaseModel):
 class PipelineState(BaseModel):
     remapping: str
     services: list[dict]
+
+
+class StudyCreate(BaseModel):
+    kind: Literal["label_removal", "gradcam"]
+    perturbation: Literal["zero", "camouflage"] = "zero"
+    camouflage: dict[str, str] | None = Field(
+        default=None, description="label -> the label it is folded into (camouflage only)"
+    )
+    preset: Literal["smoke", "default", "paper"] = "smoke"
+    dataset: str | None = Field(
+        default=None,
+        description="a stored dataset id; without it "
+        "the preset's data is simulated in-process, deterministically",
+    )
+    seed: int = 0
+
+
+class JobPublic(BaseModel):
+    id: str
+    kind: str
+    status: Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
+    progress: float
+    message: str = ""
+    request: dict
+    result: dict | None = None
+    created: str
+    updated: str

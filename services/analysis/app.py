@@ -1,23 +1,37 @@
-"""The FastAPI application: routes split by resource, state (store, bus) on app.state."""
+"""The FastAPI application: routes split by resource, state (store, bus, jobs) on app.state."""
 
 from __future__ import annotations
 
+from contextlib import asynccontextmanager
+
 from fastapi import FastAPI
 
-from services.analysis.routes import health, labels, pipeline, remappings
+from services.analysis.jobs import JobRunner
+from services.analysis.routes import health, labels, pipeline, remappings, studies
 from services.analysis.store import Store
 from services.core.settings import Settings
 
 
 def create_app(settings: Settings, bus=None) -> FastAPI:
+    store = Store(settings.data_dir / "analysis.sqlite")
+    store.interrupt_unfinished()  # what was running when the service last stopped
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        app.state.runner.shutdown()
+
     app = FastAPI(
         title="slr analysis",
         description="Label studies, remapping tables and comparisons for slr's pipeline.",
         version="0.1.0",
+        lifespan=lifespan,
     )
     app.state.settings = settings
-    app.state.store = Store(settings.data_dir / "analysis.sqlite")
+    app.state.store = store
     app.state.bus = bus
-    for module in (health, labels, remappings, pipeline):
+    worker_settings = settings.model_dump(mode="json") if bus is not None else None
+    app.state.runner = JobRunner(store, settings.data_dir, worker_settings)
+    for module in (health, labels, remappings, pipeline, studies):
         app.include_router(module.router)
     return app

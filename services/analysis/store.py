@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import threading
+import uuid
 from pathlib import Path
 
 from services.core.labels import BUILTIN_TABLES, RemappingTable
@@ -16,7 +17,29 @@ CREATE TABLE IF NOT EXISTS remappings (
     mapping TEXT NOT NULL,
     created TEXT NOT NULL DEFAULT (datetime('now'))
 );
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    kind TEXT NOT NULL,
+    status TEXT NOT NULL,
+    progress REAL NOT NULL DEFAULT 0,
+    request TEXT NOT NULL,
+    result TEXT,
+    message TEXT NOT NULL DEFAULT '',
+    created TEXT NOT NULL DEFAULT (datetime('now')),
+    updated TEXT NOT NULL DEFAULT (datetime('now'))
+);
 """
+JOB_FIELDS = (
+    "id",
+    "kind",
+    "status",
+    "progress",
+    "request",
+    "result",
+    "message",
+    "created",
+    "updated",
+)
 
 
 class BuiltinTableError(ValueError):
@@ -34,6 +57,63 @@ class Store:
 
     def close(self) -> None:
         self._db.close()
+
+    # ------------------------------------------------------------ jobs
+
+    def create_job(self, kind: str, request: dict) -> str:
+        job_id = uuid.uuid4().hex[:12]
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO jobs (id, kind, status, request) VALUES (?, ?, ?, ?)",
+                (job_id, kind, "queued", json.dumps(request)),
+            )
+            self._db.commit()
+        return job_id
+
+    def update_job(self, job_id: str, **fields) -> None:
+        if "result" in fields and fields["result"] is not None:
+            fields["result"] = json.dumps(fields["result"])
+        names = ", ".join(f"{k} = ?" for k in fields)
+        with self._lock:
+            self._db.execute(
+                f"UPDATE jobs SET {names}, updated = datetime('now') WHERE id = ?",
+                (*fields.values(), job_id),
+            )
+            self._db.commit()
+
+    def job(self, job_id: str) -> dict | None:
+        with self._lock:
+            row = self._db.execute(
+                f"SELECT {', '.join(JOB_FIELDS)} FROM jobs WHERE id = ?", (job_id,)
+            ).fetchone()
+        return self._job(row) if row else None
+
+    def jobs(self, kinds: tuple[str, ...]) -> list[dict]:
+        marks = ", ".join("?" for _ in kinds)
+        with self._lock:
+            rows = self._db.execute(
+                f"SELECT {', '.join(JOB_FIELDS)} FROM jobs WHERE kind IN ({marks}) "
+                "ORDER BY created, id",
+                kinds,
+            ).fetchall()
+        return [self._job(r) for r in rows]
+
+    def interrupt_unfinished(self) -> int:
+        """After a restart: jobs that were queued or running are marked interrupted."""
+        with self._lock:
+            cursor = self._db.execute(
+                "UPDATE jobs SET status = 'interrupted', message = 'the service restarted', "
+                "updated = datetime('now') WHERE status IN ('queued', 'running')"
+            )
+            self._db.commit()
+        return cursor.rowcount
+
+    @staticmethod
+    def _job(row) -> dict:
+        job = dict(zip(JOB_FIELDS, row, strict=True))
+        job["request"] = json.loads(job["request"])
+        job["result"] = json.loads(job["result"]) if job["result"] else None
+        return job
 
     def tables(self) -> list[RemappingTable]:
         with self._lock:

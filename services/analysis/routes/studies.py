@@ -1,0 +1,70 @@
+from fastapi import APIRouter, HTTPException, Request, status
+from fastapi.responses import FileResponse
+
+from services.analysis.api import JobPublic, StudyCreate
+from services.analysis.jobs import artifacts
+from services.core.labels import CARLA_LABELS
+from services.core.topics import CHUNK
+
+router = APIRouter(prefix="/studies", tags=["studies"])
+KINDS = ("label_removal", "gradcam")
+
+
+def found(request: Request, job_id: str) -> dict:
+    job = request.app.state.store.job(job_id)
+    if job is None or job["kind"] not in KINDS:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study with id {job_id!r}")
+    return job
+
+
+@router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
+def start_study(body: StudyCreate, request: Request) -> JobPublic:
+    """Start a study; it answers at once with the job, whose progress GET shows."""
+    state = request.app.state
+    job_request = body.model_dump()
+    if body.camouflage:
+        for name, target in body.camouflage.items():
+            for label in (name, target):
+                if label not in CARLA_LABELS:
+                    raise HTTPException(
+                        status.HTTP_422_UNPROCESSABLE_CONTENT,
+                        {"message": f"unknown label {label!r}", "label": label},
+                    )
+    if body.dataset is not None:
+        path = state.settings.data_dir / "datasets" / f"{body.dataset}.h5"
+        if not CHUNK.match(body.dataset) or not path.exists():
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {body.dataset!r}")
+        job_request["dataset_path"] = str(path)
+    job_id = state.runner.start(body.kind, job_request)
+    return JobPublic(**state.store.job(job_id))
+
+
+@router.get("", response_model=list[JobPublic])
+def list_studies(request: Request) -> list[JobPublic]:
+    return [JobPublic(**job) for job in request.app.state.store.jobs(KINDS)]
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+def read_study(job_id: str, request: Request) -> JobPublic:
+    """Status, progress and, when done, the result (labels ranked)."""
+    return JobPublic(**found(request, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic)
+def cancel_study(job_id: str, request: Request) -> JobPublic:
+    found(request, job_id)
+    if not request.app.state.runner.cancel(job_id):
+        raise HTTPException(status.HTTP_409_CONFLICT, "the study is not queued or running")
+    return JobPublic(**found(request, job_id))
+
+
+@router.get("/{job_id}/figure.png", response_class=FileResponse)
+def study_figure(job_id: str, request: Request) -> FileResponse:
+    """Fig. 4 (label removal) or Fig. 3 (Grad-CAM overlays) as PNG, once the study is done."""
+    job = found(request, job_id)
+    path = artifacts(request.app.state.settings.data_dir, job_id) / "figure.png"
+    if job["status"] != "done" or not path.exists():
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"study {job_id} has no figure yet (status {job['status']})"
+        )
+    return FileResponse(path, media_type="image/png")

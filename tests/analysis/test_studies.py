@@ -1,0 +1,120 @@
+"""Studies as jobs over REST: 202 at once, progress, a ranked result and its figure, stored in
+SQLite; cancellation; jobs that were running when the service stopped read `interrupted`."""
+
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from services.analysis.app import create_app
+from services.analysis.store import Store
+from services.core.labels import CARLA_LABELS
+from services.core.settings import Settings
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def settings(tmp_path):
+    return Settings(data_dir=tmp_path)
+
+
+@pytest.fixture
+def client(settings):
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def wait_done(client, job_id, timeout_s=240):
+    deadline = time.monotonic() + timeout_s
+    seen = set()
+    while time.monotonic() < deadline:
+        job = client.get(f"/studies/{job_id}").json()
+        seen.add(job["status"])
+        assert 0.0 <= job["progress"] <= 1.0
+        if job["status"] in ("done", "failed", "cancelled", "interrupted"):
+            return job, seen
+        time.sleep(0.5)
+    raise AssertionError(f"study {job_id} did not finish: {job}")
+
+
+@pytest.mark.parametrize("perturbation", ["zero", "camouflage"])
+def test_label_removal_study_end_to_end(client, perturbation):
+    answer = client.post(
+        "/studies", json={"kind": "label_removal", "preset": "smoke", "perturbation": perturbation}
+    )
+    assert answer.status_code == 202
+    job = answer.json()
+    assert job["status"] in ("queued", "running") and job["kind"] == "label_removal"
+    assert client.get(f"/studies/{job['id']}/figure.png").status_code == 404  # not yet
+    job, _ = wait_done(client, job["id"])
+    assert job["status"] == "done", job["message"]
+    result = job["result"]
+    assert result["baseline_mse"] >= 0 and result["perturbation"] == perturbation
+    increases = [r["increase"] for r in result["labels"]]
+    assert increases == sorted(increases, reverse=True)
+    assert {r["label"] for r in result["labels"]} == set(CARLA_LABELS.names)
+    figure = client.get(f"/studies/{job['id']}/figure.png")
+    assert figure.status_code == 200 and figure.content[:8] == b"\x89PNG\r\n\x1a\n"
+    assert job["id"] in [j["id"] for j in client.get("/studies").json()]
+
+
+def test_gradcam_study_ranks_labels_by_heat(client):
+    job = client.post("/studies", json={"kind": "gradcam", "preset": "smoke"}).json()
+    job, _ = wait_done(client, job["id"])
+    assert job["status"] == "done", job["message"]
+    for target in ("signed", "magnitude"):
+        ranked = job["result"][target]["labels"]
+        heats = [r["mean_heat"] for r in ranked]
+        assert heats == sorted(heats, reverse=True)
+        assert sum(r["share"] for r in ranked) == pytest.approx(1.0, abs=1e-6)
+    assert client.get(f"/studies/{job['id']}/figure.png").status_code == 200
+
+
+@pytest.mark.parametrize(
+    "body, code",
+    [
+        ({"kind": "saliency"}, 422),
+        ({"kind": "label_removal", "preset": "huge"}, 422),
+        ({"kind": "label_removal", "perturbation": "blur"}, 422),
+        (
+            {
+                "kind": "label_removal",
+                "perturbation": "camouflage",
+                "camouflage": {"RoadLines": "Tarmac"},
+            },
+            422,
+        ),
+        ({"kind": "label_removal", "dataset": "no-such-dataset"}, 404),
+    ],
+)
+def test_bad_study_requests(client, body, code):
+    assert client.post("/studies", json=body).status_code == code
+
+
+def test_unknown_ids_are_404(client):
+    assert client.get("/studies/nope").status_code == 404
+    assert client.get("/studies/nope/figure.png").status_code == 404
+    assert client.post("/studies/nope/cancel").status_code == 404
+
+
+def test_a_running_study_can_be_cancelled(client):
+    job = client.post("/studies", json={"kind": "label_removal", "preset": "default"}).json()
+    cancelled = client.post(f"/studies/{job['id']}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
+    assert client.post(f"/studies/{job['id']}/cancel").status_code == 409
+
+
+def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings):
+    store = Store(settings.data_dir / "analysis.sqlite")
+    finished = store.create_job("label_removal", {"kind": "label_removal"})
+    store.update_job(
+        finished, status="done", progress=1.0, result={"baseline_mse": 0.01, "labels": []}
+    )
+    running = store.create_job("gradcam", {"kind": "gradcam"})
+    store.update_job(running, status="running", progress=0.4)
+    store.close()
+    with TestClient(create_app(settings)) as client:
+        assert client.get(f"/studies/{finished}").json()["result"]["baseline_mse"] == 0.01
+        job = client.get(f"/studies/{running}").json()
+        assert job["status"] == "interrupted" and job["progress"] == 0.4
