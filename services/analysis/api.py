@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from services.core.labels import PAPER
+
 
 class LabelPublic(BaseModel):
     id: int
@@ -18,23 +20,7 @@ class RemappingCreate(BaseModel):
 
     mapping: dict[str, str] = Field(
         description="source label name -> target label name, all 13 labels",
-        examples=[
-            {
-                "None": "None",
-                "Buildings": "Other",
-                "Fences": "Fences",
-                "Other": "Other",
-                "Pedestrians": "Other",
-                "Poles": "Fences",
-                "RoadLines": "RoadLines",
-                "Roads": "Roads",
-                "Sidewalks": "Sidewalks",
-                "Vegetation": "Other",
-                "Vehicles": "Vehicles",
-                "Walls": "Other",
-                "TrafficSigns": "Fences",
-            }
-        ],
+        examples=[PAPER.as_dict()],
     )
 
 

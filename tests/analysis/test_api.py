@@ -10,20 +10,8 @@ from fastapi.testclient import TestClient
 
 from services.analysis.app import create_app
 from services.core.labels import CARLA_LABELS, PAPER
-from services.core.settings import Settings
 from services.launcher import free_port, stop_process
 from tests.conftest import REPO, bus_env
-
-
-@pytest.fixture
-def settings(tmp_path):
-    return Settings(data_dir=tmp_path)
-
-
-@pytest.fixture
-def client(settings):
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def full(**changes):

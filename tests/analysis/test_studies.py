@@ -9,20 +9,8 @@ from fastapi.testclient import TestClient
 from services.analysis.app import create_app
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
-from services.core.settings import Settings
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture
-def settings(tmp_path):
-    return Settings(data_dir=tmp_path)
-
-
-@pytest.fixture
-def client(settings):
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def wait_done(client, job_id, timeout_s=240):
