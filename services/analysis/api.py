@@ -72,3 +72,11 @@ class JobPublic(BaseModel):
     result: dict | None = None
     created: str
     updated: str
+
+
+class ComparisonCreate(BaseModel):
+    remapping: str = "paper"
+    preset: Literal["smoke", "default", "paper"] = "smoke"
+    seeds: int = Field(default=1, ge=1, le=10)
+    dataset: str | None = None
+    seed: int = 0

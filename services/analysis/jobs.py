@@ -57,7 +57,15 @@ def work(
 
     try:
         report(0.0, "starting")
-        result = run_study(request, artifacts(Path(data_dir), job_id), report)
+        workdir = artifacts(Path(data_dir), job_id)
+        if kind == "comparison":
+            from services.analysis.comparisons import run_comparison
+            from services.core.labels import RemappingTable
+
+            table = RemappingTable.from_mapping(request["remapping"], request["mapping"])
+            result = run_comparison(request, table, workdir, report)
+        else:
+            result = run_study(request, workdir, report)
         report(1.0, "done", "done", result)
     except Exception as err:  # the job failed: say why, keep the traceback for the log
         report(0.0, f"{type(err).__name__}: {err}", "failed")

@@ -313,8 +313,14 @@ def train(
         return F.mse_loss(prediction, target)
 
     history = fit(model, step, len(train_split), len(val_split), config, on_progress)
+    model.eval()
+    with torch.no_grad():  # the best weights on the training split, dropout off
+        train_eval = sum(
+            float(step(rows, True)) * len(rows)
+            for rows in batches(len(train_split), config.batch_size, None)
+        ) / len(train_split)
     metrics: dict[str, Any] = {
-        "train_loss": history.train_loss[history.best_epoch],
+        "train_loss": train_eval,
         "val_loss": history.val_loss[history.best_epoch],
         "best_epoch": history.best_epoch,
         "samples_per_s": history.samples_per_s,

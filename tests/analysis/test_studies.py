@@ -106,3 +106,32 @@ def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings):
         assert client.get(f"/studies/{finished}").json()["result"]["baseline_mse"] == 0.01
         job = client.get(f"/studies/{running}").json()
         assert job["status"] == "interrupted" and job["progress"] == 0.4
+
+
+@pytest.mark.bus
+def test_table_two_comparison_end_to_end(client):
+    answer = client.post("/comparisons", json={"remapping": "paper", "preset": "smoke"})
+    assert answer.status_code == 202
+    job_id = answer.json()["id"]
+    deadline = time.monotonic() + 420
+    while True:
+        job = client.get(f"/comparisons/{job_id}").json()
+        if job["status"] in ("done", "failed"):
+            break
+        assert time.monotonic() < deadline, job
+        time.sleep(1.0)
+    assert job["status"] == "done", job["message"]
+    rows = {row["model"]: row for row in job["result"]["rows"]}
+    assert set(rows) == {"all_labels", "remapped"}
+    for row in rows.values():
+        assert all(row[k] is not None and row[k] >= 0 for k in ("train_mse", "val_mse",
+                                                                 "test_mse"))
+        assert 0 < row["pixel_accuracy"] <= 1 and row["closed_loop"]["distance_km"] >= 0.03
+    assert rows["remapped"]["remapping"] == "paper"
+    assert client.get(f"/comparisons/{job_id}/figure.png").status_code == 200
+
+
+def test_comparison_requests_are_checked(client):
+    assert client.post("/comparisons", json={"remapping": "nope"}).status_code == 404
+    assert client.post("/comparisons", json={"seeds": 0}).status_code == 422
+    assert client.get("/comparisons/nope").status_code == 404
