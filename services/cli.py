@@ -489,6 +489,34 @@ def remap(
         raise typer.Exit(1)
 
 
+@app.command("reproduce")
+def reproduce_command(
+    preset: Annotated[str, typer.Option(help="smoke (about a minute), default, paper")] = "smoke",
+    out: Annotated[Path, typer.Option(help="folder for report.md, results.json, figures")] = Path(
+        "reproduction"
+    ),
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop."""
+    from services.analysis.comparisons import PRESETS
+    from services.analysis.reproduce import reproduce
+
+    if preset not in PRESETS:
+        raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
+    with progress_bar(100, f"reproducing ({preset})") as bar:
+        task = bar.add_task("percent", total=100)
+        results = reproduce(
+            preset,
+            out,
+            seed,
+            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
+        )
+    console.print(
+        f"wrote {out / 'report.md'} and {out / 'results.json'} in "
+        f"{results['timings_s']['total']:.0f} s"
+    )
+
+
 def main() -> None:
     app()
 

@@ -124,8 +124,7 @@ def test_table_two_comparison_end_to_end(client):
     rows = {row["model"]: row for row in job["result"]["rows"]}
     assert set(rows) == {"all_labels", "remapped"}
     for row in rows.values():
-        assert all(row[k] is not None and row[k] >= 0 for k in ("train_mse", "val_mse",
-                                                                 "test_mse"))
+        assert all(row[k] is not None and row[k] >= 0 for k in ("train_mse", "val_mse", "test_mse"))
         assert 0 < row["pixel_accuracy"] <= 1 and row["closed_loop"]["distance_km"] >= 0.03
     assert rows["remapped"]["remapping"] == "paper"
     assert client.get(f"/comparisons/{job_id}/figure.png").status_code == 200

@@ -1,0 +1,177 @@
+"""`slr reproduce`: the whole paper in one run — data, both steering CNNs, Grad-CAM, label
+removal, camouflage, the remapping picture (Fig. 5), Table II with the closed loop — written as
+report.md (every figure and table, and where we agree with the paper or not) and results.json."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from services.analysis.comparisons import PRESETS as COMPARE_PRESETS  # noqa: E402
+from services.analysis.comparisons import run_comparison, simulate_corl2017  # noqa: E402
+from services.analysis.studies import run_study  # noqa: E402
+from services.core.datasets import Dataset  # noqa: E402
+from services.core.labels import PAPER, colourise  # noqa: E402
+
+PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
+PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
+
+
+def remap_figure(data: Path, path: Path, samples: int = 3) -> None:
+    """Fig. 5: RGB, the 13-label map and the paper's remapped map for sample frames."""
+    with Dataset(data) as ds:
+        picks = np.linspace(0, len(ds) - 1, samples).astype(int)
+        rows = [ds.row(int(i)) for i in picks]
+    fig, axes = plt.subplots(samples, 3, figsize=(9, 1.6 * samples), squeeze=False)
+    for r, row in enumerate(rows):
+        images = (
+            row["rgb"],
+            colourise(row["semantic"]),
+            colourise(PAPER.apply(row["semantic"]), PAPER.target_labels),
+        )
+        for c, image in enumerate(images):
+            axes[r][c].imshow(image)
+            axes[r][c].set_xticks([])
+            axes[r][c].set_yticks([])
+    for c, title in enumerate(("RGB", "13 labels", "remapped (Table I, 7 labels)")):
+        axes[0][c].set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    started = time.monotonic()
+
+    def stage(name: str, share: tuple[float, float]):
+        lo, hi = share
+
+        def report(p: float, message: str) -> None:
+            progress(lo + (hi - lo) * p, f"{name}: {message}")
+
+        return report
+
+    t = time.monotonic()
+    data = simulate_corl2017(
+        COMPARE_PRESETS[preset], seed, out / "data.h5", stage("data", (0.0, 0.1))
+    )
+    timings["data"] = time.monotonic() - t
+    common = {"preset": preset, "dataset_path": str(data), "seed": seed}
+    results: dict[str, Any] = {"preset": preset, "seed": seed}
+    for name, request, share in (
+        ("label_removal", {"kind": "label_removal", "perturbation": "zero"}, (0.1, 0.25)),
+        ("camouflage", {"kind": "label_removal", "perturbation": "camouflage"}, (0.25, 0.4)),
+        ("gradcam", {"kind": "gradcam"}, (0.4, 0.55)),
+    ):
+        t = time.monotonic()
+        results[name] = run_study(common | request, out / name, stage(name, share))
+        timings[name] = time.monotonic() - t
+    t = time.monotonic()
+    remap_figure(data, out / "fig5_remapping.png")
+    results["table2"] = run_comparison(
+        common | {"seeds": 1}, PAPER, out / "table2", stage("table2", (0.55, 1.0))
+    )
+    timings["table2"] = time.monotonic() - t
+    timings["total"] = time.monotonic() - started
+    results["timings_s"] = timings
+    with Dataset(data) as ds:
+        results["data"] = ds.info() | {"path": str(data)}
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+    (out / "report.md").write_text(report(results))
+    return results
+
+
+def report(r: dict[str, Any]) -> str:
+    removal = [x["label"] for x in r["label_removal"]["labels"]]
+    top = removal[:4]
+    agree = sorted(set(top) & set(PAPER_TOP))
+    rows = {row["model"]: row for row in r["table2"]["rows"]}
+    base, remap = rows["all_labels"], rows["remapped"]
+    degrade = remap["test_mse"] / base["test_mse"] if base["test_mse"] else float("nan")
+    splits = r["data"].get("splits", {})
+
+    def mse_row(name: str, row: dict) -> str:
+        ours = " / ".join(f"{row[k] * 1e3:.2f}" for k in ("train_mse", "val_mse", "test_mse"))
+        theirs = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[name])
+        cl = row["closed_loop"]
+        return (
+            f"| {name} | {ours} | {theirs} | {row['miou']:.2f} | "
+            f"{cl['time_in_lane']:.0%} | {cl['rms_lateral_m']:.2f} | "
+            f"{cl['lane_departures']:.0f} |"
+        )
+
+    lines = [
+        f"# slr reproduce — preset `{r['preset']}`, seed {r['seed']}",
+        "",
+        f"Data: {r['data']['frames']} frames of the embedded simulator, CoRL2017 splits "
+        f"({', '.join(f'{k} {v}' for k, v in splits.items())}); Town01 trains, Town02 tests. "
+        f"Took {r['timings_s']['total']:.0f} s "
+        f"({', '.join(f'{k} {v:.0f} s' for k, v in r['timings_s'].items() if k != 'total')}).",
+        "",
+        "## Label removal (Fig. 4)",
+        "",
+        f"Baseline steering MSE {r['label_removal']['baseline_mse']:.2e}. Ranking by MSE "
+        f"increase: {', '.join(removal)}.",
+        "",
+        "![label removal](label_removal/figure.png)",
+        "",
+        f"The paper finds {', '.join(PAPER_TOP)} most important. Our top four: "
+        f"{', '.join(top)}; in common: {', '.join(agree) or 'none'}. "
+        + (
+            "This agrees with the paper."
+            if len(agree) >= 2
+            else "This does not agree well with the paper at this preset."
+        ),
+        "",
+        "## Camouflage",
+        "",
+        "Folding each label into its nearest look-alike instead of zeroing it: "
+        + ", ".join(f"{x['label']} {x['increase']:+.1e}" for x in r["camouflage"]["labels"])
+        + ".",
+        "",
+        "![camouflage](camouflage/figure.png)",
+        "",
+        "## Grad-CAM at layer 7 (Fig. 3)",
+        "",
+        "Labels ranked by mean heat (|steer| target): "
+        + ", ".join(f"{x['label']} ({x['share']:.0%} of heat)" for x in r["gradcam"]["labels"][:6])
+        + ".",
+        "",
+        "![grad-cam](gradcam/figure.png)",
+        "",
+        "## Remapping (Table I, Fig. 5)",
+        "",
+        "![remapping](fig5_remapping.png)",
+        "",
+        "## Table II",
+        "",
+        "Control MSE in 1e-3 (train / val / test), ours beside the paper's; perception mIoU; "
+        "closed loop on Town02 (test weather 4).",
+        "",
+        "| model | ours | paper | mIoU | in lane | RMS lateral m | departures |",
+        "|---|---|---|---|---|---|---|",
+        mse_row("all_labels", base),
+        mse_row("remapped", remap),
+        "",
+        "![table 2](table2/figure.png)",
+        "",
+        f"Remapped test MSE is {degrade:.2f}x the all-labels one. The paper's conclusion — "
+        "remapping does not degrade control — "
+        + ("holds here." if degrade <= 1.1 else "does not hold at this preset (ratio > 1.1).")
+        + " Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
+        "are reported.",
+        "",
+        "Caveats: the data is our embedded simulator, not CARLA; small presets train small "
+        "models briefly, so rankings can move with the seed (run `--preset default`).",
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,39 @@
+"""`slr reproduce --preset smoke`, end to end, as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.bus]
+
+
+def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
+    out = tmp_path / "repro"
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    results = json.loads((out / "results.json").read_text())
+    assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
+    assert [r["model"] for r in results["table2"]["rows"]] == ["all_labels", "remapped"]
+    report = (out / "report.md").read_text()
+    for section in ("Label removal (Fig. 4)", "Camouflage", "Grad-CAM", "Fig. 5", "Table II"):
+        assert section in report
+    for figure in (
+        "label_removal/figure.png",
+        "camouflage/figure.png",
+        "gradcam/figure.png",
+        "fig5_remapping.png",
+        "table2/figure.png",
+    ):
+        assert (out / figure).read_bytes()[:4] == b"\x89PNG", figure
+        assert f"]({figure})" in report
+    assert "the paper" in report  # it says where it agrees and where not
