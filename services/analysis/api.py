@@ -80,3 +80,16 @@ class ComparisonCreate(BaseModel):
     seeds: int = Field(default=1, ge=1, le=10)
     dataset: str | None = None
     seed: int = 0
+
+
+class DatasetCreate(BaseModel):
+    """Episodes to collect from a running simulator over the bus."""
+
+    frames: int = Field(ge=1, le=1_000_000)
+    seed: int = 0
+    town: str = "Town01"
+    weathers: list[int] = Field(default=[1], min_length=1)
+    noise: float = Field(default=0.2, ge=0.0, le=1.0)
+    episode_frames: int = Field(default=200, ge=1)
+    size: str = "200x88"
+    sim: str | None = Field(default=None, description="simulator id (default SLR_SIM_ID)")

@@ -7,7 +7,15 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from services.analysis.jobs import JobRunner
-from services.analysis.routes import comparisons, health, labels, pipeline, remappings, studies
+from services.analysis.routes import (
+    comparisons,
+    datasets,
+    health,
+    labels,
+    pipeline,
+    remappings,
+    studies,
+)
 from services.analysis.store import Store
 from services.core.settings import Settings
 
@@ -32,6 +40,6 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
     app.state.bus = bus
     worker_settings = settings.model_dump(mode="json") if bus is not None else None
     app.state.runner = JobRunner(store, settings.data_dir, worker_settings)
-    for module in (health, labels, remappings, pipeline, studies, comparisons):
+    for module in (health, labels, remappings, pipeline, datasets, studies, comparisons):
         app.include_router(module.router)
     return app

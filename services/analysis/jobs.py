@@ -58,7 +58,9 @@ def work(
     try:
         report(0.0, "starting")
         workdir = artifacts(Path(data_dir), job_id)
-        if kind == "comparison":
+        if kind == "dataset":
+            result = record_dataset(job_id, request, Path(data_dir), bus, report)
+        elif kind == "comparison":
             from services.analysis.comparisons import run_comparison
             from services.core.labels import RemappingTable
 
@@ -74,6 +76,34 @@ def work(
         store.close()
         if bus is not None:
             bus.close()
+
+
+def dataset_path(data_dir: Path, dataset_id: str) -> Path:
+    return data_dir / "datasets" / f"{dataset_id}.h5"
+
+
+def record_dataset(job_id: str, request: dict, data_dir: Path, bus, report) -> dict:
+    """Ask the simulator for collection episodes and record them, sequence checked."""
+    from services.core.datasets import Dataset
+    from services.simulator.record import record
+
+    if bus is None:
+        raise RuntimeError("recording a dataset needs the bus")
+    spec = {k: v for k, v in request.items() if k not in ("sim", "frames") and v is not None}
+    frames = int(request["frames"])
+    out = dataset_path(data_dir, job_id)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record(
+        bus,
+        request["sim"],
+        frames,
+        out,
+        collect_spec=spec,
+        source="POST /datasets",
+        progress=lambda n: report(n / frames, f"recorded {n} of {frames} frames"),
+    )
+    with Dataset(out) as ds:
+        return ds.info() | {"id": job_id}
 
 
 class JobRunner:

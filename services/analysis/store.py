@@ -42,6 +42,11 @@ JOB_FIELDS = (
 )
 
 
+def plain(value):
+    """numpy scalars and anything else JSON lacks, as plain values."""
+    return value.item() if hasattr(value, "item") else str(value)
+
+
 class BuiltinTableError(ValueError):
     """`identity` and `paper` always exist and cannot be changed or deleted."""
 
@@ -72,7 +77,7 @@ class Store:
 
     def update_job(self, job_id: str, **fields) -> None:
         if "result" in fields and fields["result"] is not None:
-            fields["result"] = json.dumps(fields["result"])
+            fields["result"] = json.dumps(fields["result"], default=plain)
         names = ", ".join(f"{k} = ?" for k in fields)
         with self._lock:
             self._db.execute(

@@ -225,15 +225,15 @@ class Dataset:
             "frames": len(self),
             "camera": asdict(self.camera),
             "has_semantic": self.has_semantic,
-            "source": attrs.get("source"),
-            "seed": attrs.get("seed"),
+            "source": str(attrs.get("source", "")),
+            "seed": int(attrs["seed"]) if "seed" in attrs else None,
         }
         if len(self):
-            out["towns"] = sorted(set(self.column("town")))
+            out["towns"] = sorted({str(t) for t in self.column("town")})
             out["weathers"] = sorted(int(w) for w in np.unique(self.column("weather")))
             out["episodes"] = int(len(np.unique(self.column("episode"))))
             splits = self.column("split")
-            out["splits"] = {s: int((splits == s).sum()) for s in np.unique(splits) if s}
+            out["splits"] = {str(s): int((splits == s).sum()) for s in np.unique(splits) if s}
         return out
 
     def frames(self, start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:

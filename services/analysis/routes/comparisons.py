@@ -2,7 +2,7 @@ from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.responses import FileResponse
 
 from services.analysis.api import ComparisonCreate, JobPublic
-from services.analysis.jobs import artifacts
+from services.analysis.jobs import artifacts, dataset_path
 from services.core.topics import CHUNK
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"])
@@ -26,7 +26,7 @@ def start_comparison(body: ComparisonCreate, request: Request) -> JobPublic:
         )
     job_request = body.model_dump() | {"mapping": table.as_dict()}
     if body.dataset is not None:
-        path = state.settings.data_dir / "datasets" / f"{body.dataset}.h5"
+        path = dataset_path(state.settings.data_dir, body.dataset)
         if not CHUNK.match(body.dataset) or not path.exists():
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {body.dataset!r}")
         job_request["dataset_path"] = str(path)

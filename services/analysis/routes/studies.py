@@ -2,7 +2,7 @@ from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.responses import FileResponse
 
 from services.analysis.api import JobPublic, StudyCreate
-from services.analysis.jobs import artifacts
+from services.analysis.jobs import artifacts, dataset_path
 from services.core.labels import CARLA_LABELS
 from services.core.topics import CHUNK
 
@@ -31,7 +31,7 @@ def start_study(body: StudyCreate, request: Request) -> JobPublic:
                         {"message": f"unknown label {label!r}", "label": label},
                     )
     if body.dataset is not None:
-        path = state.settings.data_dir / "datasets" / f"{body.dataset}.h5"
+        path = dataset_path(state.settings.data_dir, body.dataset)
         if not CHUNK.match(body.dataset) or not path.exists():
             raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {body.dataset!r}")
         job_request["dataset_path"] = str(path)
