@@ -489,6 +489,114 @@ def remap(
         raise typer.Exit(1)
 
 
+STUDY_KINDS = {
+    "label-removal": ("label_removal", "zero"),
+    "camouflage": ("label_removal", "camouflage"),
+    "gradcam": ("gradcam", "zero"),
+}
+
+
+@app.command()
+def study(
+    kind: Annotated[str, typer.Argument(help="label-removal | camouflage | gradcam")],
+    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    data: Annotated[
+        Path | None, typer.Option(help="dataset (default: simulate the preset)")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
+        "study"
+    ),
+    seed: Annotated[int, typer.Option()] = 0,
+) -> None:
+    """Run one sensitivity study in this process; prints the labels ranked."""
+    import json
+
+    from services.analysis.studies import PRESETS, run_study
+
+    if kind not in STUDY_KINDS:
+        raise fail(f"unknown study {kind!r}; known: {', '.join(STUDY_KINDS)}", 2)
+    if preset not in PRESETS:
+        raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
+    if data is not None and not data.exists():
+        raise fail(f"no dataset at {data}", 2)
+    study_kind, perturbation = STUDY_KINDS[kind]
+    request = {
+        "kind": study_kind,
+        "perturbation": perturbation,
+        "preset": preset,
+        "seed": seed,
+        "dataset_path": str(data) if data else None,
+    }
+    with progress_bar(100, kind) as bar:
+        task = bar.add_task("percent", total=100)
+        result = run_study(
+            request,
+            out,
+            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
+        )
+    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    table = Table(title=f"{kind}, preset {preset}")
+    if study_kind == "label_removal":
+        for column in ("label", "MSE", "increase"):
+            table.add_column(column)
+        for row in result["labels"]:
+            table.add_row(row["label"], f"{row['mse']:.3e}", f"{row['increase']:+.3e}")
+    else:
+        for column in ("label", "mean heat", "share"):
+            table.add_column(column)
+        for row in result["labels"]:
+            table.add_row(row["label"], f"{row['mean_heat']:.3g}", f"{row['share']:.1%}")
+    console.print(table)
+    console.print(f"figure: {out / 'figure.png'}")
+
+
+@app.command()
+def compare(
+    remapping: Annotated[
+        str, typer.Option(help="label table to compare with all labels")
+    ] = "paper",
+    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    seeds: Annotated[int, typer.Option(help="seeds to average")] = 1,
+    data: Annotated[Path | None, typer.Option(help="CoRL2017-split dataset")] = None,
+    out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
+        "comparison"
+    ),
+) -> None:
+    """Table II in this process: all labels vs a remapping, control MSE and the closed loop."""
+    import json
+
+    from services.analysis.comparisons import PRESETS, run_comparison
+    from services.core.labels import BUILTIN_TABLES
+
+    table_ = BUILTIN_TABLES.get(remapping)
+    if table_ is None:
+        raise fail(f"unknown remapping {remapping!r}; known: {', '.join(BUILTIN_TABLES)}", 2)
+    if preset not in PRESETS or seeds < 1:
+        raise fail(f"preset must be one of {', '.join(PRESETS)} and seeds >= 1", 2)
+    request = {"preset": preset, "seeds": seeds, "dataset_path": str(data) if data else None}
+    with progress_bar(100, "Table II") as bar:
+        task = bar.add_task("percent", total=100)
+        result = run_comparison(
+            request,
+            table_,
+            out,
+            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
+        )
+    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    table = Table(title=f"Table II: all labels vs {remapping} ({preset}, {seeds} seed(s))")
+    for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane"):
+        table.add_column(column)
+    for row in result["rows"]:
+        table.add_row(
+            row["model"],
+            *(f"{row[k] * 1e3:.2f}e-3" for k in ("train_mse", "val_mse", "test_mse")),
+            f"{row['miou']:.2f}",
+            f"{row['closed_loop']['time_in_lane']:.0%}",
+        )
+    console.print(table)
+    console.print(f"figure: {out / 'figure.png'}")
+
+
 @app.command("reproduce")
 def reproduce_command(
     preset: Annotated[str, typer.Option(help="smoke (about a minute), default, paper")] = "smoke",

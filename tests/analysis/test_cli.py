@@ -1,0 +1,57 @@
+"""`slr study` and `slr compare` as a user calls them."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import REPO
+
+
+def slr(*args, timeout=300):
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.slow
+def test_slr_study_gradcam_on_a_dataset(tmp_path):
+    data = tmp_path / "d.h5"
+    made = slr(
+        "simulate",
+        "--frames",
+        "60",
+        "--episode-frames",
+        "12",
+        "--town",
+        "Town02",
+        "--out",
+        str(data),
+    )
+    assert made.returncode == 0, made.stderr
+    run = slr("study", "gradcam", "--data", str(data), "--out", str(tmp_path / "s"))
+    assert run.returncode == 0, run.stderr
+    result = json.loads((tmp_path / "s" / "result.json").read_text())
+    assert result["labels"] and "mean heat" in run.stdout
+    assert (tmp_path / "s" / "figure.png").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["study", "saliency"], "unknown study"),
+        (["study", "gradcam", "--preset", "huge"], "unknown preset"),
+        (["study", "gradcam", "--data", "/nowhere.h5"], "no dataset"),
+        (["compare", "--remapping", "nope"], "unknown remapping"),
+        (["compare", "--seeds", "0"], "seeds >= 1"),
+        (["reproduce", "--preset", "huge"], "unknown preset"),
+    ],
+)
+def test_bad_arguments_are_refused(args, message):
+    run = slr(*args)
+    assert run.returncode == 2 and message in run.stderr
