@@ -12,40 +12,25 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.analysis.comparisons import PRESETS as COMPARE_PRESETS  # noqa: E402
 from services.analysis.comparisons import run_comparison, simulate_corl2017  # noqa: E402
+from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.studies import run_study  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
-from services.core.labels import PAPER, colourise  # noqa: E402
+from services.core.labels import PAPER, RemappingTable  # noqa: E402
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
 
 
-def remap_figure(data: Path, path: Path, samples: int = 3) -> None:
-    """Fig. 5: RGB, the 13-label map and the paper's remapped map for sample frames."""
+def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples: int = 3) -> None:
+    """Fig. 5 from a dataset's frames."""
     with Dataset(data) as ds:
         picks = np.linspace(0, len(ds) - 1, samples).astype(int)
         rows = [ds.row(int(i)) for i in picks]
-    fig, axes = plt.subplots(samples, 3, figsize=(9, 1.6 * samples), squeeze=False)
-    for r, row in enumerate(rows):
-        images = (
-            row["rgb"],
-            colourise(row["semantic"]),
-            colourise(PAPER.apply(row["semantic"]), PAPER.target_labels),
-        )
-        for c, image in enumerate(images):
-            axes[r][c].imshow(image)
-            axes[r][c].set_xticks([])
-            axes[r][c].set_yticks([])
-    for c, title in enumerate(("RGB", "13 labels", "remapped (Table I, 7 labels)")):
-        axes[0][c].set_title(title, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    remapping_figure([(r["rgb"], r["semantic"]) for r in rows], table, path)
 
 
 def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None) -> dict:

@@ -78,6 +78,13 @@ def test_tables_survive_a_restart(settings):
     assert (settings.data_dir / "analysis.sqlite").exists()
 
 
+def test_remapping_picture(client):
+    picture = client.get("/remappings/paper/figure.png")
+    assert picture.status_code == 200 and picture.content[:4] == b"\x89PNG"
+    assert picture.headers["content-type"] == "image/png"
+    assert client.get("/remappings/nope/figure.png").status_code == 404
+
+
 def test_health_without_a_bus(client):
     health = client.get("/health").json()
     assert health["status"] == "ok" and health["bus"] == "not connected"

@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from services.analysis.app import create_app
 from services.core.bus import Bus
 from services.core.settings import Settings
+from services.core.topics import JOB, Delivery
 from services.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
@@ -62,12 +63,23 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                 assert job["status"] == "done", job["message"]
                 assert job["result"]["frames"] == 40 and job["result"]["episodes"] == 5
                 assert job["result"]["weathers"] == [1, 3]
+                events = bus.subscribe(JOB, delivery=Delivery.RELIABLE)
                 study = client.post(
                     "/studies", json={"kind": "label_removal", "dataset": job["id"]}
                 ).json()
                 study = wait(client, f"/studies/{study['id']}")
                 assert study["status"] == "done", study["message"]
                 assert study["result"]["model"]["frames"]["eval"] == 8
+                seen = []  # progress also went out on slr/analysis/jobs/{id}
+                while (received := events.recv(timeout=5)) is not None:
+                    if received.message.job == study["id"]:
+                        seen.append(received.message)
+                        if received.message.status == "done":
+                            break
+                assert received.key == f"slr/analysis/jobs/{study['id']}"
+                assert seen[-1].status == "done" and seen[-1].result["labels"]
+                progress = [e.progress for e in seen]
+                assert len(progress) > 3 and progress == sorted(progress)
     finally:
         stop_process(simulator)
 

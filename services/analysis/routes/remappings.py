@@ -37,6 +37,37 @@ def read_remapping(name: str, request: Request) -> RemappingPublic:
     return public(table)
 
 
+def sample_frames(request: Request) -> list:
+    """A few frames of Town01 under ClearNoon, rendered once per service."""
+    state = request.app.state
+    if getattr(state, "samples", None) is None:
+        from services.simulator.town import load_town
+        from services.simulator.weather import WEATHERS
+        from services.simulator.world import World
+
+        world = World(load_town("Town01", 0), seed=0, vehicles=10, pedestrians=10)
+        world.start_episode(WEATHERS[1], noisy=False)
+        samples = []
+        for tick in range(121):
+            frame = world.observe(render=tick % 60 == 0)
+            if frame is not None:
+                samples.append((frame.rgb, frame.semantic))
+            world.advance()
+        state.samples = samples
+    return state.samples
+
+
+@router.get("/{name}/figure.png", response_class=Response)
+def remapping_picture(name: str, request: Request) -> Response:
+    """Fig. 5: RGB, the 13-label map and this table's remapped map for sample frames."""
+    from services.analysis.figures import remapping_figure
+
+    table = store_of(request).table(name)
+    if table is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no remapping table named {name!r}")
+    return Response(remapping_figure(sample_frames(request), table), media_type="image/png")
+
+
 @router.put("/{name}", response_model=RemappingPublic)
 def put_remapping(
     name: str, body: RemappingCreate, request: Request, response: Response
