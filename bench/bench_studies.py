@@ -12,7 +12,7 @@ import torch
 from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
 
 from bench.harness import table, verdict
-from services.analysis.gradcam import gradcam
+from services.analysis.gradcam import gradcam_targets
 from services.analysis.label_removal import label_removal, one_hot
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 
@@ -59,20 +59,35 @@ def run() -> list[str]:
 
     rgb_model = SteeringCNN(SteeringCNNConfig.rgb()).eval()
     images = torch.rand(FRAMES, 3, 88, 200)
-    ours_g_s, heat = timed(lambda: gradcam(rgb_model, rgb_model.layer(7), images))
+    # the study needs both targets (signed steer and its magnitude): ours share one forward and
+    # backward pass; Captum needs one attribute call per target
+    ours_g_s, heat = timed(lambda: gradcam_targets(rgb_model, rgb_model.layer(7), images))
 
     def captum_gradcam():
-        attr = LayerGradCam(rgb_model, rgb_model.layer(7)).attribute(images, relu_attributions=True)
-        return LayerAttribution.interpolate(attr, (88, 200), "bilinear")[:, 0]
+        maps = {}
+        for target, forward in (("signed", rgb_model), ("magnitude", lambda x: rgb_model(x).abs())):
+            attr = LayerGradCam(forward, rgb_model.layer(7)).attribute(
+                images, relu_attributions=True
+            )
+            maps[target] = LayerAttribution.interpolate(attr, (88, 200), "bilinear")[:, 0]
+        return maps
 
     theirs_g_s, heat_captum = timed(captum_gradcam)
-    gradcam_diff = float((heat - heat_captum.detach()).abs().max())
+    gradcam_diff = max(
+        float((heat[t] - heat_captum[t].detach()).abs().max()) for t in ("signed", "magnitude")
+    )
     table(
         f"studies on {FRAMES} frames at 200x88 (median of 3)",
         ["study", "slr s", "Captum s", "speed-up", "max |difference|"],
         [
             ["label removal (13 labels)", ours_s, theirs_s, theirs_s / ours_s, removal_diff],
-            ["Grad-CAM layer 7", ours_g_s, theirs_g_s, theirs_g_s / ours_g_s, gradcam_diff],
+            [
+                "Grad-CAM layer 7, both targets",
+                ours_g_s,
+                theirs_g_s,
+                theirs_g_s / ours_g_s,
+                gradcam_diff,
+            ],
         ],
     )
     return [

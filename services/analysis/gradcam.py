@@ -17,17 +17,10 @@ from services.core.labels import CARLA_LABELS, LabelSet
 Target = Literal["signed", "magnitude"]
 
 
-def gradcam(
-    model: nn.Module,
-    layer: nn.Module,
-    inputs: torch.Tensor,
-    target: Target = "signed",
-    relu: bool = True,
-) -> torch.Tensor:
-    """(N, C, H, W) -> (N, H, W) heat maps: relu(sum_k mean(dY/dA_k) A_k), bilinear upsampled.
-
-    For the Fig. 2 network (`SteeringCNN`) the layers up to `layer` run without autograd and
-    only the head is differentiated; any other model goes through a forward hook."""
+def head_gradients(model: nn.Module, layer: nn.Module, inputs: torch.Tensor):
+    """(output (N,), activation at `layer`, d output / d activation), from one forward and one
+    backward pass. For the Fig. 2 network the layers up to `layer` run without autograd; any
+    other model goes through a forward hook."""
     model.eval()
     numbered = getattr(model, "layers", None)
     names = list(numbered.keys()) if numbered is not None else []
@@ -56,15 +49,42 @@ def gradcam(
         finally:
             handle.remove()
         activation = store["a"]
-    score = out.abs() if target == "magnitude" else out
-    grads = torch.autograd.grad(score.sum(), activation)[0]
-    with torch.no_grad():
-        weights = grads.mean(dim=(2, 3), keepdim=True)
-        cam = (weights * activation).sum(1, keepdim=True)
-        if relu:
-            cam = F.relu(cam)
-        cam = F.interpolate(cam, size=inputs.shape[2:], mode="bilinear", align_corners=False)
-    return cam[:, 0]
+    grads = torch.autograd.grad(out.sum(), activation)[0]
+    return out.detach(), activation.detach(), grads
+
+
+def finish(signed_map: torch.Tensor, size, relu: bool) -> torch.Tensor:
+    cam = F.relu(signed_map) if relu else signed_map
+    return F.interpolate(cam, size=size, mode="bilinear", align_corners=False)[:, 0]
+
+
+@torch.no_grad()
+def _cams(out, activation, grads, size, relu: bool) -> dict[str, torch.Tensor]:
+    weights = grads.mean(dim=(2, 3), keepdim=True)
+    signed = (weights * activation).sum(1, keepdim=True)  # before the ReLU
+    # d|y|/dA = sign(y) dy/dA: the magnitude's map is the signed map times sign(y)
+    magnitude = signed * torch.sign(out).view(-1, 1, 1, 1)
+    return {"signed": finish(signed, size, relu), "magnitude": finish(magnitude, size, relu)}
+
+
+def gradcam_targets(
+    model: nn.Module, layer: nn.Module, inputs: torch.Tensor, relu: bool = True
+) -> dict[str, torch.Tensor]:
+    """Both targets' (N, H, W) heat maps from one forward and one backward pass."""
+    out, activation, grads = head_gradients(model, layer, inputs)
+    return _cams(out, activation, grads, inputs.shape[2:], relu)
+
+
+def gradcam(
+    model: nn.Module,
+    layer: nn.Module,
+    inputs: torch.Tensor,
+    target: Target = "signed",
+    relu: bool = True,
+) -> torch.Tensor:
+    """(N, C, H, W) -> (N, H, W): relu(sum_k mean(dY/dA_k) A_k), bilinear upsampled to the input;
+    Y is the steering output ("signed") or its absolute value ("magnitude")."""
+    return gradcam_targets(model, layer, inputs, relu)[target]
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from services.analysis.gradcam import gradcam, heat_per_label  # noqa: E402
+from services.analysis.gradcam import gradcam_targets, heat_per_label  # noqa: E402
 from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal  # noqa: E402
 from services.core.datasets import DatasetWriter  # noqa: E402
 from services.core.labels import CARLA_LABELS, colourise  # noqa: E402
@@ -125,13 +125,12 @@ def removal_figure(result: dict, path: Path) -> None:
 def gradcam_study(model, evaluation, path: Path, batch: int = 32) -> dict[str, Any]:
     rgb = torch.from_numpy(evaluation.rgb).permute(0, 3, 1, 2).float() / 255
     out: dict[str, Any] = {}
+    parts = [
+        gradcam_targets(model, model.layer(7), rgb[i : i + batch])
+        for i in range(0, len(rgb), batch)
+    ]
     for target in ("signed", "magnitude"):
-        heat = torch.cat(
-            [
-                gradcam(model, model.layer(7), rgb[i : i + batch], target)
-                for i in range(0, len(rgb), batch)
-            ]
-        ).numpy()
+        heat = torch.cat([p[target] for p in parts]).numpy()
         ranked = heat_per_label(heat, evaluation.semantic)
         out[target] = {"labels": [r.__dict__ for r in ranked]}
         if target == "magnitude":
