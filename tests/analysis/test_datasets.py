@@ -15,7 +15,7 @@ from services.core.topics import JOB, Delivery
 from services.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(600)]
 
 
 def wait(client, path, timeout_s=240):

@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import REPO
 
-pytestmark = [pytest.mark.slow, pytest.mark.bus]
+pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(900)]
 
 
 def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):

@@ -10,7 +10,7 @@ from services.analysis.app import create_app
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # end to end, on a busy machine
 
 
 def wait_done(client, job_id, timeout_s=240):

@@ -20,7 +20,7 @@ from services.models.store import ModelStore
 from services.models.train import TrainConfig, train
 from tests.conftest import REPO, bus_env
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow]
+pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(600)]
 
 
 @pytest.fixture(scope="module")
