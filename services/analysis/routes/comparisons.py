@@ -2,17 +2,13 @@ from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.responses import FileResponse
 
 from services.analysis.api import ComparisonCreate, JobPublic
-from services.analysis.jobs import artifacts, dataset_path
-from services.core.topics import CHUNK
+from services.analysis.routes import job_figure, job_or_404, stored_dataset
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"])
 
 
 def found(request: Request, job_id: str) -> dict:
-    job = request.app.state.store.job(job_id)
-    if job is None or job["kind"] != "comparison":
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no comparison with id {job_id!r}")
-    return job
+    return job_or_404(request, job_id, ("comparison",), "comparison")
 
 
 @router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
@@ -26,10 +22,7 @@ def start_comparison(body: ComparisonCreate, request: Request) -> JobPublic:
         )
     job_request = body.model_dump() | {"mapping": table.as_dict()}
     if body.dataset is not None:
-        path = dataset_path(state.settings.data_dir, body.dataset)
-        if not CHUNK.match(body.dataset) or not path.exists():
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {body.dataset!r}")
-        job_request["dataset_path"] = str(path)
+        job_request["dataset_path"] = str(stored_dataset(request, body.dataset))
     job_id = state.runner.start("comparison", job_request)
     return JobPublic(**state.store.job(job_id))
 
@@ -43,7 +36,4 @@ def read_comparison(job_id: str, request: Request) -> JobPublic:
 @router.get("/{job_id}/figure.png", response_class=FileResponse)
 def comparison_figure(job_id: str, request: Request) -> FileResponse:
     job = found(request, job_id)
-    path = artifacts(request.app.state.settings.data_dir, job_id) / "figure.png"
-    if job["status"] != "done" or not path.exists():
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"comparison {job_id} has no figure yet")
-    return FileResponse(path, media_type="image/png")
+    return job_figure(request, job, "comparison")

@@ -1,16 +1,14 @@
 from fastapi import APIRouter, HTTPException, Request, status
 
 from services.analysis.api import DatasetCreate, JobPublic
+from services.analysis.routes import job_or_404
 from services.simulator.collect import CollectSpec, parse_size
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 
 
 def found(request: Request, dataset_id: str) -> dict:
-    job = request.app.state.store.job(dataset_id)
-    if job is None or job["kind"] != "dataset":
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {dataset_id!r}")
-    return job
+    return job_or_404(request, dataset_id, ("dataset",), "dataset")
 
 
 @router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)

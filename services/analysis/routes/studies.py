@@ -2,19 +2,15 @@ from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.responses import FileResponse
 
 from services.analysis.api import JobPublic, StudyCreate
-from services.analysis.jobs import artifacts, dataset_path
+from services.analysis.routes import job_figure, job_or_404, stored_dataset
 from services.core.labels import CARLA_LABELS
-from services.core.topics import CHUNK
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 KINDS = ("label_removal", "gradcam")
 
 
 def found(request: Request, job_id: str) -> dict:
-    job = request.app.state.store.job(job_id)
-    if job is None or job["kind"] not in KINDS:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study with id {job_id!r}")
-    return job
+    return job_or_404(request, job_id, KINDS, "study")
 
 
 @router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
@@ -31,10 +27,7 @@ def start_study(body: StudyCreate, request: Request) -> JobPublic:
                         {"message": f"unknown label {label!r}", "label": label},
                     )
     if body.dataset is not None:
-        path = dataset_path(state.settings.data_dir, body.dataset)
-        if not CHUNK.match(body.dataset) or not path.exists():
-            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {body.dataset!r}")
-        job_request["dataset_path"] = str(path)
+        job_request["dataset_path"] = str(stored_dataset(request, body.dataset))
     job_id = state.runner.start(body.kind, job_request)
     return JobPublic(**state.store.job(job_id))
 
@@ -62,9 +55,4 @@ def cancel_study(job_id: str, request: Request) -> JobPublic:
 def study_figure(job_id: str, request: Request) -> FileResponse:
     """Fig. 4 (label removal) or Fig. 3 (Grad-CAM overlays) as PNG, once the study is done."""
     job = found(request, job_id)
-    path = artifacts(request.app.state.settings.data_dir, job_id) / "figure.png"
-    if job["status"] != "done" or not path.exists():
-        raise HTTPException(
-            status.HTTP_404_NOT_FOUND, f"study {job_id} has no figure yet (status {job['status']})"
-        )
-    return FileResponse(path, media_type="image/png")
+    return job_figure(request, job, "study")
