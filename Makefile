@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install up test lint format bench clean
+.PHONY: install up test compose-test lint format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,13 @@ up: install
 test: install lint
 	$(BIN)/pytest
 
+# docker compose for real: start a Docker engine if none runs (and stop only that one), build
+# the image from this checkout, bring the stack up, test REST, host subscribers and faults.
+compose-test: install
+	scripts/compose/engine.sh start
+	$(BIN)/pytest tests/compose -m compose -s; status=$$?; \
+	  scripts/compose/engine.sh stop; exit $$status
+
 lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -32,4 +39,4 @@ bench: install
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info
+	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info build

@@ -87,6 +87,23 @@ def up(
 
 
 @app.command()
+def health(
+    service: Annotated[str, typer.Argument(help="a service of `slr up`, e.g. perception")],
+    timeout: Annotated[float, typer.Option(help="seconds to wait for the bus")] = 3.0,
+) -> None:
+    """Exit 0 when SERVICE runs on this host and is on the bus (analysis: and answers HTTP)."""
+    from services.health import check
+
+    try:
+        report = check(load_settings(), service, timeout)
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    print(report.reason, flush=True)
+    if not report.healthy:
+        raise typer.Exit(1)
+
+
+@app.command()
 def tap(
     key_expr: Annotated[
         str | None,

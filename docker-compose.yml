@@ -1,0 +1,112 @@
+# slr as five containers of one image: `docker compose up` (or docker-compose up).
+# The router's 7447 is published so tools on this host can subscribe (SLR_ZENOH_CONNECT=
+# tcp/127.0.0.1:7447 or zenoh-cli -e tcp/127.0.0.1:7447); the analysis API is on :8000.
+# Every SLR_* setting can be set in the shell or an .env file beside this one (README).
+
+x-slr: &slr
+  image: ${SLR_IMAGE:-slr:latest}
+  build:
+    context: .
+    args:
+      BASE_IMAGE: ${SLR_BASE_IMAGE:-python:3.11-slim}
+      TORCH_INDEX_URL: ${SLR_TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}
+      BUILD_LABEL: ${SLR_BUILD_LABEL:-}
+  restart: unless-stopped
+  stop_grace_period: 10s
+  volumes:
+    - slr-data:/data
+
+x-client-env: &client-env
+  SLR_ZENOH_CONNECT: tcp/router:7447
+  SLR_NAMESPACE: ${SLR_NAMESPACE:-slr}
+  SLR_SIM_ID: ${SLR_SIM_ID:-sim0}
+  SLR_LOG_LEVEL: ${SLR_LOG_LEVEL:-INFO}
+
+x-healthcheck: &healthcheck
+  interval: 5s
+  timeout: 10s
+  retries: 6
+  start_period: 120s
+
+services:
+  router:
+    <<: *slr
+    command: ["python", "-m", "services.router"]
+    environment:
+      SLR_ZENOH_LISTEN: tcp/0.0.0.0:7447
+      SLR_NAMESPACE: ${SLR_NAMESPACE:-slr}
+      SLR_LOG_LEVEL: ${SLR_LOG_LEVEL:-INFO}
+    ports:
+      - "${SLR_ROUTER_PORT:-7447}:7447"
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "slr", "health", "router"]
+
+  perception:
+    <<: *slr
+    command: ["python", "-m", "services.perception"]
+    environment:
+      <<: *client-env
+      SLR_REMAPPING: ${SLR_REMAPPING:-paper}
+      SLR_PERCEPTION_RECONSTRUCT: ${SLR_PERCEPTION_RECONSTRUCT:-true}
+      SLR_TORCH_THREADS: ${SLR_TORCH_THREADS:-1}
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "slr", "health", "perception"]
+
+  control:
+    <<: *slr
+    command: ["python", "-m", "services.control"]
+    environment:
+      <<: *client-env
+      SLR_REMAPPING: ${SLR_REMAPPING:-paper}
+      SLR_TORCH_THREADS: ${SLR_TORCH_THREADS:-1}
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "slr", "health", "control"]
+
+  simulator:
+    <<: *slr
+    command: ["python", "-m", "services.simulator"]
+    environment:
+      <<: *client-env
+      SLR_SIM_TOWN: ${SLR_SIM_TOWN:-Town01}
+      SLR_SIM_WEATHERS: ${SLR_SIM_WEATHERS:-1}
+      SLR_SIM_SEED: ${SLR_SIM_SEED:-0}
+      SLR_SIM_SIZE: ${SLR_SIM_SIZE:-200x88}
+      SLR_SIM_RATE_HZ: ${SLR_SIM_RATE_HZ:-10}
+      SLR_SIM_CLOSED_LOOP: ${SLR_SIM_CLOSED_LOOP:-true}
+      SLR_SIM_STEER_TIMEOUT_S: ${SLR_SIM_STEER_TIMEOUT_S:-0.5}
+    depends_on:
+      perception:
+        condition: service_healthy
+      control:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "slr", "health", "simulator"]
+
+  analysis:
+    <<: *slr
+    command: ["python", "-m", "services.analysis"]
+    environment:
+      <<: *client-env
+      SLR_API_HOST: 0.0.0.0
+      SLR_API_PORT: 8000
+    ports:
+      - "${SLR_API_PORT:-8000}:8000"
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "slr", "health", "analysis"]
+
+volumes:
+  slr-data:

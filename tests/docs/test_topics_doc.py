@@ -1,0 +1,170 @@
+"""docs/topics.md is the contract outside tools read: it lists every registered key with its
+schema and rate, names every field, and its two commands work as printed."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.core.bus import Bus
+from services.core.schemas import (
+    Camera,
+    DriveState,
+    Frame,
+    JobEvent,
+    Latent,
+    RemapCommand,
+    RemapReply,
+    SimCommand,
+    SimReply,
+    Steering,
+)
+from services.core.settings import Settings
+from services.core.topics import FRAME, STEERING, TOPICS
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "topics.md"
+OUTSIDE_TOOL_MODULES = {"json", "os", "numpy", "zenoh", "safetensors", "safetensors.numpy"}
+
+
+def block(name: str) -> str:
+    """The code block right after `<!-- tested: name -->`."""
+    found = re.search(
+        rf"<!-- tested: {name} -->\s*```\w*\n(.*?)```", DOC.read_text(), flags=re.DOTALL
+    )
+    assert found, f"docs/topics.md has no tested block {name!r}"
+    return found.group(1)
+
+
+def snippet() -> str:
+    return block("decode-frame")
+
+
+def row_of(pattern: str) -> str:
+    for line in DOC.read_text().splitlines():
+        if line.startswith(f"| `slr/{pattern}` |"):
+            return line
+    raise AssertionError(f"slr/{pattern} has no row in docs/topics.md")
+
+
+def test_every_registered_key_has_a_row_with_its_schema_and_rate() -> None:
+    for topic in TOPICS.values():
+        row = row_of(topic.pattern)
+        if topic.schema:
+            assert f"`{topic.schema}`" in row, f"{topic.name}: schema missing in {row}"
+        if topic.rate_hz:
+            assert f"{topic.rate_hz:g} Hz" in row, f"{topic.name}: rate missing in {row}"
+        assert topic.delivery.value in row or "—" in row
+
+
+def test_every_field_of_every_message_is_named() -> None:
+    text = DOC.read_text()
+    fields = {
+        "Frame": ["rgb", "semantic", *Frame.SCALARS, "camera"],
+        "Latent": [f.name for f in dataclasses.fields(Latent)],
+        "Camera": [f.name for f in dataclasses.fields(Camera)],
+    }
+    for model in (Steering, DriveState, JobEvent, SimCommand, SimReply, RemapCommand, RemapReply):
+        fields[model.__name__] = list(model.model_fields)
+    for message, names in fields.items():
+        missing = [n for n in names if f"`{n}`" not in text]
+        assert not missing, f"{message} fields not in docs/topics.md: {missing}"
+
+
+def test_the_frame_snippet_needs_nothing_of_slr() -> None:
+    imported: set[str] = set()
+    for node in ast.walk(ast.parse(snippet())):
+        if isinstance(node, ast.Import):
+            imported |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported.add(node.module or "")
+    assert imported <= OUTSIDE_TOOL_MODULES, imported - OUTSIDE_TOOL_MODULES
+
+
+def publish_until(stop: threading.Event, settings: Settings, topic, make) -> None:
+    with Bus.connect(settings, "doc-test") as bus:
+        publisher = bus.publisher(topic, sim="sim0")
+        seq = 0
+        while not stop.is_set():
+            publisher.put(make(seq))
+            seq += 1
+            time.sleep(0.05)
+
+
+def a_frame(seq: int) -> Frame:
+    semantic = np.zeros((88, 200), np.uint8)
+    semantic[44:] = 7  # the lower half is road
+    rgb = np.full((88, 200, 3), 90, np.uint8)
+    return Frame(rgb=rgb, semantic=semantic, sim="sim0", seq=seq, sim_time_s=seq * 0.1)
+
+
+def outside_env(router: str) -> dict[str, str]:
+    """A child without slr on its path: only what an outside tool would have installed."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_") and k != "PYTHONPATH"}
+    return {**env, "ZENOH_ROUTER": router}
+
+
+@pytest.mark.bus
+def test_the_frame_snippet_decodes_a_published_frame(
+    router_endpoint: str, bus_settings: Settings, tmp_path: Path
+) -> None:
+    stop = threading.Event()
+    publisher = threading.Thread(
+        target=publish_until, args=(stop, bus_settings, FRAME, a_frame), daemon=True
+    )
+    publisher.start()
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", snippet()],
+            cwd=tmp_path,  # not the repository: `services` must not be importable
+            env=outside_env(router_endpoint),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    finally:
+        stop.set()
+        publisher.join(timeout=5)
+    assert done.returncode == 0, done.stderr
+    assert "slr.Frame/1" in done.stdout
+    assert "rgb (88, 200, 3) uint8" in done.stdout
+    assert "semantic (88, 200) uint8" in done.stdout
+    assert "label ids in view: {0: 8800, 7: 8800}" in done.stdout
+
+
+@pytest.mark.bus
+def test_the_zenoh_cli_command_prints_steering(
+    router_endpoint: str, bus_settings: Settings
+) -> None:
+    command = shlex.split(block("zenoh-cli").replace("\\\n", " "))
+    command = [router_endpoint if arg == "tcp/127.0.0.1:7447" else arg for arg in command]
+    command[0] = str(Path(sys.executable).with_name(command[0]))
+    cli = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    steering = lambda seq: Steering(sim="sim0", seq=seq, steer=0.25, model="doc-test")  # noqa: E731
+    publisher = threading.Thread(
+        target=publish_until, args=(stop, bus_settings, STEERING, steering), daemon=True
+    )
+    publisher.start()
+    try:
+        line = cli.stdout.readline()
+    finally:
+        stop.set()
+        cli.terminate()
+        cli.wait(timeout=10)
+        publisher.join(timeout=5)
+    key, _, value = line.partition(" ")
+    assert key == "slr/control/sim0/steering", (line, cli.stderr.read())
+    message = json.loads(value)
+    assert message["schema"] == "slr.Steering/1" and message["steer"] == 0.25

@@ -1,0 +1,62 @@
+"""`slr health`: the check behind every container's healthcheck, against a real router."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from services.core.bus import Bus
+from services.core.settings import Settings
+from services.health import check, instance_is_ours
+from services.launcher import free_port
+from tests.conftest import bus_env
+
+
+@pytest.mark.bus
+def test_the_router_is_healthy_and_a_missing_service_is_named(bus_settings: Settings) -> None:
+    assert check(bus_settings.model_copy(update={"instance": "x"}), "router").healthy is False
+    ours = Settings(zenoh_connect=bus_settings.zenoh_connect)  # default host-pid instance
+    router = check(ours, "router")
+    assert router.healthy, router.reason
+    perception = check(ours, "perception", timeout_s=1.0)
+    assert not perception.healthy
+    assert "no perception token" in perception.reason and "router/" in perception.reason
+
+
+@pytest.mark.bus
+def test_a_token_from_another_host_does_not_count(bus_settings: Settings) -> None:
+    with Bus.connect(bus_settings.model_copy(update={"instance": "otherhost-12"})) as bus:
+        bus.declare_alive("control")
+        ours = Settings(zenoh_connect=bus_settings.zenoh_connect)
+        assert not check(ours, "control", timeout_s=1.0).healthy
+        named = bus_settings.model_copy(update={"instance": "otherhost-12"})
+        assert check(named, "control", timeout_s=1.0).healthy
+
+
+def test_instances_match_by_host_unless_one_is_set() -> None:
+    default = Settings()
+    host = default.instance.rsplit("-", 1)[0]
+    assert instance_is_ours(default, f"{host}-1")
+    assert not instance_is_ours(default, "elsewhere-1")
+    assert not instance_is_ours(Settings(instance="a"), f"{host}-1")
+
+
+def test_no_router_is_unhealthy_quickly_and_the_cli_exits_1() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    report = check(Settings(zenoh_connect=[endpoint]), "router", timeout_s=1.0)
+    assert not report.healthy and "cannot reach the router" in report.reason
+    done = subprocess.run(
+        [sys.executable, "-m", "services.cli", "health", "router", "--timeout", "1"],
+        env=bus_env(endpoint),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1 and "cannot reach the router" in done.stdout
+
+
+def test_an_unknown_service_is_a_usage_error() -> None:
+    with pytest.raises(ValueError, match="known: router"):
+        check(Settings(), "perceptoin")
