@@ -44,7 +44,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     NUMBA_CACHE_DIR=/var/cache/slr/numba \
     SLR_DATA_DIR=/data \
     SLR_API_HOST=0.0.0.0 \
-    SLR_ZENOH_LISTEN=tcp/0.0.0.0:7447
+    SLR_ZENOH_LISTEN=tcp/0.0.0.0:7447 \
+    SLR_HEALTH_FILE=/tmp/slr.health
 USER slr
 WORKDIR /home/slr
 # compile the renderer's numba kernels once, here, instead of in every simulator start

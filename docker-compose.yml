@@ -22,10 +22,14 @@ x-client-env: &client-env
   SLR_SIM_ID: ${SLR_SIM_ID:-sim0}
   SLR_LOG_LEVEL: ${SLR_LOG_LEVEL:-INFO}
 
+# Each service touches SLR_HEALTH_FILE (set in the image) every 2 s while the router shows its
+# liveliness token (analysis: and its API answers), so a check is a file age, not a new process.
+# `slr health SERVICE` asks the same question from outside, for people.
 x-healthcheck: &healthcheck
-  interval: 5s
-  timeout: 10s
-  retries: 6
+  test: ["CMD-SHELL", "find \"$$SLR_HEALTH_FILE\" -mmin -0.2 | grep -q ."]
+  interval: 3s
+  timeout: 3s
+  retries: 5
   start_period: 120s
 
 services:
@@ -38,9 +42,7 @@ services:
       SLR_LOG_LEVEL: ${SLR_LOG_LEVEL:-INFO}
     ports:
       - "${SLR_ROUTER_PORT:-7447}:7447"
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "slr", "health", "router"]
+    healthcheck: *healthcheck
 
   perception:
     <<: *slr
@@ -53,9 +55,7 @@ services:
     depends_on:
       router:
         condition: service_healthy
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "slr", "health", "perception"]
+    healthcheck: *healthcheck
 
   control:
     <<: *slr
@@ -67,9 +67,7 @@ services:
     depends_on:
       router:
         condition: service_healthy
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "slr", "health", "control"]
+    healthcheck: *healthcheck
 
   simulator:
     <<: *slr
@@ -88,9 +86,7 @@ services:
         condition: service_healthy
       control:
         condition: service_healthy
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "slr", "health", "simulator"]
+    healthcheck: *healthcheck
 
   analysis:
     <<: *slr
@@ -104,9 +100,7 @@ services:
     depends_on:
       router:
         condition: service_healthy
-    healthcheck:
-      <<: *healthcheck
-      test: ["CMD", "slr", "health", "analysis"]
+    healthcheck: *healthcheck
 
 volumes:
   slr-data:

@@ -1,18 +1,24 @@
-"""Is a service up? The check behind `slr health` and every container's healthcheck.
+"""Is a service up? `slr health` asks from outside; a beacon inside the service keeps a file fresh.
 
 A service is healthy when its liveliness token is on the bus, declared from this host (so a
 container's check speaks for that container's process, not a namesake elsewhere); analysis must
-also answer `GET /health` over HTTP.
+also answer `GET /health` over HTTP. With `SLR_HEALTH_FILE` set, each service runs a
+`HealthBeacon` that asks the router for its own token every few seconds and touches the file
+when it is there: a container's healthcheck is then a file age, not a new Python process (which
+costs ~0.5 s of CPU per check, on every container, every interval).
 """
 
 from __future__ import annotations
 
 import json
 import socket
+import threading
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from services.core.bus import Bus
 from services.core.settings import Settings
@@ -77,3 +83,55 @@ def check(settings: Settings, service: str, timeout_s: float = 3.0) -> HealthRep
         if not api.healthy:
             return api
     return HealthReport(True, f"{service} {', '.join(ours)} is on the bus")
+
+
+class HealthBeacon:
+    """Touches `path` every `period_s` while this process's own token is visible on the bus."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        service: str,
+        path: Path,
+        period_s: float = 2.0,
+        probe: Callable[[], HealthReport] | None = None,
+    ):
+        self.bus, self.service, self.path = bus, service, path
+        self.period_s, self.probe = period_s, probe
+        self.last: HealthReport = HealthReport(False, "not checked yet")
+        self._stop = threading.Event()
+        self.path.unlink(missing_ok=True)  # a file left by a previous run says nothing of this one
+        self._thread = threading.Thread(target=self._run, name=f"health-{service}", daemon=True)
+        self._thread.start()
+
+    def beat(self) -> HealthReport:
+        instance = self.bus.settings.instance
+        try:
+            tokens = self.bus.alive(timeout_s=min(1.0, self.period_s))
+        except Exception as err:  # a closing session: report, never crash the service
+            return HealthReport(False, f"bus error: {err}")
+        if {"service": self.service, "instance": instance} not in tokens:
+            return HealthReport(False, f"own token {self.service}/{instance} not on the bus")
+        return self.probe() if self.probe is not None else HealthReport(True, "token on the bus")
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.last = self.beat()
+            if self.last.healthy:
+                self.path.touch()
+            self._stop.wait(self.period_s)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=self.period_s + 2.0)
+        self.path.unlink(missing_ok=True)
+
+
+def start_beacon(bus: Bus, service: str) -> HealthBeacon | None:
+    """The beacon for `service` when SLR_HEALTH_FILE asks for one (analysis also probes HTTP)."""
+    path = bus.settings.health_file
+    if path is None:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    probe = (lambda: api_answers(bus.settings, 2.0)) if service == "analysis" else None
+    return HealthBeacon(bus, service, path, probe=probe)

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
 
 from services.core.bus import Bus
 from services.core.settings import Settings
-from services.health import check, instance_is_ours
+from services.health import HealthBeacon, HealthReport, check, instance_is_ours
 from services.launcher import free_port
 from tests.conftest import bus_env
 
@@ -60,3 +61,55 @@ def test_no_router_is_unhealthy_quickly_and_the_cli_exits_1() -> None:
 def test_an_unknown_service_is_a_usage_error() -> None:
     with pytest.raises(ValueError, match="known: router"):
         check(Settings(), "perceptoin")
+
+
+def wait_for(condition, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+@pytest.mark.bus
+def test_the_beacon_keeps_the_file_fresh_while_the_token_is_on_the_bus(
+    bus_settings: Settings, tmp_path
+) -> None:
+    health_file = tmp_path / "health" / "slr.health"
+    with Bus.connect(bus_settings.model_copy(update={"health_file": health_file})) as bus:
+        bus.declare_alive("perception")
+        assert wait_for(health_file.exists), "the beacon never touched its file"
+        first = health_file.stat().st_mtime
+        assert wait_for(lambda: health_file.stat().st_mtime > first), "the file went stale"
+    assert not health_file.exists(), "a closed service must not leave a fresh health file"
+
+
+@pytest.mark.bus
+def test_a_failing_probe_keeps_the_file_away(bus_settings: Settings, tmp_path) -> None:
+    health_file = tmp_path / "slr.health"
+    with Bus.connect(bus_settings) as bus:
+        bus.declare_alive("analysis")
+        beacon = HealthBeacon(
+            bus,
+            "analysis",
+            health_file,
+            period_s=0.2,
+            probe=lambda: HealthReport(False, "API down"),
+        )
+        try:
+            assert wait_for(lambda: beacon.last.reason == "API down")
+            assert not health_file.exists()
+        finally:
+            beacon.close()
+
+
+@pytest.mark.bus
+def test_without_a_token_the_beacon_says_so(bus_settings: Settings, tmp_path) -> None:
+    with Bus.connect(bus_settings) as bus:  # no declare_alive: no token
+        beacon = HealthBeacon(bus, "control", tmp_path / "h", period_s=0.2)
+        try:
+            assert wait_for(lambda: "not on the bus" in beacon.last.reason)
+            assert not (tmp_path / "h").exists()
+        finally:
+            beacon.close()

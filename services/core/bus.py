@@ -357,6 +357,11 @@ class Bus:
         )
         token = self.session.liveliness().declare_token(key)
         self._owned.append(token)
+        from services.health import start_beacon  # health builds on the bus
+
+        beacon = start_beacon(self, service or self.service)
+        if beacon is not None:
+            self._owned.append(beacon)
         return token
 
     def alive(self, timeout_s: float = 1.0) -> list[dict[str, str]]:

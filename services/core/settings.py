@@ -55,6 +55,8 @@ class Settings(BaseSettings):
     shipped_models: bool = True  # fall back to the checkpoints shipped with slr
     torch_threads: int = Field(default=1, ge=1)  # per pipeline process: they share the cores
     log_level: str = "INFO"
+    # a file each service touches while it is on the bus: the containers' healthcheck
+    health_file: Path | None = None
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")
     @classmethod
@@ -83,10 +85,10 @@ class Settings(BaseSettings):
             raise ValueError(f"{value!r} must be one key chunk: letters, digits, '_', '-', '.'")
         return value
 
-    @field_validator("data_dir")
+    @field_validator("data_dir", "health_file")
     @classmethod
-    def expand(cls, value: Path) -> Path:
-        return value.expanduser()
+    def expand(cls, value: Path | None) -> Path | None:
+        return value.expanduser() if value is not None else None
 
 
 @lru_cache

@@ -108,14 +108,18 @@ def test_a_killed_container_leaves_the_rest_running_and_rejoins_when_started(
     stack: Stack,
 ) -> None:
     others = tuple(s for s in SERVICES if s != "perception")
-    subprocess.run(["docker", "kill", stack.container("perception")], check=True)
+    subprocess.run(
+        ["docker", "kill", stack.container("perception")], check=True, capture_output=True
+    )
     time.sleep(3.0)
     assert all(running(stack, others).values()), running(stack, others)
     state = latest_state(stack)
     assert state is not None, "the simulator stopped publishing when perception died"
     assert state.driver == "expert", "without perception the expert must take over"
     started = time.monotonic()
-    subprocess.run(["docker", "start", stack.container("perception")], check=True)
+    subprocess.run(
+        ["docker", "start", stack.container("perception")], check=True, capture_output=True
+    )
     stack.record("perception restarted: loop resumes", wait_for_loop(stack, started))
     stack.wait_healthy()
 
@@ -132,7 +136,9 @@ def test_a_crashed_service_is_restarted_by_its_policy(stack: Stack) -> None:
 
 def test_a_restarted_router_is_rejoined_by_every_client(stack: Stack) -> None:
     started = time.monotonic()
-    subprocess.run(["docker", "restart", "-t", "5", stack.container("router")], check=True)
+    subprocess.run(
+        ["docker", "restart", "-t", "5", stack.container("router")], check=True, capture_output=True
+    )
     deadline = time.monotonic() + LOOP_TIMEOUT_S
     with stack.client() as client:
         while True:
