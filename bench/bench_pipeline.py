@@ -97,30 +97,41 @@ def store_with_models(root: Path) -> ModelStore:
     return store
 
 
-def in_process(store: ModelStore, inputs: list[Frame]) -> tuple[list[float], float]:
+IDLE_S = 0.002  # context row: the wait a live stage has before each frame
+
+
+def in_process(
+    store: ModelStore, inputs: list[Frame], idle_s: float = 0.0
+) -> tuple[list[float], float]:
     """The same two models in one process, with the thread count each service gets."""
     threads = torch.get_num_threads()
     torch.set_num_threads(Settings().torch_threads)
     try:
-        return plain_loop(store, inputs)
+        return plain_loop(store, inputs, idle_s)
     finally:
         torch.set_num_threads(threads)
 
 
-def plain_loop(store: ModelStore, inputs: list[Frame]) -> tuple[list[float], float]:
+def plain_loop(
+    store: ModelStore, inputs: list[Frame], idle_s: float = 0.0
+) -> tuple[list[float], float]:
+    """Frame -> steering back to back; with `idle_s`, the process sleeps that long before each
+    frame (latency is still timed from the frame on), as a live stage waits for its input."""
     perception, control = PerceptionRuntime(store, "paper"), ControlRuntime(store, "paper")
     for frame in inputs[:10]:
         control.process(perception.process(frame))
     latencies = []
     start = time.perf_counter()
     for frame in inputs:
+        if idle_s:
+            time.sleep(idle_s)
         t0 = time.perf_counter()
         control.process(perception.process(frame))
         latencies.append(time.perf_counter() - t0)
     return latencies, len(inputs) / (time.perf_counter() - start)
 
 
-def over_the_bus(root: Path, inputs: list[Frame]) -> tuple[list[float], float]:
+def over_the_bus(root: Path, inputs: list[Frame], offered_hz: float) -> tuple[list[float], float]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(
         os.environ,
@@ -163,29 +174,35 @@ def over_the_bus(root: Path, inputs: list[Frame]) -> tuple[list[float], float]:
                         if got.message.seq == frame.seq:
                             break
                     latencies.append(time.perf_counter() - t0)
-                return latencies, stream_rate(publisher, steering, inputs)
+                return latencies, stream_rate(publisher, steering, inputs, offered_hz)
         finally:
             for process in services:
                 stop_process(process)
 
 
-def stream_rate(publisher, steering, inputs: list[Frame], seconds: float = 5.0) -> float:
-    """Steering messages per second while frames stream in as fast as they are taken (the
-    stages keep the newest frame, so this is what the pipeline processes, not what it drops)."""
+def stream_rate(
+    publisher, steering, inputs: list[Frame], offered_hz: float, seconds: float = 5.0
+) -> float:
+    """Steering messages per second while frames stream in at `offered_hz`: twice what the
+    models sustain in one process, so a stage always finds a fresh frame waiting (it keeps only
+    the newest). Offering more only spends a core of this 2-core machine publishing and routing
+    frames the stages drop."""
     while steering.try_recv() is not None:
         pass
-    stop = time.monotonic() + seconds
     count, seq = 0, 10_000
+    period = 1.0 / offered_hz
     start = time.perf_counter()
-    while time.monotonic() < stop:
-        frame = inputs[seq % len(inputs)]
-        publisher.put(Frame(**{**{f: getattr(frame, f) for f in frame.__slots__}, "seq": seq}))
-        seq += 1
+    next_put, stop = start, start + seconds
+    while (now := time.perf_counter()) < stop:
+        if now >= next_put:
+            frame = inputs[seq % len(inputs)]
+            publisher.put(Frame(**{**{f: getattr(frame, f) for f in frame.__slots__}, "seq": seq}))
+            seq += 1
+            next_put += period
         while steering.try_recv() is not None:
             count += 1
-        time.sleep(0.001)
-    elapsed = time.perf_counter() - start
-    return count / elapsed
+        time.sleep(max(0.0, min(next_put - time.perf_counter(), 0.001)))
+    return count / (time.perf_counter() - start)
 
 
 def run() -> list[str]:
@@ -195,8 +212,9 @@ def run() -> list[str]:
         root = Path(tmp)
         store = store_with_models(root)
         local_lat, local_rate = in_process(store, inputs)
-        bus_lat, bus_rate = over_the_bus(root, inputs)
+        bus_lat, bus_rate = over_the_bus(root, inputs, offered_hz=2 * local_rate)
         local_lat2, local_rate2 = in_process(store, inputs)  # again: drift hits both alike
+        idle_lat, _ = in_process(store, inputs, idle_s=IDLE_S)
     local_lat += local_lat2
     local_rate = statistics.median([local_rate, local_rate2])
 
@@ -206,14 +224,25 @@ def run() -> list[str]:
     rows = [
         ["in one process", ms(local_lat, 50), ms(local_lat, 99), local_rate],
         ["over Zenoh (3 processes)", ms(bus_lat, 50), ms(bus_lat, 99), bus_rate],
+        [
+            f"context: in one process, idle {IDLE_S * 1e3:g} ms before each frame",
+            ms(idle_lat, 50),
+            ms(idle_lat, 99),
+            "—",
+        ],
     ]
     table(
         f"frame -> steering at 200x88: p50/p99 with one frame in flight ({FRAMES} frames); "
-        "frames/s on a 5 s stream (bus) or a plain loop (one process)",
+        "frames/s with frames offered at 2x the in-process rate for 5 s (bus) or a plain loop",
         ["path", "p50 ms", "p99 ms", "frames/s"],
         rows,
     )
     latency_ratio = ms(bus_lat, 50) / ms(local_lat, 50)
+    print(
+        "context: the idle row is the same models in one process, asleep before each frame as "
+        f"a live stage is; it takes {ms(idle_lat, 50) / ms(local_lat, 50):.2f}x the back-to-back "
+        "loop on this machine, without any bus"
+    )
     return [
         verdict(
             "pipeline latency p50 (bus / in-process)", latency_ratio, 1.1, higher_is_better=False
