@@ -23,9 +23,8 @@ test: install lint
 # docker compose for real: start a Docker engine if none runs (and stop only that one), build
 # the image from this checkout, bring the stack up, test REST, host subscribers and faults.
 compose-test: install
-	scripts/compose/engine.sh start
-	$(BIN)/pytest tests/compose -m compose -s; status=$$?; \
-	  scripts/compose/engine.sh stop; exit $$status
+	trap 'scripts/compose/engine.sh stop' EXIT; \
+	  scripts/compose/engine.sh start && $(BIN)/pytest tests/compose -m compose -s
 
 lint: install
 	$(BIN)/ruff check .

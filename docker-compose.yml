@@ -1,7 +1,8 @@
 # slr as five containers of one image: `docker compose up` (or docker-compose up).
 # The router's 7447 is published so tools on this host can subscribe (SLR_ZENOH_CONNECT=
-# tcp/127.0.0.1:7447 or zenoh-cli -e tcp/127.0.0.1:7447); the analysis API is on :8000.
-# Every SLR_* setting can be set in the shell or an .env file beside this one (README).
+# tcp/127.0.0.1:7447 or zenoh-cli --connect tcp/127.0.0.1:7447); the analysis API is on :8000.
+# Both bind to SLR_BIND (127.0.0.1: this host only; 0.0.0.0 opens them to the network).
+# The SLR_* settings below can be set in the shell or an .env file beside this one (README).
 
 x-slr: &slr
   image: ${SLR_IMAGE:-slr:latest}
@@ -13,6 +14,8 @@ x-slr: &slr
       BUILD_LABEL: ${SLR_BUILD_LABEL:-}
   restart: unless-stopped
   stop_grace_period: 10s
+  tmpfs:
+    - /tmp  # fresh on every start: a health file left by a killed process must not count
   volumes:
     - slr-data:/data
 
@@ -41,7 +44,7 @@ services:
       SLR_NAMESPACE: ${SLR_NAMESPACE:-slr}
       SLR_LOG_LEVEL: ${SLR_LOG_LEVEL:-INFO}
     ports:
-      - "${SLR_ROUTER_PORT:-7447}:7447"
+      - "${SLR_BIND:-127.0.0.1}:${SLR_ROUTER_PORT:-7447}:7447"
     healthcheck: *healthcheck
 
   perception:
@@ -51,6 +54,7 @@ services:
       <<: *client-env
       SLR_REMAPPING: ${SLR_REMAPPING:-paper}
       SLR_PERCEPTION_RECONSTRUCT: ${SLR_PERCEPTION_RECONSTRUCT:-true}
+      SLR_SHIPPED_MODELS: ${SLR_SHIPPED_MODELS:-true}
       SLR_TORCH_THREADS: ${SLR_TORCH_THREADS:-1}
     depends_on:
       router:
@@ -63,6 +67,7 @@ services:
     environment:
       <<: *client-env
       SLR_REMAPPING: ${SLR_REMAPPING:-paper}
+      SLR_SHIPPED_MODELS: ${SLR_SHIPPED_MODELS:-true}
       SLR_TORCH_THREADS: ${SLR_TORCH_THREADS:-1}
     depends_on:
       router:
@@ -81,6 +86,9 @@ services:
       SLR_SIM_RATE_HZ: ${SLR_SIM_RATE_HZ:-10}
       SLR_SIM_CLOSED_LOOP: ${SLR_SIM_CLOSED_LOOP:-true}
       SLR_SIM_STEER_TIMEOUT_S: ${SLR_SIM_STEER_TIMEOUT_S:-0.5}
+      SLR_SIM_SPEED_MPS: ${SLR_SIM_SPEED_MPS:-6}
+      SLR_SIM_EPISODE_FRAMES: ${SLR_SIM_EPISODE_FRAMES:-600}
+      SLR_SIM_DRIVER_WAIT_S: ${SLR_SIM_DRIVER_WAIT_S:-30}
     depends_on:
       perception:
         condition: service_healthy
@@ -94,9 +102,9 @@ services:
     environment:
       <<: *client-env
       SLR_API_HOST: 0.0.0.0
-      SLR_API_PORT: 8000
+      SLR_API_PORT: 8000  # inside the container; SLR_API_PORT on the host picks the published one
     ports:
-      - "${SLR_API_PORT:-8000}:8000"
+      - "${SLR_BIND:-127.0.0.1}:${SLR_API_PORT:-8000}:8000"
     depends_on:
       router:
         condition: service_healthy

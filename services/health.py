@@ -1,11 +1,11 @@
 """Is a service up? `slr health` asks from outside; a beacon inside the service keeps a file fresh.
 
-A service is healthy when its liveliness token is on the bus, declared from this host (so a
-container's check speaks for that container's process, not a namesake elsewhere); analysis must
-also answer `GET /health` over HTTP. With `SLR_HEALTH_FILE` set, each service runs a
-`HealthBeacon` that asks the router for its own token every few seconds and touches the file
-when it is there: a container's healthcheck is then a file age, not a new Python process (which
-costs ~0.5 s of CPU per check, on every container, every interval).
+A service is healthy when it is connected to the router and its liveliness token is on the bus,
+declared from this host (so a container's check speaks for that container's process, not a
+namesake elsewhere); analysis must also answer `GET /health` over HTTP. With `SLR_HEALTH_FILE`
+set, each service runs a `HealthBeacon` that checks its router session and asks for its own
+token every 2 s, and touches the file when both hold: a container's healthcheck is then a file
+age, not a new Python process (~0.5 s of CPU per check, on every container, every interval).
 """
 
 from __future__ import annotations
@@ -107,6 +107,12 @@ class HealthBeacon:
     def beat(self) -> HealthReport:
         instance = self.bus.settings.instance
         try:
+            # a client cut off from its router still answers its own liveliness query: so a
+            # client is healthy only while it holds a session with a router
+            if self.bus.settings.zenoh_mode == "client" and not list(
+                self.bus.session.info.routers_zid()
+            ):
+                return HealthReport(False, "no router connected")
             tokens = self.bus.alive(timeout_s=min(1.0, self.period_s))
         except Exception as err:  # a closing session: report, never crash the service
             return HealthReport(False, f"bus error: {err}")

@@ -11,7 +11,7 @@ import pytest
 from services.core.bus import Bus
 from services.core.settings import Settings
 from services.health import HealthBeacon, HealthReport, check, instance_is_ours
-from services.launcher import free_port
+from services.launcher import free_port, router_process
 from tests.conftest import bus_env
 
 
@@ -113,3 +113,22 @@ def test_without_a_token_the_beacon_says_so(bus_settings: Settings, tmp_path) ->
             assert not (tmp_path / "h").exists()
         finally:
             beacon.close()
+
+
+@pytest.mark.bus
+def test_a_client_cut_off_from_its_router_stops_touching_the_file(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    health_file = tmp_path / "slr.health"
+    settings = Settings(zenoh_connect=[endpoint], instance="cut-1", health_file=health_file)
+    with router_process(endpoint, bus_env(endpoint)):
+        bus = Bus.connect(settings)
+        bus.declare_alive("control")
+        assert wait_for(health_file.exists)
+    try:  # the router is gone; zenoh still answers the client's own token locally
+        beacon = bus.beacon
+        assert wait_for(lambda: beacon.last.reason == "no router connected")
+        touched = health_file.stat().st_mtime
+        time.sleep(2 * beacon.period_s + 0.5)
+        assert health_file.stat().st_mtime == touched, "a cut-off client kept its file fresh"
+    finally:
+        bus.close()

@@ -27,6 +27,7 @@ compose_available() { docker compose version >/dev/null 2>&1 || docker-compose v
 start() {
   if docker info >/dev/null 2>&1; then
     echo "engine.sh: using the running Docker engine" >&2
+    rm -f "$pidfile"  # left by an aborted run: that dockerd is not ours to stop
   else
     command -v dockerd >/dev/null 2>&1 || apt_install docker.io
     need_root "starting dockerd"
@@ -45,11 +46,15 @@ start() {
 stop() {
   [ -f "$pidfile" ] || { echo "engine.sh: the engine was running before; left alone" >&2; return; }
   pid=$(cat "$pidfile")
+  rm -f "$pidfile"
+  if [ "$(cat "/proc/$pid/comm" 2>/dev/null)" != dockerd ]; then
+    echo "engine.sh: pid $pid is no longer our dockerd; nothing to stop" >&2
+    return
+  fi
   echo "engine.sh: stopping the dockerd we started (pid $pid)" >&2
   kill "$pid" 2>/dev/null || true
   for _ in $(seq 1 30); do kill -0 "$pid" 2>/dev/null || break; sleep 1; done
   kill -9 "$pid" 2>/dev/null || true
-  rm -f "$pidfile"
 }
 
 case "${1:-}" in

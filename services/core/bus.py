@@ -252,6 +252,7 @@ class Bus:
         self.service = service
         self.malformed = MalformedCounter(service)
         self._owned: list[Any] = []
+        self.beacon: Any = None  # services.health.HealthBeacon, when SLR_HEALTH_FILE is set
 
     @classmethod
     def connect(cls, settings: Settings, service: str = "tool") -> Bus:
@@ -359,9 +360,9 @@ class Bus:
         self._owned.append(token)
         from services.health import start_beacon  # health builds on the bus
 
-        beacon = start_beacon(self, service or self.service)
-        if beacon is not None:
-            self._owned.append(beacon)
+        self.beacon = start_beacon(self, service or self.service)
+        if self.beacon is not None:
+            self._owned.append(self.beacon)
         return token
 
     def alive(self, timeout_s: float = 1.0) -> list[dict[str, str]]:

@@ -76,15 +76,16 @@ class Stack:
         return done.stdout
 
     def container(self, service: str) -> str:
-        found = self.run("ps", "-q", service).split()
+        found = self.run("ps", "--all", "-q", service).split()  # v2 lists running ones only
         assert found, f"no container for {service}"
         return found[0]
 
     def inspect(self, service: str) -> dict:
-        out = subprocess.run(
+        done = subprocess.run(
             ["docker", "inspect", self.container(service)], capture_output=True, text=True
         )
-        return json.loads(out.stdout)[0]
+        assert done.returncode == 0, f"docker inspect {service}: {done.stderr}"
+        return json.loads(done.stdout)[0]
 
     def health(self, service: str) -> str:
         state = self.inspect(service)["State"]
@@ -158,18 +159,22 @@ def stack() -> Iterator[Stack]:
     keep = os.environ.get("SLR_COMPOSE_KEEP_IMAGES")
     if keep:
         env["SLR_COMPOSE_KEEP_IMAGES"] = keep
-    base = script("base-image.sh", env)
-    torch_index = script("stage-build.sh", env)
-    stack = Stack(compose_command(), env, free_port(), free_port())
-    env.update(
-        SLR_IMAGE=IMAGE,
-        SLR_BUILD_LABEL=BUILD_LABEL,
-        SLR_BASE_IMAGE=base,
-        SLR_TORCH_INDEX_URL=torch_index,
-        SLR_ROUTER_PORT=str(stack.router_port),
-        SLR_API_PORT=str(stack.api_port),
-    )
+    router_port = free_port()
+    api_port = free_port()
+    while api_port == router_port:
+        api_port = free_port()
+    stack = Stack(compose_command(), env, router_port, api_port)
     try:
+        base = script("base-image.sh", env)
+        torch_index = script("stage-build.sh", env)
+        env.update(
+            SLR_IMAGE=IMAGE,
+            SLR_BUILD_LABEL=BUILD_LABEL,
+            SLR_BASE_IMAGE=base,
+            SLR_TORCH_INDEX_URL=torch_index,
+            SLR_ROUTER_PORT=str(stack.router_port),
+            SLR_API_PORT=str(stack.api_port),
+        )
         started = time.monotonic()
         stack.run("build", "router")  # one image serves all five services
         stack.record("image build", time.monotonic() - started)
@@ -182,7 +187,8 @@ def stack() -> Iterator[Stack]:
         if stack.timings:
             STATE.mkdir(parents=True, exist_ok=True)
             (STATE / "timings.json").write_text(json.dumps(stack.timings, indent=2) + "\n")
-        stack.run("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
+        down = stack.run("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
+        print(f"\n[compose] down:\n{down}", flush=True)
         if not keep:
             remove_built_images()
         remove_created()
