@@ -109,9 +109,7 @@ class HealthBeacon:
         try:
             # a client cut off from its router still answers its own liveliness query: so a
             # client is healthy only while it holds a session with a router
-            if self.bus.settings.zenoh_mode == "client" and not list(
-                self.bus.session.info.routers_zid()
-            ):
+            if self.bus.mode == "client" and not list(self.bus.session.info.routers_zid()):
                 return HealthReport(False, "no router connected")
             tokens = self.bus.alive(timeout_s=min(1.0, self.period_s))
         except Exception as err:  # a closing session: report, never crash the service

@@ -132,3 +132,12 @@ def test_a_client_cut_off_from_its_router_stops_touching_the_file(tmp_path) -> N
         assert health_file.stat().st_mtime == touched, "a cut-off client kept its file fresh"
     finally:
         bus.close()
+
+
+@pytest.mark.bus
+def test_the_router_service_keeps_its_health_file_fresh(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    health_file = tmp_path / "router.health"
+    env = bus_env(endpoint, SLR_HEALTH_FILE=str(health_file))
+    with router_process(endpoint, env):
+        assert wait_for(health_file.exists), "a router has no router above it and is healthy"

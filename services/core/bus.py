@@ -245,9 +245,16 @@ class Subscription:
 class Bus:
     """One Zenoh session plus the slr conventions: namespace, topics, codecs, liveliness."""
 
-    def __init__(self, session: zenoh.Session, settings: Settings, service: str = "tool"):
+    def __init__(
+        self,
+        session: zenoh.Session,
+        settings: Settings,
+        service: str = "tool",
+        mode: str | None = None,
+    ):
         self.session = session
         self.settings = settings
+        self.mode = mode or settings.zenoh_mode  # what the session was opened as
         self.namespace = settings.namespace
         self.service = service
         self.malformed = MalformedCounter(service)

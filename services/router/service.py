@@ -14,7 +14,7 @@ def main() -> None:
     log = configure_logging(settings, SERVICE)
     stop = shutdown_event()
     with open_session(settings, mode="router") as session:
-        bus = Bus(session, settings, SERVICE)
+        bus = Bus(session, settings, SERVICE, mode="router")
         bus.declare_alive()
         log.info("router %s listening on %s", session.zid(), ", ".join(settings.zenoh_listen))
         while not stop.wait(0.5):
