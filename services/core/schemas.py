@@ -144,16 +144,18 @@ def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dic
         if dtype is None:
             raise DecodeError("dtype", f"{name} has unsupported dtype {info.get('dtype')!r}")
         try:
-            shape = tuple(int(n) for n in info["shape"])
-            begin, end = (int(n) for n in info["data_offsets"])
+            shape = tuple(map(int, info["shape"]))
+            begin, end = map(int, info["data_offsets"])
         except (KeyError, TypeError, ValueError):
             raise DecodeError("garbage", f"tensor {name!r} has no valid shape") from None
-        if end - begin != dtype.itemsize * math.prod(shape) or begin < 0:
+        if (
+            end - begin != dtype.itemsize * math.prod(shape)
+            or begin < 0
+            or min(shape, default=0) < 0
+        ):
             raise DecodeError("garbage", f"tensor {name!r}: shape {shape} does not fit its bytes")
-        count = end - begin
-        tensors[name] = np.frombuffer(
-            payload, dtype=dtype, count=count // dtype.itemsize, offset=data_start + begin
-        ).reshape(shape)
+        # one call builds the shaped view (frombuffer + reshape cost twice as much)
+        tensors[name] = np.ndarray(shape, dtype, payload, data_start + begin)
     return tensors
 
 

@@ -252,3 +252,13 @@ def test_rejects_unsupported_dtypes_and_inconsistent_shapes():
     text = json.dumps(header).encode()
     forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
     assert_rejected(forged, "garbage", "does not fit")
+
+
+def test_rejects_negative_dimensions_whose_product_fits():
+    blob = bytearray(frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8)))
+    header_len = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + header_len])
+    header["semantic"]["shape"] = [-4, -4]  # (-4) * (-4) = 16 bytes: the size still matches
+    text = json.dumps(header).encode()
+    forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
+    assert_rejected(forged, "garbage", "does not fit")
