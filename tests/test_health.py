@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -115,10 +116,14 @@ def test_without_a_token_the_beacon_says_so(bus_settings: Settings, tmp_path) ->
             beacon.close()
 
 
+def endpoint_and_health_file(tmp_path) -> tuple[str, Path]:
+    """A free loopback endpoint for a router of the test's own, and where a beacon writes."""
+    return f"tcp/127.0.0.1:{free_port()}", tmp_path / "slr.health"
+
+
 @pytest.mark.bus
 def test_a_client_cut_off_from_its_router_stops_touching_the_file(tmp_path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    health_file = tmp_path / "slr.health"
+    endpoint, health_file = endpoint_and_health_file(tmp_path)
     settings = Settings(zenoh_connect=[endpoint], instance="cut-1", health_file=health_file)
     with router_process(endpoint, bus_env(endpoint)):
         bus = Bus.connect(settings)
@@ -136,8 +141,7 @@ def test_a_client_cut_off_from_its_router_stops_touching_the_file(tmp_path) -> N
 
 @pytest.mark.bus
 def test_the_router_service_keeps_its_health_file_fresh(tmp_path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    health_file = tmp_path / "router.health"
+    endpoint, health_file = endpoint_and_health_file(tmp_path)
     env = bus_env(endpoint, SLR_HEALTH_FILE=str(health_file))
     with router_process(endpoint, env):
         assert wait_for(health_file.exists), "a router has no router above it and is healthy"
