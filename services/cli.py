@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TypeVar
 
 import typer
 from rich.console import Console
@@ -18,6 +19,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+T = TypeVar("T")
 console = Console(highlight=False)
 errors = Console(stderr=True, highlight=False)
 
@@ -157,6 +159,13 @@ def progress_bar(total: int, description: str):
         console=errors,
         transient=False,
     )
+
+
+def with_percent_bar(description: str, work: Callable[[Callable[[float, str], None]], T]) -> T:
+    """Run `work(progress)` under a 0..100 % bar; `progress(fraction, message)` moves it."""
+    with progress_bar(100, description) as bar:
+        task = bar.add_task("percent", total=100)
+        return work(lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]))
 
 
 @app.command()
@@ -544,13 +553,7 @@ def study(
         "seed": seed,
         "dataset_path": str(data) if data else None,
     }
-    with progress_bar(100, kind) as bar:
-        task = bar.add_task("percent", total=100)
-        result = run_study(
-            request,
-            out,
-            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
-        )
+    result = with_percent_bar(kind, lambda progress: run_study(request, out, progress))
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"{kind}, preset {preset}")
     if study_kind == "label_removal":
@@ -591,14 +594,9 @@ def compare(
     if preset not in PRESETS or seeds < 1:
         raise fail(f"preset must be one of {', '.join(PRESETS)} and seeds >= 1", 2)
     request = {"preset": preset, "seeds": seeds, "dataset_path": str(data) if data else None}
-    with progress_bar(100, "Table II") as bar:
-        task = bar.add_task("percent", total=100)
-        result = run_comparison(
-            request,
-            table_,
-            out,
-            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
-        )
+    result = with_percent_bar(
+        "Table II", lambda progress: run_comparison(request, table_, out, progress)
+    )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"Table II: all labels vs {remapping} ({preset}, {seeds} seed(s))")
     for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane"):
@@ -628,14 +626,9 @@ def reproduce_command(
 
     if preset not in PRESETS:
         raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
-    with progress_bar(100, f"reproducing ({preset})") as bar:
-        task = bar.add_task("percent", total=100)
-        results = reproduce(
-            preset,
-            out,
-            seed,
-            lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]),
-        )
+    results = with_percent_bar(
+        f"reproducing ({preset})", lambda progress: reproduce(preset, out, seed, progress)
+    )
     console.print(
         f"wrote {out / 'report.md'} and {out / 'results.json'} in "
         f"{results['timings_s']['total']:.0f} s"

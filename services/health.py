@@ -111,10 +111,12 @@ class HealthBeacon:
             # client is healthy only while it holds a session with a router
             if self.bus.mode == "client" and not list(self.bus.session.info.routers_zid()):
                 return HealthReport(False, "no router connected")
-            tokens = self.bus.alive(timeout_s=min(1.0, self.period_s))
+            tokens = self.bus.alive(
+                timeout_s=min(1.0, self.period_s), service=self.service, instance=instance
+            )
         except Exception as err:  # a closing session: report, never crash the service
             return HealthReport(False, f"bus error: {err}")
-        if {"service": self.service, "instance": instance} not in tokens:
+        if not tokens:
             return HealthReport(False, f"own token {self.service}/{instance} not on the bus")
         return self.probe() if self.probe is not None else HealthReport(True, "token on the bus")
 

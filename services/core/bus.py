@@ -372,11 +372,11 @@ class Bus:
             self._owned.append(self.beacon)
         return token
 
-    def alive(self, timeout_s: float = 1.0) -> list[dict[str, str]]:
-        """Services whose liveliness tokens are visible now."""
+    def alive(self, timeout_s: float = 1.0, **parts: str) -> list[dict[str, str]]:
+        """Services whose liveliness tokens are visible now (only `service`/`instance` if given)."""
         found: set[tuple[str, str]] = set()
         for reply in self.session.liveliness().get(
-            ALIVE.wildcard(self.namespace), timeout=timeout_s
+            ALIVE.wildcard(self.namespace, **parts), timeout=timeout_s
         ):
             if reply.ok is not None:
                 parts = ALIVE.match(self.namespace, str(reply.ok.key_expr))

@@ -131,23 +131,25 @@ def remove_built_images() -> None:
         subprocess.run(["docker", "rmi", "-f", *ids], capture_output=True)
 
 
-def remove_created() -> None:
-    """Undo what the scripts noted: the debootstrapped base image and staged build files."""
+def remove_created(keep_images: bool) -> None:
+    """Undo what the scripts noted: staged build files always, the images they made (a
+    debootstrapped or pulled base) unless they are kept for the next run."""
     created = STATE / "created"
     if not created.exists():
         return
-    keep_images = os.environ.get("SLR_COMPOSE_KEEP_IMAGES") == "1"
+    kept = []
     for line in created.read_text().splitlines():
         kind, _, what = line.partition(" ")
-        if kind == "image" and not keep_images:
-            subprocess.run(["docker", "rmi", "-f", what], capture_output=True)
-        elif kind == "file":
+        if kind == "file":
             (REPO / what).unlink(missing_ok=True)
-    if not keep_images:
+        elif keep_images:
+            kept.append(line)
+        else:
+            subprocess.run(["docker", "rmi", "-f", what], capture_output=True)
+    if kept:
+        created.write_text("".join(f"{line}\n" for line in kept))
+    else:
         created.unlink()
-    else:  # the base image stays for the next run; the staged files are gone either way
-        images = [line for line in created.read_text().splitlines() if line.startswith("image ")]
-        created.write_text("".join(f"{line}\n" for line in images))
 
 
 @pytest.fixture(scope="session")
@@ -156,9 +158,7 @@ def stack() -> Iterator[Stack]:
         pytest.fail("no Docker engine answers; run `make compose-test`, which starts one")
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}
     env["SLR_COMPOSE_STATE"] = str(STATE)
-    keep = os.environ.get("SLR_COMPOSE_KEEP_IMAGES")
-    if keep:
-        env["SLR_COMPOSE_KEEP_IMAGES"] = keep
+    keep = os.environ.get("SLR_COMPOSE_KEEP_IMAGES") == "1"
     router_port = free_port()
     api_port = free_port()
     while api_port == router_port:
@@ -191,4 +191,4 @@ def stack() -> Iterator[Stack]:
         print(f"\n[compose] down:\n{down}", flush=True)
         if not keep:
             remove_built_images()
-        remove_created()
+        remove_created(keep)
