@@ -379,9 +379,9 @@ class Bus:
             ALIVE.wildcard(self.namespace, **parts), timeout=timeout_s
         ):
             if reply.ok is not None:
-                parts = ALIVE.match(self.namespace, str(reply.ok.key_expr))
-                if parts:
-                    found.add((parts["service"], parts["instance"]))
+                token = ALIVE.match(self.namespace, str(reply.ok.key_expr))
+                if token:
+                    found.add((token["service"], token["instance"]))
         return [{"service": s, "instance": i} for s, i in sorted(found)]
 
     def close(self) -> None:
