@@ -24,8 +24,8 @@ from services.launcher import free_port, router_process
 
 SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messages per round)
 # raw: one prebuilt payload put again and again (transport alone, the baseline);
-# raw-copy: the pixels copied into fresh bytes per message, no header and no decoding (the least
-# any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
+# raw-copy: the pixels copied into a reused buffer per message, no header and no decoding (the
+# least any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
 MODES = ("raw", "raw-copy", "frame")
 ROUNDS = 7
 
@@ -104,9 +104,14 @@ def one_round(endpoint: str, h: int, w: int, count: int, mode: str) -> dict:
                     base = frames[seq % 4]
                     publisher.put(dataclasses.replace(base, seq=seq))
             elif mode == "raw-copy":
+                buffer = bytearray(frames[0].rgb.nbytes + frames[0].semantic.nbytes)
+                split = frames[0].rgb.nbytes
                 for seq in range(count):
                     base = frames[seq % 4]
-                    publisher.put_raw(b"".join((base.rgb.data, base.semantic.data)))
+                    with memoryview(buffer) as view:
+                        view[:split] = memoryview(base.rgb).cast("B")
+                        view[split:] = memoryview(base.semantic).cast("B")
+                    publisher.put_raw(buffer)
             else:
                 payload = frames[0].encode()  # same size as a Frame, no encoding work
                 for _ in range(count):

@@ -21,7 +21,7 @@ from typing import Any
 
 import zenoh
 
-from services.core.schemas import CODECS, DecodeError, codec_for, decode
+from services.core.schemas import ARRAY_MESSAGES, CODECS, DecodeError, codec_for, decode
 from services.core.settings import Settings
 from services.core.topics import ALIVE, Delivery, Topic
 
@@ -95,17 +95,24 @@ class Publisher:
         self.topic = topic
         self.schema = schema
         self.key = str(publisher.key_expr)
+        # array messages are written into one reused buffer (zenoh copies it at put): a fresh
+        # payload per message costs page faults, ~1 ms per 800x600 Frame (bench_wire)
+        self._buffer = bytearray()
+        self._buffer_lock = threading.Lock()
 
     def put(self, message: Any) -> None:
         schema = type(message).SCHEMA
-        if self.schema is None:  # an untyped key: name the schema on each sample
-            self._publisher.put(message.encode(), encoding=codec_for(message).encoding)
-        elif schema != self.schema:
+        if self.schema is not None and schema != self.schema:
             raise TypeError(f"{self.key} carries {self.schema}, not {schema}")
-        else:  # the publisher was declared with this schema's encoding
-            self._publisher.put(message.encode())
+        # an untyped key names the schema on each sample; a typed one was declared with it
+        encoding = codec_for(message).encoding if self.schema is None else None
+        if isinstance(message, ARRAY_MESSAGES):
+            with self._buffer_lock:
+                self.put_raw(message.encode(self._buffer), encoding)
+        else:
+            self.put_raw(message.encode(), encoding)
 
-    def put_raw(self, payload: bytes, encoding: str | None = None) -> None:
+    def put_raw(self, payload: bytes | bytearray, encoding: str | None = None) -> None:
         """Publish bytes as they are (benchmarks and fault-injection tests); without an
         encoding the sample carries the publisher's."""
         if encoding is None:

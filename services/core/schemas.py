@@ -87,7 +87,12 @@ DTYPES = {
 NUMPY_DTYPES = {code: dtype for dtype, code in DTYPES.items()}
 
 
-def pack_safetensors(tensors: dict[str, np.ndarray], metadata: dict[str, str]) -> bytes:
+def pack_safetensors(
+    tensors: dict[str, np.ndarray], metadata: dict[str, str], out: bytearray | None = None
+) -> bytes | bytearray:
+    """The safetensors bytes; with `out`, written into that buffer (resized to fit) and returned:
+    a publisher reuses one buffer per stream, because a fresh megabyte-sized payload per message
+    costs page faults that dwarf the copy itself (~1 ms per 800x600 Frame, bench_wire)."""
     header: dict[str, Any] = {"__metadata__": metadata}
     offset = 0
     arrays = []
@@ -102,7 +107,21 @@ def pack_safetensors(tensors: dict[str, np.ndarray], metadata: dict[str, str]) -
         arrays.append(memoryview(array).cast("B"))
     head = orjson.dumps(header)
     head += b" " * (-len(head) % 8)  # keep tensor data 8-byte aligned, as safetensors does
-    return b"".join([len(head).to_bytes(8, "little"), head, *arrays])
+    prefix = len(head).to_bytes(8, "little") + head
+    if out is None:
+        return b"".join([prefix, *arrays])
+    total = len(prefix) + offset
+    if len(out) > total:
+        del out[total:]
+    elif len(out) < total:
+        out.extend(bytes(total - len(out)))
+    with memoryview(out) as view:
+        view[: len(prefix)] = prefix
+        position = len(prefix)
+        for data in arrays:
+            view[position : position + len(data)] = data
+            position += len(data)
+    return out
 
 
 def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, dict], int]:
@@ -290,7 +309,7 @@ class Frame:
         "episode",
     )
 
-    def encode(self) -> bytes:
+    def encode(self, out: bytearray | None = None) -> bytes | bytearray:
         metadata = {"schema": self.SCHEMA, "camera": self.camera.to_json()}
         metadata.update({k: as_text(getattr(self, k)) for k in self.SCALARS})
         return pack_safetensors(
@@ -299,6 +318,7 @@ class Frame:
                 "semantic": self.semantic.astype(np.uint8, copy=False),
             },
             metadata,
+            out,
         )
 
     @classmethod
@@ -359,7 +379,7 @@ class Latent:
     semantic: np.ndarray | None = None  # (H, W) uint8 in the remapping's compact ids
     steer_expert: float = 0.0  # passed through from the frame, for evaluation
 
-    def encode(self) -> bytes:
+    def encode(self, out: bytearray | None = None) -> bytes | bytearray:
         tensors = {"latent": np.ascontiguousarray(self.latent, dtype=np.float32)}
         if self.semantic is not None:
             tensors["semantic"] = np.ascontiguousarray(self.semantic, dtype=np.uint8)
@@ -373,7 +393,7 @@ class Latent:
             "num_classes": str(self.num_classes),
             "steer_expert": as_text(float(self.steer_expert)),
         }
-        return pack_safetensors(tensors, metadata)
+        return pack_safetensors(tensors, metadata, out)
 
     @classmethod
     def decode(cls, payload: bytes) -> Latent:
@@ -562,6 +582,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     RemapCommand,
     RemapReply,
 )
+ARRAY_MESSAGES = (Frame, Latent)  # safetensors payloads, encodable into a reused buffer
 CODECS: dict[str, Codec] = {
     t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in (Frame, Latent) else JSON, t.decode)
     for t in MESSAGE_TYPES
