@@ -5,7 +5,7 @@ Goal (issue 2): the schema keeps at least 0.8 of raw throughput between two proc
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import json
 import os
 import statistics
@@ -27,14 +27,25 @@ SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messag
 # raw-copy: the pixels copied into a reused buffer per message, no header and no decoding (the
 # least any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
 MODES = ("raw", "raw-copy", "frame")
-ROUNDS = 7
+ROUNDS = 5
 
 
-def sample_frame(h: int, w: int, seq: int = 0) -> Frame:
-    rng = np.random.default_rng(seq)
+def sample_pixels(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return (
+        rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+        rng.integers(0, 13, (h, w), dtype=np.uint8),
+    )
+
+
+def sample_frame(
+    h: int, w: int, seq: int = 0, pixels: tuple[np.ndarray, np.ndarray] | None = None
+) -> Frame:
+    """A Frame built the way the simulator builds one, from its pixels and this instant."""
+    rgb, semantic = pixels or sample_pixels(h, w, seq)
     return Frame(
-        rgb=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
-        semantic=rng.integers(0, 13, (h, w), dtype=np.uint8),
+        rgb=rgb,
+        semantic=semantic,
         sim="bench",
         seq=seq,
         sim_time_s=seq * 0.1,
@@ -43,8 +54,13 @@ def sample_frame(h: int, w: int, seq: int = 0) -> Frame:
         speed_mps=5.0,
         weather=1,
         town="Town01",
-        camera=Camera(width=w, height=h),
+        camera=camera_of(w, h),
     )
+
+
+@functools.lru_cache
+def camera_of(w: int, h: int) -> Camera:  # one camera per stream, as in the simulator
+    return Camera(width=w, height=h)
 
 
 def codec_rows() -> list[list[object]]:
@@ -98,11 +114,11 @@ def one_round(endpoint: str, h: int, w: int, count: int, mode: str) -> dict:
             while not publisher.has_subscribers:
                 time.sleep(0.02)
             time.sleep(0.3)
-            frames = [sample_frame(h, w, seq) for seq in range(4)]
-            if mode == "frame":
+            pixels = [sample_pixels(h, w, seed) for seed in range(4)]
+            frames = [sample_frame(h, w, seq, pixels[seq]) for seq in range(4)]
+            if mode == "frame":  # a new message per frame, as a live publisher makes
                 for seq in range(count):
-                    base = frames[seq % 4]
-                    publisher.put(dataclasses.replace(base, seq=seq))
+                    publisher.put(sample_frame(h, w, seq, pixels[seq % 4]))
             elif mode == "raw-copy":
                 buffer = bytearray(frames[0].rgb.nbytes + frames[0].semantic.nbytes)
                 split = frames[0].rgb.nbytes

@@ -95,8 +95,8 @@ class Publisher:
         self.topic = topic
         self.schema = schema
         self.key = str(publisher.key_expr)
-        # array messages are written into one reused buffer (zenoh copies it at put): a fresh
-        # payload per message costs page faults, ~1 ms per 800x600 Frame (bench_wire)
+        # large array messages are written into one reused buffer (zenoh copies it at put): a
+        # fresh megabyte payload per message costs page faults, ~1 ms per 800x600 Frame
         self._buffer = bytearray()
         self._buffer_lock = threading.Lock()
 

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from functools import lru_cache
+from operator import index
 from typing import Any, ClassVar, Literal
 
 import numpy as np
@@ -87,30 +88,55 @@ DTYPES = {
 NUMPY_DTYPES = {code: dtype for dtype, code in DTYPES.items()}
 
 
+TensorSlot = tuple[str, np.dtype, tuple[int, ...], int]  # name, dtype, shape, first data byte
+METADATA_OPEN = b'{"__metadata__":'
+REUSED_BUFFER_MIN_BYTES = 256 * 1024  # below this, malloc reuses freed blocks: no faults
+
+
+@dataclass(frozen=True)
+class TensorTable:
+    """The tensor entries of a header as `pack_safetensors` writes them, for one layout."""
+
+    ending: bytes  # the JSON members after the metadata and the closing brace
+    slots: tuple[TensorSlot, ...]
+    data_bytes: int
+
+
+@lru_cache(maxsize=256)
+def tensor_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> TensorTable:
+    """The table of one layout of (name, dtype, shape): a stream's layout never changes, so
+    each is built once."""
+    members, slots, offset = [], [], 0
+    for name, dtype, shape in layout:
+        nbytes = dtype.itemsize * math.prod(shape)
+        entry = {
+            "dtype": DTYPES[dtype],
+            "shape": list(shape),
+            "data_offsets": [offset, offset + nbytes],
+        }
+        members.append(b"," + orjson.dumps(name) + b":" + orjson.dumps(entry))
+        slots.append((name, dtype, shape, offset))
+        offset += nbytes
+    return TensorTable(b"".join(members) + b"}", tuple(slots), offset)
+
+
 def pack_safetensors(
     tensors: dict[str, np.ndarray], metadata: dict[str, str], out: bytearray | None = None
 ) -> bytes | bytearray:
-    """The safetensors bytes; with `out`, written into that buffer (resized to fit) and returned:
-    a publisher reuses one buffer per stream, because a fresh megabyte-sized payload per message
-    costs page faults that dwarf the copy itself (~1 ms per 800x600 Frame, bench_wire)."""
-    header: dict[str, Any] = {"__metadata__": metadata}
-    offset = 0
-    arrays = []
-    for name, array in tensors.items():
-        array = np.ascontiguousarray(array)
-        header[name] = {
-            "dtype": DTYPES[array.dtype],
-            "shape": list(array.shape),
-            "data_offsets": [offset, offset + array.nbytes],
-        }
-        offset += array.nbytes
-        arrays.append(memoryview(array).cast("B"))
-    head = orjson.dumps(header)
+    """The safetensors bytes; with `out`, large ones are written into that buffer (resized to
+    fit) and it is returned: a publisher reuses one buffer per stream, because a fresh
+    megabyte-sized payload per message costs page faults that dwarf the copy itself (~1 ms per
+    800x600 Frame, bench_wire). Small ones are joined fresh, which is faster there."""
+    arrays = {name: np.ascontiguousarray(array) for name, array in tensors.items()}
+    table = tensor_table(tuple((name, a.dtype, a.shape) for name, a in arrays.items()))
+    remember_table(table)
+    head = METADATA_OPEN + orjson.dumps(metadata) + table.ending
     head += b" " * (-len(head) % 8)  # keep tensor data 8-byte aligned, as safetensors does
+    data = [memoryview(array).cast("B") for array in arrays.values()]
     prefix = len(head).to_bytes(8, "little") + head
-    if out is None:
-        return b"".join([prefix, *arrays])
-    total = len(prefix) + offset
+    total = len(prefix) + table.data_bytes
+    if out is None or total < REUSED_BUFFER_MIN_BYTES:
+        return b"".join([prefix, *data])
     if len(out) > total:
         del out[total:]
     elif len(out) < total:
@@ -118,9 +144,9 @@ def pack_safetensors(
     with memoryview(out) as view:
         view[: len(prefix)] = prefix
         position = len(prefix)
-        for data in arrays:
-            view[position : position + len(data)] = data
-            position += len(data)
+        for chunk in data:
+            view[position : position + len(chunk)] = chunk
+            position += len(chunk)
     return out
 
 
@@ -176,6 +202,89 @@ def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dic
         # one call builds the shaped view (frombuffer + reshape cost twice as much)
         tensors[name] = np.ndarray(shape, dtype, payload, data_start + begin)
     return tensors
+
+
+# Tables of headers this process wrote or decoded: a stream's table never changes, so a header
+# that ends with a known one needs only its metadata parsed. The tuple is replaced whole, never
+# mutated, so threads read it without a lock.
+_known_tables: tuple[TensorTable, ...] = ()
+KNOWN_TABLES_MAX = 16
+
+
+def remember_table(table: TensorTable) -> None:
+    global _known_tables
+    if table not in _known_tables:
+        kept = _known_tables if len(_known_tables) < KNOWN_TABLES_MAX else ()
+        _known_tables = (table, *kept)
+
+
+def unpack_safetensors(payload: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+    """(metadata, read-only zero-copy views of every tensor), with every check of
+    `read_safetensors_header` and `load_tensors`, which decide wherever the fast path does not
+    apply."""
+    fast = unpack_known_table(payload)
+    if fast is not None:
+        return fast
+    metadata, table, data_start = read_safetensors_header(payload)
+    tensors = load_tensors(payload, table, data_start)
+    learn_table(payload, tensors)
+    return metadata, tensors
+
+
+def header_end(payload: bytes) -> int | None:
+    """Index past the header's closing brace, when the 8-byte length fits the payload and only
+    padding spaces follow the brace; else None."""
+    if len(payload) < 8:
+        return None
+    header_len = int.from_bytes(payload[:8], "little")
+    stop = 8 + header_len
+    if header_len > MAX_HEADER_BYTES or stop > len(payload):
+        return None
+    end = payload.rfind(b"}", 8, stop) + 1
+    if end == 0 or payload.count(b" ", end, stop) != stop - end:
+        return None
+    return end
+
+
+def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]] | None:
+    """A header `{"__metadata__": {...}<a known table>}` read by parsing only the metadata: the
+    same result as the full reader gives for such a header; None for any other."""
+    if not _known_tables or not payload.startswith(METADATA_OPEN, 8):
+        return None
+    end = header_end(payload)
+    if end is None:
+        return None
+    table = next((t for t in _known_tables if payload.endswith(t.ending, 8, end)), None)
+    if table is None:
+        return None
+    data_start = 8 + int.from_bytes(payload[:8], "little")
+    if table.data_bytes > len(payload) - data_start:
+        return None  # truncated: the full reader says so
+    try:
+        metadata = orjson.loads(
+            memoryview(payload)[8 + len(METADATA_OPEN) : end - len(table.ending)]
+        )
+    except orjson.JSONDecodeError:
+        return None
+    if not isinstance(metadata, dict):
+        return None
+    tensors = {
+        name: np.ndarray(shape, dtype, payload, data_start + begin)
+        for name, dtype, shape, begin in table.slots
+    }
+    return metadata, tensors
+
+
+def learn_table(payload: bytes, tensors: dict[str, np.ndarray]) -> None:
+    """Remember a decoded header's table when it is written as `pack_safetensors` writes one:
+    tensors back to back in table order, the table last (what other slr processes send)."""
+    layout = tuple((name, array.dtype, array.shape) for name, array in tensors.items())
+    if any(dtype not in DTYPES for _, dtype, _ in layout):
+        return
+    table = tensor_table(layout)
+    end = header_end(payload)
+    if end is not None and payload.endswith(table.ending, 8, end):
+        remember_table(table)
 
 
 def expect_array(
@@ -310,8 +419,24 @@ class Frame:
     )
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
-        metadata = {"schema": self.SCHEMA, "camera": self.camera.to_json()}
-        metadata.update({k: as_text(getattr(self, k)) for k in self.SCALARS})
+        # one literal, each scalar converted by its field's type: numpy scalars (np.float64's
+        # repr is 'np.float64(0.1)') encode like Python numbers
+        metadata = {
+            "schema": self.SCHEMA,
+            "camera": self.camera.to_json(),
+            "sim": str(self.sim),
+            "seq": str(index(self.seq)),
+            "sim_time_s": repr(float(self.sim_time_s)),
+            "steer_expert": repr(float(self.steer_expert)),
+            "steer_applied": repr(float(self.steer_applied)),
+            "speed_mps": repr(float(self.speed_mps)),
+            "weather": str(index(self.weather)),
+            "town": str(self.town),
+            "pose_x_m": repr(float(self.pose_x_m)),
+            "pose_y_m": repr(float(self.pose_y_m)),
+            "pose_yaw_rad": repr(float(self.pose_yaw_rad)),
+            "episode": str(index(self.episode)),
+        }
         return pack_safetensors(
             {
                 "rgb": self.rgb.astype(np.uint8, copy=False),
@@ -323,10 +448,8 @@ class Frame:
 
     @classmethod
     def decode(cls, payload: bytes) -> Frame:
-        metadata, table, data_start = read_safetensors_header(payload)
+        metadata, tensors = unpack_safetensors(payload)
         check_schema(metadata.get("schema"), cls.SCHEMA)
-        meta = Meta(metadata)
-        tensors = load_tensors(payload, table, data_start)
         rgb = expect_array(tensors, "rgb", np.uint8, 3)
         semantic = expect_array(tensors, "semantic", np.uint8, 2)
         if rgb.shape[2] != 3:
@@ -336,21 +459,56 @@ class Frame:
                 "size_mismatch", f"rgb is {rgb.shape[:2]} but semantic is {semantic.shape}"
             )
         check_label_range(semantic, NUM_CARLA_LABELS)
+        try:  # the common case in plain conversions, at camera rates
+            frame = cls.from_plain_metadata(rgb, semantic, metadata)
+        except (KeyError, TypeError, ValueError):  # the precise reader names what is wrong
+            frame = cls.from_metadata(rgb, semantic, Meta(metadata))
+        check_steer("steer_expert", frame.steer_expert)
+        check_steer("steer_applied", frame.steer_applied)
+        return frame
+
+    @classmethod
+    def from_plain_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, m: dict) -> Frame:
+        """What `from_metadata` returns, where every field is a well-formed string (or absent)."""
+        sim, town, camera = m["sim"], m.get("town", ""), m.get("camera")
+        if type(sim) is not str or type(town) is not str:
+            raise TypeError("not text")
+        get = m.get
+        return cls(
+            rgb,
+            semantic,
+            sim,
+            int(m["seq"]),
+            float(m["sim_time_s"]),
+            float(get("steer_expert", 0.0)),
+            float(get("steer_applied", 0.0)),
+            float(get("speed_mps", 0.0)),
+            int(get("weather", 1)),
+            town,
+            float(get("pose_x_m", 0.0)),
+            float(get("pose_y_m", 0.0)),
+            float(get("pose_yaw_rad", 0.0)),
+            Camera() if camera is None else Camera.from_json(camera),
+            int(get("episode", 0)),
+        )
+
+    @classmethod
+    def from_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, meta: Meta) -> Frame:
         return cls(
             rgb=rgb,
             semantic=semantic,
             sim=meta.text("sim"),
             seq=meta.integer("seq"),
             sim_time_s=meta.number("sim_time_s"),
-            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
-            steer_applied=check_steer("steer_applied", meta.number("steer_applied", 0.0)),
+            steer_expert=meta.number("steer_expert", 0.0),
+            steer_applied=meta.number("steer_applied", 0.0),
             speed_mps=meta.number("speed_mps", 0.0),
             weather=meta.integer("weather", 1),
             town=meta.text("town", ""),
             pose_x_m=meta.number("pose_x_m", 0.0),
             pose_y_m=meta.number("pose_y_m", 0.0),
             pose_yaw_rad=meta.number("pose_yaw_rad", 0.0),
-            camera=Camera.from_json(metadata["camera"]) if "camera" in metadata else Camera(),
+            camera=Camera.from_json(meta.text("camera")) if "camera" in meta.metadata else Camera(),
             episode=meta.integer("episode", 0),
         )
 
@@ -397,10 +555,9 @@ class Latent:
 
     @classmethod
     def decode(cls, payload: bytes) -> Latent:
-        metadata, table, data_start = read_safetensors_header(payload)
+        metadata, tensors = unpack_safetensors(payload)
         check_schema(metadata.get("schema"), cls.SCHEMA)
         meta = Meta(metadata)
-        tensors = load_tensors(payload, table, data_start)
         latent = expect_array(tensors, "latent", np.float32, 1)
         if not np.isfinite(latent).all():
             raise DecodeError("nan", "latent holds NaN or infinite values")

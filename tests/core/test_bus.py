@@ -159,3 +159,33 @@ def test_publisher_refuses_the_wrong_schema(bus_settings):
         )
         with pytest.raises(TypeError, match="slr.Steering/1"):
             publisher.put(frame)
+
+
+def test_a_reused_publish_buffer_never_mixes_messages(bus_settings):
+    """Large frames are encoded into one buffer per publisher; each sample keeps its own bytes,
+    also when the size changes from one message to the next."""
+    sizes = [(600, 800), (480, 640), (600, 800), (88, 200), (600, 800)]
+    sent = [
+        Frame(
+            rgb=np.full((h, w, 3), index, np.uint8),
+            semantic=np.full((h, w), index % 13, np.uint8),
+            sim="sim0",
+            seq=index,
+            sim_time_s=index,
+        )
+        for index, (h, w) in enumerate(sizes)
+    ]
+    with Bus.connect(bus_settings, "pytest") as bus:
+        inbox = bus.subscribe(FRAME, delivery=Delivery.RELIABLE, sim="sim0")
+        publisher = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim="sim0")
+        deadline = time.monotonic() + 10
+        while not publisher.has_subscribers and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for frame in sent:
+            publisher.put(frame)
+        got = [inbox.recv(timeout=10) for _ in sent]
+    for frame, received in zip(sent, got, strict=True):
+        assert received is not None
+        assert received.message.seq == frame.seq
+        assert np.array_equal(received.message.rgb, frame.rgb)
+        assert np.array_equal(received.message.semantic, frame.semantic)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
+from services.core import schemas
 from services.core.schemas import (
     CODECS,
     Camera,
@@ -15,8 +16,21 @@ from services.core.schemas import (
     Latent,
     Steering,
     decode,
+    load_tensors,
+    read_safetensors_header,
     schema_of_encoding,
+    unpack_known_table,
 )
+
+
+@pytest.fixture(autouse=True, params=["full reader", "known tables"])
+def header_reader(request, monkeypatch):
+    """Every test runs twice: with each header parsed in full, and with the tables of encoded
+    and decoded headers remembered, so the metadata-only reader gets every payload first."""
+    monkeypatch.setattr(schemas, "_known_tables", ())
+    if request.param == "full reader":
+        monkeypatch.setattr(schemas, "remember_table", lambda table: None)
+    return request.param
 
 
 def make_frame(h: int = 88, w: int = 200, seq: int = 7) -> Frame:
@@ -262,3 +276,93 @@ def test_rejects_negative_dimensions_whose_product_fits():
     text = json.dumps(header).encode()
     forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
     assert_rejected(forged, "garbage", "does not fit")
+
+
+def full_read(payload: bytes):
+    metadata, table, data_start = read_safetensors_header(payload)
+    return metadata, load_tensors(payload, table, data_start)
+
+
+def test_known_tables_read_like_the_full_reader(header_reader):
+    latent = Latent(
+        latent=np.arange(64, dtype=np.float32),
+        sim="s",
+        seq=3,
+        sim_time_s=0.3,
+        model="m",
+        remapping="paper",
+        num_classes=7,
+        semantic=np.full((88, 200), 6, np.uint8),
+    )
+    blobs = [make_frame().encode(), make_frame(600, 800).encode(), latent.encode()]
+    blobs.append(frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8)))
+    decode(blobs[-1])  # a header from the safetensors library: learnt once decoded
+    for blob in blobs:
+        fast = unpack_known_table(blob)
+        assert (fast is not None) == (header_reader == "known tables")
+        if fast is not None:
+            metadata, tensors = full_read(blob)
+            assert fast[0] == metadata and fast[1].keys() == tensors.keys()
+            for name, array in tensors.items():
+                assert fast[1][name].dtype == array.dtype and np.array_equal(fast[1][name], array)
+                assert not fast[1][name].flags.writeable
+
+
+def forge(blob: bytes, header: bytes) -> bytes:
+    """`blob` with another header before the same data bytes."""
+    header_len = int.from_bytes(blob[:8], "little")
+    return len(header).to_bytes(8, "little") + header + blob[8 + header_len :]
+
+
+def test_headers_that_only_end_like_a_known_table_are_read_in_full():
+    blob = make_frame().encode()
+    decode(blob)
+    header = blob[8 : 8 + int.from_bytes(blob[:8], "little")].rstrip(b" ")
+    table = header[header.index(b',"rgb"') :]
+    metadata = header[len(b'{"__metadata__":') : -len(table)]
+    cases = {
+        # a second object before the table: not one metadata object
+        "garbage": forge(blob, b'{"__metadata__":' + metadata + b',"x":{}' + table),
+        # bytes after the closing brace that are not padding
+        "garbage ": forge(blob, header + b"x   "),
+        # the data one byte short of the table
+        "truncated": forge(blob, header)[:-1],
+        # metadata that is not an object
+        "garbage  ": forge(blob, b'{"__metadata__":[1,2]' + table),
+    }
+    for kind, payload in cases.items():
+        assert unpack_known_table(payload) is None, kind
+        assert_rejected(payload, kind.strip(), expected=Frame.SCHEMA)
+
+
+def test_numpy_scalars_encode_like_python_numbers():
+    frame = make_frame()
+    frame.seq, frame.weather, frame.episode = np.int64(9), np.int32(2), np.uint8(4)
+    frame.sim_time_s, frame.speed_mps, frame.steer_expert = (
+        np.float64(0.1),
+        np.float32(2.5),
+        np.float64(-0.25),
+    )
+    back = decode(frame.encode())
+    assert (back.seq, back.weather, back.episode) == (9, 2, 4)
+    assert (back.sim_time_s, back.speed_mps, back.steer_expert) == (0.1, 2.5, -0.25)
+    assert all(type(getattr(back, k)) in (int, float, str) for k in Frame.SCALARS)
+
+
+def test_a_camera_that_is_not_text_is_a_field_error():
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    assert_rejected(frame_blob(rgb, sem, camera="{not json"), "field", "camera")
+    blob = make_frame(2, 2).encode()
+    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
+    header["__metadata__"]["camera"] = {"width": 2}
+    assert_rejected(forge(blob, json.dumps(header).encode()), "field", "camera")
+
+
+def test_large_payloads_are_written_into_the_reused_buffer():
+    buffer = bytearray()
+    for h, w in [(600, 800), (480, 640), (600, 800)]:
+        frame = make_frame(h, w)
+        assert frame.encode(buffer) is buffer and buffer == frame.encode()
+        assert np.array_equal(decode(bytes(buffer)).rgb, frame.rgb)
+    small = make_frame()
+    assert small.encode(buffer) == small.encode() and buffer != small.encode()
