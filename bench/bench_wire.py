@@ -27,7 +27,7 @@ SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messag
 # raw-copy: the pixels copied into a reused buffer per message, no header and no decoding (the
 # least any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
 MODES = ("raw", "raw-copy", "frame")
-ROUNDS = 5
+ROUNDS = 7
 
 
 def sample_pixels(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
