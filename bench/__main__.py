@@ -8,9 +8,11 @@ import sys
 from pathlib import Path
 
 from bench.harness import console
+from services.core.runtime import keep_freed_memory
 
 
 def main() -> None:
+    keep_freed_memory()  # the malloc policy of every slr service, so in-process rows compare
     names = sys.argv[1:] or sorted(
         m.name
         for m in pkgutil.iter_modules([str(Path(__file__).parent)])

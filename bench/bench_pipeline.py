@@ -8,6 +8,7 @@ Goal (issue 4): the bus adds at most 10% latency and keeps at least 90% of the t
 from __future__ import annotations
 
 import os
+import queue
 import statistics
 import subprocess
 import sys
@@ -19,11 +20,11 @@ import numpy as np
 import torch
 
 from bench.harness import table, verdict
-from services.core.bus import Bus
+from services.core.bus import Bus, open_session
 from services.core.labels import PAPER
 from services.core.schemas import Frame
 from services.core.settings import Settings
-from services.core.topics import FRAME, STEERING, Delivery
+from services.core.topics import FRAME, LATENT, STEERING, Delivery
 from services.launcher import free_port, router_process, stop_process
 from services.models.checkpoint import save_checkpoint
 from services.models.control import ControlConfig, ControlNet
@@ -180,6 +181,56 @@ def over_the_bus(root: Path, inputs: list[Frame], offered_hz: float) -> tuple[li
                 stop_process(process)
 
 
+def wire_sizes(store: ModelStore, frame: Frame) -> tuple[int, int, int]:
+    """Bytes of the Frame, Latent and Steering of one pass through the pipeline."""
+    latent = PerceptionRuntime(store, "paper").process(frame)
+    steering = ControlRuntime(store, "paper").process(latent)
+    return len(frame.encode()), len(latent.encode()), len(steering.encode())
+
+
+def transport_floor(endpoint: str, sizes: tuple[int, int, int], count: int) -> list[float]:
+    """Frame -> steering latency through the same router and hops with plain eclipse-zenoh and
+    payloads of the same sizes, but no slr code and no models: two relay processes answer from
+    their callbacks (bench/relay.py). No live pipeline of these processes can be faster."""
+    frame_size, latent_size, steering_size = sizes
+    frame_key, latent_key, steering_key = (
+        topic.key("slr", sim="floor") for topic in (FRAME, LATENT, STEERING)
+    )
+    relays = [
+        subprocess.Popen(
+            [sys.executable, "-m", "bench.relay", endpoint, source, target, str(size)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for source, target, size in (
+            (frame_key, latent_key, latent_size),
+            (latent_key, steering_key, steering_size),
+        )
+    ]
+    try:
+        for relay in relays:
+            if relay.stdout.readline().strip() != "ready":
+                raise RuntimeError("a relay of the transport floor did not start")
+        arrived: queue.Queue[float] = queue.Queue()
+        with open_session(Settings(zenoh_connect=[endpoint])) as session:
+            session.declare_subscriber(steering_key, lambda _: arrived.put(time.perf_counter()))
+            publisher = session.declare_publisher(frame_key)
+            payload = bytes(frame_size)
+            latencies = []
+            for index in range(count + 20):  # the first 20 warm the routes up
+                t0 = time.perf_counter()
+                publisher.put(payload)
+                latency = arrived.get(timeout=10) - t0
+                if index >= 20:
+                    latencies.append(latency)
+            return latencies
+    except queue.Empty:
+        raise RuntimeError("the transport floor lost a sample") from None
+    finally:
+        for relay in relays:
+            stop_process(relay)
+
+
 def stream_rate(
     publisher, steering, inputs: list[Frame], offered_hz: float, seconds: float = 5.0
 ) -> float:
@@ -215,6 +266,8 @@ def run() -> list[str]:
         bus_lat, bus_rate = over_the_bus(root, inputs, offered_hz=2 * local_rate)
         local_lat2, local_rate2 = in_process(store, inputs)  # again: drift hits both alike
         idle_lat, _ = in_process(store, inputs, idle_s=IDLE_S)
+        with router_process(f"tcp/127.0.0.1:{free_port()}") as endpoint:
+            floor_lat = transport_floor(endpoint, wire_sizes(store, inputs[0]), FRAMES)
     local_lat += local_lat2
     local_rate = statistics.median([local_rate, local_rate2])
 
@@ -230,6 +283,12 @@ def run() -> list[str]:
             ms(idle_lat, 99),
             "—",
         ],
+        [
+            "context: transport floor (plain zenoh, same hops and sizes, no slr, no models)",
+            ms(floor_lat, 50),
+            ms(floor_lat, 99),
+            "—",
+        ],
     ]
     table(
         f"frame -> steering at 200x88: p50/p99 with one frame in flight ({FRAMES} frames); "
@@ -242,6 +301,12 @@ def run() -> list[str]:
         "context: the idle row is the same models in one process, asleep before each frame as "
         f"a live stage is; it takes {ms(idle_lat, 50) / ms(local_lat, 50):.2f}x the back-to-back "
         "loop on this machine, without any bus"
+    )
+    print(
+        "context: the floor row is the three hops alone, frame -> router -> relay -> router -> "
+        "relay -> router, with plain eclipse-zenoh and nothing else; it is "
+        f"{ms(floor_lat, 50) / ms(local_lat, 50):.0%} of the in-process latency, which the goal "
+        "allows the whole bus (10%)"
     )
     return [
         verdict(

@@ -7,12 +7,14 @@ import sys
 import time
 
 from services.core.bus import Bus
+from services.core.runtime import keep_freed_memory
 from services.core.settings import Settings
 from services.core.topics import Delivery
 
 
 def main() -> None:
     key, count, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    keep_freed_memory()  # as a service process does
     with Bus.connect(Settings(), "bench-subscriber") as bus:
         subscription = bus.subscribe(
             key_expr=key, delivery=Delivery.RELIABLE, decode_messages=(mode == "frame")

@@ -1,7 +1,9 @@
-"""Process plumbing every service shell shares: logging and clean shutdown on signals."""
+"""Process plumbing every service shell shares: logging, clean shutdown on signals, and the
+allocator setting that keeps model activations from faulting in again on every message."""
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import signal
 import sys
@@ -30,3 +32,24 @@ def shutdown_event() -> threading.Event:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     return stop
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+HEAP_BLOCK_MAX_BYTES = 32 * 2**20  # glibc's largest mmap threshold on 64-bit
+KEEP_FREED_BYTES = 64 * 2**20
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc serve blocks up to 32 MiB from its heap and keep up to 64 MiB freed
+    there for reuse. By default a model's multi-megabyte activations go back to the kernel
+    after each forward pass and fault in again on the next: ~1,300 page faults and ~1 ms per
+    200x88 perception frame on the development machine (bench_pipeline). False where the C
+    library is not glibc, which then keeps its own policy."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_MAX_BYTES)) and bool(
+        mallopt(M_TRIM_THRESHOLD, KEEP_FREED_BYTES)
+    )

@@ -27,12 +27,13 @@ class Runtime(Protocol):
 def serve(service: str, make_runtime, source: Topic, target: Topic) -> None:
     """A stage service's main: settings, logging, the runtime (exit with the reason when its
     models are missing), the session, the loop."""
-    from services.core.runtime import configure_logging, shutdown_event
+    from services.core.runtime import configure_logging, keep_freed_memory, shutdown_event
     from services.core.settings import Settings
     from services.models.store import ModelStore
 
     settings = Settings()
     log = configure_logging(settings, service)
+    keep_freed_memory()
     stop = shutdown_event()
     try:
         runtime = make_runtime(

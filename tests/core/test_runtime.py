@@ -1,0 +1,38 @@
+"""Process plumbing: the allocator policy every service starts with."""
+
+import subprocess
+import sys
+
+from tests.conftest import REPO
+
+# one perception forward pass in a fresh process, counting the page faults of the later passes
+FORWARDS = """
+import resource, sys, torch
+from services.core.runtime import keep_freed_memory
+from services.models.perception import PerceptionConfig, PerceptionNet
+if sys.argv[1] == "tuned":
+    assert keep_freed_memory()
+torch.set_num_threads(1)
+model, x = PerceptionNet(PerceptionConfig(7)).eval(), torch.rand(1, 3, 88, 200)
+with torch.no_grad():
+    for _ in range(3):
+        model.decode(model.encode(x))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(10):
+        model.decode(model.encode(x))
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
+"""
+
+
+def faults_per_forward(mode: str) -> float:
+    out = subprocess.run(
+        [sys.executable, "-c", FORWARDS, mode], cwd=REPO, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    return float(out.stdout)
+
+
+def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again():
+    default, tuned = faults_per_forward("default"), faults_per_forward("tuned")
+    assert default > 200  # the kernel hands the activations back page by page, every pass
+    assert tuned < default / 20
