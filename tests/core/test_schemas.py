@@ -53,6 +53,20 @@ def make_frame(h: int = 88, w: int = 200, seq: int = 7) -> Frame:
     )
 
 
+def latent_with_map(vec: np.ndarray, semantic: np.ndarray | None = None) -> Latent:
+    return Latent(
+        latent=vec,
+        sim="s",
+        seq=2,
+        sim_time_s=0.2,
+        model="m1",
+        remapping="paper",
+        num_classes=7,
+        semantic=np.full((88, 200), 6, np.uint8) if semantic is None else semantic,
+        steer_expert=0.5,
+    )
+
+
 def frame_blob(rgb, semantic, **metadata) -> bytes:
     meta = {"schema": "slr.Frame/1", "sim": "s", "seq": "1", "sim_time_s": "0.0"}
     meta.update(metadata)
@@ -94,18 +108,7 @@ def test_latent_round_trip_with_and_without_map():
     )
     back = decode(plain.encode())
     assert np.array_equal(back.latent, vec) and back.semantic is None and back.num_classes == 7
-    with_map = Latent(
-        latent=vec,
-        sim="s",
-        seq=2,
-        sim_time_s=0.2,
-        model="m1",
-        remapping="paper",
-        num_classes=7,
-        semantic=np.full((88, 200), 6, np.uint8),
-        steer_expert=0.5,
-    )
-    back = decode(with_map.encode())
+    back = decode(latent_with_map(vec).encode())
     assert back.semantic.max() == 6 and back.remapping == "paper" and back.steer_expert == 0.5
 
 
@@ -203,16 +206,7 @@ def test_rejects_label_ids_above_12():
     sem = np.zeros((4, 4), np.uint8)
     sem[2, 3] = 13
     assert_rejected(frame_blob(np.zeros((4, 4, 3), np.uint8), sem), "label_range", "13")
-    latent = Latent(
-        latent=np.zeros(4, np.float32),
-        sim="s",
-        seq=1,
-        sim_time_s=0,
-        model="m",
-        remapping="paper",
-        num_classes=7,
-        semantic=np.full((2, 2), 7, np.uint8),
-    )
+    latent = latent_with_map(np.zeros(4, np.float32), np.full((2, 2), 7, np.uint8))
     assert_rejected(latent.encode(), "label_range", "0..6")
 
 
@@ -284,16 +278,7 @@ def full_read(payload: bytes):
 
 
 def test_known_tables_read_like_the_full_reader(header_reader):
-    latent = Latent(
-        latent=np.arange(64, dtype=np.float32),
-        sim="s",
-        seq=3,
-        sim_time_s=0.3,
-        model="m",
-        remapping="paper",
-        num_classes=7,
-        semantic=np.full((88, 200), 6, np.uint8),
-    )
+    latent = latent_with_map(np.arange(64, dtype=np.float32))
     blobs = [make_frame().encode(), make_frame(600, 800).encode(), latent.encode()]
     blobs.append(frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8)))
     decode(blobs[-1])  # a header from the safetensors library: learnt once decoded
