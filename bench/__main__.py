@@ -12,7 +12,7 @@ from services.core.runtime import keep_freed_memory
 
 
 def main() -> None:
-    keep_freed_memory()  # the malloc policy of every slr service, so in-process rows compare
+    keep_freed_memory()  # the model stages' malloc policy, so in-process rows compare alike
     names = sys.argv[1:] or sorted(
         m.name
         for m in pkgutil.iter_modules([str(Path(__file__).parent)])

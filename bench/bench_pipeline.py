@@ -189,9 +189,10 @@ def wire_sizes(store: ModelStore, frame: Frame) -> tuple[int, int, int]:
 
 
 def transport_floor(endpoint: str, sizes: tuple[int, int, int], count: int) -> list[float]:
-    """Frame -> steering latency through the same router and hops with plain eclipse-zenoh and
-    payloads of the same sizes, but no slr code and no models: two relay processes answer from
-    their callbacks (bench/relay.py). No live pipeline of these processes can be faster."""
+    """Frame -> steering latency through a router of the same kind and the same hops, with plain
+    eclipse-zenoh and payloads of the same sizes, but no slr code and no models: two relay
+    processes answer from their callbacks (bench/relay.py). No live pipeline of these processes
+    can be faster."""
     frame_size, latent_size, steering_size = sizes
     frame_key, latent_key, steering_key = (
         topic.key("slr", sim="floor") for topic in (FRAME, LATENT, STEERING)

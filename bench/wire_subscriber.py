@@ -14,7 +14,7 @@ from services.core.topics import Delivery
 
 def main() -> None:
     key, count, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-    keep_freed_memory()  # as a service process does
+    keep_freed_memory()  # as the bench process does: both ends under one malloc policy
     with Bus.connect(Settings(), "bench-subscriber") as bus:
         subscription = bus.subscribe(
             key_expr=key, delivery=Delivery.RELIABLE, decode_messages=(mode == "frame")

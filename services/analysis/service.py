@@ -6,7 +6,7 @@ import uvicorn
 
 from services.analysis.app import create_app
 from services.core.bus import Bus
-from services.core.runtime import configure_logging, keep_freed_memory
+from services.core.runtime import configure_logging
 from services.core.settings import Settings
 
 SERVICE = "analysis"
@@ -15,7 +15,6 @@ SERVICE = "analysis"
 def main() -> None:
     settings = Settings()
     log = configure_logging(settings, SERVICE)
-    keep_freed_memory()
     with Bus.connect(settings, SERVICE) as bus:
         bus.declare_alive()
         app = create_app(settings, bus)

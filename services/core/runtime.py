@@ -1,10 +1,11 @@
-"""Process plumbing every service shell shares: logging, clean shutdown on signals, and the
-allocator setting that keeps model activations from faulting in again on every message."""
+"""Process plumbing the service shells share: logging, clean shutdown on signals, and (for the
+model stages) the allocator setting that keeps activations from faulting in again per message."""
 
 from __future__ import annotations
 
 import ctypes
 import logging
+import os
 import signal
 import sys
 import threading
@@ -37,17 +38,20 @@ def shutdown_event() -> threading.Event:
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
 HEAP_BLOCK_MAX_BYTES = 32 * 2**20  # glibc's largest mmap threshold on 64-bit
 KEEP_FREED_BYTES = 64 * 2**20
+MALLOC_ENVIRONMENT = ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
 
 
 def keep_freed_memory() -> bool:
-    """Have glibc's malloc serve blocks up to 32 MiB from its heap and keep up to 64 MiB freed
-    there for reuse. By default a model's multi-megabyte activations go back to the kernel
-    after each forward pass and fault in again on the next: ~1,300 page faults and ~1 ms per
-    200x88 perception frame on the development machine (bench_pipeline). False where the C
-    library is not glibc, which then keeps its own policy."""
+    """Have glibc's malloc serve blocks up to 32 MiB from its heap and trim the heap only once
+    more than 64 MiB lies free at its top. By default a model's multi-megabyte activations go
+    back to the kernel after each forward pass and fault in again on the next: ~1,300 page
+    faults and ~1 ms per 200x88 perception frame on the development machine (bench_pipeline).
+    Work that frees more than 64 MiB at once is trimmed as before. Leaves malloc alone (False)
+    where the C library is not glibc or the operator set its tunables."""
+    if any(name in os.environ for name in MALLOC_ENVIRONMENT):
+        return False
     try:
-        libc = ctypes.CDLL("libc.so.6")
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
     return bool(mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_MAX_BYTES)) and bool(

@@ -102,10 +102,8 @@ class TensorTable:
     data_bytes: int
 
 
-@lru_cache(maxsize=256)
-def tensor_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> TensorTable:
-    """The table of one layout of (name, dtype, shape): a stream's layout never changes, so
-    each is built once."""
+def build_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> TensorTable:
+    """The table of one layout of (name, dtype, shape)."""
     members, slots, offset = [], [], 0
     for name, dtype, shape in layout:
         nbytes = dtype.itemsize * math.prod(shape)
@@ -118,6 +116,10 @@ def tensor_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> T
         slots.append((name, dtype, shape, offset))
         offset += nbytes
     return TensorTable(b"".join(members) + b"}", tuple(slots), offset)
+
+
+# what the encoder writes: a stream's layout never changes, so each table is built once
+tensor_table = lru_cache(maxsize=256)(build_table)
 
 
 def pack_safetensors(
@@ -209,6 +211,7 @@ def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dic
 # mutated, so threads read it without a lock.
 _known_tables: tuple[TensorTable, ...] = ()
 KNOWN_TABLES_MAX = 16
+KNOWN_TABLE_MAX_NAME_BYTES = 1024  # a sender cannot make every decoder keep megabytes of names
 
 
 def remember_table(table: TensorTable) -> None:
@@ -222,12 +225,14 @@ def unpack_safetensors(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     """(metadata, read-only zero-copy views of every tensor), with every check of
     `read_safetensors_header` and `load_tensors`, which decide wherever the fast path does not
     apply."""
-    fast = unpack_known_table(payload)
+    searchable = isinstance(payload, bytes | bytearray)  # a memoryview has no find or count
+    fast = unpack_known_table(payload) if searchable else None
     if fast is not None:
         return fast
     metadata, table, data_start = read_safetensors_header(payload)
     tensors = load_tensors(payload, table, data_start)
-    learn_table(payload, tensors)
+    if searchable:
+        learn_table(payload, tensors)
     return metadata, tensors
 
 
@@ -260,12 +265,17 @@ def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     data_start = 8 + int.from_bytes(payload[:8], "little")
     if table.data_bytes > len(payload) - data_start:
         return None  # truncated: the full reader says so
+    # parsed inside a list, so the metadata sits as deep as in the whole header: orjson's
+    # nesting limit then rejects exactly what it rejects there
     try:
-        metadata = orjson.loads(
-            memoryview(payload)[8 + len(METADATA_OPEN) : end - len(table.ending)]
+        wrapped = orjson.loads(
+            b"".join(
+                (b"[", memoryview(payload)[8 + len(METADATA_OPEN) : end - len(table.ending)], b"]")
+            )
         )
     except orjson.JSONDecodeError:
         return None
+    metadata = wrapped[0]
     if not isinstance(metadata, dict):
         return None
     tensors = {
@@ -281,7 +291,9 @@ def learn_table(payload: bytes, tensors: dict[str, np.ndarray]) -> None:
     layout = tuple((name, array.dtype, array.shape) for name, array in tensors.items())
     if any(dtype not in DTYPES for _, dtype, _ in layout):
         return
-    table = tensor_table(layout)
+    if sum(len(name) for name in tensors) > KNOWN_TABLE_MAX_NAME_BYTES:
+        return
+    table = build_table(layout)
     end = header_end(payload)
     if end is not None and payload.endswith(table.ending, 8, end):
         remember_table(table)
@@ -320,7 +332,7 @@ class Meta:
             return default
         try:
             return float(raw)
-        except ValueError:
+        except (TypeError, ValueError):
             raise DecodeError("field", f"metadata field {key!r}={raw!r} is not a number") from None
 
     def integer(self, key: str, default: int | None = None) -> int:
@@ -331,7 +343,7 @@ class Meta:
             return default
         try:
             return int(raw)
-        except ValueError:
+        except (TypeError, ValueError):
             raise DecodeError(
                 "field", f"metadata field {key!r}={raw!r} is not an integer"
             ) from None
@@ -462,7 +474,7 @@ class Frame:
         try:  # the common case in plain conversions, at camera rates
             frame = cls.from_plain_metadata(rgb, semantic, metadata)
         except (KeyError, TypeError, ValueError):  # the precise reader names what is wrong
-            frame = cls.from_metadata(rgb, semantic, Meta(metadata))
+            return cls.from_metadata(rgb, semantic, Meta(metadata))
         check_steer("steer_expert", frame.steer_expert)
         check_steer("steer_applied", frame.steer_applied)
         return frame
@@ -470,9 +482,15 @@ class Frame:
     @classmethod
     def from_plain_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, m: dict) -> Frame:
         """What `from_metadata` returns, where every field is a well-formed string (or absent)."""
-        sim, town, camera = m["sim"], m.get("town", ""), m.get("camera")
+        sim, town = m["sim"], m.get("town", "")
         if type(sim) is not str or type(town) is not str:
             raise TypeError("not text")
+        if "camera" in m:
+            if type(m["camera"]) is not str:
+                raise TypeError("not text")
+            camera = Camera.from_json(m["camera"])
+        else:
+            camera = Camera()
         get = m.get
         return cls(
             rgb,
@@ -488,7 +506,7 @@ class Frame:
             float(get("pose_x_m", 0.0)),
             float(get("pose_y_m", 0.0)),
             float(get("pose_yaw_rad", 0.0)),
-            Camera() if camera is None else Camera.from_json(camera),
+            camera,
             int(get("episode", 0)),
         )
 
@@ -500,8 +518,8 @@ class Frame:
             sim=meta.text("sim"),
             seq=meta.integer("seq"),
             sim_time_s=meta.number("sim_time_s"),
-            steer_expert=meta.number("steer_expert", 0.0),
-            steer_applied=meta.number("steer_applied", 0.0),
+            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
+            steer_applied=check_steer("steer_applied", meta.number("steer_applied", 0.0)),
             speed_mps=meta.number("speed_mps", 0.0),
             weather=meta.integer("weather", 1),
             town=meta.text("town", ""),

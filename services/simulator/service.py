@@ -8,7 +8,7 @@ from dataclasses import fields
 import zenoh
 
 from services.core.bus import Bus
-from services.core.runtime import configure_logging, keep_freed_memory, shutdown_event
+from services.core.runtime import configure_logging, shutdown_event
 from services.core.schemas import Camera, DecodeError, SimCommand, SimReply
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
@@ -52,7 +52,6 @@ def spec_from(command: SimCommand, settings: Settings) -> CollectSpec:
 def main() -> None:
     settings = Settings()
     log = configure_logging(settings, SERVICE)
-    keep_freed_memory()
     stop = shutdown_event()
     sim = settings.sim_id
     width, height = parse_size(settings.sim_size)

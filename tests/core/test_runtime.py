@@ -1,8 +1,12 @@
 """Process plumbing: the allocator policy every service starts with."""
 
+import os
 import subprocess
 import sys
 
+import pytest
+
+from services.core.runtime import MALLOC_ENVIRONMENT, keep_freed_memory
 from tests.conftest import REPO
 
 # one perception forward pass in a fresh process, counting the page faults of the later passes
@@ -10,8 +14,8 @@ FORWARDS = """
 import resource, sys, torch
 from services.core.runtime import keep_freed_memory
 from services.models.perception import PerceptionConfig, PerceptionNet
-if sys.argv[1] == "tuned":
-    assert keep_freed_memory()
+if sys.argv[1] == "tuned" and not keep_freed_memory():
+    sys.exit("glibc's malloc is not here, or its tunables are set")
 torch.set_num_threads(1)
 model, x = PerceptionNet(PerceptionConfig(7)).eval(), torch.rand(1, 3, 88, 200)
 with torch.no_grad():
@@ -25,9 +29,12 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
 
 
 def faults_per_forward(mode: str) -> float:
+    env = {k: v for k, v in os.environ.items() if k not in MALLOC_ENVIRONMENT}
     out = subprocess.run(
-        [sys.executable, "-c", FORWARDS, mode], cwd=REPO, capture_output=True, text=True
+        [sys.executable, "-c", FORWARDS, mode], cwd=REPO, capture_output=True, text=True, env=env
     )
+    if "glibc's malloc is not here" in out.stderr:
+        pytest.skip("keep_freed_memory applies to glibc only")
     assert out.returncode == 0, out.stderr
     return float(out.stdout)
 
@@ -36,3 +43,8 @@ def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again():
     default, tuned = faults_per_forward("default"), faults_per_forward("tuned")
     assert default > 200  # the kernel hands the activations back page by page, every pass
     assert tuned < default / 20
+
+
+def test_an_operators_malloc_tunables_are_left_alone(monkeypatch):
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1048576")
+    assert keep_freed_memory() is False
