@@ -131,7 +131,6 @@ def pack_safetensors(
     800x600 Frame, bench_wire). Small ones are joined fresh, which is faster there."""
     arrays = {name: np.ascontiguousarray(array) for name, array in tensors.items()}
     table = tensor_table(tuple((name, a.dtype, a.shape) for name, a in arrays.items()))
-    remember_table(table)
     head = METADATA_OPEN + orjson.dumps(metadata) + table.ending
     head += b" " * (-len(head) % 8)  # keep tensor data 8-byte aligned, as safetensors does
     data = [memoryview(array).cast("B") for array in arrays.values()]
@@ -206,7 +205,7 @@ def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dic
     return tensors
 
 
-# Tables of headers this process wrote or decoded: a stream's table never changes, so a header
+# Tables of headers this process decoded: a stream's table never changes, so a header
 # that ends with a known one needs only its metadata parsed. The tuple is replaced whole, never
 # mutated, so threads read it without a lock.
 _known_tables: tuple[TensorTable, ...] = ()
@@ -236,19 +235,19 @@ def unpack_safetensors(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     return metadata, tensors
 
 
-def header_end(payload: bytes) -> int | None:
-    """Index past the header's closing brace, when the 8-byte length fits the payload and only
-    padding spaces follow the brace; else None."""
+def header_bounds(payload: bytes) -> tuple[int, int] | None:
+    """(index past the header's closing brace, first data byte), when the 8-byte length fits the
+    payload and only padding spaces follow the brace; else None."""
     if len(payload) < 8:
         return None
     header_len = int.from_bytes(payload[:8], "little")
-    stop = 8 + header_len
-    if header_len > MAX_HEADER_BYTES or stop > len(payload):
+    data_start = 8 + header_len
+    if header_len > MAX_HEADER_BYTES or data_start > len(payload):
         return None
-    end = payload.rfind(b"}", 8, stop) + 1
-    if end == 0 or payload.count(b" ", end, stop) != stop - end:
+    end = payload.rfind(b"}", 8, data_start) + 1
+    if end == 0 or payload.count(b" ", end, data_start) != data_start - end:
         return None
-    return end
+    return end, data_start
 
 
 def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]] | None:
@@ -256,13 +255,13 @@ def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     same result as the full reader gives for such a header; None for any other."""
     if not _known_tables or not payload.startswith(METADATA_OPEN, 8):
         return None
-    end = header_end(payload)
-    if end is None:
+    bounds = header_bounds(payload)
+    if bounds is None:
         return None
+    end, data_start = bounds
     table = next((t for t in _known_tables if payload.endswith(t.ending, 8, end)), None)
     if table is None:
         return None
-    data_start = 8 + int.from_bytes(payload[:8], "little")
     if table.data_bytes > len(payload) - data_start:
         return None  # truncated: the full reader says so
     # parsed inside a list, so the metadata sits as deep as in the whole header: orjson's
@@ -294,8 +293,8 @@ def learn_table(payload: bytes, tensors: dict[str, np.ndarray]) -> None:
     if sum(len(name) for name in tensors) > KNOWN_TABLE_MAX_NAME_BYTES:
         return
     table = build_table(layout)
-    end = header_end(payload)
-    if end is not None and payload.endswith(table.ending, 8, end):
+    bounds = header_bounds(payload)
+    if bounds is not None and payload.endswith(table.ending, 8, bounds[0]):
         remember_table(table)
 
 
@@ -347,10 +346,6 @@ class Meta:
             raise DecodeError(
                 "field", f"metadata field {key!r}={raw!r} is not an integer"
             ) from None
-
-
-def as_text(value: float | int | str) -> str:
-    return repr(value) if isinstance(value, float) else str(value)
 
 
 # ---------------------------------------------------------------- array messages
@@ -562,12 +557,12 @@ class Latent:
         metadata = {
             "schema": self.SCHEMA,
             "sim": self.sim,
-            "seq": str(self.seq),
-            "sim_time_s": as_text(float(self.sim_time_s)),
+            "seq": str(index(self.seq)),
+            "sim_time_s": repr(float(self.sim_time_s)),
             "model": self.model,
             "remapping": self.remapping,
-            "num_classes": str(self.num_classes),
-            "steer_expert": as_text(float(self.steer_expert)),
+            "num_classes": str(index(self.num_classes)),
+            "steer_expert": repr(float(self.steer_expert)),
         }
         return pack_safetensors(tensors, metadata, out)
 

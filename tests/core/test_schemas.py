@@ -294,6 +294,7 @@ def test_known_tables_read_like_the_full_reader(header_reader):
     ours = [make_frame().encode(), make_frame(600, 800).encode(), latent.encode()]
     theirs = frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8))
     for blob in [*ours, theirs]:
+        decode(blob)  # a decoder learns a table from the first header it reads in full
         fast = unpack_known_table(blob)
         if blob is not theirs:  # how the safetensors library lays out its header is its own
             assert (fast is not None) == (header_reader == "known tables")
