@@ -14,7 +14,7 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from operator import index
 from typing import Any, ClassVar, Literal
 
@@ -86,6 +86,7 @@ DTYPES = {
     np.dtype(np.bool_): "BOOL",
 }
 NUMPY_DTYPES = {code: dtype for dtype, code in DTYPES.items()}
+UINT8 = np.dtype(np.uint8)
 
 
 TensorSlot = tuple[str, np.dtype, tuple[int, ...], int]  # name, dtype, shape, first data byte
@@ -125,19 +126,33 @@ tensor_table = lru_cache(maxsize=256)(build_table)
 def pack_safetensors(
     tensors: dict[str, np.ndarray], metadata: dict[str, str], out: bytearray | None = None
 ) -> bytes | bytearray:
-    """The safetensors bytes; with `out`, large ones are written into that buffer (resized to
+    """The safetensors bytes of `tensors` with `metadata`; `out` as in `assemble_safetensors`."""
+    arrays = [np.ascontiguousarray(array) for array in tensors.values()]
+    table = tensor_table(tuple((n, a.dtype, a.shape) for n, a in zip(tensors, arrays, strict=True)))
+    return assemble_safetensors(orjson.dumps(metadata), table, arrays, out)
+
+
+PADDING = tuple(b" " * n for n in range(8))
+
+
+def assemble_safetensors(
+    metadata_json: bytes,
+    table: TensorTable,
+    arrays: list[np.ndarray] | tuple[np.ndarray, ...],
+    out: bytearray | None = None,
+) -> bytes | bytearray:
+    """The bytes of a header `{"__metadata__": <metadata_json><table>}` and the C-contiguous
+    `arrays` in table order. With `out`, large ones are written into that buffer (resized to
     fit) and it is returned: a publisher reuses one buffer per stream, because a fresh
     megabyte-sized payload per message costs page faults that dwarf the copy itself (~1 ms per
     800x600 Frame, bench_wire). Small ones are joined fresh, which is faster there."""
-    arrays = {name: np.ascontiguousarray(array) for name, array in tensors.items()}
-    table = tensor_table(tuple((name, a.dtype, a.shape) for name, a in arrays.items()))
-    head = METADATA_OPEN + orjson.dumps(metadata) + table.ending
-    head += b" " * (-len(head) % 8)  # keep tensor data 8-byte aligned, as safetensors does
-    data = [memoryview(array).cast("B") for array in arrays.values()]
-    prefix = len(head).to_bytes(8, "little") + head
-    total = len(prefix) + table.data_bytes
-    if out is None or total < REUSED_BUFFER_MIN_BYTES:
-        return b"".join([prefix, *data])
+    head_len = len(METADATA_OPEN) + len(metadata_json) + len(table.ending)
+    padding = PADDING[-head_len % 8]  # keep tensor data 8-byte aligned, as safetensors does
+    length = (head_len + len(padding)).to_bytes(8, "little")
+    total = 8 + head_len + len(padding) + table.data_bytes
+    if out is None or total < REUSED_BUFFER_MIN_BYTES:  # arrays join through the buffer protocol
+        return b"".join([length, METADATA_OPEN, metadata_json, table.ending, padding, *arrays])
+    prefix = b"".join([length, METADATA_OPEN, metadata_json, table.ending, padding])
     if len(out) > total:
         del out[total:]
     elif len(out) < total:
@@ -145,7 +160,8 @@ def pack_safetensors(
     with memoryview(out) as view:
         view[: len(prefix)] = prefix
         position = len(prefix)
-        for chunk in data:
+        for array in arrays:
+            chunk = memoryview(array).cast("B")
             view[position : position + len(chunk)] = chunk
             position += len(chunk)
     return out
@@ -224,7 +240,7 @@ def unpack_safetensors(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     """(metadata, read-only zero-copy views of every tensor), with every check of
     `read_safetensors_header` and `load_tensors`, which decide wherever the fast path does not
     apply."""
-    searchable = isinstance(payload, bytes | bytearray)  # a memoryview has no find or count
+    searchable = isinstance(payload, (bytes, bytearray))  # a memoryview has no find or count
     fast = unpack_known_table(payload) if searchable else None
     if fast is not None:
         return fast
@@ -259,23 +275,21 @@ def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.nda
     if bounds is None:
         return None
     end, data_start = bounds
-    table = next((t for t in _known_tables if payload.endswith(t.ending, 8, end)), None)
-    if table is None:
+    for table in _known_tables:
+        if payload.endswith(table.ending, 8, end):
+            break
+    else:
         return None
     if table.data_bytes > len(payload) - data_start:
         return None  # truncated: the full reader says so
-    # parsed inside a list, so the metadata sits as deep as in the whole header: orjson's
-    # nesting limit then rejects exactly what it rejects there
+    # the header up to the table, closed: the metadata sits as deep as in the whole header, so
+    # orjson's nesting limit rejects exactly what it rejects there
     try:
-        wrapped = orjson.loads(
-            b"".join(
-                (b"[", memoryview(payload)[8 + len(METADATA_OPEN) : end - len(table.ending)], b"]")
-            )
-        )
+        header = orjson.loads(payload[8 : end - len(table.ending)] + b"}")
     except orjson.JSONDecodeError:
         return None
-    metadata = wrapped[0]
-    if not isinstance(metadata, dict):
+    metadata = header.get("__metadata__") if len(header) == 1 else None
+    if type(metadata) is not dict:
         return None
     tensors = {
         name: np.ndarray(shape, dtype, payload, data_start + begin)
@@ -366,18 +380,20 @@ class Camera:
     def focal_px(self) -> float:
         return self.width / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
 
-    def to_json(self) -> str:
-        return camera_json(self)
+    # A stream carries one camera for its whole life: its JSON is computed once per instance
+    # (cached_property writes the instance dict, so the frozen dataclass allows it).
+    @cached_property
+    def json_text(self) -> str:
+        return json.dumps(asdict(self), separators=(",", ":"))
+
+    @cached_property
+    def json_literal(self) -> bytes:
+        """`json_text` as a JSON string literal, the way it sits in a Frame's metadata."""
+        return orjson.dumps(self.json_text)
 
     @classmethod
     def from_json(cls, text: str) -> Camera:
         return camera_from_json(text)
-
-
-# A stream carries one camera for its whole life: cache both directions.
-@lru_cache(maxsize=64)
-def camera_json(camera: Camera) -> str:
-    return json.dumps(asdict(camera), separators=(",", ":"))
 
 
 @lru_cache(maxsize=64)
@@ -386,6 +402,11 @@ def camera_from_json(text: str) -> Camera:
         return Camera(**json.loads(text))
     except (json.JSONDecodeError, TypeError) as err:
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
+
+
+@lru_cache(maxsize=64)
+def frame_table(rgb_shape: tuple[int, ...], semantic_shape: tuple[int, ...]) -> TensorTable:
+    return tensor_table((("rgb", UINT8, rgb_shape), ("semantic", UINT8, semantic_shape)))
 
 
 @dataclass(slots=True)  # not frozen: a frozen init costs a setattr per field
@@ -425,38 +446,67 @@ class Frame:
         "episode",
     )
 
-    def encode(self, out: bytearray | None = None) -> bytes | bytearray:
-        # one literal, each scalar converted by its field's type: numpy scalars (np.float64's
-        # repr is 'np.float64(0.1)') encode like Python numbers
-        metadata = {
-            "schema": self.SCHEMA,
-            "camera": self.camera.to_json(),
-            "sim": str(self.sim),
-            "seq": str(index(self.seq)),
-            "sim_time_s": repr(float(self.sim_time_s)),
-            "steer_expert": repr(float(self.steer_expert)),
-            "steer_applied": repr(float(self.steer_applied)),
-            "speed_mps": repr(float(self.speed_mps)),
-            "weather": str(index(self.weather)),
-            "town": str(self.town),
-            "pose_x_m": repr(float(self.pose_x_m)),
-            "pose_y_m": repr(float(self.pose_y_m)),
-            "pose_yaw_rad": repr(float(self.pose_yaw_rad)),
-            "episode": str(index(self.episode)),
-        }
-        return pack_safetensors(
-            {
-                "rgb": self.rgb.astype(np.uint8, copy=False),
-                "semantic": self.semantic.astype(np.uint8, copy=False),
-            },
-            metadata,
-            out,
+    # The metadata JSON as one bytes template: a camera stream sends thousands of these a
+    # second, and formatting it costs half of a dict plus orjson (bench_wire). Each scalar is
+    # converted by its field's type, so numpy scalars encode like Python numbers (np.float64's
+    # repr is 'np.float64(0.1)'); text goes through orjson, which escapes it.
+    METADATA_TEMPLATE = (
+        b'{"schema":"slr.Frame/1","camera":%s,"sim":%s,"seq":"%d","sim_time_s":"%r",'
+        b'"steer_expert":"%r","steer_applied":"%r","speed_mps":"%r","weather":"%d",'
+        b'"town":%s,"pose_x_m":"%r","pose_y_m":"%r","pose_yaw_rad":"%r","episode":"%d"}'
+    )
+
+    def metadata_json(self) -> bytes:
+        return self.METADATA_TEMPLATE % (
+            self.camera.json_literal,
+            orjson.dumps(str(self.sim)),
+            index(self.seq),
+            float(self.sim_time_s),
+            float(self.steer_expert),
+            float(self.steer_applied),
+            float(self.speed_mps),
+            index(self.weather),
+            orjson.dumps(str(self.town)),
+            float(self.pose_x_m),
+            float(self.pose_y_m),
+            float(self.pose_yaw_rad),
+            index(self.episode),
         )
+
+    def encode(self, out: bytearray | None = None) -> bytes | bytearray:
+        rgb = np.ascontiguousarray(self.rgb, np.uint8)
+        semantic = np.ascontiguousarray(self.semantic, np.uint8)
+        table = frame_table(rgb.shape, semantic.shape)
+        return assemble_safetensors(self.metadata_json(), table, (rgb, semantic), out)
 
     @classmethod
     def decode(cls, payload: bytes) -> Frame:
         metadata, tensors = unpack_safetensors(payload)
-        check_schema(metadata.get("schema"), cls.SCHEMA)
+        if metadata.get("schema") != cls.SCHEMA:
+            check_schema(metadata.get("schema"), cls.SCHEMA)
+        rgb, semantic = tensors.get("rgb"), tensors.get("semantic")
+        if (  # one test for a well-formed pair; `check_arrays` says what is wrong otherwise
+            rgb is None
+            or semantic is None
+            or rgb.dtype != UINT8
+            or semantic.dtype != UINT8
+            or rgb.ndim != 3
+            or rgb.shape[2] != 3
+            or rgb.shape[:2] != semantic.shape
+        ):
+            rgb, semantic = cls.check_arrays(tensors)
+        check_label_range(semantic, NUM_CARLA_LABELS)
+        try:  # the common case in plain conversions, at camera rates
+            frame = cls.from_plain_metadata(rgb, semantic, metadata)
+        except (KeyError, TypeError, ValueError):  # the precise reader names what is wrong
+            return cls.from_metadata(rgb, semantic, Meta(metadata))
+        if not (-1.0 <= frame.steer_expert <= 1.0 and -1.0 <= frame.steer_applied <= 1.0):
+            check_steer("steer_expert", frame.steer_expert)  # NaN fails the test above too
+            check_steer("steer_applied", frame.steer_applied)
+        return frame
+
+    @staticmethod
+    def check_arrays(tensors: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         rgb = expect_array(tensors, "rgb", np.uint8, 3)
         semantic = expect_array(tensors, "semantic", np.uint8, 2)
         if rgb.shape[2] != 3:
@@ -465,14 +515,7 @@ class Frame:
             raise DecodeError(
                 "size_mismatch", f"rgb is {rgb.shape[:2]} but semantic is {semantic.shape}"
             )
-        check_label_range(semantic, NUM_CARLA_LABELS)
-        try:  # the common case in plain conversions, at camera rates
-            frame = cls.from_plain_metadata(rgb, semantic, metadata)
-        except (KeyError, TypeError, ValueError):  # the precise reader names what is wrong
-            return cls.from_metadata(rgb, semantic, Meta(metadata))
-        check_steer("steer_expert", frame.steer_expert)
-        check_steer("steer_applied", frame.steer_applied)
-        return frame
+        return rgb, semantic
 
     @classmethod
     def from_plain_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, m: dict) -> Frame:

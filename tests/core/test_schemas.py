@@ -113,6 +113,17 @@ def test_frame_is_plain_safetensors_with_schema_metadata():
     assert arrays["rgb"].shape == (88, 200, 3) and arrays["semantic"].dtype == np.uint8
 
 
+def test_frame_metadata_names_every_field_once_and_escapes_text():
+    frame = make_frame()
+    frame.sim, frame.town = 'sim "quoted" \\ \u00e9\n', "Town\t01"
+    blob = frame.encode()
+    metadata = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])["__metadata__"]
+    assert list(metadata) == ["schema", "camera", *Frame.SCALARS]
+    assert metadata["sim"] == frame.sim and metadata["town"] == frame.town
+    assert Camera.from_json(metadata["camera"]) == frame.camera
+    assert decode(frame.encode()).sim == frame.sim
+
+
 def test_latent_round_trip_with_and_without_map():
     vec = np.linspace(-1, 1, 64, dtype=np.float32)
     plain = Latent(
