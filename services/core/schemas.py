@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
@@ -27,6 +28,7 @@ from services.core.labels import NUM_CARLA_LABELS
 SAFETENSORS = "application/safetensors"
 JSON = "application/json"
 MAX_HEADER_BYTES = 1 << 20
+HEADER_LENGTH = struct.Struct("<Q")  # safetensors' 8-byte little-endian header length
 
 
 class DecodeError(ValueError):
@@ -148,7 +150,7 @@ def assemble_safetensors(
     800x600 Frame, bench_wire). Small ones are joined fresh, which is faster there."""
     head_len = len(METADATA_OPEN) + len(metadata_json) + len(table.ending)
     padding = PADDING[-head_len % 8]  # keep tensor data 8-byte aligned, as safetensors does
-    length = (head_len + len(padding)).to_bytes(8, "little")
+    length = HEADER_LENGTH.pack(head_len + len(padding))
     total = 8 + head_len + len(padding) + table.data_bytes
     if out is None or total < REUSED_BUFFER_MIN_BYTES:  # arrays join through the buffer protocol
         return b"".join([length, METADATA_OPEN, metadata_json, table.ending, padding, *arrays])
@@ -171,7 +173,7 @@ def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, d
     """(metadata, tensor table, data start) of a safetensors blob, checked against its size."""
     if len(payload) < 8:
         raise DecodeError("truncated", f"{len(payload)} bytes, shorter than a safetensors header")
-    header_len = int.from_bytes(payload[:8], "little")
+    header_len = HEADER_LENGTH.unpack_from(payload)[0]
     if header_len > MAX_HEADER_BYTES:
         raise DecodeError("garbage", f"header length {header_len} is not plausible")
     if 8 + header_len > len(payload):
@@ -256,7 +258,7 @@ def header_bounds(payload: bytes) -> tuple[int, int] | None:
     payload and only padding spaces follow the brace; else None."""
     if len(payload) < 8:
         return None
-    header_len = int.from_bytes(payload[:8], "little")
+    header_len = HEADER_LENGTH.unpack_from(payload)[0]
     data_start = 8 + header_len
     if header_len > MAX_HEADER_BYTES or data_start > len(payload):
         return None
