@@ -27,7 +27,7 @@ SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messag
 # raw-copy: the pixels copied into a reused buffer per message, no header and no decoding (the
 # least any publisher of live camera arrays does); frame: Frame encode, put, decode with validation.
 MODES = ("raw", "raw-copy", "frame")
-ROUNDS = 7
+ROUNDS = 15
 
 
 def sample_pixels(h: int, w: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -89,55 +89,79 @@ def codec_rows() -> list[list[object]]:
     return rows
 
 
-def one_round(endpoint: str, h: int, w: int, count: int, mode: str) -> dict:
-    env = dict(os.environ, SLR_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
-    sim = f"bench-{mode}"
-    key = FRAME.key("slr", sim=sim)
-    subscriber = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bench.wire_subscriber",
-            key,
-            str(count),
-            "frame" if mode == "frame" else "raw",
-        ],
-        env=env,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert subscriber.stdout.readline().strip() == "ready"
-        settings = Settings(zenoh_connect=[endpoint])
-        with Bus.connect(settings, "bench-publisher") as bus:
-            publisher = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=sim)
-            while not publisher.has_subscribers:
+class WireSession:
+    """One subscriber process with a reliable subscription per mode, and one publisher session
+    with a publisher per mode, kept for every round of one size: rounds measure processes in
+    their steady state, not the start of a fresh one."""
+
+    def __init__(self, endpoint: str, h: int, w: int):
+        self.h, self.w = h, w
+        self.keys = {mode: FRAME.key("slr", sim=f"bench-{mode}") for mode in MODES}
+        env = dict(os.environ, SLR_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
+        self.subscriber = subprocess.Popen(
+            [sys.executable, "-m", "bench.wire_subscriber"]
+            + [f"{mode}={key}" for mode, key in self.keys.items()],
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.bus = Bus.connect(Settings(zenoh_connect=[endpoint]), "bench-publisher")
+        try:
+            if self.subscriber.stdout.readline().strip() != "ready":
+                raise RuntimeError("the bench subscriber did not start")
+            self.publishers = {
+                mode: self.bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=f"bench-{mode}")
+                for mode in MODES
+            }
+            while not all(p.has_subscribers for p in self.publishers.values()):
                 time.sleep(0.02)
             time.sleep(0.3)
-            pixels = [sample_pixels(h, w, seed) for seed in range(4)]
-            frames = [sample_frame(h, w, seq, pixels[seq]) for seq in range(4)]
-            if mode == "frame":  # a new message per frame, as a live publisher makes
-                for seq in range(count):
-                    publisher.put(sample_frame(h, w, seq, pixels[seq % 4]))
-            elif mode == "raw-copy":
-                buffer = bytearray(frames[0].rgb.nbytes + frames[0].semantic.nbytes)
-                split = frames[0].rgb.nbytes
-                for seq in range(count):
-                    base = frames[seq % 4]
-                    with memoryview(buffer) as view:
-                        view[:split] = memoryview(base.rgb).cast("B")
-                        view[split:] = memoryview(base.semantic).cast("B")
-                    publisher.put_raw(buffer)
-            else:
-                payload = frames[0].encode()  # same size as a Frame, no encoding work
-                for _ in range(count):
-                    publisher.put_raw(payload)
-            result = json.loads(subscriber.stdout.readline())
-    finally:
-        subscriber.wait(timeout=60)
-    if result["received"] != count:
-        raise RuntimeError(f"{mode}: received {result['received']} of {count}")
-    return result
+        except BaseException:
+            self.close()
+            raise
+        self.pixels = [sample_pixels(h, w, seed) for seed in range(4)]
+        self.frames = [sample_frame(h, w, seq, self.pixels[seq]) for seq in range(4)]
+
+    def round(self, mode: str, count: int) -> dict:
+        """Publish `count` messages in `mode`; the subscriber's rate over them."""
+        self.subscriber.stdin.write(f"{mode} {count}\n")
+        self.subscriber.stdin.flush()
+        publisher, h, w = self.publishers[mode], self.h, self.w
+        if mode == "frame":  # a new message per frame, as a live publisher makes
+            for seq in range(count):
+                publisher.put(sample_frame(h, w, seq, self.pixels[seq % 4]))
+        elif mode == "raw-copy":
+            first = self.frames[0]
+            buffer = bytearray(first.rgb.nbytes + first.semantic.nbytes)
+            split = first.rgb.nbytes
+            for seq in range(count):
+                base = self.frames[seq % 4]
+                with memoryview(buffer) as view:
+                    view[:split] = memoryview(base.rgb).cast("B")
+                    view[split:] = memoryview(base.semantic).cast("B")
+                publisher.put_raw(buffer)
+        else:
+            payload = self.frames[0].encode()  # same size as a Frame, no encoding work
+            for _ in range(count):
+                publisher.put_raw(payload)
+        line = self.subscriber.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{mode}: the bench subscriber exited")
+        result = json.loads(line)
+        if result["received"] != count:
+            raise RuntimeError(f"{mode}: received {result['received']} of {count}")
+        return result
+
+    def close(self) -> None:
+        self.bus.close()
+        if self.subscriber.stdin:
+            self.subscriber.stdin.close()
+        try:
+            self.subscriber.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.subscriber.kill()
+            self.subscriber.wait()
 
 
 def run() -> list[str]:
@@ -152,14 +176,22 @@ def run() -> list[str]:
     with router_process(endpoint):
         for name, (h, w, count) in SIZES.items():
             rates: dict[str, list[float]] = {mode: [] for mode in MODES}
-            for mode in MODES:  # warm-up: the first rounds on a new route are slow
-                one_round(endpoint, h, w, count // 4, mode)
-            for index in range(ROUNDS):  # interleaved, order rotated, so drift hits all alike
-                for mode in MODES[index % 3 :] + MODES[: index % 3]:
-                    rates[mode].append(one_round(endpoint, h, w, count, mode)["msgs_per_s"])
+            session = WireSession(endpoint, h, w)
+            try:
+                for mode in MODES:  # warm-up: the first rounds on a new route are slow
+                    session.round(mode, count // 4)
+                for index in range(ROUNDS):  # interleaved, order rotated, so drift hits all alike
+                    for mode in MODES[index % 3 :] + MODES[: index % 3]:
+                        rates[mode].append(session.round(mode, count)["msgs_per_s"])
+            finally:
+                session.close()
             raw, copy, frame = (statistics.median(rates[m]) for m in MODES)
+            paired = [f / r for f, r in zip(rates["frame"], rates["raw"], strict=True)]
+            low, _, high = statistics.quantiles(paired, n=4)
             size_mb = len(sample_frame(h, w).encode()) / 2**20
-            rows.append([name, raw, copy, frame, frame * size_mb, frame / raw, frame / copy])
+            rows.append(
+                [name, raw, copy, frame, frame * size_mb, frame / raw, f"{low:.2f}-{high:.2f}"]
+            )
             verdicts.append(
                 verdict(f"wire throughput {name} (Frame / raw bytes)", frame / raw, 0.8)
             )
@@ -176,7 +208,7 @@ def run() -> list[str]:
             "Frame msg/s",
             "Frame MB/s",
             "Frame / raw",
-            "Frame / raw-copy",
+            "Frame / raw IQR",
         ],
         rows,
     )

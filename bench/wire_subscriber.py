@@ -1,4 +1,6 @@
-"""Bench helper process: receive COUNT samples on KEY, decoding Frames or not, print rates."""
+"""Bench helper process: one reliable subscription per MODE=KEY argument; for each line
+"MODE COUNT" on stdin, receive COUNT samples on that mode's key (decoding Frames in mode
+"frame") and print the rate as one JSON line."""
 
 from __future__ import annotations
 
@@ -6,40 +8,40 @@ import json
 import sys
 import time
 
-from services.core.bus import Bus
+from services.core.bus import Bus, Subscription
 from services.core.runtime import keep_freed_memory
 from services.core.settings import Settings
 from services.core.topics import Delivery
 
 
 def main() -> None:
-    key, count, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    keys = dict(argument.split("=", 1) for argument in sys.argv[1:])
     keep_freed_memory()  # as the bench process does: both ends under one malloc policy
     with Bus.connect(Settings(), "bench-subscriber") as bus:
-        subscription = bus.subscribe(
-            key_expr=key, delivery=Delivery.RELIABLE, decode_messages=(mode == "frame")
-        )
+        subscriptions = {
+            mode: bus.subscribe(
+                key_expr=key, delivery=Delivery.RELIABLE, decode_messages=(mode == "frame")
+            )
+            for mode, key in keys.items()
+        }
         bus.declare_alive("bench-subscriber")
         print("ready", flush=True)
-        first = subscription.recv(timeout=60)
-        start, cpu_start, got, size = time.perf_counter(), time.process_time(), 1, 0
-        while got < count:
-            received = subscription.recv(timeout=30)
-            if received is None:
-                break
-            got += 1
-        elapsed = time.perf_counter() - start
-        cpu = time.process_time() - cpu_start
-        if first is not None and mode == "frame":
-            size = first.message.rgb.nbytes + first.message.semantic.nbytes
-        elif first is not None:
-            size = len(first.message)
-        rate = (got - 1) / elapsed if elapsed > 0 else 0.0
-        cpu_us = cpu / max(1, got - 1) * 1e6
-        print(
-            json.dumps({"received": got, "msgs_per_s": rate, "bytes": size, "cpu_us": cpu_us}),
-            flush=True,
-        )
+        for line in sys.stdin:
+            mode, count = line.split()
+            print(json.dumps(receive(subscriptions[mode], int(count))), flush=True)
+
+
+def receive(subscription: Subscription, count: int) -> dict:
+    first = subscription.recv(timeout=60)
+    start, cpu_start, got = time.perf_counter(), time.process_time(), int(first is not None)
+    while 0 < got < count:
+        if subscription.recv(timeout=30) is None:
+            break
+        got += 1
+    elapsed = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
+    rate = (got - 1) / elapsed if got > 1 and elapsed > 0 else 0.0
+    return {"received": got, "msgs_per_s": rate, "cpu_us": cpu / max(1, got - 1) * 1e6}
 
 
 if __name__ == "__main__":
