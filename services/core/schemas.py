@@ -453,7 +453,7 @@ class Frame:
     # converted by its field's type, so numpy scalars encode like Python numbers (np.float64's
     # repr is 'np.float64(0.1)'); text goes through orjson, which escapes it.
     METADATA_TEMPLATE = (
-        b'{"schema":"slr.Frame/1","camera":%s,"sim":%s,"seq":"%d","sim_time_s":"%r",'
+        b'{"schema":"' + SCHEMA.encode() + b'","camera":%s,"sim":%s,"seq":"%d","sim_time_s":"%r",'
         b'"steer_expert":"%r","steer_applied":"%r","speed_mps":"%r","weather":"%d",'
         b'"town":%s,"pose_x_m":"%r","pose_y_m":"%r","pose_yaw_rad":"%r","episode":"%d"}'
     )
