@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 from collections.abc import Callable
 
 from rich.console import Console
 from rich.table import Table
 
-console = Console(highlight=False)
+# logs and pipes get a width that fits every table; a terminal keeps its own
+console = Console(highlight=False, width=None if sys.stdout.isatty() else 120)
 
 
 def time_per_call(fn: Callable[[], object], min_time_s: float = 0.5, repeats: int = 5) -> float:
