@@ -15,17 +15,33 @@ from bench.harness import table, verdict
 from services.analysis.gradcam import gradcam_targets
 from services.analysis.label_removal import label_removal, one_hot
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.train import rgb_tensor
 
 FRAMES = 128
+# medians of pairs timed in alternation: label removal takes seconds a call, Grad-CAM ~0.1 s,
+# where one call is at the mercy of the shared machine
+REMOVAL_REPEATS = 3
+GRADCAM_REPEATS = 11
 
 
-def timed(fn, repeats: int = 3) -> tuple[float, object]:
-    times, out = [], None
+def timed_pair(ours, theirs, repeats: int) -> tuple[float, object, float, object]:
+    """Median seconds and last output of each, timed in alternation after one warm-up call
+    each, so that the machine's drift hits both sides alike."""
+    ours(), theirs()
+    ours_times, theirs_times, ours_out, theirs_out = [], [], None, None
     for _ in range(repeats):
         start = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), out
+        ours_out = ours()
+        ours_times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        theirs_out = theirs()
+        theirs_times.append(time.perf_counter() - start)
+    return (
+        statistics.median(ours_times),
+        ours_out,
+        statistics.median(theirs_times),
+        theirs_out,
+    )
 
 
 def run() -> list[str]:
@@ -47,8 +63,11 @@ def run() -> list[str]:
                 x, baselines=0.0, feature_mask=mask, perturbations_per_eval=13
             )
 
-    ours_s, ours = timed(lambda: label_removal(semantic_model, semantic, steer, batch_size=16))
-    theirs_s, attribution = timed(captum_removal)
+    ours_s, ours, theirs_s, attribution = timed_pair(
+        lambda: label_removal(semantic_model, semantic, steer, batch_size=16),
+        captum_removal,
+        REMOVAL_REPEATS,
+    )
     ours_by = {r.label: r.increase for r in ours.labels}
     from services.core.labels import CARLA_LABELS
 
@@ -58,10 +77,11 @@ def run() -> list[str]:
     )
 
     rgb_model = SteeringCNN(SteeringCNNConfig.rgb()).eval()
-    images = torch.rand(FRAMES, 3, 88, 200)
+    # built as the study builds its batch (channels_last in memory, like every RGB tensor slr
+    # makes), for both implementations alike
+    images = rgb_tensor(rng.integers(0, 256, (FRAMES, 88, 200, 3), dtype=np.uint8), "cpu")
     # the study needs both targets (signed steer and its magnitude): ours share one forward and
     # backward pass; Captum needs one attribute call per target
-    ours_g_s, heat = timed(lambda: gradcam_targets(rgb_model, rgb_model.layer(7), images))
 
     def captum_gradcam():
         maps = {}
@@ -72,12 +92,17 @@ def run() -> list[str]:
             maps[target] = LayerAttribution.interpolate(attr, (88, 200), "bilinear")[:, 0]
         return maps
 
-    theirs_g_s, heat_captum = timed(captum_gradcam)
+    ours_g_s, heat, theirs_g_s, heat_captum = timed_pair(
+        lambda: gradcam_targets(rgb_model, rgb_model.layer(7), images),
+        captum_gradcam,
+        GRADCAM_REPEATS,
+    )
     gradcam_diff = max(
         float((heat[t] - heat_captum[t].detach()).abs().max()) for t in ("signed", "magnitude")
     )
     table(
-        f"studies on {FRAMES} frames at 200x88 (median of 3)",
+        f"studies on {FRAMES} frames at 200x88 (medians of {REMOVAL_REPEATS} and "
+        f"{GRADCAM_REPEATS} alternating pairs)",
         ["study", "slr s", "Captum s", "speed-up", "max |difference|"],
         [
             ["label removal (13 labels)", ours_s, theirs_s, theirs_s / ours_s, removal_diff],

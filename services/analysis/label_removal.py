@@ -1,7 +1,8 @@
 """Label removal (the paper's Fig. 4) and camouflage (its Discussion) on the semantic steering
 CNN: per label, how much the steering MSE rises when that label's channel is zeroed, or when its
 pixels are folded into another label's channel. Batched over labels: one forward pass per batch
-of frames covers every perturbation."""
+of frames covers every perturbation, and on the Fig. 2 network the first convolution runs once
+for all of them (`perturbed_outputs`)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
+from services.models.steering_cnn import SteeringCNN
 
 # Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
 DEFAULT_CAMOUFLAGE = {
@@ -63,6 +65,31 @@ def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
     return out
 
 
+def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, into: list[int | None]) -> torch.Tensor:
+    """What `model` gives for `x` and for each `perturb(x, c, into[c])`, stacked: ((k + 1) * n,).
+
+    The first convolution is linear and one-hot channels are disjoint (so camouflage's clamp
+    never binds): a perturbation changes its output by one kernel applied to one channel, and
+    all k changes come from one grouped convolution the size of the layer itself, instead of
+    k more passes through the costliest layer (65% of the forward pass at 200x88)."""
+    conv = model.layer(1)
+    weight = conv.weight  # (out, k, kh, kw)
+    k = weight.shape[1]
+    change = torch.stack(
+        [
+            weight[:, into[c]] - weight[:, c] if into[c] is not None else -weight[:, c]
+            for c in range(k)
+        ]
+    ).flatten(0, 1)[:, None]  # (k * out, 1, kh, kw): the kernel that label c's pixels now meet
+    base = conv(x)  # (n, out, h, w)
+    changes = F.conv2d(x, change, None, conv.stride, conv.padding, conv.dilation, groups=k)
+    n, channels, h, w = base.shape
+    stacked = torch.empty((k + 1, n, channels, h, w), dtype=base.dtype, device=base.device)
+    stacked[0] = base
+    torch.add(base[None], changes.view(n, k, channels, h, w).transpose(0, 1), out=stacked[1:])
+    return model.run(stacked.flatten(0, 1), first=2).squeeze(1)
+
+
 def batches(n: int, size: int) -> Iterator[slice]:
     for start in range(0, n, size):
         yield slice(start, min(n, start + size))
@@ -94,8 +121,10 @@ def label_removal(
         t = target[part]
         n = len(t)
         # every perturbation of this batch in one forward pass: (k + 1) * n inputs
-        stacked = torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])
-        out = model(stacked).view(k + 1, n)
+        if isinstance(model, SteeringCNN):
+            out = perturbed_outputs(model, x, into).view(k + 1, n)
+        else:
+            out = model(torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])).view(k + 1, n)
         err = (out - t[None]) ** 2
         sq_base += err[0].sum()
         sq += err[1:].sum(1)

@@ -18,7 +18,7 @@ from services.analysis.gradcam import gradcam_targets, heat_per_label  # noqa: E
 from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal  # noqa: E402
 from services.core.datasets import DatasetWriter  # noqa: E402
 from services.core.labels import CARLA_LABELS, colourise  # noqa: E402
-from services.models.train import TrainConfig, load_split, train  # noqa: E402
+from services.models.train import TrainConfig, load_split, rgb_tensor, train  # noqa: E402
 from services.simulator.collect import CollectSpec, collect, corl2017_split  # noqa: E402
 from services.simulator.weather import TRAIN_WEATHERS  # noqa: E402
 
@@ -123,7 +123,7 @@ def removal_figure(result: dict, path: Path) -> None:
 
 
 def gradcam_study(model, evaluation, path: Path, batch: int = 32) -> dict[str, Any]:
-    rgb = torch.from_numpy(evaluation.rgb).permute(0, 3, 1, 2).float() / 255
+    rgb = rgb_tensor(evaluation.rgb, "cpu")
     out: dict[str, Any] = {}
     parts = [
         gradcam_targets(model, model.layer(7), rgb[i : i + batch])

@@ -59,8 +59,12 @@ class SteeringCNN(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, H, W) float -> (N,) steer."""
-        for number in range(1, 13):
+        return self.run(x).squeeze(1)
+
+    def run(self, x: torch.Tensor, first: int = 1, last: int = 12) -> torch.Tensor:
+        """Layers `first` to `last` on `x` (the output of layer `first - 1`)."""
+        for number in range(first, last + 1):
             if number == 10:
                 x = x.flatten(1)
             x = self.layers[str(number)](x)
-        return x.squeeze(1)
+        return x

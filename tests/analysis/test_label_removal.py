@@ -67,3 +67,25 @@ def test_removal_on_a_remapped_label_set():
     semantic = PAPER.apply(np.random.default_rng(1).integers(0, 13, (4, 88, 200)))
     result = label_removal(model, semantic, np.zeros(4, np.float32), PAPER.target_labels)
     assert {r.label for r in result.labels} == set(PAPER.target_labels.names)
+
+
+class Wrapped(torch.nn.Module):
+    """The same network behind an opaque module: label removal takes its generic path."""
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model(x)
+
+
+@pytest.mark.parametrize("camouflage", [None, DEFAULT_CAMOUFLAGE], ids=["removal", "camouflage"])
+def test_the_fig2_shortcut_matches_the_generic_stacked_pass(case, camouflage):
+    model, semantic, steer = case
+    fast = label_removal(model, semantic, steer, camouflage=camouflage, batch_size=5)
+    generic = label_removal(Wrapped(model), semantic, steer, camouflage=camouflage, batch_size=5)
+    assert fast.baseline_mse == generic.baseline_mse
+    generic_by = {r.label: r.mse for r in generic.labels}
+    for result in fast.labels:
+        assert result.mse == pytest.approx(generic_by[result.label], abs=1e-6)
