@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
+from services.models.steering_cnn import SteeringCNN
 
 Target = Literal["signed", "magnitude"]
 
@@ -22,21 +23,14 @@ def head_gradients(model: nn.Module, layer: nn.Module, inputs: torch.Tensor):
     backward pass. For the Fig. 2 network the layers up to `layer` run without autograd; any
     other model goes through a forward hook."""
     model.eval()
-    numbered = getattr(model, "layers", None)
-    names = list(numbered.keys()) if numbered is not None else []
-    split = next((n for n in names if numbered[n] is layer), None)
+    split = None
+    if isinstance(model, SteeringCNN):
+        split = next((n for n in range(1, 13) if model.layer(n) is layer), None)
     if split is not None:
         with torch.inference_mode():
-            x = inputs
-            for name in names[: names.index(split) + 1]:
-                x = numbered[name](x)
+            x = model.run(inputs, last=split)
         activation = x.clone().requires_grad_(True)
-        x = activation
-        for name in names[names.index(split) + 1 :]:
-            if name == "10":
-                x = x.flatten(1)
-            x = numbered[name](x)
-        out = x.squeeze(1)
+        out = model.run(activation, first=split + 1).squeeze(1)
     else:
         store: dict[str, torch.Tensor] = {}
 
