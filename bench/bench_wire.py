@@ -96,11 +96,11 @@ class WireSession:
 
     def __init__(self, endpoint: str, h: int, w: int):
         self.h, self.w = h, w
-        self.keys = {mode: FRAME.key("slr", sim=f"bench-{mode}") for mode in MODES}
+        keys = {mode: FRAME.key("slr", sim=f"bench-{mode}") for mode in MODES}
         env = dict(os.environ, SLR_ZENOH_CONNECT=endpoint, PYTHONUNBUFFERED="1")
         self.subscriber = subprocess.Popen(
             [sys.executable, "-m", "bench.wire_subscriber"]
-            + [f"{mode}={key}" for mode, key in self.keys.items()],
+            + [f"{mode}={key}" for mode, key in keys.items()],
             env=env,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

@@ -65,24 +65,30 @@ def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
     return out
 
 
-def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, into: list[int | None]) -> torch.Tensor:
-    """What `model` gives for `x` and for each `perturb(x, c, into[c])`, stacked: ((k + 1) * n,).
+def perturbation_kernels(conv: nn.Conv2d, into: list[int | None]) -> torch.Tensor:
+    """(k * out, 1, kh, kw): for each label c, the kernel its pixels meet in place of their own
+    once `perturb(x, c, into[c])` has moved them (nothing, when zeroed)."""
+    weight = conv.weight  # (out, k, kh, kw)
+    return torch.stack(
+        [
+            weight[:, into[c]] - weight[:, c] if into[c] is not None else -weight[:, c]
+            for c in range(weight.shape[1])
+        ]
+    ).flatten(0, 1)[:, None]
+
+
+def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
+    """What `model` gives for `x` and for each `perturb(x, c, into[c])`, stacked: ((k + 1) * n,),
+    with `kernels` from `perturbation_kernels`.
 
     The first convolution is linear and one-hot channels are disjoint (so camouflage's clamp
     never binds): a perturbation changes its output by one kernel applied to one channel, and
     all k changes come from one grouped convolution the size of the layer itself, instead of
     k more passes through the costliest layer (65% of the forward pass at 200x88)."""
     conv = model.layer(1)
-    weight = conv.weight  # (out, k, kh, kw)
-    k = weight.shape[1]
-    change = torch.stack(
-        [
-            weight[:, into[c]] - weight[:, c] if into[c] is not None else -weight[:, c]
-            for c in range(k)
-        ]
-    ).flatten(0, 1)[:, None]  # (k * out, 1, kh, kw): the kernel that label c's pixels now meet
+    k = x.shape[1]
     base = conv(x)  # (n, out, h, w)
-    changes = F.conv2d(x, change, None, conv.stride, conv.padding, conv.dilation, groups=k)
+    changes = F.conv2d(x, kernels, None, conv.stride, conv.padding, conv.dilation, groups=k)
     n, channels, h, w = base.shape
     stacked = torch.empty((k + 1, n, channels, h, w), dtype=base.dtype, device=base.device)
     stacked[0] = base
@@ -116,13 +122,15 @@ def label_removal(
     ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
     sq_base = torch.zeros(())
     sq = torch.zeros(k)
+    fig2 = isinstance(model, SteeringCNN)
+    kernels = perturbation_kernels(model.layer(1), into) if fig2 else None
     for part in batches(len(ids), batch_size):
         x = one_hot(ids[part], k)
         t = target[part]
         n = len(t)
         # every perturbation of this batch in one forward pass: (k + 1) * n inputs
-        if isinstance(model, SteeringCNN):
-            out = perturbed_outputs(model, x, into).view(k + 1, n)
+        if fig2:
+            out = perturbed_outputs(model, x, kernels).view(k + 1, n)
         else:
             out = model(torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])).view(k + 1, n)
         err = (out - t[None]) ** 2

@@ -406,7 +406,7 @@ def camera_from_json(text: str) -> Camera:
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=64)  # keyed by the two shapes alone: cheaper than tensor_table's layout key
 def frame_table(rgb_shape: tuple[int, ...], semantic_shape: tuple[int, ...]) -> TensorTable:
     return tensor_table((("rgb", UINT8, rgb_shape), ("semantic", UINT8, semantic_shape)))
 
@@ -799,7 +799,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
 )
 ARRAY_MESSAGES = (Frame, Latent)  # safetensors payloads, encodable into a reused buffer
 CODECS: dict[str, Codec] = {
-    t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in (Frame, Latent) else JSON, t.decode)
+    t.SCHEMA: Codec(t.SCHEMA, SAFETENSORS if t in ARRAY_MESSAGES else JSON, t.decode)
     for t in MESSAGE_TYPES
 }
 
