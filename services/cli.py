@@ -182,6 +182,12 @@ def simulate(
     episode_frames: Annotated[int, typer.Option(help="frames per episode")] = 200,
     size: Annotated[str, typer.Option(help="camera WIDTHxHEIGHT, 200x88 .. 800x600")] = "200x88",
     speed: Annotated[float, typer.Option(help="ego speed, m/s")] = 6.0,
+    paint: Annotated[
+        str, typer.Option(help="road paint: carla08 (double solid centre line) or carla09")
+    ] = "carla08",
+    camera: Annotated[
+        str, typer.Option(help="corl2017 (CIL's crop), pinhole, or auto: corl2017 at 200x88")
+    ] = "auto",
     split: Annotated[
         str | None,
         typer.Option(help="corl2017: Town01 train/val (training weathers) + Town02 test"),
@@ -204,7 +210,13 @@ def simulate(
     try:
         width, height = parse_size(size)
         common = dict(
-            noise=noise, episode_frames=episode_frames, width=width, height=height, speed_mps=speed
+            noise=noise,
+            episode_frames=episode_frames,
+            width=width,
+            height=height,
+            speed_mps=speed,
+            paint=paint,
+            camera=camera,
         )
         if split is None:
             specs = [
@@ -229,9 +241,10 @@ def simulate(
             progress_bar(total, "simulating") as bar,
             DatasetWriter(
                 partial,
-                specs[0].camera,
+                specs[0].render_camera,
                 seed=seed,
                 source="slr simulate",
+                paint=specs[0].paint,
                 extra_attrs={"specs": [s.__dict__ for s in specs], "split_rule": split or ""},
             ) as writer,
         ):
@@ -292,6 +305,10 @@ def record_command(
     noise: Annotated[float | None, typer.Option(help="with --collect: noisy fraction")] = None,
     episode_frames: Annotated[int | None, typer.Option(help="with --collect")] = None,
     size: Annotated[str | None, typer.Option(help="with --collect: WIDTHxHEIGHT")] = None,
+    paint: Annotated[str | None, typer.Option(help="with --collect: carla08 | carla09")] = None,
+    camera: Annotated[
+        str | None, typer.Option(help="with --collect: corl2017 | pinhole | auto")
+    ] = None,
     timeout: Annotated[float, typer.Option(help="seconds to wait for a frame")] = 30.0,
 ) -> None:
     """Record frames from a running simulator over the bus; a sequence gap is an error."""
@@ -308,10 +325,16 @@ def record_command(
         noise=noise,
         episode_frames=episode_frames,
         size=size,
+        paint=paint,
+        camera=camera,
     )
     spec = {k: v for k, v in options.items() if v is not None}
     if spec and not collect:
-        raise fail("--seed/--town/--weather/--noise/--episode-frames/--size need --collect", 2)
+        raise fail(
+            "--seed/--town/--weather/--noise/--episode-frames/--size/--paint/--camera need "
+            "--collect",
+            2,
+        )
     stop = shutdown_event()
     try:
         with (

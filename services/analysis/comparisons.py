@@ -53,7 +53,9 @@ def simulate_corl2017(preset: dict, seed: int, out: Path, progress) -> Path:
     )
     total = sum(s.frames for s in specs)
     done, episodes = 0, 0
-    with DatasetWriter(out, specs[0].camera, seed=seed, source="slr comparison") as writer:
+    with DatasetWriter(
+        out, specs[0].render_camera, seed=seed, source="slr comparison", paint=specs[0].paint
+    ) as writer:
         for spec in specs:
             base_e, base_f = episodes, done
             collect(

@@ -42,7 +42,9 @@ def simulate_preset(preset: str, seed: int, out: Path, progress: Progress) -> Pa
         episode_frames=p["episode_frames"],
         noise=0.3,
     )
-    with DatasetWriter(out, spec.camera, seed=seed, source=f"slr study preset {preset}") as w:
+    with DatasetWriter(
+        out, spec.render_camera, seed=seed, source=f"slr study preset {preset}", paint=spec.paint
+    ) as w:
         collect(
             spec,
             lambda f, e: w.append_frame(f, e, corl2017_split("Town01", e)),

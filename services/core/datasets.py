@@ -3,8 +3,10 @@
 Datasets: `rgb` (N, H, W, 3) uint8, `semantic` (N, H, W) uint8 CARLA 0.8 ids, `steer` (clean
 expert label), `steer_applied`, `speed`, `episode`, `weather`, `town`, `seq`, `sim_time_s`,
 `pose_x`, `pose_y`, `pose_yaw`, and `split` (train | val | test, empty when unassigned).
-Attributes: `format`, `camera` (JSON), `label_set`, `seed`, `source`, `versions` (JSON),
-`created`. A file may lack semantic maps (CoRL2017 imports): then `has_semantic` is false.
+Attributes: `format`, `camera` (JSON), `paint` (the road paint profile the frames show; a file
+without it was written before profiles existed and shows `carla09`; empty: unknown),
+`label_set`, `seed`, `source`, `versions` (JSON), `created`. A file may lack semantic maps
+(CoRL2017 imports): then `has_semantic` is false.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import h5py
 import numpy as np
 
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
-from services.core.schemas import Camera, Frame
+from services.core.schemas import LEGACY_PAINT, Camera, Frame
 
 FORMAT = "slr.dataset/1"
 SCALARS: dict[str, Any] = {
@@ -66,6 +68,7 @@ class DatasetWriter:
         seed: int | None = None,
         source: str = "slr simulate",
         semantic: bool = True,
+        paint: str = "",
         extra_attrs: dict[str, Any] | None = None,
     ):
         self.path = Path(path)
@@ -77,6 +80,7 @@ class DatasetWriter:
         f.attrs.update(
             format=FORMAT,
             camera=json.dumps(asdict(camera)),
+            paint=paint,
             label_set=CARLA_LABELS.name,
             source=source,
             versions=json.dumps(versions()),
@@ -194,7 +198,11 @@ class Dataset:
         missing = [k for k in ("rgb", *SCALARS, "town") if k not in f]
         if missing:
             raise DatasetError(f"{self.path}: missing datasets {', '.join(missing)}")
-        self.camera = Camera(**json.loads(f.attrs["camera"]))
+        try:
+            self.camera = Camera(**json.loads(f.attrs["camera"]))
+        except (KeyError, TypeError, ValueError) as err:
+            raise DatasetError(f"{self.path}: camera attribute is not a camera ({err})") from None
+        self.paint = str(f.attrs.get("paint", LEGACY_PAINT))
         self.has_semantic = "semantic" in f
 
     def __len__(self) -> int:
@@ -223,7 +231,8 @@ class Dataset:
         out = {
             "path": str(self.path),
             "frames": len(self),
-            "camera": asdict(self.camera),
+            "camera": asdict(self.camera) | {"kind": self.camera.kind},
+            "paint": self.paint,
             "has_semantic": self.has_semantic,
             "source": str(attrs.get("source", "")),
             "seed": int(attrs["seed"]) if "seed" in attrs else None,

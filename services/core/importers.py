@@ -30,6 +30,7 @@ from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
 from services.core.schemas import Camera
 
 FORMATS = ("cil", "collector", "lyft")
+REAL_CARLA_PAINT = "carla08"  # all three were recorded in CARLA 0.8, whose paint they show
 VEHICLES = CARLA_LABELS.by_name("Vehicles").id
 
 
@@ -188,6 +189,7 @@ def collector_rows(source: Path, size) -> Iterator[dict[str, Any]]:
                 raise ImportFailed(
                     f"{seg_path}: {semantic.shape} does not match the RGB {rgb.shape[:2]}"
                 )
+            sensor_size = (rgb.shape[1], rgb.shape[0])
             rgb, semantic = fit(np.ascontiguousarray(rgb), semantic, size)
             applied = float(noise) if noise is not None and -1 <= float(noise) <= 1 else steer
             yield dict(
@@ -201,6 +203,7 @@ def collector_rows(source: Path, size) -> Iterator[dict[str, Any]]:
                 seq=seq,
                 sim_time_s=seq * 0.1,
                 town="",
+                sensor_size=sensor_size,
             )
 
 
@@ -223,6 +226,7 @@ def lyft_rows(source: Path, size) -> Iterator[dict[str, Any]]:
         semantic = semantic_from_png(seg_path)
         if semantic.shape != rgb.shape[:2]:
             raise ImportFailed(f"{seg_path}: {semantic.shape} does not match {rgb.shape[:2]}")
+        sensor_size = (rgb.shape[1], rgb.shape[0])
         rgb, semantic = fit(rgb, mask_hood(semantic), size)
         yield dict(
             rgb=rgb,
@@ -235,7 +239,18 @@ def lyft_rows(source: Path, size) -> Iterator[dict[str, Any]]:
             seq=seq,
             sim_time_s=seq * 0.1,
             town="",
+            sensor_size=sensor_size,
         )
+
+
+def import_camera(kind: str, row: dict[str, Any]) -> Camera:
+    """CoRL2017's frames are its 800x600 crop, resized; the others are whole sensor images
+    (resized when --size asked for it)."""
+    h, w = row["rgb"].shape[:2]
+    if kind == "cil":
+        return Camera.corl2017(w, h)
+    sensor_w, sensor_h = row["sensor_size"]
+    return Camera(width=w, height=h, sensor_width=sensor_w, sensor_height=sensor_h)
 
 
 READERS: dict[str, tuple[Callable[..., Iterator[dict[str, Any]]], bool, bool]] = {
@@ -268,12 +283,12 @@ def import_dataset(
     try:
         for row in rows_of(source, size):
             if writer is None:
-                h, w = row["rgb"].shape[:2]
                 writer = DatasetWriter(
                     partial,
-                    Camera(width=w, height=h),
+                    import_camera(kind, row),
                     source=f"slr import {kind}",
                     semantic=has_semantic,
+                    paint=REAL_CARLA_PAINT,
                     extra_attrs={"imported_from": str(source), "has_steering": has_steering},
                 )
             writer.append(**row)

@@ -367,9 +367,23 @@ class Meta:
 # ---------------------------------------------------------------- array messages
 
 
+CAMERA_KINDS = ("auto", "corl2017", "pinhole")
+# Road paint a frame shows (services/simulator/paint.py): CARLA 0.8's or 0.9.5+'s Town01/Town02.
+PAINT_PROFILES = ("carla08", "carla09")
+DEFAULT_PAINT = "carla08"
+LEGACY_PAINT = "carla09"  # data written before paint profiles existed shows this paint
+CORL2017_SENSOR = (800, 600)  # CARLA's camera in CoRL2017's data collection
+CORL2017_ROWS = (115, 510)  # imitation-learning's agent: image_cut = [115, 510]
+
+
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole camera mounted on the ego vehicle (CoRL2017 mount by default)."""
+    """A camera on the ego vehicle (CoRL2017 mount by default): a pinhole sensor of
+    `sensor_width` x `sensor_height` (default: the frame's own size), of which rows
+    `crop_top` .. `crop_bottom` are kept and resized to `width` x `height`.
+
+    The plain pinhole has square pixels; CoRL2017's 200x88 is the 800x600 sensor cut to rows
+    115..510 and resized, so its pixels are 4.0 wide by 4.49 tall in the sensor."""
 
     width: int = 200
     height: int = 88
@@ -377,10 +391,82 @@ class Camera:
     x_m: float = 2.0
     z_m: float = 1.4
     pitch_deg: float = -15.0
+    sensor_width: int | None = None
+    sensor_height: int | None = None
+    crop_top: int = 0
+    crop_bottom: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"camera size {self.width}x{self.height} is not positive")
+        if not 0 < self.fov_deg < 180:
+            raise ValueError(f"camera fov_deg {self.fov_deg} is outside (0, 180)")
+        if self.sensor_size[0] < 1 or self.sensor_size[1] < 1:
+            raise ValueError(f"camera sensor {self.sensor_size} is not positive")
+        top, bottom = self.crop_rows
+        if not 0 <= top < bottom <= self.sensor_size[1]:
+            raise ValueError(
+                f"camera crop rows {top}..{bottom} are not inside the sensor's "
+                f"{self.sensor_size[1]} rows"
+            )
+
+    @classmethod
+    def corl2017(cls, width: int = 200, height: int = 88) -> Camera:
+        """CoRL2017's frames: CARLA's 800x600 FOV 100 image, rows 115..510, resized."""
+        return cls(
+            width=width,
+            height=height,
+            sensor_width=CORL2017_SENSOR[0],
+            sensor_height=CORL2017_SENSOR[1],
+            crop_top=CORL2017_ROWS[0],
+            crop_bottom=CORL2017_ROWS[1],
+        )
+
+    @classmethod
+    def of_kind(cls, kind: str, width: int, height: int) -> Camera:
+        """`corl2017`, `pinhole`, or `auto`: corl2017 at 200x88 (CIL's size), else pinhole."""
+        if kind not in CAMERA_KINDS:
+            raise ValueError(f"unknown camera {kind!r}; known: {', '.join(CAMERA_KINDS)}")
+        if kind == "corl2017" or (kind == "auto" and (width, height) == (200, 88)):
+            return cls.corl2017(width, height)
+        return cls(width=width, height=height)
+
+    @property
+    def sensor_size(self) -> tuple[int, int]:
+        return (self.sensor_width or self.width, self.sensor_height or self.height)
+
+    @property
+    def crop_rows(self) -> tuple[int, int]:
+        return (self.crop_top, self.crop_bottom or self.sensor_size[1])
+
+    @property
+    def kind(self) -> str:
+        """`corl2017`, `pinhole` (the whole sensor, square pixels), or `resized`."""
+        if self == Camera.corl2017(self.width, self.height):
+            return "corl2017"
+        if self.sensor_size == (self.width, self.height) and self.crop_rows == (0, self.height):
+            return "pinhole"
+        return "resized"
+
+    @property
+    def sensor_focal_px(self) -> float:
+        return self.sensor_size[0] / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
 
     @property
     def focal_px(self) -> float:
-        return self.width / (2.0 * math.tan(math.radians(self.fov_deg) / 2.0))
+        """Horizontal focal length in frame pixels (fx)."""
+        return self.sensor_focal_px * self.width / self.sensor_size[0]
+
+    @property
+    def focal_y_px(self) -> float:
+        top, bottom = self.crop_rows
+        return self.sensor_focal_px * self.height / (bottom - top)
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        """(cx, cy) in frame pixels: the sensor's centre, moved by the crop."""
+        top, bottom = self.crop_rows
+        return self.width / 2.0, (self.sensor_size[1] / 2.0 - top) * self.height / (bottom - top)
 
     # A stream carries one camera for its whole life: its JSON is computed once per instance
     # (cached_property writes the instance dict, so the frozen dataclass allows it).
@@ -402,7 +488,7 @@ class Camera:
 def camera_from_json(text: str) -> Camera:
     try:
         return Camera(**json.loads(text))
-    except (json.JSONDecodeError, TypeError) as err:
+    except (TypeError, ValueError) as err:  # JSONDecodeError is a ValueError
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
 
 
@@ -432,6 +518,7 @@ class Frame:
     pose_yaw_rad: float = 0.0
     camera: Camera = field(default_factory=Camera)
     episode: int = 0  # data-collection episode (gained field: absent reads as 0)
+    paint: str = ""  # road paint profile of the world (gained field: absent reads as "")
 
     SCALARS = (
         "sim",
@@ -446,6 +533,7 @@ class Frame:
         "pose_y_m",
         "pose_yaw_rad",
         "episode",
+        "paint",
     )
 
     # The metadata JSON as one bytes template: a camera stream sends thousands of these a
@@ -455,7 +543,8 @@ class Frame:
     METADATA_TEMPLATE = (
         b'{"schema":"' + SCHEMA.encode() + b'","camera":%s,"sim":%s,"seq":"%d","sim_time_s":"%r",'
         b'"steer_expert":"%r","steer_applied":"%r","speed_mps":"%r","weather":"%d",'
-        b'"town":%s,"pose_x_m":"%r","pose_y_m":"%r","pose_yaw_rad":"%r","episode":"%d"}'
+        b'"town":%s,"pose_x_m":"%r","pose_y_m":"%r","pose_yaw_rad":"%r","episode":"%d",'
+        b'"paint":%s}'
     )
 
     def metadata_json(self) -> bytes:
@@ -473,6 +562,7 @@ class Frame:
             float(self.pose_y_m),
             float(self.pose_yaw_rad),
             index(self.episode),
+            orjson.dumps(str(self.paint)),
         )
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
@@ -522,8 +612,8 @@ class Frame:
     @classmethod
     def from_plain_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, m: dict) -> Frame:
         """What `from_metadata` returns, where every field is a well-formed string (or absent)."""
-        sim, town = m["sim"], m.get("town", "")
-        if type(sim) is not str or type(town) is not str:
+        sim, town, paint = m["sim"], m.get("town", ""), m.get("paint", "")
+        if type(sim) is not str or type(town) is not str or type(paint) is not str:
             raise TypeError("not text")
         if "camera" in m:
             if type(m["camera"]) is not str:
@@ -548,6 +638,7 @@ class Frame:
             float(get("pose_yaw_rad", 0.0)),
             camera,
             int(get("episode", 0)),
+            paint,
         )
 
     @classmethod
@@ -568,6 +659,7 @@ class Frame:
             pose_yaw_rad=meta.number("pose_yaw_rad", 0.0),
             camera=Camera.from_json(meta.text("camera")) if "camera" in meta.metadata else Camera(),
             episode=meta.integer("episode", 0),
+            paint=meta.text("paint", ""),
         )
 
 

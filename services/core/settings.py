@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, PAINT_PROFILES
 from services.core.topics import CHUNK
 
 Endpoints = Annotated[list[str], NoDecode]
@@ -43,6 +44,8 @@ class Settings(BaseSettings):
     sim_weathers: str = "1"  # ids or names, comma-separated; cycled per episode
     sim_seed: int = 0
     sim_size: str = "200x88"  # camera WIDTHxHEIGHT
+    sim_camera: Literal[CAMERA_KINDS] = "auto"  # auto: corl2017 at 200x88, else pinhole
+    sim_paint: Literal[PAINT_PROFILES] = DEFAULT_PAINT  # road paint profile
     sim_rate_hz: float = Field(default=10.0, ge=0.0)  # 0: as fast as subscribers take frames
     sim_speed_mps: float = Field(default=6.0, gt=0.0)
     sim_closed_loop: bool = False  # drive by received steering, frame N waits for steering N

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.core.schemas import Camera, Frame
+from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, Camera, Frame
+from services.simulator.paint import check_paint
 from services.simulator.town import Props, check_town_name, load_town
 from services.simulator.weather import WEATHERS, weather_by
 from services.simulator.world import World
@@ -30,6 +31,8 @@ class CollectSpec:
     speed_mps: float = 6.0
     vehicles: int = 25
     pedestrians: int = 40
+    paint: str = DEFAULT_PAINT  # road paint profile: carla08 | carla09
+    camera: str = "auto"  # corl2017 | pinhole | auto (corl2017 at 200x88, else pinhole)
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -49,10 +52,13 @@ class CollectSpec:
             raise ValueError(f"camera {self.width}x{self.height} is outside 200x88..800x600")
         if not 0.5 <= self.speed_mps <= 30:
             raise ValueError(f"speed {self.speed_mps} m/s is outside 0.5..30")
+        check_paint(self.paint)
+        if self.camera not in CAMERA_KINDS:
+            raise ValueError(f"unknown camera {self.camera!r}; known: {', '.join(CAMERA_KINDS)}")
 
     @property
-    def camera(self) -> Camera:
-        return Camera(width=self.width, height=self.height)
+    def render_camera(self) -> Camera:
+        return Camera.of_kind(self.camera, self.width, self.height)
 
     @property
     def episodes(self) -> int:
@@ -132,8 +138,8 @@ def collect(
     rng = np.random.default_rng(spec.seed)
     if world is None:
         world = World(
-            load_town(spec.town, spec.seed),
-            spec.camera,
+            load_town(spec.town, spec.seed, spec.paint),
+            spec.render_camera,
             seed=spec.seed,
             speed_mps=spec.speed_mps,
             vehicles=spec.vehicles,

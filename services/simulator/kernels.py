@@ -13,6 +13,26 @@ import numpy as np
 from numba import njit
 
 FACADE, WALL, FENCE, FOLIAGE, METAL, SIGN, CAR, PERSON, BARK = 7, 8, 9, 10, 11, 12, 13, 14, 15
+PAINT_FLAG, MATERIAL_BITS = 64, 63  # a ground code: material | PAINT_FLAG | shadow << 7
+DASH_ON_M, DASH_PERIOD_M = 3.0, 9.0  # mirror paint.py (a test checks they agree)
+
+
+@njit(cache=True, fastmath=True, nogil=True)
+def paint_at(key, dx, dy, keys, offset, arc, normal, style, s_offset, s_half, s_broken, s_mat):
+    """The paint material at a ground point `dx, dy` metres from the centre of raster cell
+    `key`, or -1: the point's offset and arc length along the cell's line, against the
+    line's stripes (paint.PaintField)."""
+    i = np.searchsorted(keys, key)
+    if i >= keys.shape[0] or keys[i] != key:
+        return -1
+    nx, ny = normal[i, 0], normal[i, 1]
+    d = offset[i] + nx * dx + ny * dy
+    st = style[i]
+    on = (arc[i] + ny * dx - nx * dy) % DASH_PERIOD_M < DASH_ON_M
+    for k in range(2):
+        if abs(d - s_offset[st, k]) <= s_half[st, k] and (on or not s_broken[st, k]):
+            return s_mat[st]
+    return -1
 
 
 @njit(cache=True, fastmath=True, nogil=True)
@@ -81,6 +101,15 @@ def composite(
     origin_y,
     inv_res,
     ground_label,
+    paint_keys,
+    paint_offset,
+    paint_arc,
+    paint_normal,
+    paint_style,
+    stripe_offset,
+    stripe_half_width,
+    stripe_broken,
+    paint_material,
     lit,
     puddles,
     road,
@@ -129,9 +158,26 @@ def composite(
                 wy = ego_y + sin_yaw * gx[i, j] + cos_yaw * gy[i, j]
                 col = min(max(int((wx - origin_x) * inv_res), 0), cols - 1)
                 row = min(max(int((wy - origin_y) * inv_res), 0), rows - 1)
-                cell = ground_raster[row, col]  # material, and bit 7 for shadow
-                m = cell & 127
+                cell = ground_raster[row, col]  # material, paint flag, bit 7 for shadow
+                m = cell & MATERIAL_BITS
                 sh = cell >> 7
+                if cell & PAINT_FLAG:
+                    painted = paint_at(
+                        row * cols + col,
+                        wx - (origin_x + (col + 0.5) / inv_res),
+                        wy - (origin_y + (row + 0.5) / inv_res),
+                        paint_keys,
+                        paint_offset,
+                        paint_arc,
+                        paint_normal,
+                        paint_style,
+                        stripe_offset,
+                        stripe_half_width,
+                        stripe_broken,
+                        paint_material,
+                    )
+                    if painted >= 0:
+                        m = painted
                 out_sem[i, j] = ground_label[m]
                 tr, tc = row % tile, col % tile
                 if wet and road[m]:
@@ -233,8 +279,9 @@ def build_faces(
     cam_z,
     pitch,
     focal,
-    width,
-    height,
+    focal_y,
+    cx,
+    cy,
     prop_range,
     half_fov,
     near,
@@ -262,7 +309,6 @@ def build_faces(
     cos_yaw, sin_yaw = math.cos(yaw), math.sin(yaw)
     cos_p, sin_p = math.cos(pitch), math.sin(pitch)
     ox, oy = ego_x + cos_yaw * cam_x, ego_y + sin_yaw * cam_x
-    cx, cy = width / 2.0, height / 2.0
     tan_fov = math.tan(half_fov)
     capacity = counts.shape[0]
     n = 0
@@ -291,8 +337,8 @@ def build_faces(
             rx, ry, rz = _to_camera(px[b], py[b], zc, ox, oy, cos_yaw, sin_yaw, cam_z, cos_p, sin_p)
             if rz < near + phl[b]:
                 continue
-            u0, v0 = cx + focal * rx / rz, cy + focal * ry / rz
-            au, av = focal * phl[b] / rz, focal * ph[b] / 2.0 / rz
+            u0, v0 = cx + focal * rx / rz, cy + focal_y * ry / rz
+            au, av = focal * phl[b] / rz, focal_y * ph[b] / 2.0 / rz
             for k in range(12):
                 a = 2.0 * math.pi * k / 12.0
                 verts[n, k, 0] = u0 + au * math.cos(a)
@@ -385,7 +431,7 @@ def build_faces(
                 continue
             for k in range(m):
                 verts[n, k, 0] = cx + focal * clipped[k, 0] / clipped[k, 2]
-                verts[n, k, 1] = cy + focal * clipped[k, 1] / clipped[k, 2]
+                verts[n, k, 1] = cy + focal_y * clipped[k, 1] / clipped[k, 2]
             counts[n] = m
             keys[n] = key
             tx, ty, tz = quad[1, 0] - quad[0, 0], quad[1, 1] - quad[0, 1], quad[1, 2] - quad[0, 2]

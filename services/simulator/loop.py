@@ -53,11 +53,12 @@ def run_collection(
 ) -> int:
     """Run a collection on its own world (the spec's town and camera); its frames continue
     the live stream's sequence numbers. Returns the number of frames published."""
-    same_town = spec.town == live.town.name and spec.seed == live.town.seed
-    town = live.town if same_town else load_town(spec.town, spec.seed)
+    live_town = (live.town.name, live.town.seed, live.town.paint.profile)
+    same_town = (spec.town, spec.seed, spec.paint) == live_town
+    town = live.town if same_town else load_town(spec.town, spec.seed, spec.paint)
     world = World(
         town,
-        spec.camera,
+        spec.render_camera,
         sim_id=live.sim_id,
         seed=spec.seed,
         speed_mps=spec.speed_mps,

@@ -89,6 +89,7 @@ def record(
                     partial,
                     frame.camera,
                     source=source,
+                    paint=frame.paint,
                     extra_attrs=meta,
                     seed=(collect_spec or {}).get("seed"),
                 )

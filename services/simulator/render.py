@@ -40,6 +40,7 @@ GROUND_MATERIALS = (
     Material.SIDEWALK,
     Material.CURB,
 )
+PAINT_MATERIALS = np.array([Material.PAINT_YELLOW, Material.PAINT_WHITE], np.int64)  # by colour
 ROAD_MATERIALS = np.array(
     [
         m in (Material.ASPHALT, Material.GUTTER, Material.PAINT_YELLOW, Material.PAINT_WHITE)
@@ -98,10 +99,11 @@ class CameraRays:
 
     def __post_init__(self) -> None:
         cam = self.camera
-        w, h, f = cam.width, cam.height, cam.focal_px
+        w, h = cam.width, cam.height
+        cx, cy = cam.principal_point
         pitch = math.radians(cam.pitch_deg)
-        u = (np.arange(w) + 0.5 - w / 2) / f
-        v = (np.arange(h) + 0.5 - h / 2) / f
+        u = (np.arange(w) + 0.5 - cx) / cam.focal_px  # each frame pixel's centre, on the sensor
+        v = (np.arange(h) + 0.5 - cy) / cam.focal_y_px
         fwd = np.array([math.cos(pitch), 0.0, math.sin(pitch)])
         right = np.array([0.0, -1.0, 0.0])
         down = np.array([math.sin(pitch), 0.0, -math.cos(pitch)])
@@ -135,12 +137,12 @@ class CameraRays:
 
     def project(self, cam_points: np.ndarray) -> np.ndarray:
         cam = self.camera
-        f = cam.focal_px
+        cx, cy = cam.principal_point
         z = cam_points[..., 2]
         return np.stack(
             [
-                cam.width / 2 + f * cam_points[..., 0] / z,
-                cam.height / 2 + f * cam_points[..., 1] / z,
+                cx + cam.focal_px * cam_points[..., 0] / z,
+                cy + cam.focal_y_px * cam_points[..., 1] / z,
             ],
             axis=-1,
         )
@@ -197,7 +199,8 @@ class Look:
         lit = np.stack(
             [tex * (weather.ambient + sun_ground * k) * wet_dim * tint for k in (1.0, 0.25)]
         )
-        ground = renderer.ground_raster(weather) if sun_ground > 0.05 else renderer.town.material
+        town = renderer.town
+        ground = renderer.ground_raster(weather) if sun_ground > 0.05 else town.ground_codes
         fog_colour = weather.fog_colour * tint
         dist = np.where(rays.ground, rays.ground_dist, MAX_GROUND_M)
         fog = 1 - np.exp(-weather.fog_per_m * dist)
@@ -253,6 +256,7 @@ class Renderer:
         self._looks: dict[int, Look] = {}
         self._grounds: dict[tuple[float, float], np.ndarray] = {}
         self.static = town.props
+        self.paint_material = PAINT_MATERIALS[town.paint.colour]  # per paint style
 
     # ------------------------------------------------------------ shadows and sky
 
@@ -279,11 +283,11 @@ class Renderer:
         return self._shadows[key]
 
     def ground_raster(self, weather: Weather) -> np.ndarray:
-        """Materials with bit 7 set where shadowed: one read per pixel gives both. Cached per
-        sun position (noon and sunset), not per weather."""
+        """Ground codes with bit 7 set where shadowed: one read per pixel gives material,
+        paint flag and shadow. Cached per sun position (noon and sunset), not per weather."""
         key = (weather.sun_elevation_deg, weather.sun_azimuth_deg)
         if key not in self._grounds:
-            self._grounds[key] = self.town.material | (self.shadow_mask(weather) << 7)
+            self._grounds[key] = self.town.ground_codes | (self.shadow_mask(weather) << 7)
         return self._grounds[key]
 
     @cached_property
@@ -361,7 +365,8 @@ class Renderer:
             props.x, props.y, props.yaw, props.half_length, props.half_width, props.z0,
             props.height, props.label, props.material, props.color, props.billboard,
             ego_x, ego_y, yaw, cam.x_m, cam.z_m, math.radians(cam.pitch_deg), cam.focal_px,
-            cam.width, cam.height, PROP_RANGE_M, math.radians(cam.fov_deg / 2 + 4), NEAR_M,
+            cam.focal_y_px, *cam.principal_point, PROP_RANGE_M, math.radians(cam.fov_deg / 2 + 4),
+            NEAR_M,
             weather.sun_direction, weather.ambient, weather.sun_light,
             self._verts, self._counts, self._keys,
             t.label, t.material, t.color, t.shade, t.normal, t.offset, t.tangent, t.origin_u,
@@ -391,6 +396,7 @@ class Renderer:
     ) -> tuple[np.ndarray, np.ndarray]:
         """(rgb (H, W, 3) uint8, semantic (H, W) uint8 CARLA ids) at an ego pose."""
         cam, rays, town = self.camera, self.rays, self.town
+        paint = town.paint
         look = self.look(weather)
         props = self.static if dynamic is None or len(dynamic) == 0 else self.static.concat(dynamic)
         ids, surf = self.surfaces(props, ego_x, ego_y, yaw, weather)
@@ -401,6 +407,8 @@ class Renderer:
             rays.ground, rays.ground_x, rays.ground_y, rays.dirs, rays.norm,
             ego_x, ego_y, math.cos(yaw), math.sin(yaw), cam.x_m, cam.z_m,
             look.ground, town.origin[0], town.origin[1], 1.0 / RES_M, town.ground_label,
+            paint.keys, paint.offset, paint.arc, paint.normal, paint.style, paint.stripe_offset,
+            paint.stripe_half_width, paint.stripe_broken, self.paint_material,
             look.lit, self.puddles, ROAD_MATERIALS, look.wet,
             look.fog_a, look.fog_b, look.wet_a, look.wet_b, look.puddle_a, look.puddle_b,
             look.sky, look.cloud_delta, look.sky_row, look.sky_col, look.cloud_cover,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import fields
+from dataclasses import asdict, fields
 
 import zenoh
 
@@ -45,6 +45,8 @@ def spec_from(command: SimCommand, settings: Settings) -> CollectSpec:
         width=width,
         height=height,
         speed_mps=settings.sim_speed_mps,
+        paint=settings.sim_paint,
+        camera=settings.sim_camera,
     )
     return CollectSpec(**{**defaults, **spec})
 
@@ -57,10 +59,10 @@ def main() -> None:
     width, height = parse_size(settings.sim_size)
     weathers = parse_weathers(settings.sim_weathers)
     started = time.monotonic()
-    town = load_town(settings.sim_town, settings.sim_seed)
+    town = load_town(settings.sim_town, settings.sim_seed, settings.sim_paint)
     world = World(
         town,
-        Camera(width=width, height=height),
+        Camera.of_kind(settings.sim_camera, width, height),
         sim_id=sim,
         seed=settings.sim_seed,
         speed_mps=settings.sim_speed_mps,
@@ -104,11 +106,13 @@ def main() -> None:
         bus.declare_alive()
         mode = "closed loop (lockstep)" if settings.sim_closed_loop else "open loop (expert)"
         log.info(
-            "simulator %s: %s %dx%d, %s, %s Hz",
+            "simulator %s: %s (%s paint), %dx%d %s camera, %s, %s Hz",
             sim,
             town.name,
+            town.paint.profile,
             width,
             height,
+            world.camera.kind,
             mode,
             settings.sim_rate_hz or "max",
         )
@@ -152,6 +156,8 @@ def handle(
             status = {
                 "seq": world.seq,
                 "town": world.town.name,
+                "paint": world.town.paint.profile,
+                "camera": asdict(world.camera) | {"kind": world.camera.kind},
                 "episode": world.episode,
                 "metrics": world.metrics.summary(),
             }

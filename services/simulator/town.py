@@ -19,10 +19,13 @@ import cv2
 import numpy as np
 
 from services.core.labels import CARLA_LABELS
+from services.core.schemas import DEFAULT_PAINT
 from services.simulator.lanes import LaneGraph, sample_s, section_range
 from services.simulator.opendrive import OpenDrive, Road, read_opendrive
+from services.simulator.paint import PaintField, build_paint_field, paint_lines
 
 RES_M = 0.1  # raster cell size
+PAINT_FLAG = 64  # bit 6 of a ground code: the cell is within reach of paint (materials < 64)
 MARGIN_M = 45.0  # dressed ground around the road network
 TOWNS_DIR = Path(__file__).resolve().parent / "towns"
 CARLA_TOWNS = ("Town01", "Town02")
@@ -139,15 +142,21 @@ class Town:
     name: str
     network: OpenDrive
     lanes: LaneGraph
-    material: np.ndarray  # (rows, cols) uint8 Material, row = y, col = x
+    material: np.ndarray  # (rows, cols) uint8 Material, row = y, col = x; paint is not in it
     origin: tuple[float, float]  # world (x, y) of cell (0, 0)
     props: Props
     seed: int
+    paint: PaintField
     notes: dict = field(default_factory=dict)
 
     @property
     def ground_label(self) -> np.ndarray:
         return GROUND_LABEL
+
+    @cached_property
+    def ground_codes(self) -> np.ndarray:
+        """(rows, cols) uint8: the material, with PAINT_FLAG where paint may lie."""
+        return self.material | (self.paint.cells(self.material.shape) * np.uint8(PAINT_FLAG))
 
     def cell(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raster (row, col) of world points, clipped to the map."""
@@ -155,10 +164,6 @@ class Town:
         col = np.clip(((x - self.origin[0]) / RES_M).astype(np.int32), 0, cols - 1)
         row = np.clip(((y - self.origin[1]) / RES_M).astype(np.int32), 0, rows - 1)
         return row, col
-
-    def label_at(self, x: float, y: float) -> int:
-        row, col = self.cell(np.array([x]), np.array([y]))
-        return int(GROUND_LABEL[self.material[row[0], col[0]]])
 
     @cached_property
     def on_road(self) -> np.ndarray:
@@ -172,10 +177,8 @@ class Town:
 # ---------------------------------------------------------------- rasterising the roads
 
 
-def strip_polygons(road: Road, index: int, t_of: callable, step: float = 0.5) -> list[np.ndarray]:
-    """Quads between two borders t_in(s), t_out(s) along one lane section, in world metres."""
-    s = sample_s(*section_range(road, index), step)
-    t_in, t_out = t_of(s)
+def border_quads(road: Road, s: np.ndarray, t_in: np.ndarray, t_out: np.ndarray) -> list:
+    """Quads between two borders t_in(s), t_out(s) of a road, in world metres."""
     xi, yi = road.point(s, t_in)
     xo, yo = road.point(s, t_out)
     quads = np.stack(
@@ -190,36 +193,10 @@ def strip_polygons(road: Road, index: int, t_of: callable, step: float = 0.5) ->
     return list(quads)
 
 
-def mark_polygons(
-    road: Road, index: int, t_line: np.ndarray, s: np.ndarray, kind: str, width: float
-) -> list[np.ndarray]:
-    """Paint for one road mark along t_line(s): solid, broken (3 m on, 6 m off) or doubles."""
-    offsets = [0.0]
-    parts = kind.split()
-    if len(parts) == 2:
-        offsets = [-(width * 0.75), width * 0.75]
-    quads = []
-    for part, offset in zip(parts if len(parts) == 2 else parts * 1, offsets, strict=False):
-        if part not in ("solid", "broken"):
-            continue
-        keep = np.ones(len(s) - 1, bool)
-        if part == "broken":
-            keep = (s[:-1] % 9.0) < 3.0
-        t0 = t_line + offset - width / 2
-        t1 = t_line + offset + width / 2
-        xi, yi = road.point(s, t0)
-        xo, yo = road.point(s, t1)
-        q = np.stack(
-            [
-                np.stack([xi[:-1], yi[:-1]], 1),
-                np.stack([xi[1:], yi[1:]], 1),
-                np.stack([xo[1:], yo[1:]], 1),
-                np.stack([xo[:-1], yo[:-1]], 1),
-            ],
-            axis=1,
-        )
-        quads += list(q[keep])
-    return quads
+def strip_polygons(road: Road, index: int, t_of: callable, step: float = 0.5) -> list[np.ndarray]:
+    """Quads along one lane section between the borders t_of(s) = (t_in, t_out)."""
+    s = sample_s(*section_range(road, index), step)
+    return border_quads(road, s, *t_of(s))
 
 
 LANE_MATERIAL = {
@@ -261,27 +238,8 @@ def rasterise(network: OpenDrive) -> tuple[np.ndarray, tuple[float, float]]:
                 mark = lane.marks[0] if lane.marks else None
                 if mark and mark.type == "curb":  # a kerb stone on the sidewalk side
                     outer = borders[lane.id][1]
-                    side = np.sign(lane.id)
-                    layers[Material.CURB] += mark_polygons(
-                        road, k, outer + side * 0.15, s, "solid", 0.3
-                    )
-                elif (
-                    mark and mark.type != "none" and lane.type == "driving" and not road.in_junction
-                ):
-                    paint = (
-                        Material.PAINT_YELLOW if mark.color == "yellow" else Material.PAINT_WHITE
-                    )
-                    layers[paint] += mark_polygons(
-                        road, k, borders[lane.id][1], s, mark.type, max(mark.width, 0.1)
-                    )
-            centre = section.lanes.get(0)
-            painted = centre and centre.marks and centre.marks[0].type not in ("none", "curb")
-            if painted and not road.in_junction:  # CARLA paints no lines inside junctions
-                mark = centre.marks[0]
-                paint = Material.PAINT_YELLOW if mark.color == "yellow" else Material.PAINT_WHITE
-                layers[paint] += mark_polygons(
-                    road, k, borders[0][0], s, mark.type, max(mark.width, 0.1)
-                )
+                    kerb = outer + np.sign(lane.id) * 0.15  # a 0.3 m stone
+                    layers[Material.CURB] += border_quads(road, s, kerb - 0.15, kerb + 0.15)
     # Connecting roads leave gaps between them: pave each junction's driving area as a whole.
     for junction_id in network.junctions:
         corners = [
@@ -304,14 +262,7 @@ def rasterise(network: OpenDrive) -> tuple[np.ndarray, tuple[float, float]]:
                 lineType=cv2.LINE_8,
                 shift=4,
             )
-    for material in (
-        Material.SIDEWALK,
-        Material.CURB,
-        Material.GUTTER,
-        Material.ASPHALT,
-        Material.PAINT_WHITE,
-        Material.PAINT_YELLOW,
-    ):
+    for material in (Material.SIDEWALK, Material.CURB, Material.GUTTER, Material.ASPHALT):
         polygons = layers[material]
         if polygons:
             pixels = [np.round(((p - origin) / RES_M) * 16).astype(np.int32) for p in polygons]
@@ -634,17 +585,23 @@ def town_path(name: str) -> Path:
     return path
 
 
-def build_town(network: OpenDrive, seed: int = 0, name: str | None = None) -> Town:
+def build_town(
+    network: OpenDrive, seed: int = 0, name: str | None = None, paint: str = DEFAULT_PAINT
+) -> Town:
     material, origin = rasterise(network)
+    field_ = build_paint_field(paint_lines(network, paint), paint, origin, RES_M, material.shape)
     props = Dresser(network, material, origin, seed).dress()
-    return Town(name or network.name, network, LaneGraph(network), material, origin, props, seed)
+    return Town(
+        name or network.name, network, LaneGraph(network), material, origin, props, seed, field_
+    )
 
 
-def load_town(name: str, seed: int = 0) -> Town:
-    """`Town01`, `Town02` (CARLA's road networks) or `procedural:<seed>`."""
+def load_town(name: str, seed: int = 0, paint: str = DEFAULT_PAINT) -> Town:
+    """`Town01`, `Town02` (CARLA's road networks) or `procedural:<seed>`, with a paint profile
+    (`carla08` or `carla09`, see `paint.py`)."""
     check_town_name(name)
     if name.startswith("procedural:"):
         from services.simulator.procedural import procedural_network
 
-        return build_town(procedural_network(int(name.partition(":")[2])), seed, name)
-    return build_town(read_opendrive(town_path(name)), seed, name)
+        return build_town(procedural_network(int(name.partition(":")[2])), seed, name, paint)
+    return build_town(read_opendrive(town_path(name)), seed, name, paint)

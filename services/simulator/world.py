@@ -133,7 +133,7 @@ class World:
         pedestrians: int = 40,
     ):
         self.town = town
-        self.camera = camera or Camera()
+        self.camera = camera or Camera.corl2017()
         self.renderer = Renderer(town, self.camera, seed)
         self.sim_id = sim_id
         self.speed_mps = speed_mps
@@ -273,6 +273,7 @@ class World:
             pose_yaw_rad=self.pose.yaw,
             camera=self.camera,
             episode=max(0, self.episode),
+            paint=self.town.paint.profile,
         )
 
     @property

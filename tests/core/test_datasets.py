@@ -54,6 +54,22 @@ def test_format_datasets_chunked_compressed_and_attributes(tmp_path):
         assert ds.row(13)["semantic"].max() == 0 and ds.column("steer")[20] == pytest.approx(0.5)
 
 
+def test_paint_is_recorded_and_a_file_without_it_reads_as_carla09(tmp_path):
+    with DatasetWriter(tmp_path / "new.h5", Camera.corl2017(), paint="carla08"):
+        pass
+    with Dataset(tmp_path / "new.h5") as ds:
+        assert ds.paint == "carla08" and ds.info()["paint"] == "carla08"
+        assert ds.camera == Camera.corl2017() and ds.info()["camera"]["kind"] == "corl2017"
+    path = write(tmp_path / "old.h5")
+    with h5py.File(path, "a") as f:  # as written before paint profiles and cropped cameras
+        del f.attrs["paint"]
+        f.attrs["camera"] = '{"width": 200, "height": 88, "fov_deg": 100.0, "x_m": 2.0, ' + (
+            '"z_m": 1.4, "pitch_deg": -15.0}'
+        )
+    with Dataset(path) as ds:
+        assert ds.paint == "carla09" and ds.camera.kind == "pinhole" and len(ds) == 40
+
+
 def test_writer_refuses_bad_rows(tmp_path):
     with DatasetWriter(tmp_path / "d.h5", Camera()) as writer:
         with pytest.raises(DatasetError, match="rgb"):

@@ -75,6 +75,7 @@ def test_cil_import(tmp_path):
         assert ds.column("steer")[:5] == pytest.approx(np.linspace(-0.5, 0.5, 5))
         assert ds.column("speed")[0] == pytest.approx(10.0)  # 36 km/h
         assert sorted(set(ds.column("episode"))) == [0, 1]
+        assert ds.camera.kind == "corl2017" and ds.paint == "carla08"  # CIL's crop, CARLA 0.8
 
 
 def test_collector_import_resized(tmp_path):
@@ -85,6 +86,7 @@ def test_collector_import_resized(tmp_path):
         assert row["rgb"].shape == (88, 200, 3) and set(np.unique(row["semantic"])) == {0, 7}
         assert row["steer"] == pytest.approx(0.2) and row["steer_applied"] == pytest.approx(0.25)
         assert row["speed"] == pytest.approx(5.5) and row["weather"] == 3
+        assert ds.camera.sensor_size == (800, 600) and ds.camera.kind == "resized"
 
 
 def test_lyft_import_masks_the_hood(tmp_path):

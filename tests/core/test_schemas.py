@@ -62,6 +62,7 @@ def make_frame(h: int = 88, w: int = 200, seq: int = 7) -> Frame:
         pose_y_m=-3.0,
         pose_yaw_rad=1.5,
         camera=Camera(width=w, height=h),
+        paint="carla08",
     )
 
 
@@ -365,6 +366,22 @@ def test_a_camera_that_is_not_text_is_a_field_error():
     header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
     header["__metadata__"]["camera"] = {"width": 2}
     assert_rejected(forge(blob, json.dumps(header).encode()), "field", "camera")
+
+
+def test_a_camera_cut_from_a_sensor_round_trips_and_a_crop_outside_it_is_a_field_error():
+    frame = make_frame()
+    frame.camera = Camera.corl2017()
+    assert decode(frame.encode()).camera == Camera.corl2017()
+    blob = frame.encode()
+    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
+    camera = json.loads(header["__metadata__"]["camera"]) | {"crop_bottom": 700}
+    header["__metadata__"]["camera"] = json.dumps(camera)
+    assert_rejected(forge(blob, json.dumps(header).encode()), "field", "crop rows 115..700")
+
+
+def test_a_frame_from_before_paint_profiles_reads_an_empty_paint():
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    assert decode(frame_blob(rgb, sem)).paint == ""
 
 
 def test_large_payloads_are_written_into_the_reused_buffer():

@@ -49,6 +49,7 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
             assert np.array_equal(da.column(name), db.column(name)), name
         assert not np.array_equal(da.column("pose_x"), dc.column("pose_x"))
         assert da.attrs["seed"] == 11 and "specs" in da.attrs
+        assert da.paint == "carla08" and da.camera.kind == "corl2017"
     png = (tmp_path / "fig1.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
@@ -62,6 +63,8 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
         (["--size", "big"], "not WIDTHxHEIGHT"),
         (["--town", "Atlantis"], "unknown town"),
         (["--noise", "2"], "noise is a fraction"),
+        (["--paint", "carla10"], "unknown paint profile 'carla10'; known: carla08, carla09"),
+        (["--camera", "fisheye"], "unknown camera 'fisheye'; known: auto, corl2017, pinhole"),
     ],
 )
 def test_simulate_refuses_bad_input_clearly(tmp_path, args, message):
@@ -74,4 +77,6 @@ def test_spec_parsing():
     assert parse_weathers("1, WetNoon,14") == (1, 3, 14)
     assert parse_size("800x600") == (800, 600)
     spec = CollectSpec(frames=450, episode_frames=200)
-    assert spec.episodes == 3 and spec.camera.width == 200
+    assert spec.episodes == 3 and spec.render_camera.width == 200
+    assert spec.render_camera.kind == "corl2017" and spec.paint == "carla08"
+    assert CollectSpec(frames=1, width=400, height=300).render_camera.kind == "pinhole"

@@ -113,3 +113,37 @@ def test_a_box_beside_the_camera_is_clipped_not_lost(town02):
     )
     _, sem = scene(town02, [beside]).render(*pose, WEATHERS[1])
     assert (sem[:, :40] == L["Walls"]).sum() > 200  # it fills the left edge of the view
+
+
+def test_corl2017_camera_has_cil_geometry():
+    cam = Camera.corl2017()
+    assert cam.kind == "corl2017" and Camera.of_kind("auto", 200, 88) == cam
+    assert Camera.of_kind("auto", 400, 300).kind == "pinhole"
+    f800 = 400 / math.tan(math.radians(50))
+    assert cam.focal_px == pytest.approx(f800 / 4)  # pixels 4.0 sensor pixels wide
+    assert cam.focal_y_px == pytest.approx(f800 * 88 / 395)  # and 4.49 tall
+    # the principal point sits 12.5 sensor rows above the strip's centre
+    assert cam.principal_point[1] == pytest.approx(44 - 12.5 * 88 / 395)
+
+
+def test_corl2017_frame_is_the_800x600_frame_cut_to_rows_115_510_and_resized(town02):
+    """The same pose and traffic through the 800x600 sensor, cropped and resized by nearest
+    pixel centre, gives the corl2017 200x88 labels on at least 97% of pixels."""
+    import cv2
+
+    from services.simulator.world import World
+
+    world = World(town02, seed=4)
+    world.start_episode(WEATHERS[1], noisy=False)
+    small = Renderer(town02, Camera.corl2017())
+    big = Renderer(town02, Camera(width=800, height=600))
+    for _ in range(4):
+        for _ in range(25):
+            world.observe(render=False)
+            world.advance()
+        pose, dynamic = (world.pose.x, world.pose.y, world.pose.yaw), world.dynamic_props()
+        _, labels = small.render(*pose, WEATHERS[1], dynamic)
+        _, sensor = big.render(*pose, WEATHERS[1], dynamic)
+        cut = cv2.resize(sensor[115:510], (200, 88), interpolation=cv2.INTER_NEAREST_EXACT)
+        assert (cut == labels).mean() >= 0.97
+        assert len(np.unique(labels)) >= 4  # a scene, not an empty frame

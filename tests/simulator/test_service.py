@@ -68,6 +68,20 @@ def test_publishes_frames_and_state(bus_settings, open_loop):
         assert later.seq > frame.seq
         state = first(states)
         assert isinstance(state, DriveState) and state.in_lane and state.driver == "expert"
+        assert frame.paint == "carla08" and frame.camera.kind == "corl2017"  # the defaults
+
+
+def test_status_names_the_paint_and_camera(router_endpoint, bus_settings):
+    process = start_simulator(router_endpoint, "old", sim_paint="carla09", sim_camera="pinhole")
+    try:
+        with Bus.connect(bus_settings, "pytest") as bus:
+            first(bus.subscribe(FRAME, sim="old"))
+            replies = bus.ask(COMMAND, SimCommand(action="status"), SimReply.SCHEMA, 10, sim="old")
+            status = replies[0].status
+            assert status["paint"] == "carla09" and status["camera"]["kind"] == "pinhole"
+            assert status["camera"]["width"] == 200
+    finally:
+        stop_process(process)
 
 
 def test_bad_commands_get_a_clear_refusal(bus_settings, open_loop):
@@ -99,10 +113,15 @@ def test_collection_is_recorded_without_a_gap(bus_settings, open_loop, tmp_path)
         first(bus.subscribe(FRAME, sim="open"))
         out = tmp_path / "collected.h5"
         result = record(
-            bus, "open", 45, out, collect_spec={"seed": 2, "episode_frames": 15, "weathers": "3,8"}
+            bus,
+            "open",
+            45,
+            out,
+            collect_spec={"seed": 2, "episode_frames": 15, "weathers": "3,8", "paint": "carla09"},
         )
     assert result.frames == 45 and out.exists()
     with Dataset(out) as ds:
+        assert ds.paint == "carla09"  # the spec's paint, not the live world's
         seq = ds.column("seq")
         assert seq[0] == result.first_seq and (np.diff(seq) == 1).all()
         assert ds.info()["episodes"] == 3 and ds.info()["weathers"] == [3, 8]

@@ -7,10 +7,12 @@ from services.simulator.town import GROUND_LABEL, Material, build_town, load_tow
 L = {label.name: label.id for label in CARLA_LABELS}
 
 
-def test_ground_has_roads_lines_sidewalks_and_grass(town01):
+def test_ground_has_roads_sidewalks_and_grass_and_paint_beside_them(town01):
     labels = set(np.unique(GROUND_LABEL[town01.material]).tolist())
-    assert {L["Roads"], L["RoadLines"], L["Sidewalks"], L["Vegetation"]} <= labels
-    assert (town01.material == Material.PAINT_YELLOW).sum() > 1000  # CARLA's yellow centre line
+    assert {L["Roads"], L["Sidewalks"], L["Vegetation"]} <= labels
+    # the paint field (paint.py) reaches ~0.4 m either side of ~2.3 km of centre line
+    assert len(town01.paint.keys) > 100_000
+    assert (town01.material.flat[town01.paint.keys] == Material.ASPHALT).mean() > 0.95
 
 
 def test_dressing_has_every_kind_of_prop(town01):
