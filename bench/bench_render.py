@@ -1,7 +1,9 @@
 """Simulator render rate: RGB + semantic map on one core, at 200x88 and 800x600.
 
-Goal (issue 3): at least 1000 frames/s at 200x88 and 40 at 800x600. Poses follow a real route
-through Town01 with its traffic, under a dry, a wet and a rainy weather, interleaved.
+Goal (issue 3): at least 1000 frames/s at 200x88 and 40 at 800x600, with the default camera
+(corl2017 at 200x88, pinhole at 800x600) and paint (carla08). Poses follow a real route through
+Town01 with its traffic, under a dry, a wet and a rainy weather, interleaved. A context table
+sets carla08's double line beside carla09's broken one on the same poses.
 """
 
 from __future__ import annotations
@@ -67,11 +69,20 @@ def run() -> list[str]:
         return measure()
 
 
+def pass_rate(renderer, poses, weather) -> float:
+    start = time.perf_counter()
+    for x, y, yaw, dynamic in poses:
+        renderer.render(x, y, yaw, weather, dynamic)
+    return len(poses) / (time.perf_counter() - start)
+
+
 def measure() -> list[str]:
     town = load_town("Town01", seed=0)
-    verdicts, rows, where = [], [], []
+    town09 = load_town("Town01", seed=0, paint="carla09")
+    verdicts, rows, where, paints = [], [], [], []
     for name, (w, h, goal) in SIZES.items():
-        world = World(town, Camera(width=w, height=h), seed=1)
+        camera = Camera.of_kind("auto", w, h)
+        world = World(town, camera, seed=1)
         world.start_episode(WEATHERS[1], noisy=False)
         poses = route_poses(world)
         renderer = world.renderer
@@ -80,13 +91,27 @@ def measure() -> list[str]:
         rates = {wid: [] for wid in WEATHER_IDS}
         for _ in range(3):
             for wid in WEATHER_IDS:
-                start = time.perf_counter()
-                for x, y, yaw, dynamic in poses:
-                    renderer.render(x, y, yaw, WEATHERS[wid], dynamic)
-                rates[wid].append(len(poses) / (time.perf_counter() - start))
+                rates[wid].append(pass_rate(renderer, poses, WEATHERS[wid]))
         medians = {wid: statistics.median(r) for wid, r in rates.items()}
         overall = statistics.median(medians.values())
-        rows.append([name, *(medians[wid] for wid in WEATHER_IDS), overall, goal, overall / goal])
+        rows.append(
+            [
+                name,
+                camera.kind,
+                *(medians[wid] for wid in WEATHER_IDS),
+                overall,
+                goal,
+                overall / goal,
+            ]
+        )
+        renderer09 = World(town09, camera, seed=1).renderer
+        renderer09.render(*poses[0][:3], WEATHERS[1], poses[0][3])
+        by_paint = {"carla08": [], "carla09": []}
+        for _ in range(3):
+            by_paint["carla08"].append(pass_rate(renderer, poses, WEATHERS[1]))
+            by_paint["carla09"].append(pass_rate(renderer09, poses, WEATHERS[1]))
+        r08, r09 = (statistics.median(by_paint[p]) for p in ("carla08", "carla09"))
+        paints.append([name, r08, r09, r08 / r09])
         verdicts.append(verdict(f"render {name} frames/s vs goal {goal:.0f}", overall / goal, 1.0))
         split = [
             stages(renderer, *poses[k][:3], WEATHERS[1], poses[k][3]) for k in range(0, POSES, 30)
@@ -104,8 +129,13 @@ def measure() -> list[str]:
         )
     table(
         "render rate, frames/s (one core, median of 3 interleaved passes over 150 poses)",
-        ["size", *(WEATHERS[w].name for w in WEATHER_IDS), "median", "goal", "ratio"],
+        ["size", "camera", *(WEATHERS[w].name for w in WEATHER_IDS), "median", "goal", "ratio"],
         rows,
+    )
+    table(
+        "paint profiles on the same poses (ClearNoon, frames/s, median of 3 interleaved passes)",
+        ["size", "carla08 (double solid)", "carla09 (broken)", "ratio"],
+        paints,
     )
     table(
         "where the time goes (ClearNoon, ms per frame)",

@@ -15,23 +15,33 @@ from numba import njit
 FACADE, WALL, FENCE, FOLIAGE, METAL, SIGN, CAR, PERSON, BARK = 7, 8, 9, 10, 11, 12, 13, 14, 15
 PAINT_FLAG, MATERIAL_BITS = 64, 63  # a ground code: material | PAINT_FLAG | shadow << 7
 DASH_ON_M, DASH_PERIOD_M = 3.0, 9.0  # mirror paint.py (a test checks they agree)
+TILE_BITS, TILE_MASK = 3, 7
 
 
-@njit(cache=True, fastmath=True, nogil=True)
-def paint_at(key, dx, dy, keys, offset, arc, normal, style, s_offset, s_half, s_broken, s_mat):
+@njit(cache=True, fastmath=True, nogil=True, inline="always")
+def paint_at(row, col, dx, dy, tile_start, tiles_per_row, local, frame, style, s_offset, s_half,
+             s_broken, s_material):  # fmt: skip
     """The paint material at a ground point `dx, dy` metres from the centre of raster cell
-    `key`, or -1: the point's offset and arc length along the cell's line, against the
+    (row, col), or -1: the point's offset and arc length along the cell's line, against the
     line's stripes (paint.PaintField)."""
-    i = np.searchsorted(keys, key)
-    if i >= keys.shape[0] or keys[i] != key:
+    tile = (row >> TILE_BITS) * tiles_per_row + (col >> TILE_BITS)
+    lo, hi = tile_start[tile], tile_start[tile + 1]
+    want = ((row & TILE_MASK) << TILE_BITS) | (col & TILE_MASK)
+    while lo < hi:  # binary search among the tile's few entries
+        mid = (lo + hi) >> 1
+        if local[mid] < want:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo >= tile_start[tile + 1] or local[lo] != want:
         return -1
-    nx, ny = normal[i, 0], normal[i, 1]
-    d = offset[i] + nx * dx + ny * dy
-    st = style[i]
-    on = (arc[i] + ny * dx - nx * dy) % DASH_PERIOD_M < DASH_ON_M
+    nx, ny = frame[lo, 2], frame[lo, 3]
+    d = frame[lo, 0] + nx * dx + ny * dy
+    st = style[lo]
+    on = (frame[lo, 1] + ny * dx - nx * dy) % DASH_PERIOD_M < DASH_ON_M
     for k in range(2):
         if abs(d - s_offset[st, k]) <= s_half[st, k] and (on or not s_broken[st, k]):
-            return s_mat[st]
+            return s_material[st]
     return -1
 
 
@@ -101,10 +111,10 @@ def composite(
     origin_y,
     inv_res,
     ground_label,
-    paint_keys,
-    paint_offset,
-    paint_arc,
-    paint_normal,
+    paint_tile_start,
+    paint_tiles_per_row,
+    paint_local,
+    paint_frame,
     paint_style,
     stripe_offset,
     stripe_half_width,
@@ -163,13 +173,14 @@ def composite(
                 sh = cell >> 7
                 if cell & PAINT_FLAG:
                     painted = paint_at(
-                        row * cols + col,
+                        row,
+                        col,
                         wx - (origin_x + (col + 0.5) / inv_res),
                         wy - (origin_y + (row + 0.5) / inv_res),
-                        paint_keys,
-                        paint_offset,
-                        paint_arc,
-                        paint_normal,
+                        paint_tile_start,
+                        paint_tiles_per_row,
+                        paint_local,
+                        paint_frame,
                         paint_style,
                         stripe_offset,
                         stripe_half_width,

@@ -135,107 +135,110 @@ def paint_lines(network: OpenDrive, profile: str) -> list[PaintLine]:
     return [line for road in network.roads.values() for line in road_lines(road, profile)]
 
 
+TILE_BITS = 3  # the field is bucketed in tiles of 8 x 8 raster cells
+
+
 @dataclass
 class PaintField:
-    """The line frame at the centre of every raster cell within reach of paint, sorted by cell
-    (row * cols + col), and the styles as flat tables for the compiled renderer."""
+    """The line frame at the centre of every raster cell within reach of paint, bucketed by
+    tile of 8 x 8 cells so that the renderer finds a cell's entry in a few steps, and the
+    styles as flat tables for the compiled renderer."""
 
     profile: str
-    keys: np.ndarray  # (K,) int64
-    offset: np.ndarray  # (K,) float32: lateral offset of the cell centre from its line
-    arc: np.ndarray  # (K,) float32: the road's s at the cell centre
-    normal: np.ndarray  # (K, 2) float32: unit normal of the line (+offset side)
+    tiles_per_row: int
+    tile_start: np.ndarray  # (tiles + 1,) int32: tile t's entries are tile_start[t] .. [t + 1]
+    local: np.ndarray  # (K,) uint8: the cell within its tile (row % 8 * 8 + col % 8), sorted
+    frame: np.ndarray  # (K, 4) float32 at the cell centre: offset from the line, the road's s,
+    #   the line's unit normal (nx, ny) pointing to +offset
     style: np.ndarray  # (K,) int16
     stripe_offset: np.ndarray  # (styles, 2) float64
     stripe_half_width: np.ndarray  # (styles, 2) float64; -1 where a style has one stripe
     stripe_broken: np.ndarray  # (styles, 2) bool
     colour: np.ndarray  # (styles,) uint8 YELLOW | WHITE
 
-    def cells(self, shape: tuple[int, int]) -> np.ndarray:
-        """(rows, cols) bool: the cells that need the exact test."""
-        mask = np.zeros(shape[0] * shape[1], bool)
-        mask[self.keys] = True
-        return mask.reshape(shape)
+    def __len__(self) -> int:
+        return len(self.local)
+
+    def cells(self, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of every cell in the field."""
+        tile = np.repeat(np.arange(len(self.tile_start) - 1), np.diff(self.tile_start))
+        size = 1 << TILE_BITS
+        row = (tile // self.tiles_per_row) * size + self.local // size
+        col = (tile % self.tiles_per_row) * size + self.local % size
+        return row, col
+
+
+def line_cells(line: PaintLine, origin, res_m: float, shape) -> tuple[np.ndarray, ...]:
+    """(row, col, frame (n, 4), distance) of every cell within reach of one line: its stripes
+    plus half a cell diagonal across, half a diagonal beyond its ends."""
+    half_diagonal = res_m * np.sqrt(0.5)
+    reach = line.style.reach_m + half_diagonal
+    a, b = line.points[:-1], line.points[1:]
+    length = np.hypot(*(b - a).T)
+    keep = length > 1e-9
+    a, seg, length, s0 = a[keep], (b - a)[keep], length[keep], line.s[:-1][keep]
+    tangent = seg / length[:, None]
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)  # left of travel along +s
+    window = int(np.ceil((length.max() + 2 * reach) / res_m)) + 2
+    grid = np.stack(np.meshgrid(np.arange(window), np.arange(window)), -1).reshape(-1, 2)
+    base = np.floor((np.minimum(a, a + seg) - reach - origin) / res_m).astype(np.int64)
+    cell = base[:, None, :] + grid[None, :, :]  # (segments, window^2, 2): col, row
+    rel = np.asarray(origin) + (cell + 0.5) * res_m - a[:, None, :]
+    along = (rel * tangent[:, None, :]).sum(-1)
+    across = (rel * normal[:, None, :]).sum(-1)
+    beyond = np.maximum(0.0, np.maximum(-along, along - length[:, None]))
+    inside = (cell >= 0).all(-1) & (cell[..., 1] < shape[0]) & (cell[..., 0] < shape[1])
+    m, c = np.nonzero(inside & (np.abs(across) <= reach) & (beyond <= half_diagonal))
+    frame = np.stack([across[m, c], s0[m] + along[m, c], normal[m, 0], normal[m, 1]], 1)
+    return cell[m, c, 1], cell[m, c, 0], frame, np.hypot(across[m, c], beyond[m, c])
 
 
 def build_paint_field(
     lines: list[PaintLine], profile: str, origin: tuple[float, float], res_m: float, shape
 ) -> PaintField:
-    """Every cell within reach of a line (its stripes plus half a cell diagonal), with the
-    frame of the nearest line at the cell centre."""
-    styles: list[LineStyle] = []
-    style_index: dict[LineStyle, int] = {}
-    keys, offsets, arcs, normals, style_ids, distances = [], [], [], [], [], []
-    rows, cols = shape
-    half_diagonal = res_m * np.sqrt(0.5)
-    for line in lines:
-        if line.style not in style_index:
-            style_index[line.style] = len(styles)
-            styles.append(line.style)
-        reach = line.style.reach_m + half_diagonal
-        a, b = line.points[:-1], line.points[1:]
-        seg = b - a
-        length = np.hypot(seg[:, 0], seg[:, 1])
-        keep = length > 1e-9
-        a, seg, length, s0 = a[keep], seg[keep], length[keep], line.s[:-1][keep]
-        tangent = seg / length[:, None]
-        normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)  # left of travel along +s
-        lo = np.minimum(a, a + seg) - reach
-        window = int(np.ceil((length.max() + 2 * reach) / res_m)) + 2
-        grid = np.stack(np.meshgrid(np.arange(window), np.arange(window)), -1).reshape(-1, 2)
-        base = np.floor((lo - origin) / res_m).astype(np.int64)  # (M, 2) col, row
-        cell = base[:, None, :] + grid[None, :, :]  # (M, W*W, 2)
-        centre = np.asarray(origin) + (cell + 0.5) * res_m
-        rel = centre - a[:, None, :]
-        along = (rel * tangent[:, None, :]).sum(-1)
-        across = (rel * normal[:, None, :]).sum(-1)
-        beyond = np.maximum(0.0, np.maximum(-along, along - length[:, None]))
-        near = (np.abs(across) <= reach) & (beyond <= half_diagonal)
-        near &= (cell[..., 0] >= 0) & (cell[..., 0] < cols) & (cell[..., 1] >= 0)
-        near &= cell[..., 1] < rows
-        m, c = np.nonzero(near)
-        keys.append(cell[m, c, 1] * cols + cell[m, c, 0])
-        offsets.append(across[m, c])
-        arcs.append(s0[m] + along[m, c])
-        normals.append(normal[m])
-        style_ids.append(np.full(len(m), style_index[line.style]))
-        distances.append(np.hypot(across[m, c], beyond[m, c]))
-    if keys:
-        key = np.concatenate(keys)
-        order = np.lexsort((np.concatenate(distances), key))  # by cell, nearest line first
-        key = key[order]
-        first = np.ones(len(key), bool)
-        first[1:] = key[1:] != key[:-1]
-        pick = order[first]
-        key = key[first]
+    """Every cell within reach of a line, with the frame of the nearest line at its centre."""
+    styles = list(dict.fromkeys(line.style for line in lines))
+    parts = [(*line_cells(line, origin, res_m, shape), styles.index(line.style)) for line in lines]
+    parts = [p for p in parts if len(p[0])]
+    size = 1 << TILE_BITS
+    tiles_per_row = -(-shape[1] // size)
+    tiles = -(-shape[0] // size) * tiles_per_row
+    if parts:
+        row = np.concatenate([p[0] for p in parts])
+        col = np.concatenate([p[1] for p in parts])
+        frame = np.concatenate([p[2] for p in parts])
+        distance = np.concatenate([p[3] for p in parts])
+        style = np.concatenate([np.full(len(p[0]), p[4], np.int16) for p in parts])
     else:
-        key, pick = np.zeros(0, np.int64), np.zeros(0, np.int64)
-
-    def cat(parts, dtype, width=None):
-        if not parts:
-            return np.zeros((0, width) if width else 0, dtype)
-        return np.concatenate(parts)[pick].astype(dtype)
-
+        row = col = np.zeros(0, np.int64)
+        frame, distance, style = np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int16)
+    tile = (row // size) * tiles_per_row + col // size
+    local = (row % size) * size + col % size
+    order = np.lexsort((distance, local, tile))  # by tile, by cell, the nearest line first
+    tile, local = tile[order], local[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (tile[1:] != tile[:-1]) | (local[1:] != local[:-1])
+    pick, tile = order[first], tile[first]
     n = max(1, len(styles))
     stripe_offset = np.zeros((n, 2))
     stripe_half_width = np.full((n, 2), -1.0)  # no second stripe: nothing is within -1 m
     stripe_broken = np.zeros((n, 2), bool)
-    colour = np.zeros(n, np.uint8)
-    for i, style in enumerate(styles):
-        colour[i] = style.colour
-        for k, stripe in enumerate(style.stripes):
+    for i, line_style in enumerate(styles):
+        for k, stripe in enumerate(line_style.stripes):
             stripe_offset[i, k] = stripe.offset_m
             stripe_half_width[i, k] = stripe.width_m / 2
             stripe_broken[i, k] = stripe.broken
     return PaintField(
         profile=profile,
-        keys=key.astype(np.int64),
-        offset=cat(offsets, np.float32),
-        arc=cat(arcs, np.float32),
-        normal=cat(normals, np.float32, 2),
-        style=cat(style_ids, np.int16),
+        tiles_per_row=tiles_per_row,
+        tile_start=np.concatenate([[0], np.cumsum(np.bincount(tile, minlength=tiles))]).astype(
+            np.int32
+        ),
+        local=local[first].astype(np.uint8),
+        frame=frame[pick].astype(np.float32),
+        style=style[pick],
         stripe_offset=stripe_offset,
         stripe_half_width=stripe_half_width,
         stripe_broken=stripe_broken,
-        colour=colour,
+        colour=np.array([st.colour for st in styles] or [YELLOW], np.uint8),
     )

@@ -156,7 +156,9 @@ class Town:
     @cached_property
     def ground_codes(self) -> np.ndarray:
         """(rows, cols) uint8: the material, with PAINT_FLAG where paint may lie."""
-        return self.material | (self.paint.cells(self.material.shape) * np.uint8(PAINT_FLAG))
+        codes = self.material.copy()
+        codes[self.paint.cells(self.material.shape)] |= PAINT_FLAG
+        return codes
 
     def cell(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raster (row, col) of world points, clipped to the map."""

@@ -148,7 +148,8 @@ def test_carla08_carries_more_road_lines_than_carla09(town02, town02_carla09):
 def test_the_raster_flags_exactly_the_cells_of_the_field(town02):
     codes = town02.ground_codes
     flagged = (codes & PAINT_FLAG) > 0
-    assert flagged.sum() == len(town02.paint.keys)
+    assert flagged.sum() == len(town02.paint)
+    assert flagged[town02.paint.cells(codes.shape)].all()
     assert np.array_equal(codes & 63, town02.material)
     assert not np.isin(town02.material, [Material.PAINT_YELLOW, Material.PAINT_WHITE]).any()
 
@@ -163,6 +164,7 @@ def test_unknown_profile_is_named():
 def test_kernel_constants_mirror_their_sources():
     assert (kernels.DASH_ON_M, kernels.DASH_PERIOD_M) == (paint.DASH_ON_M, paint.DASH_PERIOD_M)
     assert kernels.PAINT_FLAG == PAINT_FLAG and kernels.MATERIAL_BITS == PAINT_FLAG - 1
+    assert (1 << kernels.TILE_BITS, kernels.TILE_MASK + 1) == (1 << paint.TILE_BITS,) * 2
     assert max(Material) < PAINT_FLAG
     for name in ("FACADE", "WALL", "FENCE", "FOLIAGE", "METAL", "SIGN", "CAR", "PERSON", "BARK"):
         assert getattr(kernels, name) == Material[name], name

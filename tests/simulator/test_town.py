@@ -11,8 +11,10 @@ def test_ground_has_roads_sidewalks_and_grass_and_paint_beside_them(town01):
     labels = set(np.unique(GROUND_LABEL[town01.material]).tolist())
     assert {L["Roads"], L["Sidewalks"], L["Vegetation"]} <= labels
     # the paint field (paint.py) reaches ~0.4 m either side of ~2.3 km of centre line
-    assert len(town01.paint.keys) > 100_000
-    assert (town01.material.flat[town01.paint.keys] == Material.ASPHALT).mean() > 0.95
+    assert len(town01.paint) > 100_000
+    assert (
+        town01.material[town01.paint.cells(town01.material.shape)] == Material.ASPHALT
+    ).mean() > 0.95
 
 
 def test_dressing_has_every_kind_of_prop(town01):
