@@ -383,6 +383,70 @@ def import_command(
     console.print(f"imported {count} frames from {source} to {out}")
 
 
+@app.command()
+def fidelity(
+    a: Annotated[Path, typer.Argument(help="a dataset (HDF5): simulated, recorded or imported")],
+    b: Annotated[Path, typer.Argument(help="the dataset to compare it with")],
+    out: Annotated[
+        Path, typer.Option(help="folder for fidelity.json, fidelity.md, fidelity.png")
+    ] = Path("fidelity"),
+    size: Annotated[
+        str | None, typer.Option(help="common frame WIDTHxHEIGHT (default: the smaller)")
+    ] = None,
+    mask_rows_below: Annotated[
+        int | None, typer.Option(help="leave out rows N.. of the common frame (an ego hood)")
+    ] = None,
+    mask_hood: Annotated[
+        bool, typer.Option(help="leave out None/Vehicles pixels joined to the bottom edge")
+    ] = False,
+) -> None:
+    """Compare the label statistics of two datasets of any size and source."""
+    from services.analysis.fidelity import FidelityError, label_rows
+    from services.analysis.fidelity import fidelity as compare_fidelity
+    from services.core.datasets import DatasetError
+    from services.simulator.collect import parse_size
+
+    for path in (a, b):
+        if not path.is_file():
+            raise fail(f"no dataset at {path}", 2)
+    try:
+        common = parse_size(size) if size else None
+        with progress_bar(0, "reading labels") as bar:
+            task = bar.add_task("frames", total=None)
+            result = compare_fidelity(
+                a,
+                b,
+                out,
+                size=common,
+                mask_rows_below=mask_rows_below,
+                mask_hood=mask_hood,
+                progress=lambda done, total: bar.update(task, completed=done, total=total),
+            )
+    except (DatasetError, FidelityError, ValueError) as err:
+        raise fail(str(err), 2) from None
+    first, second = result["datasets"]
+    frame = result["common_frame"]
+    table = Table(
+        title=f"A {first['name']} vs B {second['name']}: common frame "
+        f"{frame['width']}x{frame['height']}, JS divergence "
+        f"{result['js_divergence']['overall']:.4f}"
+    )
+    for column in ("label", "share A", "share B", "B - A", "in frames A", "in frames B"):
+        table.add_column(column, justify="left" if column == "label" else "right")
+    for row in label_rows(result):
+        table.add_row(*row)
+    console.print(table)
+    if frame["note"]:
+        console.print(f"note: {frame['note']}")
+    bands = ", ".join(f"{band['js']:.3f}" for band in result["js_divergence"]["bands"])
+    console.print(f"JS divergence by band, top to bottom: {bands}")
+    console.print(
+        "RoadLines per Roads pixel, lower half: "
+        + " vs ".join(f"{d['road_lines_per_road_lower_half']:.4f}" for d in (first, second))
+    )
+    console.print(f"wrote {out / 'fidelity.md'}, fidelity.json and fidelity.png")
+
+
 @app.command("train")
 def train_command(
     kind: Annotated[

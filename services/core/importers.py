@@ -71,15 +71,21 @@ def fit(rgb: np.ndarray, semantic: np.ndarray | None, size: tuple[int, int] | No
     return rgb, semantic
 
 
+def hood_pixels(semantic: np.ndarray, labels: tuple[int, ...] = (VEHICLES,)) -> np.ndarray:
+    """(H, W) bool: pixels of `labels` connected to the bottom edge, the ego's hood."""
+    hood = np.isin(semantic, labels).astype(np.uint8)
+    _, components = cv2.connectedComponents(hood, connectivity=4)
+    bottom = np.unique(components[-1][hood[-1] > 0])
+    return np.isin(components, bottom[bottom > 0])
+
+
 def mask_hood(semantic: np.ndarray) -> np.ndarray:
     """Vehicles pixels connected to the bottom edge are the ego's hood: set them to None."""
-    vehicles = (semantic == VEHICLES).astype(np.uint8)
-    count, components = cv2.connectedComponents(vehicles, connectivity=4)
-    bottom = set(np.unique(components[-1][vehicles[-1] > 0]).tolist()) - {0}
-    if not bottom:
+    hood = hood_pixels(semantic)
+    if not hood.any():
         return semantic
     out = semantic.copy()
-    out[np.isin(components, list(bottom))] = 0
+    out[hood] = 0
     return out
 
 
