@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 
 from services.core.datasets import DatasetWriter  # noqa: E402
 from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
+from services.core.schemas import DEFAULT_PAINT  # noqa: E402
 from services.core.settings import Settings  # noqa: E402
 from services.drive import DriveSpec, drive_learned  # noqa: E402
 from services.models.store import ModelStore  # noqa: E402
@@ -42,7 +43,9 @@ ROW_METRICS = ("train_mse", "val_mse", "test_mse", "pixel_accuracy", "miou")
 DRIVE_METRICS = ("time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events")
 
 
-def simulate_corl2017(preset: dict, seed: int, out: Path, progress) -> Path:
+def simulate_corl2017(
+    preset: dict, seed: int, out: Path, progress, paint: str = DEFAULT_PAINT
+) -> Path:
     """Town01 train/val under the training weathers, Town02 test under the test weathers."""
     specs = corl2017_specs(
         int(preset["frames"]),
@@ -50,6 +53,7 @@ def simulate_corl2017(preset: dict, seed: int, out: Path, progress) -> Path:
         seed,
         episode_frames=int(preset["episode_frames"]),
         noise=0.3,
+        paint=paint,
     )
     total = sum(s.frames for s in specs)
     done, episodes = 0, 0

@@ -16,6 +16,7 @@ import numpy as np  # noqa: E402
 
 from services.analysis.comparisons import PRESETS as COMPARE_PRESETS  # noqa: E402
 from services.analysis.comparisons import run_comparison, simulate_corl2017  # noqa: E402
+from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.studies import run_study  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
@@ -23,6 +24,7 @@ from services.core.labels import PAPER, RemappingTable  # noqa: E402
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
+OTHER_PAINT = "carla09"  # the paint label removal is repeated under, beside the default
 
 
 def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples: int = 3) -> None:
@@ -48,19 +50,36 @@ def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None)
 
     t = time.monotonic()
     data = simulate_corl2017(
-        COMPARE_PRESETS[preset], seed, out / "data.h5", stage("data", (0.0, 0.1))
+        COMPARE_PRESETS[preset], seed, out / "data.h5", stage("data", (0.0, 0.08))
     )
     timings["data"] = time.monotonic() - t
     common = {"preset": preset, "dataset_path": str(data), "seed": seed}
+    removal = {"kind": "label_removal", "perturbation": "zero"}
     results: dict[str, Any] = {"preset": preset, "seed": seed}
     for name, request, share in (
-        ("label_removal", {"kind": "label_removal", "perturbation": "zero"}, (0.1, 0.25)),
-        ("camouflage", {"kind": "label_removal", "perturbation": "camouflage"}, (0.25, 0.4)),
-        ("gradcam", {"kind": "gradcam"}, (0.4, 0.55)),
+        ("label_removal", removal, (0.08, 0.2)),
+        ("camouflage", {"kind": "label_removal", "perturbation": "camouflage"}, (0.2, 0.32)),
+        ("gradcam", {"kind": "gradcam"}, (0.32, 0.42)),
     ):
         t = time.monotonic()
         results[name] = run_study(common | request, out / name, stage(name, share))
         timings[name] = time.monotonic() - t
+    # The same recipe and seed under CARLA 0.9.5+'s paint: what the paint does to the answer.
+    t = time.monotonic()
+    data_other = simulate_corl2017(
+        COMPARE_PRESETS[preset],
+        seed,
+        out / f"data_{OTHER_PAINT}.h5",
+        stage(f"{OTHER_PAINT} data", (0.42, 0.45)),
+        paint=OTHER_PAINT,
+    )
+    results[f"label_removal_{OTHER_PAINT}"] = run_study(
+        common | removal | {"dataset_path": str(data_other)},
+        out / f"label_removal_{OTHER_PAINT}",
+        stage(f"label removal, {OTHER_PAINT} paint", (0.45, 0.55)),
+    )
+    results["paint_fidelity"] = fidelity(data_other, data, out / "paint_fidelity")
+    timings[f"label_removal_{OTHER_PAINT}"] = time.monotonic() - t
     t = time.monotonic()
     remap_figure(data, out / "fig5_remapping.png")
     results["table2"] = run_comparison(
@@ -74,6 +93,30 @@ def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None)
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     (out / "report.md").write_text(report(results))
     return results
+
+
+def paint_section(r: dict[str, Any]) -> str:
+    """Label removal's ranking under the default paint beside the same run under the other."""
+    other = {
+        x["label"]: (k + 1, x["increase"])
+        for k, x in enumerate(r[f"label_removal_{OTHER_PAINT}"]["labels"])
+    }
+    paint = r["paint_fidelity"]["datasets"]
+    lines = [
+        f"The same recipe and seed with CARLA 0.9.5+'s paint (one broken centre line): "
+        f"RoadLines are {paint[0]['share']['RoadLines']:.2%} of pixels there against "
+        f"{paint[1]['share']['RoadLines']:.2%} under {r['data']['paint']} "
+        f"([fidelity](paint_fidelity/fidelity.md)).",
+        "",
+        f"| label | rank, {r['data']['paint']} | increase | rank, {OTHER_PAINT} | increase |",
+        "|---|---|---|---|---|",
+    ]
+    for k, row in enumerate(r["label_removal"]["labels"]):
+        rank, increase = other[row["label"]]
+        lines.append(
+            f"| {row['label']} | {k + 1} | {row['increase']:+.2e} | {rank} | {increase:+.2e} |"
+        )
+    return "\n".join(lines)
 
 
 def report(r: dict[str, Any]) -> str:
@@ -117,6 +160,12 @@ def report(r: dict[str, Any]) -> str:
             if len(agree) >= 2
             else "This does not agree well with the paper at this preset."
         ),
+        "",
+        f"## Label removal under {OTHER_PAINT} paint",
+        "",
+        paint_section(r),
+        "",
+        f"![label removal, {OTHER_PAINT} paint](label_removal_{OTHER_PAINT}/figure.png)",
         "",
         "## Camouflage",
         "",

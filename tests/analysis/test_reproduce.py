@@ -23,12 +23,24 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     results = json.loads((out / "results.json").read_text())
     assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
+    assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
+    assert {r["label"] for r in results["label_removal_carla09"]["labels"]} == {
+        r["label"] for r in results["label_removal"]["labels"]
+    }
     assert [r["model"] for r in results["table2"]["rows"]] == ["all_labels", "remapped"]
     report = (out / "report.md").read_text()
-    for section in ("Label removal (Fig. 4)", "Camouflage", "Grad-CAM", "Fig. 5", "Table II"):
+    for section in (
+        "Label removal (Fig. 4)",
+        "Label removal under carla09 paint",
+        "Camouflage",
+        "Grad-CAM",
+        "Fig. 5",
+        "Table II",
+    ):
         assert section in report
     for figure in (
         "label_removal/figure.png",
+        "label_removal_carla09/figure.png",
         "camouflage/figure.png",
         "gradcam/figure.png",
         "fig5_remapping.png",
