@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Trains the small checkpoints shipped in services/models/shipped/ with slr's own commands,
 # so `make up` drives at once. Each checkpoint records this command, the data seed and the code
-# version. About 30 minutes on 2 CPU cores.
+# version.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SLR=${SLR:-.venv/bin/slr}
