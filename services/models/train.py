@@ -234,12 +234,14 @@ def provenance(
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     with Dataset(data) as ds:
-        attrs = ds.attrs
+        attrs, paint, camera = ds.attrs, ds.paint, ds.camera
     return {
         "dataset": str(data),
         "dataset_created": str(attrs.get("created", "")),
         "dataset_seed": str(attrs.get("seed", "")),
         "dataset_source": str(attrs.get("source", "")),
+        "dataset_paint": paint,  # the frames a model learned from: feed it the same kind
+        "dataset_camera": camera.json_text,
         "split_frames": counts,
         "train_config": asdict(config),
         "remapping": remapping.name,

@@ -18,6 +18,6 @@ def tiny_dataset(tmp_path_factory):
         vehicles=5,
         pedestrians=5,
     )
-    with DatasetWriter(path, spec.camera, seed=3) as writer:
+    with DatasetWriter(path, spec.render_camera, seed=3, paint=spec.paint) as writer:
         collect(spec, lambda f, e: writer.append_frame(f, e, corl2017_split("Town01", e)))
     return path

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from services.core.labels import PAPER
+from services.core.schemas import Camera
 from services.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore
@@ -45,6 +46,8 @@ def test_perception_on_remapped_labels_then_control_on_its_latents(tiny_dataset,
         remapping=PAPER,
     )
     assert perception.config.num_classes == 7 and perception.remapping.name == "paper"
+    assert perception.provenance["dataset_paint"] == "carla08"  # what it learned from
+    assert Camera.from_json(perception.provenance["dataset_camera"]).kind == "corl2017"
     assert history.train_loss[-1] < history.train_loss[0]
     metrics = perception.metrics
     assert 0 < metrics["pixel_accuracy"] <= 1 and set(metrics["iou"]) == set(
