@@ -92,4 +92,10 @@ class DatasetCreate(BaseModel):
     noise: float = Field(default=0.2, ge=0.0, le=1.0)
     episode_frames: int = Field(default=200, ge=1)
     size: str = "200x88"
+    paint: str | None = Field(
+        default=None, description="carla08 | carla09 (default: the simulator's SLR_SIM_PAINT)"
+    )
+    camera: str | None = Field(
+        default=None, description="corl2017 | pinhole | auto (default: the simulator's)"
+    )
     sim: str | None = Field(default=None, description="simulator id (default SLR_SIM_ID)")

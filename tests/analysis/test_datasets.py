@@ -48,6 +48,8 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                     client.post("/datasets", json={"frames": 5, "town": "Atlantis"}).status_code
                     == 422
                 )
+                refused = client.post("/datasets", json={"frames": 5, "paint": "carla10"})
+                assert refused.status_code == 422 and "carla10" in refused.json()["detail"]
                 answer = client.post(
                     "/datasets",
                     json={
@@ -56,13 +58,14 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                         "town": "Town02",
                         "weathers": [1, 3],
                         "episode_frames": 8,
+                        "paint": "carla09",
                     },
                 )
                 assert answer.status_code == 202
                 job = wait(client, f"/datasets/{answer.json()['id']}")
                 assert job["status"] == "done", job["message"]
                 assert job["result"]["frames"] == 40 and job["result"]["episodes"] == 5
-                assert job["result"]["weathers"] == [1, 3]
+                assert job["result"]["weathers"] == [1, 3] and job["result"]["paint"] == "carla09"
                 events = bus.subscribe(JOB, delivery=Delivery.RELIABLE)
                 study = client.post(
                     "/studies", json={"kind": "label_removal", "dataset": job["id"]}

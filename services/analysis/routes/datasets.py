@@ -28,6 +28,7 @@ def create_dataset(body: DatasetCreate, request: Request) -> JobPublic:
             episode_frames=body.episode_frames,
             width=width,
             height=height,
+            **{k: v for k, v in (("paint", body.paint), ("camera", body.camera)) if v is not None},
         )
     except ValueError as err:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(err)) from None
