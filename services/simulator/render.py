@@ -199,8 +199,8 @@ class Look:
         lit = np.stack(
             [tex * (weather.ambient + sun_ground * k) * wet_dim * tint for k in (1.0, 0.25)]
         )
-        town = renderer.town
-        ground = renderer.ground_raster(weather) if sun_ground > 0.05 else town.ground_codes
+        shaded = sun_ground > 0.05
+        ground = renderer.ground_raster(weather) if shaded else renderer.town.ground_codes
         fog_colour = weather.fog_colour * tint
         dist = np.where(rays.ground, rays.ground_dist, MAX_GROUND_M)
         fog = 1 - np.exp(-weather.fog_per_m * dist)
