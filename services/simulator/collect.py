@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, Camera, Frame
+from services.core.schemas import DEFAULT_PAINT, Camera, Frame
 from services.simulator.paint import check_paint
 from services.simulator.town import Props, check_town_name, load_town
 from services.simulator.weather import WEATHERS, weather_by
@@ -53,8 +53,7 @@ class CollectSpec:
         if not 0.5 <= self.speed_mps <= 30:
             raise ValueError(f"speed {self.speed_mps} m/s is outside 0.5..30")
         check_paint(self.paint)
-        if self.camera not in CAMERA_KINDS:
-            raise ValueError(f"unknown camera {self.camera!r}; known: {', '.join(CAMERA_KINDS)}")
+        self.render_camera  # noqa: B018 (an unknown camera kind raises, naming the known ones)
 
     @property
     def render_camera(self) -> Camera:
