@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, TypeVar
 
@@ -27,6 +28,21 @@ errors = Console(stderr=True, highlight=False)
 def fail(message: str, code: int = 1) -> typer.Exit:
     errors.print(f"[bold red]error:[/] {message}")
     return typer.Exit(code)
+
+
+@contextlib.contextmanager
+def spec_errors() -> Iterator[None]:
+    """Bad input in building a spec leaves the command with exit code 2 and one clear line."""
+    from pydantic import ValidationError
+
+    from services.core.schemas import validation_message
+
+    try:
+        yield
+    except ValidationError as err:
+        raise fail(validation_message(err), 2) from None
+    except ValueError as err:
+        raise fail(str(err), 2) from None
 
 
 def load_settings() -> Settings:
@@ -197,83 +213,39 @@ def simulate(
     ] = None,
 ) -> None:
     """Drive episodes in the embedded simulator and write them to an HDF5 dataset."""
-    from services.core.datasets import DatasetWriter
-    from services.simulator.collect import (
-        CollectSpec,
-        collect,
-        corl2017_specs,
-        corl2017_split,
-        parse_size,
-        parse_weathers,
-    )
+    from services.core.datasets import DatasetError
+    from services.core.schemas import CollectSpec
+    from services.simulator.collect import corl2017_specs, write_dataset
 
-    try:
-        width, height = parse_size(size)
-        common = dict(
-            noise=noise,
-            episode_frames=episode_frames,
-            width=width,
-            height=height,
-            speed_mps=speed,
-            paint=paint,
-            camera=camera,
-        )
+    common = dict(
+        noise=noise,
+        episode_frames=episode_frames,
+        size=size,
+        speed_mps=speed,
+        paint=paint,
+        camera=camera,
+    )
+    with spec_errors():
         if split is None:
-            specs = [
-                CollectSpec(
-                    frames=frames, seed=seed, town=town, weathers=parse_weathers(weather), **common
-                )
-            ]
+            specs = [CollectSpec(frames=frames, seed=seed, town=town, weather=weather, **common)]
         elif split == "corl2017":
             specs = corl2017_specs(frames, test_frames or max(1, frames // 4), seed, **common)
         else:
             raise ValueError(f"unknown --split {split!r}; known: corl2017")
-    except ValueError as err:
-        raise fail(str(err), 2) from None
-    if out.exists() and out.is_dir():
-        raise fail(f"--out {out} is a directory", 2)
-    total = sum(s.frames for s in specs)
-    partial = out.with_name(out.name + ".partial")
     started = time.monotonic()
-    results = []
     try:
-        with (
-            progress_bar(total, "simulating") as bar,
-            DatasetWriter(
-                partial,
-                specs[0].render_camera,
-                seed=seed,
+        with progress_bar(sum(s.frames for s in specs), "simulating") as bar:
+            task = bar.add_task("frames", total=sum(s.frames for s in specs))
+            results = write_dataset(
+                specs,
+                out,
                 source="slr simulate",
-                paint=specs[0].paint,
-                extra_attrs={"specs": [s.__dict__ for s in specs], "split_rule": split or ""},
-            ) as writer,
-        ):
-            task = bar.add_task("frames", total=total)
-            offset_frames, offset_episodes = 0, 0
-            for spec in specs:
-                label = (lambda f, e: corl2017_split(f.town, e)) if split else (lambda f, e: "")
-                base_e, base_f = offset_episodes, offset_frames
-                results.append(
-                    collect(
-                        spec,
-                        lambda frame, episode, base_e=base_e, label=label: writer.append_frame(
-                            frame, base_e + episode, label(frame, episode)
-                        ),
-                        progress=lambda done, base_f=base_f: bar.update(
-                            task, completed=base_f + done
-                        ),
-                        snapshot_every=max(1, spec.frames // 3) if preview else 0,
-                    )
-                )
-                offset_frames += spec.frames
-                offset_episodes += spec.episodes
-    except (FileNotFoundError, ValueError) as err:
-        partial.unlink(missing_ok=True)
+                split_rule=split or "",
+                progress=lambda done, _total: bar.update(task, completed=done),
+                snapshot_every=max(1, specs[0].frames // 3) if preview else 0,
+            )
+    except (FileNotFoundError, DatasetError) as err:
         raise fail(str(err), 2) from None
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-    partial.replace(out)
     took = time.monotonic() - started
     frames_done = sum(r.frames for r in results)
     console.print(
@@ -328,13 +300,19 @@ def record_command(
         paint=paint,
         camera=camera,
     )
-    spec = {k: v for k, v in options.items() if v is not None}
-    if spec and not collect:
+    chosen = {k: v for k, v in options.items() if v is not None}
+    if chosen and not collect:
         raise fail(
             "--seed/--town/--weather/--noise/--episode-frames/--size/--paint/--camera need "
             "--collect",
             2,
         )
+    spec = None
+    if collect:
+        from services.core.schemas import CollectSpec
+
+        with spec_errors():
+            spec = CollectSpec(frames=frames, **chosen)
     stop = shutdown_event()
     try:
         with (
@@ -347,7 +325,7 @@ def record_command(
                 sim,
                 frames,
                 out,
-                collect_spec=spec if collect else None,
+                collect_spec=spec,
                 timeout_s=timeout,
                 stop=stop,
                 progress=lambda n: bar.update(task, completed=n),
@@ -367,7 +345,7 @@ def import_command(
 ) -> None:
     """Convert real CARLA data (CoRL2017 HDF5, data-collector episodes, Lyft) to a dataset."""
     from services.core.importers import FORMATS, ImportFailed, import_dataset
-    from services.simulator.collect import parse_size
+    from services.core.schemas import parse_size
 
     if kind not in FORMATS:
         raise fail(f"unknown format {kind!r}; known: {', '.join(FORMATS)}", 2)
@@ -404,7 +382,7 @@ def fidelity(
     from services.analysis.fidelity import FidelityError, label_rows
     from services.analysis.fidelity import fidelity as compare_fidelity
     from services.core.datasets import DatasetError
-    from services.simulator.collect import parse_size
+    from services.core.schemas import parse_size
 
     for path in (a, b):
         if not path.is_file():
@@ -624,26 +602,20 @@ def study(
     """Run one sensitivity study in this process; prints the labels ranked."""
     import json
 
-    from services.analysis.studies import PRESETS, run_study
+    from services.analysis.api import StudyRequest
+    from services.analysis.studies import run_study
 
     if kind not in STUDY_KINDS:
         raise fail(f"unknown study {kind!r}; known: {', '.join(STUDY_KINDS)}", 2)
-    if preset not in PRESETS:
-        raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
     if data is not None and not data.exists():
         raise fail(f"no dataset at {data}", 2)
     study_kind, perturbation = STUDY_KINDS[kind]
-    request = {
-        "kind": study_kind,
-        "perturbation": perturbation,
-        "preset": preset,
-        "seed": seed,
-        "dataset_path": str(data) if data else None,
-    }
-    result = with_percent_bar(kind, lambda progress: run_study(request, out, progress))
+    with spec_errors():
+        request = StudyRequest(kind=study_kind, perturbation=perturbation, preset=preset, seed=seed)
+    result = with_percent_bar(kind, lambda progress: run_study(request, data, out, progress))
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"{kind}, preset {preset}")
-    if study_kind == "label_removal":
+    if request.kind == "label_removal":
         for column in ("label", "MSE", "increase"):
             table.add_column(column)
         for row in result["labels"]:
@@ -672,17 +644,19 @@ def compare(
     """Table II in this process: all labels vs a remapping, control MSE and the closed loop."""
     import json
 
-    from services.analysis.comparisons import PRESETS, run_comparison
+    from services.analysis.api import ComparisonRequest
+    from services.analysis.comparisons import run_comparison
     from services.core.labels import BUILTIN_TABLES
 
     table_ = BUILTIN_TABLES.get(remapping)
     if table_ is None:
         raise fail(f"unknown remapping {remapping!r}; known: {', '.join(BUILTIN_TABLES)}", 2)
-    if preset not in PRESETS or seeds < 1:
-        raise fail(f"preset must be one of {', '.join(PRESETS)} and seeds >= 1", 2)
-    request = {"preset": preset, "seeds": seeds, "dataset_path": str(data) if data else None}
+    if data is not None and not data.exists():
+        raise fail(f"no dataset at {data}", 2)
+    with spec_errors():
+        request = ComparisonRequest(remapping=remapping, preset=preset, seeds=seeds)
     result = with_percent_bar(
-        "Table II", lambda progress: run_comparison(request, table_, out, progress)
+        "Table II", lambda progress: run_comparison(request, table_, data, out, progress)
     )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"Table II: all labels vs {remapping} ({preset}, {seeds} seed(s))")
@@ -708,7 +682,7 @@ def reproduce_command(
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop."""
-    from services.analysis.comparisons import PRESETS
+    from services.analysis.presets import PRESETS
     from services.analysis.reproduce import reproduce
 
     if preset not in PRESETS:

@@ -14,6 +14,16 @@ from services.launcher import free_port, router_process
 REPO = Path(__file__).resolve().parents[1]
 
 
+def slr_in_process(*args: str):
+    """`slr ARGS` run in this process (exit code, stdout and stderr apart), for the checks
+    that end before any work starts."""
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    return CliRunner().invoke(app, list(args))
+
+
 def bus_env(endpoint: str, **extra: str) -> dict[str, str]:
     """Environment for a child process that joins the test's router."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}

@@ -58,7 +58,10 @@ def versions() -> dict[str, str]:
 
 
 class DatasetWriter:
-    """Appends frames to a new HDF5 file; use as a context manager so the file is closed."""
+    """Appends frames to a new HDF5 file. It writes `path.partial` and renames it to `path`
+    when closed, so a reader never finds a half-written file under `path`. As a context
+    manager, an exception removes the partial file, or keeps it with `keep_partial` (the
+    frames so far, which a recording that hit a gap must not lose)."""
 
     def __init__(
         self,
@@ -70,11 +73,16 @@ class DatasetWriter:
         semantic: bool = True,
         paint: str = "",
         extra_attrs: dict[str, Any] | None = None,
+        keep_partial: bool = False,
     ):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise DatasetError(f"{self.path} is a directory")
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.keep_partial = keep_partial
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera = camera
-        self.file = h5py.File(self.path, "w")
+        self.file = h5py.File(self.partial, "w")
         h, w = camera.height, camera.width
         f = self.file
         f.attrs.update(
@@ -119,8 +127,11 @@ class DatasetWriter:
     def __enter__(self) -> DatasetWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, kind: type[BaseException] | None, *exc: object) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
 
     def append_frame(self, frame: Frame, episode: int, split: str = "") -> None:
         self.append(
@@ -174,10 +185,22 @@ class DatasetWriter:
         self.count += n
 
     def close(self) -> None:
+        """Write what is buffered and move the file to `path`."""
         if self.file.id.valid:
             self.flush()
             self.file.attrs["frames"] = self.count
             self.file.close()
+            self.partial.replace(self.path)
+
+    def abort(self) -> None:
+        """Stop writing: the partial file is removed, or kept (closed) with `keep_partial`."""
+        if self.file.id.valid:
+            if self.keep_partial:
+                self.flush()
+                self.file.attrs["frames"] = self.count
+            self.file.close()
+            if not self.keep_partial:
+                self.partial.unlink(missing_ok=True)
 
 
 class Dataset:

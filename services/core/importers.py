@@ -276,21 +276,20 @@ def import_dataset(
 ) -> int:
     """Convert `source` (format `kind`) into an slr dataset at `out`; returns the frame count.
 
-    Writes `out.partial` first, so a failed import never leaves a half file under `out`."""
+    A failed import never leaves a half file under `out` (DatasetWriter writes `out.partial`)."""
     if kind not in READERS:
         raise ImportFailed(f"unknown format {kind!r}; known: {', '.join(FORMATS)}")
     source, out = Path(source), Path(out)
     if not source.exists():
         raise ImportFailed(f"{source}: no such file or folder")
     rows_of, has_semantic, has_steering = READERS[kind]
-    partial = out.with_name(out.name + ".partial")
     writer = None
     count = 0
     try:
         for row in rows_of(source, size):
             if writer is None:
                 writer = DatasetWriter(
-                    partial,
+                    out,
                     import_camera(kind, row),
                     source=f"slr import {kind}",
                     semantic=has_semantic,
@@ -303,11 +302,9 @@ def import_dataset(
                 progress(count)
     except BaseException:
         if writer is not None:
-            writer.close()
-        partial.unlink(missing_ok=True)
+            writer.abort()
         raise
     if writer is None:
         raise ImportFailed(f"{source}: no frames")
     writer.close()
-    partial.replace(out)
     return count

@@ -21,7 +21,14 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import orjson
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_serializer,
+    model_validator,
+)
 
 from services.core.labels import NUM_CARLA_LABELS
 
@@ -372,6 +379,14 @@ CAMERA_KINDS = ("auto", "corl2017", "pinhole")
 PAINT_PROFILES = ("carla08", "carla09")
 DEFAULT_PAINT = "carla08"
 LEGACY_PAINT = "carla09"  # data written before paint profiles existed shows this paint
+
+
+def check_paint(name: str) -> str:
+    if name not in PAINT_PROFILES:
+        raise ValueError(f"unknown paint profile {name!r}; known: {', '.join(PAINT_PROFILES)}")
+    return name
+
+
 CORL2017_SENSOR = (800, 600)  # CARLA's camera in CoRL2017's data collection
 CORL2017_ROWS = (115, 510)  # imitation-learning's agent: image_cut = [115, 510]
 
@@ -825,14 +840,128 @@ class JobEvent(JsonMessage):
     result: dict[str, Any] | None = None
 
 
+COLLECT_SIZES = ((200, 88), (800, 600))  # the smallest and largest camera a spec may ask for
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'200x88' -> (200, 88)."""
+    width, sep, height = str(text).lower().partition("x")
+    if not sep or not width.strip().isdigit() or not height.strip().isdigit():
+        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 200x88")
+    return int(width), int(height)
+
+
+def parse_weathers(text: str) -> tuple[int, ...]:
+    """'1,3,WetNoon' -> (1, 3, 3)."""
+    from services.simulator.weather import weather_by  # the simulator's table of CARLA weathers
+
+    return tuple(weather_by(part.strip()).id for part in text.split(",") if part.strip())
+
+
+class CollectSpec(BaseModel):
+    """Data-collection episodes, deterministic from the seed: what `slr simulate` drives, what
+    `SimCommand(collect)` asks a simulator for and what `POST /datasets` records.
+
+    `size` ("WIDTHxHEIGHT") spells width and height, `weather` or a comma-separated string
+    ("1,WetNoon") spells weathers. Sent to a simulator, only the fields set travel: the others
+    take the simulator's own settings (town, weathers, seed, size, speed, paint, camera)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    frames: int
+    seed: int = 0
+    town: str = "Town01"
+    weathers: tuple[int, ...] = (1,)
+    noise: float = 0.2  # fraction of episodes with steering noise (CARLA's collector: ~20%)
+    episode_frames: int = 200
+    width: int = 200
+    height: int = 88
+    speed_mps: float = 6.0
+    vehicles: int = 25
+    pedestrians: int = 40
+    paint: str = DEFAULT_PAINT  # road paint profile: carla08 | carla09
+    camera: str = "auto"  # corl2017 | pinhole | auto (corl2017 at 200x88, else pinhole)
+
+    @model_validator(mode="before")
+    @classmethod
+    def read_spellings(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        if "size" in data:  # width or height given as well wins
+            width, height = parse_size(str(data.pop("size")))
+            data.setdefault("width", width)
+            data.setdefault("height", height)
+        if "weather" in data:
+            data["weathers"] = data.pop("weather")
+        if isinstance(data.get("weathers"), str):
+            data["weathers"] = parse_weathers(data["weathers"])
+        return data
+
+    @model_validator(mode="after")
+    def check(self) -> CollectSpec:
+        from services.simulator.town import check_town_name  # the towns the simulator builds
+        from services.simulator.weather import weather_by
+
+        if self.frames < 1:
+            raise ValueError(f"frames must be at least 1, not {self.frames}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be 0 or more, not {self.seed}")
+        check_town_name(self.town)
+        if self.episode_frames < 1:
+            raise ValueError(f"episode_frames must be at least 1, not {self.episode_frames}")
+        if not self.weathers:
+            raise ValueError("at least one weather is needed")
+        for weather in self.weathers:
+            weather_by(weather)
+        if not 0.0 <= self.noise <= 1.0:
+            raise ValueError(f"noise is a fraction of episodes in [0, 1], not {self.noise}")
+        (min_w, min_h), (max_w, max_h) = COLLECT_SIZES
+        if not (min_w <= self.width <= max_w and min_h <= self.height <= max_h):
+            raise ValueError(f"camera {self.width}x{self.height} is outside 200x88..800x600")
+        if not 0.5 <= self.speed_mps <= 30:
+            raise ValueError(f"speed {self.speed_mps} m/s is outside 0.5..30")
+        if self.vehicles < 0 or self.pedestrians < 0:
+            raise ValueError("vehicles and pedestrians must be 0 or more")
+        check_paint(self.paint)
+        self.render_camera  # noqa: B018 (an unknown camera kind raises, naming the known ones)
+        return self
+
+    @property
+    def render_camera(self) -> Camera:
+        return Camera.of_kind(self.camera, self.width, self.height)
+
+    @property
+    def episodes(self) -> int:
+        return math.ceil(self.frames / self.episode_frames)
+
+    def with_defaults(self, **defaults: Any) -> CollectSpec:
+        """This spec, its unset fields taken from `defaults` (a simulator's settings)."""
+        return CollectSpec.model_validate(defaults | self.model_dump(exclude_unset=True))
+
+
+def validation_message(err: ValidationError) -> str:
+    """A pydantic error as one line a user reads: each problem, naming its field."""
+    problems = []
+    for problem in err.errors():
+        message = str(problem["msg"]).removeprefix("Value error, ")
+        where = ".".join(str(p) for p in problem["loc"])
+        problems.append(f"{where}: {message}" if where else message)
+    return "; ".join(problems)
+
+
 class SimCommand(JsonMessage):
-    """A request to a simulator: `collect` runs data-collection episodes (spec: frames, seed,
-    town, weathers, noise, episode_frames, size, speed_mps), published reliably; `status`."""
+    """A request to a simulator: `collect` runs the data-collection episodes of `spec` (only its
+    set fields travel; the simulator's settings fill the rest), published reliably; `status`."""
 
     SCHEMA = "slr.SimCommand/1"
 
     action: Literal["collect", "status"]
-    spec: dict[str, Any] = Field(default_factory=dict)
+    spec: CollectSpec | None = None
+
+    @field_serializer("spec")
+    def only_set_fields(self, spec: CollectSpec | None) -> dict[str, Any] | None:
+        return None if spec is None else spec.model_dump(mode="json", exclude_unset=True)
 
 
 class SimReply(JsonMessage):

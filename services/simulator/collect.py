@@ -2,66 +2,19 @@
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 
-from services.core.schemas import DEFAULT_PAINT, Camera, Frame
-from services.simulator.paint import check_paint
-from services.simulator.town import Props, check_town_name, load_town
-from services.simulator.weather import WEATHERS, weather_by
+from services.core.datasets import DatasetWriter
+from services.core.schemas import CollectSpec, Frame
+from services.simulator.town import Props, load_town
+from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS, WEATHERS
 from services.simulator.world import World
-
-MIN_SIZE, MAX_SIZE = (200, 88), (800, 600)
-
-
-@dataclass(frozen=True)
-class CollectSpec:
-    frames: int
-    seed: int = 0
-    town: str = "Town01"
-    weathers: tuple[int, ...] = (1,)
-    noise: float = 0.2  # fraction of episodes with steering noise (CARLA's collector: ~20%)
-    episode_frames: int = 200
-    width: int = 200
-    height: int = 88
-    speed_mps: float = 6.0
-    vehicles: int = 25
-    pedestrians: int = 40
-    paint: str = DEFAULT_PAINT  # road paint profile: carla08 | carla09
-    camera: str = "auto"  # corl2017 | pinhole | auto (corl2017 at 200x88, else pinhole)
-
-    def __post_init__(self) -> None:
-        if self.frames < 1:
-            raise ValueError(f"frames must be at least 1, not {self.frames}")
-        check_town_name(self.town)
-        if self.episode_frames < 1:
-            raise ValueError(f"episode_frames must be at least 1, not {self.episode_frames}")
-        if not self.weathers:
-            raise ValueError("at least one weather is needed")
-        for w in self.weathers:
-            weather_by(w)
-        if not 0.0 <= self.noise <= 1.0:
-            raise ValueError(f"noise is a fraction of episodes in [0, 1], not {self.noise}")
-        if not (
-            MIN_SIZE[0] <= self.width <= MAX_SIZE[0] and MIN_SIZE[1] <= self.height <= MAX_SIZE[1]
-        ):
-            raise ValueError(f"camera {self.width}x{self.height} is outside 200x88..800x600")
-        if not 0.5 <= self.speed_mps <= 30:
-            raise ValueError(f"speed {self.speed_mps} m/s is outside 0.5..30")
-        check_paint(self.paint)
-        self.render_camera  # noqa: B018 (an unknown camera kind raises, naming the known ones)
-
-    @property
-    def render_camera(self) -> Camera:
-        return Camera.of_kind(self.camera, self.width, self.height)
-
-    @property
-    def episodes(self) -> int:
-        return math.ceil(self.frames / self.episode_frames)
 
 
 @dataclass
@@ -96,8 +49,6 @@ def corl2017_split(town: str, episode: int) -> str:
 
 def corl2017_specs(frames: int, test_frames: int, seed: int, **common) -> list[CollectSpec]:
     """Town01 under the training weathers, then Town02 under the test weathers."""
-    from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS
-
     return [
         CollectSpec(
             frames=frames, seed=seed, town=CORL2017_TRAIN_TOWN, weathers=TRAIN_WEATHERS, **common
@@ -110,19 +61,6 @@ def corl2017_specs(frames: int, test_frames: int, seed: int, **common) -> list[C
             **common,
         ),
     ]
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'200x88' -> (200, 88)."""
-    width, sep, height = str(text).lower().partition("x")
-    if not sep or not width.strip().isdigit() or not height.strip().isdigit():
-        raise ValueError(f"size {text!r} is not WIDTHxHEIGHT, e.g. 200x88")
-    return int(width), int(height)
-
-
-def parse_weathers(text: str) -> tuple[int, ...]:
-    """'1,3,WetNoon' -> (1, 3, 3)."""
-    return tuple(weather_by(part.strip()).id for part in text.split(",") if part.strip())
 
 
 def collect(
@@ -170,3 +108,49 @@ def collect(
             if progress is not None:
                 progress(done)
     return result
+
+
+SplitRule = Literal["", "corl2017"]
+
+
+def write_dataset(
+    specs: list[CollectSpec],
+    out: Path,
+    *,
+    source: str,
+    split_rule: SplitRule = "",
+    progress: Callable[[int, int], None] | None = None,
+    snapshot_every: int = 0,
+) -> list[CollectResult]:
+    """Drive each spec's episodes in turn into one dataset at `out` (episode numbers run on
+    across specs); `split_rule` corl2017 labels every frame train, val or test.
+    `progress(frames done, frames in all)` follows every frame."""
+    total = sum(spec.frames for spec in specs)
+    attrs: dict[str, Any] = {
+        "specs": [spec.model_dump(mode="json") for spec in specs],
+        "split_rule": split_rule,
+    }
+    results = []
+    with DatasetWriter(
+        out,
+        specs[0].render_camera,
+        seed=specs[0].seed,
+        source=source,
+        paint=specs[0].paint,
+        extra_attrs=attrs,
+    ) as writer:
+        frames_before, episodes_before = 0, 0
+        for spec in specs:
+
+            def write(frame: Frame, episode: int, first_episode: int = episodes_before) -> None:
+                split = corl2017_split(frame.town, episode) if split_rule else ""
+                writer.append_frame(frame, first_episode + episode, split)
+
+            def advance(done: int, first_frame: int = frames_before) -> None:
+                if progress is not None:
+                    progress(first_frame + done, total)
+
+            results.append(collect(spec, write, advance, snapshot_every))
+            frames_before += spec.frames
+            episodes_before += spec.episodes
+    return results

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.core.schemas import PAINT_PROFILES
+from services.core.schemas import check_paint
 from services.simulator.lanes import sample_s, section_range
 from services.simulator.opendrive import OpenDrive, Road, RoadMark
 
@@ -32,12 +32,6 @@ STEP_M = 0.25  # polyline step along a line (chord error under 1 mm at 13 m radi
 CARLA08_WIDTH_M = (0.10, 0.125)  # each of the double line's two lines, from the mark's width
 CARLA08_GAP_M = 0.12  # between the two lines
 YELLOW, WHITE = 0, 1
-
-
-def check_paint(name: str) -> str:
-    if name not in PAINT_PROFILES:
-        raise ValueError(f"unknown paint profile {name!r}; known: {', '.join(PAINT_PROFILES)}")
-    return name
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from services.core.bus import Bus
 from services.core.datasets import DatasetWriter
-from services.core.schemas import Frame, SimCommand, SimReply
+from services.core.schemas import CollectSpec, Frame, SimCommand, SimReply
 from services.core.topics import COMMAND, FRAME, Delivery
 
 
@@ -27,7 +27,7 @@ class RecordResult:
     path: Path
 
 
-def request_collection(bus: Bus, sim: str, spec: dict, timeout_s: float = 30.0) -> SimReply:
+def request_collection(bus: Bus, sim: str, spec: CollectSpec, timeout_s: float = 30.0) -> SimReply:
     """Ask simulator `sim` to run collection episodes; its reply names the first seq."""
     command = SimCommand(action="collect", spec=spec)
     for answer in bus.ask(COMMAND, command, SimReply.SCHEMA, timeout_s, sim=sim):
@@ -46,25 +46,25 @@ def record(
     frames: int,
     out: Path,
     *,
-    collect_spec: dict | None = None,
+    collect_spec: CollectSpec | None = None,
     timeout_s: float = 30.0,
     progress: Callable[[int], None] | None = None,
     stop: threading.Event | None = None,
     source: str = "slr record",
 ) -> RecordResult:
-    """Record `frames` consecutive frames of simulator `sim` into `out` (HDF5).
+    """Record `frames` consecutive frames of simulator `sim` into `out` (HDF5); with
+    `collect_spec`, the simulator first runs those collection episodes (`frames` of them).
 
-    Writes to `out.partial` and renames at the end; on a gap or a timeout the frames recorded
-    so far stay in `out.partial` and RecordError says so."""
+    On a gap or a timeout the frames recorded so far stay in `out.partial` and RecordError
+    says so."""
     if frames < 1:
         raise RecordError(f"frames must be at least 1, not {frames}")
-    partial = out.with_name(out.name + ".partial")
     subscription = bus.subscribe(FRAME, delivery=Delivery.RELIABLE, sim=sim)
     first_seq = None
     if collect_spec is not None:
+        collect_spec = collect_spec.model_copy(update={"frames": frames})
         time.sleep(0.3)  # our subscription reaches the router before the first frame
-        reply = request_collection(bus, sim, {**collect_spec, "frames": frames})
-        first_seq = reply.first_seq
+        first_seq = request_collection(bus, sim, collect_spec).first_seq
     writer: DatasetWriter | None = None
     expected = first_seq
     count = 0
@@ -84,30 +84,34 @@ def record(
                     f"({frame.seq - expected} lost)"
                 )
             if writer is None:
-                meta = {"sim": sim, "collect_spec": json.dumps(collect_spec or {})}
+                asked = (
+                    collect_spec.model_dump(mode="json", exclude_unset=True) if collect_spec else {}
+                )
                 writer = DatasetWriter(
-                    partial,
+                    out,
                     frame.camera,
                     source=source,
                     paint=frame.paint,
-                    extra_attrs=meta,
-                    seed=(collect_spec or {}).get("seed"),
+                    extra_attrs={"sim": sim, "collect_spec": json.dumps(asked)},
+                    seed=asked.get("seed"),
+                    keep_partial=True,
                 )
             writer.append_frame(frame, frame.episode)
             expected = frame.seq + 1
             count += 1
             if progress is not None:
                 progress(count)
-    except RecordError as err:
-        if writer is not None:
-            writer.close()
+    except BaseException as err:
+        if writer is None:
+            raise
+        writer.abort()
+        if isinstance(err, RecordError):
             raise RecordError(
-                f"{err}; the {count} frame(s) recorded so far are in {partial}"
+                f"{err}; the {count} frame(s) recorded so far are in {writer.partial}"
             ) from None
         raise
     finally:
         subscription.close()
     assert writer is not None
     writer.close()
-    partial.replace(out)
     return RecordResult(count, first_seq, out)

@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 
 import zenoh
 
 from services.core.bus import Bus
 from services.core.runtime import configure_logging, shutdown_event
-from services.core.schemas import Camera, DecodeError, SimCommand, SimReply
+from services.core.schemas import (
+    Camera,
+    CollectSpec,
+    DecodeError,
+    SimCommand,
+    SimReply,
+    parse_size,
+    parse_weathers,
+)
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
-from services.simulator.collect import CollectSpec, parse_size, parse_weathers
 from services.simulator.loop import LiveLoop, Pacer, run_collection
 from services.simulator.town import load_town
 from services.simulator.world import World
@@ -21,34 +28,18 @@ SERVICE = "simulator"
 
 
 def spec_from(command: SimCommand, settings: Settings) -> CollectSpec:
-    """A collection spec from a command, defaults from the service's settings."""
-    spec = dict(command.spec)
-    known = {f.name for f in fields(CollectSpec)}
-    unknown = sorted(set(spec) - known - {"size", "weather"})
-    if unknown:
-        raise ValueError(
-            f"unknown spec field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}"
-        )
-    if "size" in spec:
-        spec["width"], spec["height"] = parse_size(str(spec.pop("size")))
-    if "weather" in spec:
-        spec["weathers"] = spec.pop("weather")
-    if isinstance(spec.get("weathers"), str):
-        spec["weathers"] = parse_weathers(spec["weathers"])
-    elif "weathers" in spec:
-        spec["weathers"] = tuple(int(w) for w in spec["weathers"])
-    width, height = parse_size(settings.sim_size)
-    defaults = dict(
+    """The command's collection spec, its unset fields from the service's settings."""
+    if command.spec is None:
+        raise ValueError("a collect command needs a spec (at least frames)")
+    return command.spec.with_defaults(
         town=settings.sim_town,
-        weathers=parse_weathers(settings.sim_weathers),
+        weathers=settings.sim_weathers,
         seed=settings.sim_seed,
-        width=width,
-        height=height,
+        size=settings.sim_size,
         speed_mps=settings.sim_speed_mps,
         paint=settings.sim_paint,
         camera=settings.sim_camera,
     )
-    return CollectSpec(**{**defaults, **spec})
 
 
 def main() -> None:

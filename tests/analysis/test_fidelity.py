@@ -7,9 +7,9 @@ import pytest
 
 from services.analysis.fidelity import FidelityError, common_frame, fidelity, js_divergence
 from services.core.datasets import DatasetWriter
-from services.core.schemas import Camera
-from services.simulator.collect import CollectSpec, collect
-from tests.conftest import REPO
+from services.core.schemas import Camera, CollectSpec
+from services.simulator.collect import collect
+from tests.conftest import REPO, slr_in_process
 
 
 def simulate(path, **spec):
@@ -139,8 +139,8 @@ def test_cli_prints_the_table_and_refuses_bad_input(data, tmp_path):
     assert run.returncode == 0, run.stderr
     assert "RoadLines" in run.stdout and "JS divergence" in run.stdout
     assert (tmp_path / "f" / "fidelity.md").exists()
-    missing = slr(tmp_path / "nope.h5", data["carla08"])
-    assert missing.returncode == 2 and "no dataset at" in missing.stderr
+    missing = slr_in_process("fidelity", str(tmp_path / "nope.h5"), str(data["carla08"]))
+    assert missing.exit_code == 2 and "no dataset at" in missing.stderr
     (tmp_path / "junk.h5").write_text("not hdf5")
-    junk = slr(tmp_path / "junk.h5", data["carla08"])
-    assert junk.returncode == 2 and "cannot open" in junk.stderr
+    junk = slr_in_process("fidelity", str(tmp_path / "junk.h5"), str(data["carla08"]))
+    assert junk.exit_code == 2 and "cannot open" in junk.stderr

@@ -21,6 +21,7 @@ import pytest
 from services.core.bus import Bus
 from services.core.schemas import (
     Camera,
+    CollectSpec,
     DriveState,
     Frame,
     JobEvent,
@@ -33,7 +34,6 @@ from services.core.schemas import (
 )
 from services.core.settings import Settings
 from services.core.topics import FRAME, STEERING, TOPICS
-from services.simulator.collect import CollectSpec
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "topics.md"
 OUTSIDE_TOOL_MODULES = {"json", "os", "numpy", "zenoh", "safetensors", "safetensors.numpy"}
@@ -76,7 +76,7 @@ def test_every_field_of_every_message_is_named() -> None:
         "Latent": [f.name for f in dataclasses.fields(Latent)],
         "Camera": [f.name for f in dataclasses.fields(Camera)],
     }
-    fields["SimCommand.spec"] = [f.name for f in dataclasses.fields(CollectSpec)]
+    fields["SimCommand.spec"] = list(CollectSpec.model_fields)
     for model in (Steering, DriveState, JobEvent, SimCommand, SimReply, RemapCommand, RemapReply):
         fields[model.__name__] = list(model.model_fields)
     for message, names in fields.items():

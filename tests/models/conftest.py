@@ -1,7 +1,8 @@
 import pytest
 
 from services.core.datasets import DatasetWriter
-from services.simulator.collect import CollectSpec, collect, corl2017_split
+from services.core.schemas import CollectSpec
+from services.simulator.collect import collect, corl2017_split
 
 
 @pytest.fixture(scope="session")

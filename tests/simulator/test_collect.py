@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from services.core.datasets import Dataset
-from services.simulator.collect import CollectSpec, parse_size, parse_weathers
-from tests.conftest import REPO
+from services.core.schemas import CollectSpec, parse_size, parse_weathers
+from tests.conftest import REPO, slr_in_process
 
 
 def simulate(tmp_path, name, *args):
@@ -68,8 +68,9 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
     ],
 )
 def test_simulate_refuses_bad_input_clearly(tmp_path, args, message):
-    run, out = simulate(tmp_path, "x", "--frames", "5", *args)
-    assert run.returncode == 2 and message in run.stderr
+    out = tmp_path / "x.h5"
+    run = slr_in_process("simulate", "--out", str(out), "--frames", "5", *args)
+    assert run.exit_code == 2 and message in run.stderr
     assert not out.exists() and not out.with_name("x.h5.partial").exists()
 
 

@@ -12,6 +12,7 @@ from services.core.bus import Bus
 from services.core.datasets import Dataset
 from services.core.schemas import (
     CODECS,
+    CollectSpec,
     DriveState,
     Frame,
     SimCommand,
@@ -87,25 +88,33 @@ def test_status_names_the_paint_and_camera(router_endpoint, bus_settings):
 def test_bad_commands_get_a_clear_refusal(bus_settings, open_loop):
     with Bus.connect(bus_settings, "pytest") as bus:
         first(bus.subscribe(FRAME, sim="open"))  # it is up
-        command = SimCommand(action="collect", spec={"frames": 5, "colour": "red"})
-        replies = list(
-            bus.session.get(
-                bus.key(COMMAND, sim="open"),
-                payload=command.encode(),
-                encoding=CODECS[SimCommand.SCHEMA].encoding,
-                timeout=10,
+
+        def refusal(spec: bytes) -> str:
+            """The simulator's answer to a command slr's own client would not send."""
+            command = b'{"schema":"slr.SimCommand/1","action":"collect","spec":' + spec + b"}"
+            replies = list(
+                bus.session.get(
+                    bus.key(COMMAND, sim="open"),
+                    payload=command,
+                    encoding=CODECS[SimCommand.SCHEMA].encoding,
+                    timeout=10,
+                )
             )
-        )
-        answer = decode(replies[0].ok.payload.to_bytes(), expected=SimReply.SCHEMA)
-        assert not answer.ok and "colour" in answer.message
-        with pytest.raises(RecordError, match="refused"):
+            answer = decode(replies[0].ok.payload.to_bytes(), expected=SimReply.SCHEMA)
+            assert not answer.ok
+            return answer.message
+
+        assert "colour" in refusal(b'{"frames":5,"colour":"red"}')
+        assert "unknown town 'Atlantis'" in refusal(b'{"frames":5,"town":"Atlantis"}')
+        with pytest.raises(ValueError, match="unknown town"):  # slr's client checks first
             record(
                 bus,
                 "open",
                 5,
                 bus_settings.data_dir / "never.h5",
-                collect_spec={"town": "Atlantis"},
+                collect_spec=CollectSpec(frames=5, town="Atlantis"),
             )
+        assert not (bus_settings.data_dir / "never.h5").exists()
 
 
 def test_collection_is_recorded_without_a_gap(bus_settings, open_loop, tmp_path):
@@ -117,7 +126,9 @@ def test_collection_is_recorded_without_a_gap(bus_settings, open_loop, tmp_path)
             "open",
             45,
             out,
-            collect_spec={"seed": 2, "episode_frames": 15, "weathers": "3,8", "paint": "carla09"},
+            collect_spec=CollectSpec(
+                frames=45, seed=2, episode_frames=15, weathers="3,8", paint="carla09"
+            ),
         )
     assert result.frames == 45 and out.exists()
     with Dataset(out) as ds:
