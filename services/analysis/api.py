@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from services.core.labels import PAPER
+from services.analysis.presets import PresetName, check_preset
+from services.core.labels import CARLA_LABELS, PAPER
+from services.core.schemas import CollectSpec, JobStatus
 
 
 class LabelPublic(BaseModel):
@@ -47,25 +49,44 @@ class PipelineState(BaseModel):
     services: list[dict]
 
 
-class StudyCreate(BaseModel):
-    kind: Literal["label_removal", "gradcam"]
+StudyKind = Literal["label_removal", "gradcam"]
+
+
+class StudyRequest(BaseModel):
+    """A sensitivity study, as POST /studies takes it and `slr study` builds it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: StudyKind
     perturbation: Literal["zero", "camouflage"] = "zero"
     camouflage: dict[str, str] | None = Field(
         default=None, description="label -> the label it is folded into (camouflage only)"
     )
-    preset: Literal["smoke", "default", "paper"] = "smoke"
+    preset: PresetName = "smoke"
     dataset: str | None = Field(
         default=None,
         description="a stored dataset id; without it "
         "the preset's data is simulated in-process, deterministically",
     )
-    seed: int = 0
+    seed: int = Field(default=0, ge=0)
+
+    known_preset = field_validator("preset", mode="before")(check_preset)
+
+    @field_validator("camouflage")
+    @classmethod
+    def known_labels(cls, camouflage: dict[str, str] | None) -> dict[str, str] | None:
+        for name, target in (camouflage or {}).items():
+            for label in (name, target):
+                if label not in CARLA_LABELS:
+                    known = ", ".join(CARLA_LABELS.names)
+                    raise ValueError(f"unknown label {label!r}; known: {known}")
+        return camouflage
 
 
 class JobPublic(BaseModel):
     id: str
     kind: str
-    status: Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
+    status: JobStatus
     progress: float
     message: str = ""
     request: dict
@@ -74,28 +95,36 @@ class JobPublic(BaseModel):
     updated: str
 
 
-class ComparisonCreate(BaseModel):
+class ComparisonRequest(BaseModel):
+    """Table II for one remapping table, as POST /comparisons takes it and `slr compare`
+    builds it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
     remapping: str = "paper"
-    preset: Literal["smoke", "default", "paper"] = "smoke"
-    seeds: int = Field(default=1, ge=1, le=10)
+    preset: PresetName = "smoke"
+    seeds: int = Field(default=1, description="training seeds to average, 1..10")
     dataset: str | None = None
-    seed: int = 0
+    seed: int = Field(default=0, ge=0)
+
+    known_preset = field_validator("preset", mode="before")(check_preset)
+
+    @field_validator("seeds")
+    @classmethod
+    def seeds_in_range(cls, seeds: int) -> int:
+        if not 1 <= seeds <= 10:
+            raise ValueError(f"expected seeds >= 1 and <= 10, got {seeds}")
+        return seeds
 
 
-class DatasetCreate(BaseModel):
-    """Episodes to collect from a running simulator over the bus."""
+class DatasetCreate(CollectSpec):
+    """Episodes to collect from a running simulator over the bus. Fields left out take the
+    simulator's settings (town, weathers, seed, size, speed, paint, camera)."""
 
-    frames: int = Field(ge=1, le=1_000_000)
-    seed: int = 0
-    town: str = "Town01"
-    weathers: list[int] = Field(default=[1], min_length=1)
-    noise: float = Field(default=0.2, ge=0.0, le=1.0)
-    episode_frames: int = Field(default=200, ge=1)
-    size: str = "200x88"
-    paint: str | None = Field(
-        default=None, description="carla08 | carla09 (default: the simulator's SLR_SIM_PAINT)"
-    )
-    camera: str | None = Field(
-        default=None, description="corl2017 | pinhole | auto (default: the simulator's)"
-    )
+    frames: int = Field(le=1_000_000)
     sim: str | None = Field(default=None, description="simulator id (default SLR_SIM_ID)")
+
+    def spec(self) -> CollectSpec:
+        """The collection spec alone, with only the fields the request set."""
+        fields = self.model_dump(exclude_unset=True, exclude={"sim"})
+        return CollectSpec.model_validate(fields)

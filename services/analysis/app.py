@@ -1,4 +1,5 @@
-"""The FastAPI application: routes split by resource, state (store, bus, jobs) on app.state."""
+"""The FastAPI application: routes split by resource over one `AnalysisState` (settings,
+store, jobs, bus), which routes receive through `services.analysis.deps`."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from services.analysis.deps import AnalysisState
 from services.analysis.jobs import JobRunner
 from services.analysis.routes import (
     comparisons,
@@ -27,7 +29,7 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         yield
-        app.state.runner.shutdown()
+        app.state.analysis.runner.shutdown()
 
     app = FastAPI(
         title="slr analysis",
@@ -35,11 +37,9 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
     )
-    app.state.settings = settings
-    app.state.store = store
-    app.state.bus = bus
     worker_settings = settings.model_dump(mode="json") if bus is not None else None
-    app.state.runner = JobRunner(store, settings.data_dir, worker_settings)
+    runner = JobRunner(store, settings.data_dir, worker_settings)
+    app.state.analysis = AnalysisState(settings, store, runner, bus)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons):
         app.include_router(module.router)
     return app

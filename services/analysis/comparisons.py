@@ -13,76 +13,56 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from services.core.datasets import DatasetWriter  # noqa: E402
+from services.analysis.api import ComparisonRequest  # noqa: E402
+from services.analysis.presets import PRESETS, PresetName  # noqa: E402
 from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
 from services.core.schemas import DEFAULT_PAINT  # noqa: E402
 from services.core.settings import Settings  # noqa: E402
 from services.drive import DriveSpec, drive_learned  # noqa: E402
 from services.models.store import ModelStore  # noqa: E402
 from services.models.train import TrainConfig, train  # noqa: E402
-from services.simulator.collect import collect, corl2017_specs, corl2017_split  # noqa: E402
+from services.simulator.collect import corl2017_specs, write_dataset  # noqa: E402
 
-PRESETS: dict[str, dict[str, float]] = {
-    "smoke": {"frames": 250, "episode_frames": 50, "epochs": 2, "control_epochs": 5, "km": 0.03},
-    "default": {
-        "frames": 3000,
-        "episode_frames": 150,
-        "epochs": 8,
-        "control_epochs": 30,
-        "km": 1.0,
-    },
-    "paper": {
-        "frames": 20000,
-        "episode_frames": 200,
-        "epochs": 30,
-        "control_epochs": 60,
-        "km": 5.0,
-    },
-}
 ROW_METRICS = ("train_mse", "val_mse", "test_mse", "pixel_accuracy", "miou")
 DRIVE_METRICS = ("time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events")
 
 
 def simulate_corl2017(
-    preset: dict, seed: int, out: Path, progress, paint: str = DEFAULT_PAINT
+    preset: PresetName, seed: int, out: Path, progress, paint: str = DEFAULT_PAINT
 ) -> Path:
     """Town01 train/val under the training weathers, Town02 test under the test weathers."""
+    p = PRESETS[preset]
     specs = corl2017_specs(
-        int(preset["frames"]),
-        max(20, int(preset["frames"]) // 4),
+        p.frames,
+        max(20, p.frames // 4),
         seed,
-        episode_frames=int(preset["episode_frames"]),
-        noise=0.3,
+        episode_frames=p.episode_frames,
+        noise=p.collect_noise,
         paint=paint,
     )
-    total = sum(s.frames for s in specs)
-    done, episodes = 0, 0
-    with DatasetWriter(
-        out, specs[0].render_camera, seed=seed, source="slr comparison", paint=specs[0].paint
-    ) as writer:
-        for spec in specs:
-            base_e, base_f = episodes, done
-            collect(
-                spec,
-                lambda f, e, b=base_e: writer.append_frame(f, b + e, corl2017_split(f.town, e)),
-                progress=lambda n, b=base_f: progress(0.15 * (b + n) / total, "simulating"),
-            )
-            done += spec.frames
-            episodes += spec.episodes
+    write_dataset(
+        specs,
+        out,
+        source="slr comparison",
+        split_rule="corl2017",
+        progress=lambda done, total: progress(0.15 * done / total, "simulating"),
+    )
     return out
 
 
 def run_comparison(
-    request: dict[str, Any], table: RemappingTable, workdir: Path, progress
+    request: ComparisonRequest,
+    table: RemappingTable,
+    data: Path | None,
+    workdir: Path,
+    progress,
 ) -> dict[str, Any]:
-    preset = PRESETS[request["preset"]]
-    seeds = list(range(int(request.get("seeds", 1))))
+    """Table II for `table` on `data` (default: the preset's simulated CoRL2017 split)."""
+    preset = PRESETS[request.preset]
+    seeds = list(range(request.seeds))
     workdir.mkdir(parents=True, exist_ok=True)
-    data = (
-        Path(request["dataset_path"])
-        if request.get("dataset_path")
-        else simulate_corl2017(preset, int(request.get("seed", 0)), workdir / "data.h5", progress)
-    )
+    if data is None:
+        data = simulate_corl2017(request.preset, request.seed, workdir / "data.h5", progress)
     runs: dict[str, list[dict[str, Any]]] = {"all_labels": [], "remapped": []}
     steps = len(seeds) * 2
     step = 0
@@ -92,7 +72,7 @@ def run_comparison(
             span = 0.85 / steps
             progress(base, f"seed {seed}: {name} perception")
             store = ModelStore(workdir / f"seed{seed}-{name}" / "models")
-            config = TrainConfig(epochs=int(preset["epochs"]), seed=seed)
+            config = TrainConfig(epochs=preset.perception_epochs, seed=seed)
             perception, _ = train(
                 "perception", data, store.path("perception", labels.name), config, remapping=labels
             )
@@ -101,13 +81,13 @@ def run_comparison(
                 "control",
                 data,
                 store.path("control", labels.name),
-                TrainConfig(epochs=int(preset["control_epochs"]), seed=seed, patience=5),
+                TrainConfig(epochs=preset.control_epochs, seed=seed, patience=5),
                 remapping=labels,
                 perception=perception,
             )
             progress(base + span * 0.8, f"seed {seed}: {name} closed loop")
             drive = drive_learned(
-                DriveSpec(km=float(preset["km"]), seed=seed, remapping=labels.name, timeout_s=10.0),
+                DriveSpec(km=preset.km, seed=seed, remapping=labels.name, timeout_s=10.0),
                 Settings(data_dir=workdir / f"seed{seed}-{name}", shipped_models=False),
                 lambda line: None,
             )
@@ -129,7 +109,7 @@ def run_comparison(
     result = {
         "remapping": table.name,
         "seeds": len(seeds),
-        "preset": request["preset"],
+        "preset": request.preset,
         "rows": rows,
     }
     table_figure(result, workdir / "figure.png")

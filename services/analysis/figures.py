@@ -14,6 +14,26 @@ import numpy as np  # noqa: E402
 from services.core.labels import RemappingTable, colourise  # noqa: E402
 
 
+def remapping_samples(
+    town: str = "Town01", ticks: int = 121, every: int = 60
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Fig. 5's sample frames: (RGB, semantic map) every `every` ticks of an expert drive
+    under ClearNoon, deterministic."""
+    from services.simulator.town import load_town
+    from services.simulator.weather import WEATHERS
+    from services.simulator.world import World
+
+    world = World(load_town(town, 0), seed=0, vehicles=10, pedestrians=10)
+    world.start_episode(WEATHERS[1], noisy=False)
+    samples = []
+    for tick in range(ticks):
+        frame = world.observe(render=tick % every == 0)
+        if frame is not None:
+            samples.append((frame.rgb, frame.semantic))
+        world.advance()
+    return samples
+
+
 def remapping_figure(
     samples: list[tuple[np.ndarray, np.ndarray]], table: RemappingTable, path: Path | None = None
 ) -> bytes:

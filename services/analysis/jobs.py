@@ -9,7 +9,11 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel
+
 from services.analysis.store import Store
+from services.core.labels import RemappingTable
+from services.core.schemas import CollectSpec, JobStatus
 
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
 
@@ -22,8 +26,7 @@ def work(
     job_id: str, kind: str, request: dict, db_path: str, data_dir: str, settings: dict | None
 ) -> None:
     """The worker process's body."""
-    from services.analysis.studies import run_study
-    from services.core.schemas import JobEvent, JobStatus
+    from services.core.schemas import JobEvent
 
     store = Store(db_path)
     bus = publisher = None
@@ -35,7 +38,9 @@ def work(
         bus = Bus.connect(Settings(**settings), "analysis-worker")
         publisher = bus.publisher(JOB, job=job_id)
 
-    def report(progress: float, message: str, status: str = "running", result=None) -> None:
+    def report(
+        progress: float, message: str, status: JobStatus = JobStatus.RUNNING, result=None
+    ) -> None:
         store.update_job(
             job_id,
             status=status,
@@ -57,20 +62,10 @@ def work(
 
     try:
         report(0.0, "starting")
-        workdir = artifacts(Path(data_dir), job_id)
-        if kind == "dataset":
-            result = record_dataset(job_id, request, Path(data_dir), bus, report)
-        elif kind == "comparison":
-            from services.analysis.comparisons import run_comparison
-            from services.core.labels import RemappingTable
-
-            table = RemappingTable.from_mapping(request["remapping"], request["mapping"])
-            result = run_comparison(request, table, workdir, report)
-        else:
-            result = run_study(request, workdir, report)
-        report(1.0, "done", "done", result)
+        result = run_job(kind, request, Path(data_dir), job_id, bus, report)
+        report(1.0, "done", JobStatus.DONE, result)
     except Exception as err:  # the job failed: say why, keep the traceback for the log
-        report(0.0, f"{type(err).__name__}: {err}", "failed")
+        report(0.0, f"{type(err).__name__}: {err}", JobStatus.FAILED)
         traceback.print_exc()
     finally:
         store.close()
@@ -78,29 +73,51 @@ def work(
             bus.close()
 
 
+def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:
+    """One job's work, from the request as stored: the typed request, and what the service
+    resolved for it (a stored dataset's path, a comparison's table as it was then)."""
+    from services.analysis.api import ComparisonRequest, DatasetCreate, StudyRequest
+
+    fields = dict(request)
+    data = fields.pop("dataset_path", None)
+    data = Path(data) if data else None
+    workdir = artifacts(data_dir, job_id)
+    if kind == "dataset":
+        return record_dataset(job_id, DatasetCreate.model_validate(fields), data_dir, bus, report)
+    if kind == "comparison":
+        from services.analysis.comparisons import run_comparison
+        from services.core.labels import RemappingTable
+
+        mapping = fields.pop("mapping")
+        comparison = ComparisonRequest.model_validate(fields)
+        table = RemappingTable.from_mapping(comparison.remapping, mapping)
+        return run_comparison(comparison, table, data, workdir, report)
+    from services.analysis.studies import run_study
+
+    return run_study(StudyRequest.model_validate(fields), data, workdir, report)
+
+
 def dataset_path(data_dir: Path, dataset_id: str) -> Path:
     return data_dir / "datasets" / f"{dataset_id}.h5"
 
 
-def record_dataset(job_id: str, request: dict, data_dir: Path, bus, report) -> dict:
+def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> dict:
     """Ask the simulator for collection episodes and record them, sequence checked."""
     from services.core.datasets import Dataset
     from services.simulator.record import record
 
     if bus is None:
         raise RuntimeError("recording a dataset needs the bus")
-    spec = {k: v for k, v in request.items() if k not in ("sim", "frames") and v is not None}
-    frames = int(request["frames"])
     out = dataset_path(data_dir, job_id)
     out.parent.mkdir(parents=True, exist_ok=True)
     record(
         bus,
-        request["sim"],
-        frames,
+        body.sim,
+        body.frames,
         out,
-        collect_spec=spec,
+        collect_spec=body.spec(),
         source="POST /datasets",
-        progress=lambda n: report(n / frames, f"recorded {n} of {frames} frames"),
+        progress=lambda n: report(n / body.frames, f"recorded {n} of {body.frames} frames"),
     )
     with Dataset(out) as ds:
         return ds.info() | {"id": job_id}
@@ -113,12 +130,26 @@ class JobRunner:
         self.settings = settings
         self.processes: dict[str, Any] = {}
 
-    def start(self, kind: str, request: dict) -> str:
-        job_id = self.store.create_job(kind, request)
+    def start(
+        self,
+        kind: str,
+        request: BaseModel,
+        data: Path | None = None,
+        table: RemappingTable | None = None,
+    ) -> str:
+        """Store the job (its request, the dataset it reads, a comparison's table as it is
+        now) and start its worker."""
+        # a collection spec keeps only its set fields: the simulator fills in the rest
+        stored = request.model_dump(mode="json", exclude_unset=isinstance(request, CollectSpec))
+        if data is not None:
+            stored["dataset_path"] = str(data)
+        if table is not None:
+            stored["mapping"] = table.as_dict()
+        job_id = self.store.create_job(kind, stored)
         process = CONTEXT.Process(
             target=work,
             daemon=True,
-            args=(job_id, kind, request, str(self.store.path), str(self.data_dir), self.settings),
+            args=(job_id, kind, stored, str(self.store.path), str(self.data_dir), self.settings),
         )
         process.start()
         self.processes[job_id] = process
@@ -127,12 +158,12 @@ class JobRunner:
     def cancel(self, job_id: str) -> bool:
         process = self.processes.get(job_id)
         job = self.store.job(job_id)
-        if job is None or job["status"] not in ("queued", "running"):
+        if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
             return False
         if process is not None and process.is_alive():
             process.terminate()
             process.join(5)
-        self.store.update_job(job_id, status="cancelled", message="cancelled on request")
+        self.store.update_job(job_id, status=JobStatus.CANCELLED, message="cancelled on request")
         return True
 
     def shutdown(self) -> None:
@@ -140,4 +171,6 @@ class JobRunner:
             if process.is_alive():
                 process.terminate()
                 process.join(5)
-                self.store.update_job(job_id, status="interrupted", message="the service stopped")
+                self.store.update_job(
+                    job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
+                )

@@ -14,10 +14,11 @@ import matplotlib
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
-from services.analysis.comparisons import PRESETS as COMPARE_PRESETS  # noqa: E402
+from services.analysis.api import ComparisonRequest, StudyRequest  # noqa: E402
 from services.analysis.comparisons import run_comparison, simulate_corl2017  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
+from services.analysis.presets import PresetName  # noqa: E402
 from services.analysis.studies import run_study  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.labels import PAPER, RemappingTable  # noqa: E402
@@ -35,7 +36,7 @@ def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples:
     remapping_figure([(r["rgb"], r["semantic"]) for r in rows], table, path)
 
 
-def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None) -> dict:
+def reproduce(preset: PresetName, out: Path, seed: int = 0, progress=lambda p, m: None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     started = time.monotonic()
@@ -49,32 +50,30 @@ def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None)
         return report
 
     t = time.monotonic()
-    data = simulate_corl2017(
-        COMPARE_PRESETS[preset], seed, out / "data.h5", stage("data", (0.0, 0.08))
-    )
+    data = simulate_corl2017(preset, seed, out / "data.h5", stage("data", (0.0, 0.08)))
     timings["data"] = time.monotonic() - t
-    common = {"preset": preset, "dataset_path": str(data), "seed": seed}
-    removal = {"kind": "label_removal", "perturbation": "zero"}
+    removal = StudyRequest(kind="label_removal", preset=preset, seed=seed)
     results: dict[str, Any] = {"preset": preset, "seed": seed}
     for name, request, share in (
         ("label_removal", removal, (0.08, 0.2)),
-        ("camouflage", {"kind": "label_removal", "perturbation": "camouflage"}, (0.2, 0.32)),
-        ("gradcam", {"kind": "gradcam"}, (0.32, 0.42)),
+        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), (0.2, 0.32)),
+        ("gradcam", StudyRequest(kind="gradcam", preset=preset, seed=seed), (0.32, 0.42)),
     ):
         t = time.monotonic()
-        results[name] = run_study(common | request, out / name, stage(name, share))
+        results[name] = run_study(request, data, out / name, stage(name, share))
         timings[name] = time.monotonic() - t
     # The same recipe and seed under CARLA 0.9.5+'s paint: what the paint does to the answer.
     t = time.monotonic()
     data_other = simulate_corl2017(
-        COMPARE_PRESETS[preset],
+        preset,
         seed,
         out / f"data_{OTHER_PAINT}.h5",
         stage(f"{OTHER_PAINT} data", (0.42, 0.45)),
         paint=OTHER_PAINT,
     )
     results[f"label_removal_{OTHER_PAINT}"] = run_study(
-        common | removal | {"dataset_path": str(data_other)},
+        removal,
+        data_other,
         out / f"label_removal_{OTHER_PAINT}",
         stage(f"label removal, {OTHER_PAINT} paint", (0.45, 0.55)),
     )
@@ -83,7 +82,11 @@ def reproduce(preset: str, out: Path, seed: int = 0, progress=lambda p, m: None)
     t = time.monotonic()
     remap_figure(data, out / "fig5_remapping.png")
     results["table2"] = run_comparison(
-        common | {"seeds": 1}, PAPER, out / "table2", stage("table2", (0.55, 1.0))
+        ComparisonRequest(remapping=PAPER.name, preset=preset, seed=seed),
+        PAPER,
+        data,
+        out / "table2",
+        stage("table2", (0.55, 1.0)),
     )
     timings["table2"] = time.monotonic() - t
     timings["total"] = time.monotonic() - started

@@ -22,4 +22,4 @@ def main() -> None:
             "analysis on http://%s:%d (OpenAPI at /docs)", settings.api_host, settings.api_port
         )
         uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning")
-        app.state.store.close()
+        app.state.analysis.store.close()

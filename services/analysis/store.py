@@ -10,6 +10,7 @@ import uuid
 from pathlib import Path
 
 from services.core.labels import BUILTIN_TABLES, RemappingTable
+from services.core.schemas import JobStatus
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS remappings (
@@ -70,7 +71,7 @@ class Store:
         with self._lock:
             self._db.execute(
                 "INSERT INTO jobs (id, kind, status, request) VALUES (?, ?, ?, ?)",
-                (job_id, kind, "queued", json.dumps(request)),
+                (job_id, kind, JobStatus.QUEUED, json.dumps(request)),
             )
             self._db.commit()
         return job_id
@@ -107,8 +108,9 @@ class Store:
         """After a restart: jobs that were queued or running are marked interrupted."""
         with self._lock:
             cursor = self._db.execute(
-                "UPDATE jobs SET status = 'interrupted', message = 'the service restarted', "
-                "updated = datetime('now') WHERE status IN ('queued', 'running')"
+                "UPDATE jobs SET status = ?, message = 'the service restarted', "
+                "updated = datetime('now') WHERE status IN (?, ?)",
+                (JobStatus.INTERRUPTED, JobStatus.QUEUED, JobStatus.RUNNING),
             )
             self._db.commit()
         return cursor.rowcount

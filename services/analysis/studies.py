@@ -14,56 +14,50 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from services.analysis.api import StudyRequest  # noqa: E402
 from services.analysis.gradcam import gradcam_targets, heat_per_label  # noqa: E402
 from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal  # noqa: E402
-from services.core.datasets import DatasetWriter  # noqa: E402
+from services.analysis.presets import PRESETS, PresetName  # noqa: E402
 from services.core.labels import CARLA_LABELS, colourise  # noqa: E402
+from services.core.schemas import CollectSpec  # noqa: E402
 from services.models.train import TrainConfig, load_split, rgb_tensor, train  # noqa: E402
-from services.simulator.collect import CollectSpec, collect, corl2017_split  # noqa: E402
+from services.simulator.collect import write_dataset  # noqa: E402
 from services.simulator.weather import TRAIN_WEATHERS  # noqa: E402
-
-PRESETS: dict[str, dict[str, int]] = {
-    "smoke": {"frames": 250, "episode_frames": 50, "epochs": 3},  # CI-sized
-    "default": {"frames": 3000, "episode_frames": 150, "epochs": 10},  # faithful on a laptop
-    "paper": {"frames": 20000, "episode_frames": 200, "epochs": 30},  # GPU scale
-}
 
 Progress = Callable[[float, str], None]
 
 
-def simulate_preset(preset: str, seed: int, out: Path, progress: Progress) -> Path:
+def simulate_preset(preset: PresetName, seed: int, out: Path, progress: Progress) -> Path:
     """Town01 under the training weathers; every fifth episode is the evaluation split."""
     p = PRESETS[preset]
     spec = CollectSpec(
-        frames=p["frames"],
+        frames=p.frames,
         seed=seed,
         town="Town01",
         weathers=TRAIN_WEATHERS,
-        episode_frames=p["episode_frames"],
-        noise=0.3,
+        episode_frames=p.episode_frames,
+        noise=p.collect_noise,
     )
-    with DatasetWriter(
-        out, spec.render_camera, seed=seed, source=f"slr study preset {preset}", paint=spec.paint
-    ) as w:
-        collect(
-            spec,
-            lambda f, e: w.append_frame(f, e, corl2017_split("Town01", e)),
-            progress=lambda done: progress(0.3 * done / spec.frames, "simulating"),
-        )
+    write_dataset(
+        [spec],
+        out,
+        source=f"slr study preset {preset}",
+        split_rule="corl2017",
+        progress=lambda done, total: progress(0.3 * done / total, "simulating"),
+    )
     return out
 
 
-def run_study(request: dict[str, Any], workdir: Path, progress: Progress) -> dict[str, Any]:
+def run_study(
+    request: StudyRequest, data: Path | None, workdir: Path, progress: Progress
+) -> dict[str, Any]:
+    """The study of `request` on `data` (default: the preset's simulated data)."""
     workdir.mkdir(parents=True, exist_ok=True)
-    preset = PRESETS[request["preset"]]
-    seed = int(request.get("seed", 0))
-    data = (
-        Path(request["dataset_path"])
-        if request.get("dataset_path")
-        else simulate_preset(request["preset"], seed, workdir / "data.h5", progress)
-    )
-    kind = "steering-semantic" if request["kind"] == "label_removal" else "steering-rgb"
-    epochs = preset["epochs"]
+    epochs = PRESETS[request.preset].study_epochs
+    seed = request.seed
+    if data is None:
+        data = simulate_preset(request.preset, seed, workdir / "data.h5", progress)
+    kind = "steering-semantic" if request.kind == "label_removal" else "steering-rgb"
 
     def on_train(epoch: int, step: int, info: dict) -> None:
         progress(0.3 + 0.5 * (epoch + step / info["steps"]) / epochs, f"training {kind}")
@@ -77,14 +71,14 @@ def run_study(request: dict[str, Any], workdir: Path, progress: Progress) -> dic
     )
     evaluation = load_split(data, "val", needs_semantic=True)
     progress(0.85, "evaluating")
-    if request["kind"] == "label_removal":
+    if request.kind == "label_removal":
         camouflage = None
-        if request.get("perturbation") == "camouflage":
-            camouflage = {**DEFAULT_CAMOUFLAGE, **(request.get("camouflage") or {})}
+        if request.perturbation == "camouflage":
+            camouflage = {**DEFAULT_CAMOUFLAGE, **(request.camouflage or {})}
         result = label_removal(
             checkpoint.model, evaluation.semantic, evaluation.steer, camouflage=camouflage
         ).to_dict()
-        result["perturbation"] = request.get("perturbation", "zero")
+        result["perturbation"] = request.perturbation
         removal_figure(result, workdir / "figure.png")
     else:
         result = gradcam_study(checkpoint.model, evaluation, workdir / "figure.png")

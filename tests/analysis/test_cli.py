@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tests.conftest import REPO
+from tests.conftest import REPO, slr_in_process
 
 
 def slr(*args, timeout=300):
@@ -53,5 +53,5 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
     ],
 )
 def test_bad_arguments_are_refused(args, message):
-    run = slr(*args)
-    assert run.returncode == 2 and message in run.stderr
+    run = slr_in_process(*args)
+    assert run.exit_code == 2 and message in run.stderr

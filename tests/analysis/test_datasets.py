@@ -15,8 +15,6 @@ from services.core.topics import JOB, Delivery
 from services.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
-pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(600)]
-
 
 def wait(client, path, timeout_s=240):
     deadline = time.monotonic() + timeout_s
@@ -28,6 +26,9 @@ def wait(client, path, timeout_s=240):
         time.sleep(0.5)
 
 
+@pytest.mark.bus
+@pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settings, tmp_path):
     simulator = subprocess.Popen(
         [sys.executable, "-m", "services.simulator"],
@@ -49,7 +50,7 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                     == 422
                 )
                 refused = client.post("/datasets", json={"frames": 5, "paint": "carla10"})
-                assert refused.status_code == 422 and "carla10" in refused.json()["detail"]
+                assert refused.status_code == 422 and "carla10" in refused.text
                 answer = client.post(
                     "/datasets",
                     json={

@@ -4,8 +4,11 @@ import torch
 from captum.attr import FeatureAblation
 
 from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal, one_hot
+from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
+from services.core.schemas import Camera
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.train import TrainConfig, load_split, train
 
 
 @pytest.fixture
@@ -89,3 +92,45 @@ def test_the_fig2_shortcut_matches_the_generic_stacked_pass(case, camouflage):
     generic_by = {r.label: r.mse for r in generic.labels}
     for result in fast.labels:
         assert result.mse == pytest.approx(generic_by[result.label], abs=1e-6)
+
+
+def planted_road_lines(path, splits: dict[str, int], seed: int) -> None:
+    """Frames whose steering depends only on where a RoadLines stripe lies; every other label
+    is laid out at random, independent of the steer."""
+    rng = np.random.default_rng(seed)
+    ids = {label.name: label.id for label in CARLA_LABELS}
+    with DatasetWriter(path, Camera(), source="planted") as writer:
+        for split, frames in splits.items():
+            for _ in range(frames):
+                semantic = np.empty((88, 200), np.uint8)
+                semantic[:40] = rng.choice([ids["Buildings"], ids["Vegetation"], ids["None"]])
+                semantic[40:] = rng.choice([ids["Roads"], ids["Sidewalks"]])
+                for name in ("Vehicles", "Pedestrians", "Poles", "Fences", "TrafficSigns"):
+                    for _ in range(rng.integers(0, 3)):
+                        top, left = rng.integers(0, 76), rng.integers(0, 188)
+                        height, width = rng.integers(4, 12, size=2)
+                        semantic[top : top + height, left : left + width] = ids[name]
+                column = int(rng.integers(20, 180))
+                semantic[44:, column : column + 4] = ids["RoadLines"]
+                writer.append(
+                    rgb=np.zeros((88, 200, 3), np.uint8),
+                    semantic=semantic,
+                    steer=0.8 * (column - 98) / 80,
+                    town="planted",
+                    split=split,
+                )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_planted_road_line_dependency_ranks_road_lines_first(tmp_path):
+    data = tmp_path / "planted.h5"
+    planted_road_lines(data, {"train": 256, "val": 64}, seed=3)
+    checkpoint, _ = train(
+        "steering-semantic", data, tmp_path / "cnn.safetensors", TrainConfig(epochs=6, seed=0)
+    )
+    val = load_split(data, "val", needs_semantic=True)
+    result = label_removal(checkpoint.model, val.semantic, val.steer)
+    ranked = [r.label for r in result.labels]
+    assert ranked[0] == "RoadLines", ranked
+    assert result.labels[0].increase > 5 * result.labels[1].increase, result.to_dict()

@@ -10,7 +10,7 @@ from services.analysis.app import create_app
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # end to end, on a busy machine
+pytestmark = pytest.mark.timeout(900)  # end to end, on a busy machine
 
 
 def wait_done(client, job_id, timeout_s=240):
@@ -26,6 +26,7 @@ def wait_done(client, job_id, timeout_s=240):
     raise AssertionError(f"study {job_id} did not finish: {job}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("perturbation", ["zero", "camouflage"])
 def test_label_removal_study_end_to_end(client, perturbation):
     answer = client.post(
@@ -47,6 +48,7 @@ def test_label_removal_study_end_to_end(client, perturbation):
     assert job["id"] in [j["id"] for j in client.get("/studies").json()]
 
 
+@pytest.mark.slow
 def test_gradcam_study_ranks_labels_by_heat(client):
     job = client.post("/studies", json={"kind": "gradcam", "preset": "smoke"}).json()
     job, _ = wait_done(client, job["id"])
@@ -108,6 +110,7 @@ def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings):
         assert job["status"] == "interrupted" and job["progress"] == 0.4
 
 
+@pytest.mark.slow
 @pytest.mark.bus
 def test_table_two_comparison_end_to_end(client):
     answer = client.post("/comparisons", json={"remapping": "paper", "preset": "smoke"})

@@ -1,14 +1,14 @@
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
 from services.analysis.api import Health
+from services.analysis.deps import State
 
 router = APIRouter(prefix="/health", tags=["health"])
 
 
 @router.get("", response_model=Health)
-def health(request: Request) -> Health:
+def health(state: State) -> Health:
     """Service, bus and database status; which slr services are alive on the bus."""
-    state = request.app.state
     services: list[dict[str, str]] = []
     bus_status = "not connected"
     if state.bus is not None:

@@ -1,0 +1,80 @@
+"""What a route needs from the running service, as FastAPI dependencies: the settings, the
+SQLite store, the job runner and the bus (absent when the service runs without one)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.responses import FileResponse
+
+from services.analysis.jobs import JobRunner, artifacts, dataset_path
+from services.analysis.store import Store
+from services.core.labels import RemappingTable
+from services.core.settings import Settings
+from services.core.topics import CHUNK
+
+
+@dataclass
+class AnalysisState:
+    settings: Settings
+    store: Store
+    runner: JobRunner
+    bus: Any | None = None  # services.core.bus.Bus
+    samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def remapping_samples(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Fig. 5's sample frames, rendered on first use and kept for the service's life."""
+        if not self.samples:
+            from services.analysis.figures import remapping_samples
+
+            self.samples = remapping_samples()
+        return self.samples
+
+
+def analysis_state(request: Request) -> AnalysisState:
+    return request.app.state.analysis
+
+
+State = Annotated[AnalysisState, Depends(analysis_state)]
+
+
+def require_bus(state: AnalysisState) -> Any:
+    if state.bus is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "not connected to the bus")
+    return state.bus
+
+
+def table_or_404(state: AnalysisState, name: str) -> RemappingTable:
+    table = state.store.table(name)
+    if table is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no remapping table named {name!r}")
+    return table
+
+
+def job_or_404(state: AnalysisState, job_id: str, kinds: tuple[str, ...], noun: str) -> dict:
+    job = state.store.job(job_id)
+    if job is None or job["kind"] not in kinds:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no {noun} with id {job_id!r}")
+    return job
+
+
+def stored_dataset(state: AnalysisState, dataset_id: str) -> Path:
+    """The file of a dataset recorded by POST /datasets; 404 when there is none."""
+    path = dataset_path(state.settings.data_dir, dataset_id)
+    if not CHUNK.match(dataset_id) or not path.exists():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {dataset_id!r}")
+    return path
+
+
+def job_figure(state: AnalysisState, job: dict, noun: str) -> FileResponse:
+    path = artifacts(state.settings.data_dir, job["id"]) / "figure.png"
+    if job["status"] != "done" or not path.exists():
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"{noun} {job['id']} has no figure yet (status {job['status']})",
+        )
+    return FileResponse(path, media_type="image/png")
