@@ -1,5 +1,5 @@
 """`slr drive`: the learned pipeline drives a closed loop over the router, and the expert drives
-the same town, seed and weather; their lane metrics side by side (DESIGN.md section 1)."""
+the same town, seed and weather; their lane metrics side by side (docs/design.md section 1.4)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The Zenoh bus: session factory, typed publishers and subscriptions, liveliness.
 
-Practice (DESIGN.md section 2): client mode against explicit router endpoints, multicast
+Practice (docs/design.md section 2.3): client mode against explicit router endpoints, multicast
 scouting off, connect timeout -1, sessions always closed. Callbacks never block on the consumer
 nor call Zenoh: they only queue the raw sample. Live streams keep the newest `depth` samples;
 reliable streams are published with blocking congestion control and queue without loss.

@@ -1,4 +1,4 @@
-"""Converters from real CARLA data to the slr dataset format (DESIGN.md section 1).
+"""Converters from real CARLA data to the slr dataset format (docs/design.md section 1.5).
 
 - `cil`: CoRL2017 imitation-learning HDF5 (`data_XXXXX.h5`: `rgb` (N, 88, 200, 3) uint8 and
   `targets` (N, 28): steer 0, gas 1, brake 2, steer with noise 5, position 8-9, speed 10 km/h,

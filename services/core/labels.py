@@ -1,7 +1,7 @@
 """The 13 CARLA 0.8 semantic labels, colour and one-hot helpers, and label remapping tables.
 
 Ids are CARLA 0.8's (the red channel of its raw semantic image); colours are those of the 0.8
-Python converter and the paper (DESIGN.md section 1).
+Python converter and the paper (docs/design.md section 1.3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The one registry of Zenoh key expressions (DESIGN.md section 3).
+"""The one registry of Zenoh key expressions (docs/design.md section 3.1).
 
 No key string is written anywhere else: services, tools and tests build keys from these entries.
 Keys are relative to the namespace root (`SLR_NAMESPACE`, default `slr`); fast-varying parts sit

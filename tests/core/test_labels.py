@@ -12,7 +12,7 @@ from services.core.labels import (
     one_hot,
 )
 
-# DESIGN.md section 1, verbatim.
+# docs/design.md section 1.3, verbatim.
 EXPECTED = [
     (0, "None", (0, 0, 0), "None"),
     (1, "Buildings", (70, 70, 70), "Other"),
