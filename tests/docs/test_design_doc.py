@@ -49,9 +49,7 @@ def test_no_file_points_at_a_design_document_the_repository_lacks() -> None:
                 name = match.group(0).removesuffix("'s")
                 if not name.endswith(".md") or not (REPO / name).exists():
                     found.append(f"{path.relative_to(REPO)}:{number}: {match.group(0)}")
-    assert not found, "references to a design document not in the repository:\n" + "\n".join(
-        found
-    )
+    assert not found, "references to a design document not in the repository:\n" + "\n".join(found)
 
 
 def test_every_design_section_referred_to_exists() -> None:
