@@ -36,7 +36,7 @@ def text_files() -> list[Path]:
 
 
 def design_sections() -> set[str]:
-    return set(re.findall(r"^#+ (\d+(?:\.\d+)?) ", DESIGN.read_text(), flags=re.MULTILINE))
+    return set(re.findall(r"^#+ (\d+(?:\.\d+)?)\.? ", DESIGN.read_text(), flags=re.MULTILINE))
 
 
 def test_no_file_points_at_a_design_document_the_repository_lacks() -> None:
