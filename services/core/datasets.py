@@ -26,18 +26,21 @@ from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
 from services.core.schemas import LEGACY_PAINT, Camera, Frame
 
 FORMAT = "slr.dataset/1"
-SCALARS: dict[str, Any] = {
-    "steer": np.float32,
-    "steer_applied": np.float32,
-    "speed": np.float32,
-    "episode": np.int32,
-    "weather": np.int16,
-    "seq": np.int64,
-    "sim_time_s": np.float64,
-    "pose_x": np.float32,
-    "pose_y": np.float32,
-    "pose_yaw": np.float32,
+# The column and dtype of each Frame field a row stores, keyed by the field's name (`town` is a
+# text column; `sim` is not stored; `camera` and `paint` are the file's attributes)
+FRAME_COLUMNS: dict[str, tuple[str, Any]] = {
+    "steer_expert": ("steer", np.float32),
+    "steer_applied": ("steer_applied", np.float32),
+    "speed_mps": ("speed", np.float32),
+    "episode": ("episode", np.int32),
+    "weather": ("weather", np.int16),
+    "seq": ("seq", np.int64),
+    "sim_time_s": ("sim_time_s", np.float64),
+    "pose_x_m": ("pose_x", np.float32),
+    "pose_y_m": ("pose_y", np.float32),
+    "pose_yaw_rad": ("pose_yaw", np.float32),
 }
+SCALARS: dict[str, Any] = dict(FRAME_COLUMNS.values())
 TEXT = h5py.string_dtype("utf-8")
 CHUNK_FRAMES = 16
 
@@ -123,22 +126,9 @@ class DatasetWriter:
         self.close()
 
     def append_frame(self, frame: Frame, episode: int, split: str = "") -> None:
-        self.append(
-            rgb=frame.rgb,
-            semantic=frame.semantic,
-            steer=frame.steer_expert,
-            steer_applied=frame.steer_applied,
-            speed=frame.speed_mps,
-            episode=episode,
-            weather=frame.weather,
-            seq=frame.seq,
-            sim_time_s=frame.sim_time_s,
-            pose_x=frame.pose_x_m,
-            pose_y=frame.pose_y_m,
-            pose_yaw=frame.pose_yaw_rad,
-            town=frame.town,
-            split=split,
-        )
+        row = {column: getattr(frame, name) for name, (column, _) in FRAME_COLUMNS.items()}
+        row["episode"] = episode  # the caller numbers the episodes of its file
+        self.append(**row, rgb=frame.rgb, semantic=frame.semantic, town=frame.town, split=split)
 
     def append(self, **row: Any) -> None:
         rgb = np.asarray(row["rgb"])

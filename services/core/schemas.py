@@ -13,11 +13,11 @@ import json
 import math
 import struct
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from enum import StrEnum
-from functools import cached_property, lru_cache
+from functools import cache, cached_property, lru_cache
 from operator import index
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, get_type_hints
 
 import numpy as np
 import orjson
@@ -71,9 +71,8 @@ def check_steer(name: str, value: float) -> float:
 
 # ---------------------------------------------------------------- safetensors plumbing
 # The format is an 8-byte little-endian header length, a JSON header, then the raw tensor bytes.
-# safetensors' Python API copies every tensor on save and on load; at camera rates that copy
-# costs a third of the bus throughput (bench_wire), so we write and read the same bytes with
-# one join and zero-copy views. Tests check both directions against safetensors itself.
+# safetensors' Python API copies every tensor on save and on load; we write the same bytes with
+# one join and read them as zero-copy views. Tests check both directions against safetensors.
 
 DTYPES = {
     np.dtype(np.uint8): "U8",
@@ -88,26 +87,22 @@ DTYPES = {
     np.dtype(np.bool_): "BOOL",
 }
 NUMPY_DTYPES = {code: dtype for dtype, code in DTYPES.items()}
-UINT8 = np.dtype(np.uint8)
-
-
-TensorSlot = tuple[str, np.dtype, tuple[int, ...], int]  # name, dtype, shape, first data byte
 METADATA_OPEN = b'{"__metadata__":'
 REUSED_BUFFER_MIN_BYTES = 256 * 1024  # below this, malloc reuses freed blocks: no faults
+PADDING = tuple(b" " * n for n in range(8))
 
 
 @dataclass(frozen=True)
 class TensorTable:
-    """The tensor entries of a header as `pack_safetensors` writes them, for one layout."""
+    """The tensor entries of a header, for one layout of (name, dtype, shape)."""
 
-    ending: bytes  # the JSON members after the metadata and the closing brace
-    slots: tuple[TensorSlot, ...]
+    ending: bytes  # the JSON members after the metadata, and the header's closing brace
     data_bytes: int
 
 
-def build_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> TensorTable:
-    """The table of one layout of (name, dtype, shape)."""
-    members, slots, offset = [], [], 0
+@lru_cache(maxsize=256)  # a stream's layout never changes: each table is built once
+def tensor_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> TensorTable:
+    members, offset = [], 0
     for name, dtype, shape in layout:
         nbytes = dtype.itemsize * math.prod(shape)
         entry = {
@@ -116,45 +111,28 @@ def build_table(layout: tuple[tuple[str, np.dtype, tuple[int, ...]], ...]) -> Te
             "data_offsets": [offset, offset + nbytes],
         }
         members.append(b"," + orjson.dumps(name) + b":" + orjson.dumps(entry))
-        slots.append((name, dtype, shape, offset))
         offset += nbytes
-    return TensorTable(b"".join(members) + b"}", tuple(slots), offset)
-
-
-# what the encoder writes: a stream's layout never changes, so each table is built once
-tensor_table = lru_cache(maxsize=256)(build_table)
+    return TensorTable(b"".join(members) + b"}", offset)
 
 
 def pack_safetensors(
     tensors: dict[str, np.ndarray], metadata: dict[str, str], out: bytearray | None = None
 ) -> bytes | bytearray:
-    """The safetensors bytes of `tensors` with `metadata`; `out` as in `assemble_safetensors`."""
+    """The safetensors bytes of `tensors` with `metadata`. With `out`, large payloads are
+    written into that buffer (resized to fit) and it is returned: a publisher reuses one buffer
+    per stream, because a fresh megabyte-sized payload per message costs page faults that dwarf
+    the copy itself. Small ones are joined fresh, which is faster there."""
     arrays = [np.ascontiguousarray(array) for array in tensors.values()]
     table = tensor_table(tuple((n, a.dtype, a.shape) for n, a in zip(tensors, arrays, strict=True)))
-    return assemble_safetensors(orjson.dumps(metadata), table, arrays, out)
-
-
-PADDING = tuple(b" " * n for n in range(8))
-
-
-def assemble_safetensors(
-    metadata_json: bytes,
-    table: TensorTable,
-    arrays: list[np.ndarray] | tuple[np.ndarray, ...],
-    out: bytearray | None = None,
-) -> bytes | bytearray:
-    """The bytes of a header `{"__metadata__": <metadata_json><table>}` and the C-contiguous
-    `arrays` in table order. With `out`, large ones are written into that buffer (resized to
-    fit) and it is returned: a publisher reuses one buffer per stream, because a fresh
-    megabyte-sized payload per message costs page faults that dwarf the copy itself (~1 ms per
-    800x600 Frame, bench_wire). Small ones are joined fresh, which is faster there."""
+    metadata_json = orjson.dumps(metadata)
     head_len = len(METADATA_OPEN) + len(metadata_json) + len(table.ending)
     padding = PADDING[-head_len % 8]  # keep tensor data 8-byte aligned, as safetensors does
-    length = HEADER_LENGTH.pack(head_len + len(padding))
+    head = [HEADER_LENGTH.pack(head_len + len(padding)), METADATA_OPEN, metadata_json]
+    head += [table.ending, padding]
     total = 8 + head_len + len(padding) + table.data_bytes
     if out is None or total < REUSED_BUFFER_MIN_BYTES:  # arrays join through the buffer protocol
-        return b"".join([length, METADATA_OPEN, metadata_json, table.ending, padding, *arrays])
-    prefix = b"".join([length, METADATA_OPEN, metadata_json, table.ending, padding])
+        return b"".join([*head, *arrays])
+    prefix = b"".join(head)
     if len(out) > total:
         del out[total:]
     elif len(out) < total:
@@ -201,7 +179,7 @@ def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, d
 
 
 def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dict[str, np.ndarray]:
-    """Read-only zero-copy views of every tensor."""
+    """Zero-copy views of every tensor (read-only where the payload is bytes)."""
     tensors = {}
     for name, info in table.items():
         dtype = NUMPY_DTYPES.get(info.get("dtype"))
@@ -218,100 +196,14 @@ def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dic
             or min(shape, default=0) < 0
         ):
             raise DecodeError("garbage", f"tensor {name!r}: shape {shape} does not fit its bytes")
-        # one call builds the shaped view (frombuffer + reshape cost twice as much)
         tensors[name] = np.ndarray(shape, dtype, payload, data_start + begin)
     return tensors
 
 
-# Tables of headers this process decoded: a stream's table never changes, so a header
-# that ends with a known one needs only its metadata parsed. The tuple is replaced whole, never
-# mutated, so threads read it without a lock.
-_known_tables: tuple[TensorTable, ...] = ()
-KNOWN_TABLES_MAX = 16
-KNOWN_TABLE_MAX_NAME_BYTES = 1024  # a sender cannot make every decoder keep megabytes of names
-
-
-def remember_table(table: TensorTable) -> None:
-    global _known_tables
-    if table not in _known_tables:
-        kept = _known_tables if len(_known_tables) < KNOWN_TABLES_MAX else ()
-        _known_tables = (table, *kept)
-
-
 def unpack_safetensors(payload: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]]:
-    """(metadata, read-only zero-copy views of every tensor), with every check of
-    `read_safetensors_header` and `load_tensors`, which decide wherever the fast path does not
-    apply."""
-    searchable = isinstance(payload, (bytes, bytearray))  # a memoryview has no find or count
-    fast = unpack_known_table(payload) if searchable else None
-    if fast is not None:
-        return fast
+    """(metadata, zero-copy views of every tensor)."""
     metadata, table, data_start = read_safetensors_header(payload)
-    tensors = load_tensors(payload, table, data_start)
-    if searchable:
-        learn_table(payload, tensors)
-    return metadata, tensors
-
-
-def header_bounds(payload: bytes) -> tuple[int, int] | None:
-    """(index past the header's closing brace, first data byte), when the 8-byte length fits the
-    payload and only padding spaces follow the brace; else None."""
-    if len(payload) < 8:
-        return None
-    header_len = HEADER_LENGTH.unpack_from(payload)[0]
-    data_start = 8 + header_len
-    if header_len > MAX_HEADER_BYTES or data_start > len(payload):
-        return None
-    end = payload.rfind(b"}", 8, data_start) + 1
-    if end == 0 or payload.count(b" ", end, data_start) != data_start - end:
-        return None
-    return end, data_start
-
-
-def unpack_known_table(payload: bytes) -> tuple[dict[str, str], dict[str, np.ndarray]] | None:
-    """A header `{"__metadata__": {...}<a known table>}` read by parsing only the metadata: the
-    same result as the full reader gives for such a header; None for any other."""
-    if not _known_tables or not payload.startswith(METADATA_OPEN, 8):
-        return None
-    bounds = header_bounds(payload)
-    if bounds is None:
-        return None
-    end, data_start = bounds
-    for table in _known_tables:
-        if payload.endswith(table.ending, 8, end):
-            break
-    else:
-        return None
-    if table.data_bytes > len(payload) - data_start:
-        return None  # truncated: the full reader says so
-    # the header up to the table, closed: the metadata sits as deep as in the whole header, so
-    # orjson's nesting limit rejects exactly what it rejects there
-    try:
-        header = orjson.loads(payload[8 : end - len(table.ending)] + b"}")
-    except orjson.JSONDecodeError:
-        return None
-    metadata = header.get("__metadata__") if len(header) == 1 else None
-    if type(metadata) is not dict:
-        return None
-    tensors = {
-        name: np.ndarray(shape, dtype, payload, data_start + begin)
-        for name, dtype, shape, begin in table.slots
-    }
-    return metadata, tensors
-
-
-def learn_table(payload: bytes, tensors: dict[str, np.ndarray]) -> None:
-    """Remember a decoded header's table when it is written as `pack_safetensors` writes one:
-    tensors back to back in table order, the table last (what other slr processes send)."""
-    layout = tuple((name, array.dtype, array.shape) for name, array in tensors.items())
-    if any(dtype not in DTYPES for _, dtype, _ in layout):
-        return
-    if sum(len(name) for name in tensors) > KNOWN_TABLE_MAX_NAME_BYTES:
-        return
-    table = build_table(layout)
-    bounds = header_bounds(payload)
-    if bounds is not None and payload.endswith(table.ending, 8, bounds[0]):
-        remember_table(table)
+    return metadata, load_tensors(payload, table, data_start)
 
 
 def expect_array(
@@ -362,6 +254,11 @@ class Meta:
             raise DecodeError(
                 "field", f"metadata field {key!r}={raw!r} is not an integer"
             ) from None
+
+    def camera(self, key: str, default: Camera | None = None) -> Camera:
+        if key not in self.metadata and default is not None:
+            return default
+        return Camera.from_json(self.text(key))
 
 
 # ---------------------------------------------------------------- array messages
@@ -474,11 +371,6 @@ class Camera:
     def json_text(self) -> str:
         return json.dumps(asdict(self), separators=(",", ":"))
 
-    @cached_property
-    def json_literal(self) -> bytes:
-        """`json_text` as a JSON string literal, the way it sits in a Frame's metadata."""
-        return orjson.dumps(self.json_text)
-
     @classmethod
     def from_json(cls, text: str) -> Camera:
         return camera_from_json(text)
@@ -492,9 +384,68 @@ def camera_from_json(text: str) -> Camera:
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
 
 
-@lru_cache(maxsize=64)  # keyed by the two shapes alone: cheaper than tensor_table's layout key
-def frame_table(rgb_shape: tuple[int, ...], semantic_shape: tuple[int, ...]) -> TensorTable:
-    return tensor_table((("rgb", UINT8, rgb_shape), ("semantic", UINT8, semantic_shape)))
+# An array message's fields other than its arrays travel in `__metadata__` as strings, each
+# written and read by its dataclass field's type: the field declares its name, type and default
+# in one place, and `metadata` on the field adds a range `check`.
+WRITE: dict[type, Callable[[Any], str]] = {
+    int: lambda value: str(index(value)),  # numpy integers too
+    float: lambda value: repr(float(value)),  # np.float64's own repr is 'np.float64(0.1)'
+    str: str,
+    Camera: lambda camera: camera.json_text,
+}
+READ: dict[type, Callable[[Meta, str, Any], Any]] = {
+    int: Meta.integer,
+    float: Meta.number,
+    str: Meta.text,
+    Camera: Meta.camera,
+}
+
+
+@dataclass(frozen=True)
+class MetadataField:
+    name: str
+    type: type  # a key of WRITE and READ
+    default: Any  # None: the field is required
+    check: Callable[[str, Any], Any] | None
+
+
+@cache
+def metadata_fields(cls: type) -> tuple[MetadataField, ...]:
+    """The fields of array message `cls` that travel in its metadata, in declaration order."""
+    hints = get_type_hints(cls)
+    out = []
+    for f in fields(cls):
+        if hints[f.name] not in READ:  # an array: it travels as a tensor
+            continue
+        default = f.default_factory() if f.default_factory is not MISSING else f.default
+        default = None if default is MISSING else default
+        out.append(MetadataField(f.name, hints[f.name], default, f.metadata.get("check")))
+    return tuple(out)
+
+
+def write_metadata(message: Any) -> dict[str, str]:
+    metadata = {"schema": message.SCHEMA}
+    for f in metadata_fields(type(message)):
+        metadata[f.name] = WRITE[f.type](getattr(message, f.name))
+    return metadata
+
+
+def read_metadata(cls: type, metadata: dict[str, str]) -> dict[str, Any]:
+    """The constructor arguments of `cls` its metadata holds; absent fields read as defaults."""
+    meta, values = Meta(metadata), {}
+    for f in metadata_fields(cls):
+        value = READ[f.type](meta, f.name, f.default)
+        values[f.name] = value if f.check is None else f.check(f.name, value)
+    return values
+
+
+def check_num_classes(name: str, value: int) -> int:
+    if not 1 <= value <= NUM_CARLA_LABELS:
+        raise DecodeError("field", f"{name}={value} is outside 1..{NUM_CARLA_LABELS}")
+    return value
+
+
+IN_STEER_RANGE = {"check": check_steer}
 
 
 @dataclass(slots=True)  # not frozen: a frozen init costs a setattr per field
@@ -508,97 +459,31 @@ class Frame:
     sim: str
     seq: int
     sim_time_s: float
-    steer_expert: float = 0.0  # clean expert command in [-1, 1]: the label
-    steer_applied: float = 0.0  # what drove the car (noisy or learned) in [-1, 1]
+    # clean expert command in [-1, 1]: the label
+    steer_expert: float = field(default=0.0, metadata=IN_STEER_RANGE)
+    # what drove the car (noisy or learned) in [-1, 1]
+    steer_applied: float = field(default=0.0, metadata=IN_STEER_RANGE)
     speed_mps: float = 0.0
     weather: int = 1
     town: str = ""
     pose_x_m: float = 0.0
     pose_y_m: float = 0.0
     pose_yaw_rad: float = 0.0
-    camera: Camera = field(default_factory=Camera)
+    camera: Camera = field(default_factory=Camera)  # travels as its JSON text
     episode: int = 0  # data-collection episode (gained field: absent reads as 0)
     paint: str = ""  # road paint profile of the world (gained field: absent reads as "")
 
-    SCALARS = (
-        "sim",
-        "seq",
-        "sim_time_s",
-        "steer_expert",
-        "steer_applied",
-        "speed_mps",
-        "weather",
-        "town",
-        "pose_x_m",
-        "pose_y_m",
-        "pose_yaw_rad",
-        "episode",
-        "paint",
-    )
-
-    # The metadata JSON as one bytes template: a camera stream sends thousands of these a
-    # second, and formatting it costs half of a dict plus orjson (bench_wire). Each scalar is
-    # converted by its field's type, so numpy scalars encode like Python numbers (np.float64's
-    # repr is 'np.float64(0.1)'); text goes through orjson, which escapes it.
-    METADATA_TEMPLATE = (
-        b'{"schema":"' + SCHEMA.encode() + b'","camera":%s,"sim":%s,"seq":"%d","sim_time_s":"%r",'
-        b'"steer_expert":"%r","steer_applied":"%r","speed_mps":"%r","weather":"%d",'
-        b'"town":%s,"pose_x_m":"%r","pose_y_m":"%r","pose_yaw_rad":"%r","episode":"%d",'
-        b'"paint":%s}'
-    )
-
-    def metadata_json(self) -> bytes:
-        return self.METADATA_TEMPLATE % (
-            self.camera.json_literal,
-            orjson.dumps(str(self.sim)),
-            index(self.seq),
-            float(self.sim_time_s),
-            float(self.steer_expert),
-            float(self.steer_applied),
-            float(self.speed_mps),
-            index(self.weather),
-            orjson.dumps(str(self.town)),
-            float(self.pose_x_m),
-            float(self.pose_y_m),
-            float(self.pose_yaw_rad),
-            index(self.episode),
-            orjson.dumps(str(self.paint)),
-        )
-
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
-        rgb = np.ascontiguousarray(self.rgb, np.uint8)
-        semantic = np.ascontiguousarray(self.semantic, np.uint8)
-        table = frame_table(rgb.shape, semantic.shape)
-        return assemble_safetensors(self.metadata_json(), table, (rgb, semantic), out)
+        tensors = {
+            "rgb": np.ascontiguousarray(self.rgb, np.uint8),
+            "semantic": np.ascontiguousarray(self.semantic, np.uint8),
+        }
+        return pack_safetensors(tensors, write_metadata(self), out)
 
     @classmethod
     def decode(cls, payload: bytes) -> Frame:
         metadata, tensors = unpack_safetensors(payload)
-        if metadata.get("schema") != cls.SCHEMA:
-            check_schema(metadata.get("schema"), cls.SCHEMA)
-        rgb, semantic = tensors.get("rgb"), tensors.get("semantic")
-        if (  # one test for a well-formed pair; `check_arrays` says what is wrong otherwise
-            rgb is None
-            or semantic is None
-            or rgb.dtype != UINT8
-            or semantic.dtype != UINT8
-            or rgb.ndim != 3
-            or rgb.shape[2] != 3
-            or rgb.shape[:2] != semantic.shape
-        ):
-            rgb, semantic = cls.check_arrays(tensors)
-        check_label_range(semantic, NUM_CARLA_LABELS)
-        try:  # the common case in plain conversions, at camera rates
-            frame = cls.from_plain_metadata(rgb, semantic, metadata)
-        except (KeyError, TypeError, ValueError):  # the precise reader names what is wrong
-            return cls.from_metadata(rgb, semantic, Meta(metadata))
-        if not (-1.0 <= frame.steer_expert <= 1.0 and -1.0 <= frame.steer_applied <= 1.0):
-            check_steer("steer_expert", frame.steer_expert)  # NaN fails the test above too
-            check_steer("steer_applied", frame.steer_applied)
-        return frame
-
-    @staticmethod
-    def check_arrays(tensors: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        check_schema(metadata.get("schema"), cls.SCHEMA)
         rgb = expect_array(tensors, "rgb", np.uint8, 3)
         semantic = expect_array(tensors, "semantic", np.uint8, 2)
         if rgb.shape[2] != 3:
@@ -607,60 +492,8 @@ class Frame:
             raise DecodeError(
                 "size_mismatch", f"rgb is {rgb.shape[:2]} but semantic is {semantic.shape}"
             )
-        return rgb, semantic
-
-    @classmethod
-    def from_plain_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, m: dict) -> Frame:
-        """What `from_metadata` returns, where every field is a well-formed string (or absent)."""
-        sim, town, paint = m["sim"], m.get("town", ""), m.get("paint", "")
-        if type(sim) is not str or type(town) is not str or type(paint) is not str:
-            raise TypeError("not text")
-        if "camera" in m:
-            if type(m["camera"]) is not str:
-                raise TypeError("not text")
-            camera = Camera.from_json(m["camera"])
-        else:
-            camera = Camera()
-        get = m.get
-        return cls(
-            rgb,
-            semantic,
-            sim,
-            int(m["seq"]),
-            float(m["sim_time_s"]),
-            float(get("steer_expert", 0.0)),
-            float(get("steer_applied", 0.0)),
-            float(get("speed_mps", 0.0)),
-            int(get("weather", 1)),
-            town,
-            float(get("pose_x_m", 0.0)),
-            float(get("pose_y_m", 0.0)),
-            float(get("pose_yaw_rad", 0.0)),
-            camera,
-            int(get("episode", 0)),
-            paint,
-        )
-
-    @classmethod
-    def from_metadata(cls, rgb: np.ndarray, semantic: np.ndarray, meta: Meta) -> Frame:
-        return cls(
-            rgb=rgb,
-            semantic=semantic,
-            sim=meta.text("sim"),
-            seq=meta.integer("seq"),
-            sim_time_s=meta.number("sim_time_s"),
-            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
-            steer_applied=check_steer("steer_applied", meta.number("steer_applied", 0.0)),
-            speed_mps=meta.number("speed_mps", 0.0),
-            weather=meta.integer("weather", 1),
-            town=meta.text("town", ""),
-            pose_x_m=meta.number("pose_x_m", 0.0),
-            pose_y_m=meta.number("pose_y_m", 0.0),
-            pose_yaw_rad=meta.number("pose_yaw_rad", 0.0),
-            camera=Camera.from_json(meta.text("camera")) if "camera" in meta.metadata else Camera(),
-            episode=meta.integer("episode", 0),
-            paint=meta.text("paint", ""),
-        )
+        check_label_range(semantic, NUM_CARLA_LABELS)
+        return cls(rgb=rgb, semantic=semantic, **read_metadata(cls, metadata))
 
 
 def check_label_range(label_map: np.ndarray, num_classes: int) -> None:
@@ -681,54 +514,33 @@ class Latent:
     sim: str
     seq: int
     sim_time_s: float
-    model: str
-    remapping: str
-    num_classes: int = NUM_CARLA_LABELS  # size of the label set the map is in
+    model: str = ""  # absent reads as ""
+    remapping: str = ""  # absent reads as ""
+    # size of the label set the map is in
+    num_classes: int = field(default=NUM_CARLA_LABELS, metadata={"check": check_num_classes})
     semantic: np.ndarray | None = None  # (H, W) uint8 in the remapping's compact ids
-    steer_expert: float = 0.0  # passed through from the frame, for evaluation
+    # passed through from the frame, for evaluation
+    steer_expert: float = field(default=0.0, metadata=IN_STEER_RANGE)
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
         tensors = {"latent": np.ascontiguousarray(self.latent, dtype=np.float32)}
         if self.semantic is not None:
             tensors["semantic"] = np.ascontiguousarray(self.semantic, dtype=np.uint8)
-        metadata = {
-            "schema": self.SCHEMA,
-            "sim": self.sim,
-            "seq": str(index(self.seq)),
-            "sim_time_s": repr(float(self.sim_time_s)),
-            "model": self.model,
-            "remapping": self.remapping,
-            "num_classes": str(index(self.num_classes)),
-            "steer_expert": repr(float(self.steer_expert)),
-        }
-        return pack_safetensors(tensors, metadata, out)
+        return pack_safetensors(tensors, write_metadata(self), out)
 
     @classmethod
     def decode(cls, payload: bytes) -> Latent:
         metadata, tensors = unpack_safetensors(payload)
         check_schema(metadata.get("schema"), cls.SCHEMA)
-        meta = Meta(metadata)
         latent = expect_array(tensors, "latent", np.float32, 1)
         if not np.isfinite(latent).all():
             raise DecodeError("nan", "latent holds NaN or infinite values")
-        num_classes = meta.integer("num_classes", NUM_CARLA_LABELS)
-        if not 1 <= num_classes <= NUM_CARLA_LABELS:
-            raise DecodeError("field", f"num_classes={num_classes} is outside 1..13")
+        values = read_metadata(cls, metadata)
         semantic = None
         if "semantic" in tensors:
             semantic = expect_array(tensors, "semantic", np.uint8, 2)
-            check_label_range(semantic, num_classes)
-        return cls(
-            latent=latent,
-            sim=meta.text("sim"),
-            seq=meta.integer("seq"),
-            sim_time_s=meta.number("sim_time_s"),
-            model=meta.text("model", ""),
-            remapping=meta.text("remapping", ""),
-            num_classes=num_classes,
-            semantic=semantic,
-            steer_expert=check_steer("steer_expert", meta.number("steer_expert", 0.0)),
-        )
+            check_label_range(semantic, values["num_classes"])
+        return cls(latent=latent, semantic=semantic, **values)
 
 
 # ---------------------------------------------------------------- JSON messages

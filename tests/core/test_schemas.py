@@ -1,11 +1,9 @@
-import contextlib
 import json
 
 import numpy as np
 import pytest
 import safetensors.numpy
 
-from services.core import schemas
 from services.core.schemas import (
     CODECS,
     Camera,
@@ -15,34 +13,28 @@ from services.core.schemas import (
     JobEvent,
     JobStatus,
     Latent,
-    Meta,
     Steering,
     decode,
-    load_tensors,
     read_safetensors_header,
     schema_of_encoding,
-    unpack_known_table,
 )
 
-
-@pytest.fixture(autouse=True, params=["full reader", "known tables"])
-def header_reader(request, monkeypatch):
-    """Every test runs twice: with each header parsed in full, and with the table of every
-    payload whose header the full reader accepts learnt first, so that the metadata-only reader
-    gets each such payload before the full one."""
-    monkeypatch.setattr(schemas, "_known_tables", ())
-    if request.param == "full reader":
-        monkeypatch.setattr(schemas, "remember_table", lambda table: None)
-    else:
-        metadata_only = schemas.unpack_known_table
-
-        def learning_first(payload):
-            with contextlib.suppress(DecodeError):
-                schemas.learn_table(payload, full_read(payload)[1])
-            return metadata_only(payload)
-
-        monkeypatch.setattr(schemas, "unpack_known_table", learning_first)
-    return request.param
+# Frame's scalar metadata fields as the wire names them (the camera travels beside them)
+SCALARS = (
+    "sim",
+    "seq",
+    "sim_time_s",
+    "steer_expert",
+    "steer_applied",
+    "speed_mps",
+    "weather",
+    "town",
+    "pose_x_m",
+    "pose_y_m",
+    "pose_yaw_rad",
+    "episode",
+    "paint",
+)
 
 
 def make_frame(h: int = 88, w: int = 200, seq: int = 7) -> Frame:
@@ -99,7 +91,8 @@ def test_frame_round_trip(size):
     back = decode(frame.encode(), CODECS[Frame.SCHEMA].encoding)
     assert isinstance(back, Frame)
     assert np.array_equal(back.rgb, frame.rgb) and np.array_equal(back.semantic, frame.semantic)
-    for name in Frame.SCALARS:
+    assert not back.rgb.flags.writeable and not back.semantic.flags.writeable  # views of the bytes
+    for name in SCALARS:
         assert getattr(back, name) == getattr(frame, name), name
     assert back.camera == frame.camera
 
@@ -118,8 +111,10 @@ def test_frame_metadata_names_every_field_once_and_escapes_text():
     frame = make_frame()
     frame.sim, frame.town = 'sim "quoted" \\ \u00e9\n', "Town\t01"
     blob = frame.encode()
-    metadata = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])["__metadata__"]
-    assert list(metadata) == ["schema", "camera", *Frame.SCALARS]
+    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")], object_pairs_hook=list)
+    names = [name for name, _ in dict(header)["__metadata__"]]  # a key written twice counts twice
+    assert sorted(names) == sorted(["schema", "camera", *SCALARS])
+    metadata = dict(dict(header)["__metadata__"])
     assert metadata["sim"] == frame.sim and metadata["town"] == frame.town
     assert Camera.from_json(metadata["camera"]) == frame.camera
     assert decode(frame.encode()).sim == frame.sim
@@ -296,37 +291,14 @@ def test_rejects_negative_dimensions_whose_product_fits():
     assert_rejected(forged, "garbage", "does not fit")
 
 
-def full_read(payload: bytes):
-    metadata, table, data_start = read_safetensors_header(payload)
-    return metadata, load_tensors(payload, table, data_start)
-
-
-def test_known_tables_read_like_the_full_reader(header_reader):
-    latent = latent_with_map(np.arange(64, dtype=np.float32))
-    ours = [make_frame().encode(), make_frame(600, 800).encode(), latent.encode()]
-    theirs = frame_blob(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint8))
-    for blob in [*ours, theirs]:
-        decode(blob)  # a decoder learns a table from the first header it reads in full
-        fast = unpack_known_table(blob)
-        if blob is not theirs:  # how the safetensors library lays out its header is its own
-            assert (fast is not None) == (header_reader == "known tables")
-        if fast is not None:
-            metadata, tensors = full_read(blob)
-            assert fast[0] == metadata and fast[1].keys() == tensors.keys()
-            for name, array in tensors.items():
-                assert fast[1][name].dtype == array.dtype and np.array_equal(fast[1][name], array)
-                assert not fast[1][name].flags.writeable
-
-
 def forge(blob: bytes, header: bytes) -> bytes:
     """`blob` with another header before the same data bytes."""
     header_len = int.from_bytes(blob[:8], "little")
     return len(header).to_bytes(8, "little") + header + blob[8 + header_len :]
 
 
-def test_headers_that_only_end_like_a_known_table_are_read_in_full():
+def test_forged_headers_around_a_valid_table_are_rejected():
     blob = make_frame().encode()
-    decode(blob)
     header = blob[8 : 8 + int.from_bytes(blob[:8], "little")].rstrip(b" ")
     table = header[header.index(b',"rgb"') :]
     metadata = header[len(b'{"__metadata__":') : -len(table)]
@@ -341,7 +313,6 @@ def test_headers_that_only_end_like_a_known_table_are_read_in_full():
         "garbage  ": forge(blob, b'{"__metadata__":[1,2]' + table),
     }
     for kind, payload in cases.items():
-        assert unpack_known_table(payload) is None, kind
         assert_rejected(payload, kind.strip(), expected=Frame.SCHEMA)
 
 
@@ -356,7 +327,7 @@ def test_numpy_scalars_encode_like_python_numbers():
     back = decode(frame.encode())
     assert (back.seq, back.weather, back.episode) == (9, 2, 4)
     assert (back.sim_time_s, back.speed_mps, back.steer_expert) == (0.1, 2.5, -0.25)
-    assert all(type(getattr(back, k)) in (int, float, str) for k in Frame.SCALARS)
+    assert all(type(getattr(back, k)) in (int, float, str) for k in SCALARS)
 
 
 def test_a_camera_that_is_not_text_is_a_field_error():
@@ -394,7 +365,7 @@ def test_large_payloads_are_written_into_the_reused_buffer():
     assert small.encode(buffer) == small.encode() and buffer != small.encode()
 
 
-def test_metadata_nested_as_deep_as_the_full_reader_allows_is_read_alike():
+def test_metadata_nested_past_the_json_limit_is_rejected_as_the_header_reader_does():
     blob = make_frame(4, 4).encode()
     header = blob[8 : 8 + int.from_bytes(blob[:8], "little")].rstrip(b" ")
     table = header[header.index(b',"rgb"') :]
@@ -410,35 +381,24 @@ def test_metadata_nested_as_deep_as_the_full_reader_allows_is_read_alike():
             assert decode(payload, expected=Frame.SCHEMA).seq == 7
 
 
-def test_memoryview_payloads_decode_through_the_full_reader():
+def test_memoryview_payloads_decode():
     frame = make_frame()
     back = decode(memoryview(frame.encode()), expected=Frame.SCHEMA)
     assert np.array_equal(back.rgb, frame.rgb) and back.seq == frame.seq
 
 
-def test_long_tensor_names_are_never_remembered():
+def test_a_frame_of_other_tensors_is_a_shape_error():
     blob = safetensors.numpy.save(
         {"x" * 5000: np.zeros(1, np.uint8)}, metadata={"schema": "slr.Frame/1"}
     )
-    known = schemas._known_tables
     assert_rejected(blob, "shape", expected=Frame.SCHEMA)
-    assert schemas._known_tables == known
 
 
 ODD_VALUES = [None, 5, 2.5, True, [1], {"a": 1}, "", "x", "nan", "3.0", "1e400", " 4 "]
 
 
-def outcome(read):
-    try:
-        frame = read()
-    except DecodeError as err:
-        return ("rejected", err.kind, str(err))
-    # repr: nan reads as nan on both sides, and nan != nan
-    return ("read", repr(tuple(getattr(frame, k) for k in Frame.SCALARS)), frame.camera)
-
-
-@pytest.mark.parametrize("name", [*Frame.SCALARS, "camera"])
-def test_decoding_reads_every_odd_metadata_value_as_the_precise_reader_does(name):
+@pytest.mark.parametrize("name", [*SCALARS, "camera"])
+def test_every_odd_metadata_value_reads_or_is_an_error_naming_its_field(name):
     frame = make_frame(2, 2)
     blob = frame.encode()
     header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
@@ -449,7 +409,9 @@ def test_decoding_reads_every_odd_metadata_value_as_the_precise_reader_does(name
         else:
             metadata[name] = value
         forged = forge(blob, json.dumps({**header, "__metadata__": metadata}).encode())
-        precise = outcome(
-            lambda m=metadata: Frame.from_metadata(frame.rgb, frame.semantic, Meta(m))
-        )
-        assert outcome(lambda f=forged: decode(f, expected=Frame.SCHEMA)) == precise, value
+        try:
+            back = decode(forged, expected=Frame.SCHEMA)
+        except DecodeError as err:
+            assert err.kind in ("field", "steer_range") and name in str(err), (value, err)
+        else:
+            assert all(type(getattr(back, k)) in (int, float, str) for k in SCALARS), value

@@ -72,7 +72,7 @@ def test_every_registered_key_has_a_row_with_its_schema_and_rate() -> None:
 def test_every_field_of_every_message_is_named() -> None:
     text = DOC.read_text()
     fields = {
-        "Frame": ["rgb", "semantic", *Frame.SCALARS, "camera"],
+        "Frame": [f.name for f in dataclasses.fields(Frame)],
         "Latent": [f.name for f in dataclasses.fields(Latent)],
         "Camera": [f.name for f in dataclasses.fields(Camera)],
     }
