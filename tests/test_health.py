@@ -13,6 +13,7 @@ from services.core.bus import Bus
 from services.core.settings import Settings
 from services.health import HealthBeacon, HealthReport, check, instance_is_ours
 from services.launcher import free_port, router_process
+from services.runtime.service import announce
 from tests.conftest import bus_env
 
 
@@ -79,7 +80,7 @@ def test_the_beacon_keeps_the_file_fresh_while_the_token_is_on_the_bus(
 ) -> None:
     health_file = tmp_path / "health" / "slr.health"
     with Bus.connect(bus_settings.model_copy(update={"health_file": health_file})) as bus:
-        bus.declare_alive("perception")
+        announce(bus, "perception")
         assert wait_for(health_file.exists), "the beacon never touched its file"
         first = health_file.stat().st_mtime
         assert wait_for(lambda: health_file.stat().st_mtime > first), "the file went stale"
@@ -127,10 +128,9 @@ def test_a_client_cut_off_from_its_router_stops_touching_the_file(tmp_path) -> N
     settings = Settings(zenoh_connect=[endpoint], instance="cut-1", health_file=health_file)
     with router_process(endpoint, bus_env(endpoint)):
         bus = Bus.connect(settings)
-        bus.declare_alive("control")
-        assert wait_for(health_file.exists)
+        beacon = announce(bus, "control")
+        assert beacon is not None and wait_for(health_file.exists)
     try:  # the router is gone; zenoh still answers the client's own token locally
-        beacon = bus.beacon
         assert wait_for(lambda: beacon.last.reason == "no router connected")
         touched = health_file.stat().st_mtime
         time.sleep(2 * beacon.period_s + 0.5)

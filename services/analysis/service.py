@@ -5,21 +5,21 @@ from __future__ import annotations
 import uvicorn
 
 from services.analysis.app import create_app
-from services.core.bus import Bus
-from services.core.runtime import configure_logging
-from services.core.settings import Settings
+from services.runtime.service import run_service
 
 SERVICE = "analysis"
 
 
 def main() -> None:
-    settings = Settings()
-    log = configure_logging(settings, SERVICE)
-    with Bus.connect(settings, SERVICE) as bus:
-        bus.declare_alive()
+    with run_service(SERVICE) as service:
+        settings = service.settings
+        bus = service.connect()
+        service.ready()
         app = create_app(settings, bus)
-        log.info(
+        service.log.info(
             "analysis on http://%s:%d (OpenAPI at /docs)", settings.api_host, settings.api_port
         )
+        # uvicorn handles SIGINT/SIGTERM while it serves, then raises the signal again, which
+        # only sets the service's stop event: the store and the bus still close
         uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning")
         app.state.store.close()

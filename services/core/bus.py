@@ -266,11 +266,10 @@ class Bus:
         self.service = service
         self.malformed = MalformedCounter(service)
         self._owned: list[Any] = []
-        self.beacon: Any = None  # services.health.HealthBeacon, when SLR_HEALTH_FILE is set
 
     @classmethod
-    def connect(cls, settings: Settings, service: str = "tool") -> Bus:
-        return cls(open_session(settings), settings, service)
+    def connect(cls, settings: Settings, service: str = "tool", mode: str | None = None) -> Bus:
+        return cls(open_session(settings, mode), settings, service, mode)
 
     def __enter__(self) -> Bus:
         return self
@@ -294,7 +293,7 @@ class Bus:
             express=topic.express,
         )
         wrapped = Publisher(publisher, topic, topic.schema)
-        self._owned.append(wrapped)
+        self.own(wrapped)
         return wrapped
 
     def subscribe(
@@ -323,14 +322,14 @@ class Bus:
             check_sequence=check_sequence,
             decode_messages=decode_messages,
         )
-        self._owned.append(subscription)
+        self.own(subscription)
         return subscription
 
     def queryable(self, topic: Topic, **parts: str) -> tuple[zenoh.Queryable, str]:
         """A queryable (polled with try_recv, so no callback ever blocks) and its key."""
         key = self.key(topic, **parts)
         queryable = self.session.declare_queryable(key)
-        self._owned.append(queryable)
+        self.own(queryable)
         return queryable, key
 
     @staticmethod
@@ -366,17 +365,19 @@ class Bus:
                     self.malformed.add(str(reply.ok.key_expr), error)
         return answers
 
+    def own(self, resource: Any) -> None:
+        """Close `resource` (it has `close()` or `undeclare()`) with the bus, before anything
+        declared earlier."""
+        self._owned.append(resource)
+
     def declare_alive(self, service: str | None = None) -> zenoh.LivelinessToken:
+        """The liveliness token `slr health` and the other services look for; a service's health
+        beacon comes with `services.runtime.service.announce`."""
         key = ALIVE.key(
             self.namespace, service=service or self.service, instance=self.settings.instance
         )
         token = self.session.liveliness().declare_token(key)
-        self._owned.append(token)
-        from services.health import start_beacon  # health builds on the bus
-
-        self.beacon = start_beacon(self, service or self.service)
-        if self.beacon is not None:
-            self._owned.append(self.beacon)
+        self.own(token)
         return token
 
     def alive(self, timeout_s: float = 1.0, **parts: str) -> list[dict[str, str]]:

@@ -5,15 +5,20 @@ from __future__ import annotations
 
 import logging
 import sys
-import threading
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import torch
+import zenoh
 
-from services.core.bus import Bus
+from services.core.bus import Bus, Publisher
+from services.core.runtime import keep_freed_memory
 from services.core.schemas import DecodeError, RemapCommand, RemapReply
+from services.core.settings import Settings
 from services.core.topics import REMAP, Topic
 from services.models.checkpoint import Checkpoint, CheckpointError
+from services.models.store import ModelStore
+from services.runtime.service import Service, run_service
 
 
 class Runtime(Protocol):
@@ -24,54 +29,47 @@ class Runtime(Protocol):
     def switch(self, remapping: str) -> Checkpoint: ...
 
 
-def serve(service: str, make_runtime, source: Topic, target: Topic) -> None:
-    """A stage service's main: settings, logging, the runtime (exit with the reason when its
-    models are missing), the session, the loop."""
-    from services.core.runtime import configure_logging, keep_freed_memory, shutdown_event
-    from services.core.settings import Settings
-    from services.models.store import ModelStore
-
-    settings = Settings()
-    log = configure_logging(settings, service)
-    keep_freed_memory()
-    stop = shutdown_event()
-    try:
-        runtime = make_runtime(
-            ModelStore.default(settings.data_dir, settings.shipped_models), settings
-        )
-    except CheckpointError as err:
-        sys.exit(f"{service} cannot start: {err}")
-    with Bus.connect(settings, service) as bus:
-        run_stage(bus, service, runtime, source, target, stop, log)
-
-
-def run_stage(
-    bus: Bus,
-    service: str,
-    runtime: Runtime,
+def serve(
+    name: str,
+    make_runtime: Callable[[ModelStore, Settings], Runtime],
     source: Topic,
     target: Topic,
-    stop: threading.Event,
-    log: logging.Logger,
-) -> int:
-    """Loop until `stop`; returns the number of messages published."""
+) -> None:
+    """A stage service's main: the runtime (exit with the reason when its models are missing,
+    before waiting for a router), the session, the loop."""
+    with run_service(name) as service:
+        keep_freed_memory()
+        settings = service.settings
+        try:
+            runtime = make_runtime(
+                ModelStore.default(settings.data_dir, settings.shipped_models), settings
+            )
+        except CheckpointError as err:
+            sys.exit(f"{name} cannot start: {err}")
+        service.connect()
+        run_stage(service, runtime, source, target)
+
+
+def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) -> int:
+    """Loop until the service's stop event; returns the number of messages published."""
+    bus, name, log = service.bus, service.name, service.log
     torch.set_num_threads(bus.settings.torch_threads)
     inputs = bus.subscribe(source, depth=1)
-    publishers: dict[str, Any] = {}
-    remaps, remap_key = bus.queryable(REMAP, service=service)
-    bus.declare_alive(service)
+    publishers: dict[str, Publisher] = {}
+    remaps, remap_key = bus.queryable(REMAP, service=name)
+    service.ready()
     log.info(
         "%s ready with %s; %s -> %s",
-        service,
+        name,
         runtime.checkpoint.id,
         source.wildcard(bus.namespace),
         target.wildcard(bus.namespace),
     )
     published = 0
-    while not stop.is_set():
+    while not service.stop.is_set():
         query = remaps.try_recv()
         if query is not None:
-            answer_switch(query, remap_key, service, runtime, log)
+            answer_switch(query, remap_key, name, runtime, log)
         received = inputs.recv(timeout=0.05)
         if received is None:
             continue
@@ -86,7 +84,9 @@ def run_stage(
     return published
 
 
-def answer_switch(query, key: str, service: str, runtime: Runtime, log) -> None:
+def answer_switch(
+    query: zenoh.Query, key: str, service: str, runtime: Runtime, log: logging.Logger
+) -> None:
     try:
         command = Bus.request_of(query, RemapCommand.SCHEMA)
         checkpoint = runtime.switch(command.name)

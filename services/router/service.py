@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
-from services.core.bus import Bus, open_session
-from services.core.runtime import configure_logging, shutdown_event
-from services.core.settings import Settings
+from services.runtime.service import run_service
 
 SERVICE = "router"
 
 
 def main() -> None:
-    settings = Settings()
-    log = configure_logging(settings, SERVICE)
-    stop = shutdown_event()
-    with open_session(settings, mode="router") as session:
-        bus = Bus(session, settings, SERVICE, mode="router")
-        bus.declare_alive()
-        log.info("router %s listening on %s", session.zid(), ", ".join(settings.zenoh_listen))
-        while not stop.wait(0.5):
+    with run_service(SERVICE, mode="router") as service:
+        bus = service.connect()
+        service.ready()
+        service.log.info(
+            "router %s listening on %s", bus.session.zid(), ", ".join(service.settings.zenoh_listen)
+        )
+        while not service.stop.wait(0.5):
             pass
-        log.info("router stopping")
-        bus.close()
+        service.log.info("router stopping")
 
 
 if __name__ == "__main__":

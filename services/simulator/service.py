@@ -8,10 +8,10 @@ from dataclasses import asdict, fields
 import zenoh
 
 from services.core.bus import Bus
-from services.core.runtime import configure_logging, shutdown_event
 from services.core.schemas import Camera, DecodeError, SimCommand, SimReply
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
+from services.runtime.service import Service, run_service
 from services.simulator.collect import CollectSpec, parse_size, parse_weathers
 from services.simulator.loop import LiveLoop, Pacer, run_collection
 from services.simulator.town import load_town
@@ -52,9 +52,12 @@ def spec_from(command: SimCommand, settings: Settings) -> CollectSpec:
 
 
 def main() -> None:
-    settings = Settings()
-    log = configure_logging(settings, SERVICE)
-    stop = shutdown_event()
+    with run_service(SERVICE) as service:
+        simulate(service)
+
+
+def simulate(service: Service) -> None:
+    settings, log, stop = service.settings, service.log, service.stop
     sim = settings.sim_id
     width, height = parse_size(settings.sim_size)
     weathers = parse_weathers(settings.sim_weathers)
@@ -74,59 +77,59 @@ def main() -> None:
         len(town.props),
         time.monotonic() - started,
     )
-    with Bus.connect(settings, SERVICE) as bus:
-        live_frames = bus.publisher(FRAME, sim=sim)
-        reliable_frames = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=sim)
-        states = bus.publisher(STATE, sim=sim)
-        steering = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim=sim)
-        commands, command_key = bus.queryable(COMMAND, sim=sim)
+    bus = service.connect()
+    live_frames = bus.publisher(FRAME, sim=sim)
+    reliable_frames = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim=sim)
+    states = bus.publisher(STATE, sim=sim)
+    steering = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim=sim)
+    commands, command_key = bus.queryable(COMMAND, sim=sim)
 
-        def wait_steering(seq: int, timeout_s: float) -> float | None:
-            deadline = time.monotonic() + timeout_s
-            while (left := deadline - time.monotonic()) > 0:
-                received = steering.recv(timeout=left)
-                if received is None:
-                    return None
-                if received.message.seq == seq:
-                    return received.message.steer
-            return None
+    def wait_steering(seq: int, timeout_s: float) -> float | None:
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            received = steering.recv(timeout=left)
+            if received is None:
+                return None
+            if received.message.seq == seq:
+                return received.message.steer
+        return None
 
-        # rate 0: frames go out as fast as subscribers take them, so block rather than drop
-        live = reliable_frames if settings.sim_rate_hz == 0 else live_frames
-        loop = LiveLoop(
-            world,
-            weathers,
-            settings.sim_episode_frames,
-            settings.sim_closed_loop,
-            settings.sim_steer_timeout_s,
-            live.put,
-            states.put,
-            wait_steering,
-        )
-        bus.declare_alive()
-        mode = "closed loop (lockstep)" if settings.sim_closed_loop else "open loop (expert)"
-        log.info(
-            "simulator %s: %s (%s paint), %dx%d %s camera, %s, %s Hz",
-            sim,
-            town.name,
-            town.paint.profile,
-            width,
-            height,
-            world.camera.kind,
-            mode,
-            settings.sim_rate_hz or "max",
-        )
-        if settings.sim_closed_loop:
-            wait_for_drivers(bus, live, stop, log, settings.sim_driver_wait_s)
-        pacer = Pacer(settings.sim_rate_hz)
-        while not stop.is_set():
-            query = commands.try_recv()
-            if query is not None:
-                handle(query, command_key, world, settings, reliable_frames.put, stop, log)
-                continue
-            loop.tick()
-            pacer.wait()
-        log.info("simulator stopping after %d frames", world.seq)
+    # rate 0: frames go out as fast as subscribers take them, so block rather than drop
+    live = reliable_frames if settings.sim_rate_hz == 0 else live_frames
+    loop = LiveLoop(
+        world,
+        weathers,
+        settings.sim_episode_frames,
+        settings.sim_closed_loop,
+        settings.sim_steer_timeout_s,
+        live.put,
+        states.put,
+        wait_steering,
+    )
+    service.ready()
+    mode = "closed loop (lockstep)" if settings.sim_closed_loop else "open loop (expert)"
+    log.info(
+        "simulator %s: %s (%s paint), %dx%d %s camera, %s, %s Hz",
+        sim,
+        town.name,
+        town.paint.profile,
+        width,
+        height,
+        world.camera.kind,
+        mode,
+        settings.sim_rate_hz or "max",
+    )
+    if settings.sim_closed_loop:
+        wait_for_drivers(bus, live, stop, log, settings.sim_driver_wait_s)
+    pacer = Pacer(settings.sim_rate_hz)
+    while not stop.is_set():
+        query = commands.try_recv()
+        if query is not None:
+            handle(query, command_key, world, settings, reliable_frames.put, stop, log)
+            continue
+        loop.tick()
+        pacer.wait()
+    log.info("simulator stopping after %d frames", world.seq)
 
 
 def wait_for_drivers(bus: Bus, frames, stop, log, patience_s: float = 30.0) -> None:

@@ -1,0 +1,2 @@
+"""What a service process runs on: `service` (settings, logger, stop event, bus, liveliness and
+health beacon) and `stage` (the loop between the bus and a model, for perception and control)."""

@@ -1,0 +1,76 @@
+"""The one start-up every service shares: `run_service(name)` reads the settings, sets up logging
+and the stop event (SIGINT, SIGTERM), opens the bus on request, and owns the service's liveliness
+token and health beacon, all closed when the service leaves the `with`."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from collections.abc import Iterator
+
+from services.core.bus import Bus
+from services.core.runtime import configure_logging, shutdown_event
+from services.core.settings import Settings
+from services.health import HealthBeacon, start_beacon
+
+
+def announce(bus: Bus, service: str) -> HealthBeacon | None:
+    """Declare `service`'s liveliness token and, when SLR_HEALTH_FILE asks for one, start its
+    health beacon; both close with the bus (the beacon first, while the token still stands)."""
+    bus.declare_alive(service)
+    beacon = start_beacon(bus, service)
+    if beacon is not None:
+        bus.own(beacon)
+    return beacon
+
+
+class Service:
+    """A running service: its name, settings, logger, stop event and (once connected) its bus."""
+
+    def __init__(
+        self,
+        name: str,
+        settings: Settings,
+        log: logging.Logger,
+        stop: threading.Event,
+        mode: str | None = None,
+    ):
+        self.name, self.settings, self.log, self.stop = name, settings, log, stop
+        self.mode = mode  # the session's mode; the settings' when None
+        self.beacon: HealthBeacon | None = None
+        self._bus: Bus | None = None
+
+    def connect(self) -> Bus:
+        """Open the service's session. A separate step from `run_service`, so that work which can
+        fail (loading models) fails before a client waits for its router."""
+        if self._bus is not None:
+            raise RuntimeError(f"{self.name} is already connected")
+        self._bus = Bus.connect(self.settings, self.name, self.mode)
+        return self._bus
+
+    @property
+    def bus(self) -> Bus:
+        if self._bus is None:
+            raise RuntimeError(f"{self.name} is not connected yet: call connect() first")
+        return self._bus
+
+    def ready(self) -> None:
+        """Go on the bus as up: the liveliness token (declared after the subscriptions, so whoever
+        waits for the token finds them in place) and the health beacon."""
+        self.beacon = announce(self.bus, self.name)
+
+    def close(self) -> None:
+        if self._bus is not None:
+            self._bus.close()
+
+
+@contextlib.contextmanager
+def run_service(name: str, mode: str | None = None) -> Iterator[Service]:
+    """The service `name` with settings from the environment; its bus closes on leaving."""
+    settings = Settings()
+    service = Service(name, settings, configure_logging(settings, name), shutdown_event(), mode)
+    try:
+        yield service
+    finally:
+        service.close()
