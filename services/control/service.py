@@ -2,7 +2,7 @@
 
 from services.core.topics import LATENT, STEERING
 from services.models.pipeline import ControlRuntime
-from services.models.stage import serve
+from services.runtime.stage import serve
 
 
 def main() -> None:

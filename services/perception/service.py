@@ -2,7 +2,7 @@
 
 from services.core.topics import FRAME, LATENT
 from services.models.pipeline import PerceptionRuntime
-from services.models.stage import serve
+from services.runtime.stage import serve
 
 
 def main() -> None:
