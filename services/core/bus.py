@@ -136,6 +136,12 @@ class Subscription:
     `Delivery.RELIABLE`: a FIFO that never drops; past RELIABLE_QUEUE_BYTES the callback waits,
     which pushes back on a publisher using blocking congestion control. With `check_sequence`, a gap
     in the `seq` field raises `SequenceGapError` from `recv`.
+
+    The queue is our own, not zenoh's RingChannel or FifoChannel: their handler has a `recv()`
+    that blocks with no timeout, and `try_recv()`, where every consumer here waits with a deadline
+    (a stage between remapping requests, the simulator for lockstep steering) and would have to
+    poll and sleep; a RingChannel overwrites silently, counting neither what arrived nor what it
+    dropped, so `dropped` could not be kept; and a FifoChannel bounds items, not bytes.
     """
 
     def __init__(
