@@ -136,6 +136,12 @@ class Subscription:
     `Delivery.RELIABLE`: a FIFO that never drops; past RELIABLE_QUEUE_BYTES the callback waits,
     which pushes back on a publisher using blocking congestion control. With `check_sequence`, a gap
     in the `seq` field raises `SequenceGapError` from `recv`.
+
+    The queue is our own, not zenoh's RingChannel or FifoChannel: their handler has a `recv()`
+    that blocks with no timeout, and `try_recv()`, where every consumer here waits with a deadline
+    (a stage between remapping requests, the simulator for lockstep steering) and would have to
+    poll and sleep; a RingChannel overwrites silently, counting neither what arrived nor what it
+    dropped, so `dropped` could not be kept; and a FifoChannel bounds items, not bytes.
     """
 
     def __init__(
@@ -266,11 +272,10 @@ class Bus:
         self.service = service
         self.malformed = MalformedCounter(service)
         self._owned: list[Any] = []
-        self.beacon: Any = None  # services.health.HealthBeacon, when SLR_HEALTH_FILE is set
 
     @classmethod
-    def connect(cls, settings: Settings, service: str = "tool") -> Bus:
-        return cls(open_session(settings), settings, service)
+    def connect(cls, settings: Settings, service: str = "tool", mode: str | None = None) -> Bus:
+        return cls(open_session(settings, mode), settings, service, mode)
 
     def __enter__(self) -> Bus:
         return self
@@ -294,7 +299,7 @@ class Bus:
             express=topic.express,
         )
         wrapped = Publisher(publisher, topic, topic.schema)
-        self._owned.append(wrapped)
+        self.own(wrapped)
         return wrapped
 
     def subscribe(
@@ -323,14 +328,14 @@ class Bus:
             check_sequence=check_sequence,
             decode_messages=decode_messages,
         )
-        self._owned.append(subscription)
+        self.own(subscription)
         return subscription
 
     def queryable(self, topic: Topic, **parts: str) -> tuple[zenoh.Queryable, str]:
         """A queryable (polled with try_recv, so no callback ever blocks) and its key."""
         key = self.key(topic, **parts)
         queryable = self.session.declare_queryable(key)
-        self._owned.append(queryable)
+        self.own(queryable)
         return queryable, key
 
     @staticmethod
@@ -366,17 +371,19 @@ class Bus:
                     self.malformed.add(str(reply.ok.key_expr), error)
         return answers
 
+    def own(self, resource: Any) -> None:
+        """Close `resource` (it has `close()` or `undeclare()`) with the bus, before anything
+        declared earlier."""
+        self._owned.append(resource)
+
     def declare_alive(self, service: str | None = None) -> zenoh.LivelinessToken:
+        """The liveliness token `slr health` and the other services look for; a service's health
+        beacon comes with `services.runtime.service.announce`."""
         key = ALIVE.key(
             self.namespace, service=service or self.service, instance=self.settings.instance
         )
         token = self.session.liveliness().declare_token(key)
-        self._owned.append(token)
-        from services.health import start_beacon  # health builds on the bus
-
-        self.beacon = start_beacon(self, service or self.service)
-        if self.beacon is not None:
-            self._owned.append(self.beacon)
+        self.own(token)
         return token
 
     def alive(self, timeout_s: float = 1.0, **parts: str) -> list[dict[str, str]]:
