@@ -11,7 +11,8 @@ import numpy as np
 
 from services.core.schemas import DEFAULT_PAINT, Camera, Frame
 from services.simulator.paint import check_paint
-from services.simulator.town import Props, check_town_name, load_town
+from services.simulator.props import Props
+from services.simulator.town import check_town_name, load_town
 from services.simulator.weather import WEATHERS, weather_by
 from services.simulator.world import World
 

@@ -2,7 +2,7 @@
 temporaries): ground from the material raster, sky and clouds, prop surfaces with their
 patterns, fog and rain. Labels and colours come from the same surface of the same pixel.
 
-Material ids below mirror `town.Material`; a test checks they agree.
+Material ids below mirror `ground.Material`; a test checks they agree.
 """
 
 from __future__ import annotations

@@ -23,8 +23,10 @@ import cv2
 import numpy as np
 
 from services.core.schemas import Camera
+from services.simulator.ground import RES_M, Material
 from services.simulator.kernels import build_faces, composite, empty_images, fill_polygons
-from services.simulator.town import RES_M, Material, Props, Town
+from services.simulator.props import Props
+from services.simulator.town import Town
 from services.simulator.weather import Weather
 
 NEAR_M = 0.15

@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.core.schemas import Camera, DriveState, Frame
+from services.simulator.ground import Material
+from services.simulator.props import CAR_COLOURS, CLOTHES, Props, box_row
 from services.simulator.render import Renderer
-from services.simulator.town import CAR_COLOURS, CLOTHES, Material, Props, Town, box_row
+from services.simulator.town import Town
 from services.simulator.vehicle import (
     CAR_LENGTH_M,
     CAR_WIDTH_M,

@@ -7,9 +7,11 @@ import pytest
 from services.core.labels import CARLA_LABELS
 from services.core.schemas import Camera
 from services.simulator import kernels, paint
+from services.simulator.ground import PAINT_FLAG, Material
 from services.simulator.opendrive import read_opendrive
+from services.simulator.props import Props
 from services.simulator.render import Renderer
-from services.simulator.town import PAINT_FLAG, Material, Props, load_town, town_path
+from services.simulator.town import load_town, town_path
 from services.simulator.weather import WEATHERS
 
 ROAD_LINES = CARLA_LABELS.by_name("RoadLines").id

@@ -6,8 +6,9 @@ import pytest
 
 from services.core.labels import CARLA_LABELS
 from services.core.schemas import Camera
+from services.simulator.ground import Material
+from services.simulator.props import Props, box_row
 from services.simulator.render import CameraRays, Renderer
-from services.simulator.town import Material, Props, box_row
 from services.simulator.weather import WEATHERS
 
 L = {label.name: label.id for label in CARLA_LABELS}
