@@ -8,7 +8,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.core.bus import Bus
-from services.core.schemas import DriveState
 from services.core.settings import Settings
 from services.core.topics import STATE, Delivery
 from services.launcher import StartupError, Supervisor, free_port
@@ -76,7 +75,6 @@ def drive_learned(
         supervisor.start()
         with Bus.connect(local, "drive") as bus:
             states = bus.subscribe(STATE, delivery=Delivery.RELIABLE, sim="drive")
-            previous: DriveState | None = None
             while metrics.distance_m < spec.km * 1000 and not stop.is_set():
                 dead = supervisor.dead_child()
                 if dead is not None:
@@ -84,8 +82,7 @@ def drive_learned(
                 received = states.recv(timeout=30)
                 if received is None:
                     raise StartupError("the simulator published no state for 30 s")
-                metrics.add_state(received.message, previous)
-                previous = received.message
+                metrics.add_state(received.message)
                 if progress is not None:
                     progress(metrics.distance_m / 1000)
     finally:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -92,8 +91,3 @@ class Settings(BaseSettings):
     @classmethod
     def expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
-
-
-@lru_cache
-def get_settings() -> Settings:
-    return Settings()

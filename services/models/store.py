@@ -53,14 +53,3 @@ class ModelStore:
                 for p in root.glob(f"{prefix}*.safetensors")
             }
         )
-
-    def listing(self) -> list[dict[str, str]]:
-        out, seen = [], set()
-        for root in self.roots:
-            for path in sorted(root.glob("*--*.safetensors")):
-                if path.name in seen:
-                    continue
-                seen.add(path.name)
-                kind, _, remapping = path.stem.partition("--")
-                out.append({"kind": kind, "remapping": remapping, "path": str(path)})
-        return out

@@ -133,10 +133,6 @@ class Road:
                 x[mask], y[mask], h[mask] = geometry.at(s[mask] - geometry.s)
         return x, y, h
 
-    def section_index(self, s: np.ndarray) -> np.ndarray:
-        starts = np.array([sec.s for sec in self.sections])
-        return np.clip(np.searchsorted(starts, s, side="right") - 1, 0, len(starts) - 1)
-
     def lane_borders(
         self, section: LaneSection, s: np.ndarray
     ) -> dict[int, tuple[np.ndarray, np.ndarray]]:

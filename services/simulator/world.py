@@ -45,7 +45,7 @@ class DriveMetrics:
     sq_deviation_sum: float = 0.0
     first_departure_m: float | None = None
 
-    def add_state(self, state: DriveState, previous: DriveState | None) -> None:
+    def add_state(self, state: DriveState) -> None:
         """Accumulate a DriveState from the bus (the same measures the world keeps itself)."""
         self.samples += 1
         self.in_lane_samples += state.in_lane
@@ -277,10 +277,6 @@ class World:
             episode=max(0, self.episode),
             paint=self.town.paint.profile,
         )
-
-    @property
-    def expert_steer(self) -> float:
-        return self._expert
 
     @property
     def noisy_expert(self) -> float:
