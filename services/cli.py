@@ -471,9 +471,9 @@ def train_command(
     """Train a model; the best weights are saved as a checkpoint with config and provenance."""
     from services.core.datasets import DatasetError
     from services.core.labels import BUILTIN_TABLES
-    from services.models.checkpoint import CheckpointError, load_checkpoint
+    from services.models.checkpoint import KINDS, CheckpointError, load_checkpoint
     from services.models.store import ModelStore
-    from services.models.train import KINDS, TrainConfig, train
+    from services.models.train import TrainConfig, train
 
     if kind not in KINDS:
         raise fail(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}", 2)

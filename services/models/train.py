@@ -21,12 +21,11 @@ from torch import nn
 
 from services.core.datasets import Dataset, DatasetError
 from services.core.labels import IDENTITY, RemappingTable
-from services.models.checkpoint import Checkpoint, save_checkpoint
+from services.models.checkpoint import KINDS, Checkpoint, load_checkpoint, save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 
-KINDS = ("steering-rgb", "steering-semantic", "perception", "control")
 MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
 
 
@@ -154,25 +153,168 @@ def batches(n: int, batch_size: int, rng: np.random.Generator | None) -> Iterato
         yield order[start : start + batch_size]
 
 
-def rgb_tensor(rgb: np.ndarray, device) -> torch.Tensor:
+def rgb_tensor(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
     """(N, H, W, 3) uint8 -> (N, 3, H, W) float in [0, 1], channels_last in memory (the permuted
     view keeps the pixel layout): the small first convolution runs ~2x faster that way on CPU."""
     return torch.from_numpy(rgb).to(device).permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def one_hot_tensor(ids: np.ndarray, num_classes: int, device) -> torch.Tensor:
+def one_hot_tensor(ids: np.ndarray, num_classes: int, device: torch.device) -> torch.Tensor:
     t = torch.from_numpy(ids.astype(np.int64)).to(device)
     return F.one_hot(t, num_classes).permute(0, 3, 1, 2).float()
+
+
+# ---------------------------------------------------------------- what each kind learns
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a kind's model, inputs and targets are built from, fixed for one training run."""
+
+    device: torch.device
+    remapping: RemappingTable
+    lut: torch.Tensor  # CARLA id -> remapped class id, on `device`
+    height: int
+    width: int
+    latent_dim: int  # of a perception model trained here
+    batch_size: int
+    encoder: PerceptionNet | None  # the trained perception model whose latents control reads
+
+    @property
+    def classes(self) -> int:
+        return len(self.remapping.target_labels)
+
+
+Rows = np.ndarray  # row indices of a batch within its split
+ByRow = Callable[[Rows], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Examples:
+    """One split as a kind of model learns from it: inputs, targets, and the loss between the
+    model's output and the target, batch by batch."""
+
+    size: int
+    inputs: ByRow
+    targets: ByRow
+    criterion: Callable[[Any, torch.Tensor], torch.Tensor]  # (model output, target) -> loss
+
+    def loss(self, model: nn.Module, rows: Rows) -> torch.Tensor:
+        return self.criterion(model(self.inputs(rows)), self.targets(rows))
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How one kind of model trains: its model, what it reads, what it predicts, how that is
+    scored."""
+
+    model: Callable[[Context], nn.Module]
+    inputs: Callable[[Context, Split], ByRow]  # called once per split
+    targets: Callable[[Context, Split], ByRow]
+    criterion: Callable[[Any, torch.Tensor], torch.Tensor]
+    semantic: bool = False  # its inputs or targets are semantic maps
+    perception: bool = False  # it reads the latents of a trained perception model
+    metrics: Callable[[nn.Module, Split, Context], dict[str, Any]] | None = None  # on validation
+
+    def examples(self, context: Context, split: Split) -> Examples:
+        return Examples(
+            len(split), self.inputs(context, split), self.targets(context, split), self.criterion
+        )
+
+
+def rgb_inputs(context: Context, split: Split) -> ByRow:
+    return lambda rows: rgb_tensor(split.rgb[rows], context.device)
+
+
+def semantic_inputs(context: Context, split: Split) -> ByRow:
+    return lambda rows: one_hot_tensor(
+        context.remapping.apply(split.semantic[rows]), context.classes, context.device
+    )
+
+
+def latent_inputs(context: Context, split: Split) -> ByRow:
+    """The perception encoder's latents, computed once for the whole split."""
+    latents = encode_all(context.encoder, split, context.device, context.batch_size)
+    return lambda rows: latents[rows]
+
+
+def steer_targets(context: Context, split: Split) -> ByRow:
+    return lambda rows: torch.from_numpy(split.steer[rows]).to(context.device)
+
+
+def class_targets(context: Context, split: Split) -> ByRow:
+    """The semantic map in the remapping's classes."""
+    return lambda rows: context.lut[
+        torch.from_numpy(split.semantic[rows].astype(np.int64)).to(context.device)
+    ]
+
+
+def reconstruction_loss(
+    output: tuple[torch.Tensor, torch.Tensor], target: torch.Tensor
+) -> torch.Tensor:
+    """Cross-entropy of the decoder's logits (the output is (latent, logits))."""
+    _, logits = output
+    return F.cross_entropy(logits, target)
+
+
+def validation_segmentation(model: nn.Module, split: Split, context: Context) -> dict[str, Any]:
+    return segmentation_metrics(model, split, context.remapping, context.device, context.batch_size)
+
+
+RECIPES: dict[str, Recipe] = {
+    "steering-rgb": Recipe(
+        model=lambda c: SteeringCNN(SteeringCNNConfig.rgb(c.height, c.width)),
+        inputs=rgb_inputs,
+        targets=steer_targets,
+        criterion=F.mse_loss,
+    ),
+    "steering-semantic": Recipe(
+        model=lambda c: SteeringCNN(SteeringCNNConfig.semantic(c.classes, c.height, c.width)),
+        inputs=semantic_inputs,
+        targets=steer_targets,
+        criterion=F.mse_loss,
+        semantic=True,
+    ),
+    "perception": Recipe(
+        model=lambda c: PerceptionNet(
+            PerceptionConfig(c.classes, c.latent_dim, 16, c.height, c.width)
+        ),
+        inputs=rgb_inputs,
+        targets=class_targets,
+        criterion=reconstruction_loss,
+        semantic=True,
+        metrics=validation_segmentation,
+    ),
+    "control": Recipe(
+        model=lambda c: ControlNet(ControlConfig(c.encoder.config.latent_dim)),
+        inputs=latent_inputs,
+        targets=steer_targets,
+        criterion=F.mse_loss,
+        perception=True,
+    ),
+}
 
 
 # ---------------------------------------------------------------- the loop
 
 
+@torch.no_grad()
+def evaluate(model: nn.Module, examples: Examples, batch_size: int) -> float:
+    """The mean loss over a split, dropout off."""
+    model.eval()
+    return (
+        sum(
+            float(examples.loss(model, rows)) * len(rows)
+            for rows in batches(examples.size, batch_size, None)
+        )
+        / examples.size
+    )
+
+
 def fit(
     model: nn.Module,
-    step: Callable[[np.ndarray, bool], torch.Tensor],  # (batch rows, training) -> loss
-    n_train: int,
-    n_val: int,
+    train: Examples,
+    val: Examples,
     config: TrainConfig,
     on_progress: Callable[[int, int, dict[str, float]], None] | None = None,
 ) -> History:
@@ -182,33 +324,25 @@ def fit(
     best, best_state, waited = float("inf"), None, 0
     started = time.monotonic()
     seen = 0
-    steps_per_epoch = -(-n_train // config.batch_size)
+    steps_per_epoch = -(-train.size // config.batch_size)
     for epoch in range(config.epochs):
         model.train()
         rng = np.random.default_rng(config.seed + epoch)
         total = 0.0
-        for k, rows in enumerate(batches(n_train, config.batch_size, rng)):
+        for k, rows in enumerate(batches(train.size, config.batch_size, rng)):
             optimiser.zero_grad()
-            loss = step(rows, True)
+            loss = train.loss(model, rows)
             loss.backward()
             optimiser.step()
             total += float(loss.detach()) * len(rows)
             seen += len(rows)
             if on_progress is not None:
                 on_progress(epoch, k + 1, {"loss": float(loss.detach()), "steps": steps_per_epoch})
-        history.train_loss.append(total / n_train)
-        model.eval()
-        with torch.no_grad():
-            val = (
-                sum(
-                    float(step(rows, False)) * len(rows)
-                    for rows in batches(n_val, config.batch_size, None)
-                )
-                / n_val
-            )
-        history.val_loss.append(val)
-        if val < best - 1e-9:
-            best, best_state, waited = val, copy.deepcopy(model.state_dict()), 0
+        history.train_loss.append(total / train.size)
+        val_loss = evaluate(model, val, config.batch_size)
+        history.val_loss.append(val_loss)
+        if val_loss < best - 1e-9:
+            best, best_state, waited = val_loss, copy.deepcopy(model.state_dict()), 0
             history.best_epoch = epoch
         else:
             waited += 1
@@ -222,7 +356,7 @@ def fit(
     return history
 
 
-# ---------------------------------------------------------------- the four tasks
+# ---------------------------------------------------------------- training one model
 
 
 def provenance(
@@ -265,98 +399,48 @@ def train(
     """Train one model of `kind` on `data` and save it to `out`."""
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}")
-    data = Path(data)
-    device = pick_device(config.device)
-    seed_everything(config.seed)
-    needs_semantic = kind in ("steering-semantic", "perception")
-    train_split = load_split(data, "train", needs_semantic, config.max_train)
-    val_split = load_split(data, "val", needs_semantic)
-    h, w = train_split.rgb.shape[1:3]
-    lut = torch.from_numpy(remapping.lut.astype(np.int64)).to(device)
-    k = len(remapping.target_labels)
-
-    if kind == "steering-rgb":
-        model = SteeringCNN(SteeringCNNConfig.rgb(h, w)).to(device)
-
-        def inputs(split: Split, rows):
-            return rgb_tensor(split.rgb[rows], device)
-    elif kind == "steering-semantic":
-        model = SteeringCNN(SteeringCNNConfig.semantic(k, h, w)).to(device)
-
-        def inputs(split: Split, rows):
-            return one_hot_tensor(remapping.apply(split.semantic[rows]), k, device)
-    elif kind == "perception":
-        model = PerceptionNet(PerceptionConfig(k, latent_dim, 16, h, w)).to(device)
-    else:
+    recipe = RECIPES[kind]
+    if recipe.perception:
         if perception is None:
-            raise ValueError("control needs a trained perception checkpoint for its latents")
+            raise ValueError(f"{kind} needs a trained perception checkpoint for its latents")
         if perception.remapping.name != remapping.name:
             raise ValueError(
                 f"perception was trained for {perception.remapping.name!r}, not {remapping.name!r}"
             )
-        encoder = perception.model.to(device)
-        model = ControlNet(ControlConfig(perception.config.latent_dim)).to(device)
-        latents = {
-            name: encode_all(encoder, split, device, config.batch_size)
-            for name, split in (("train", train_split), ("val", val_split))
-        }
+    data = Path(data)
+    device = pick_device(config.device)
+    seed_everything(config.seed)
+    train_split = load_split(data, "train", recipe.semantic, config.max_train)
+    val_split = load_split(data, "val", recipe.semantic)
+    context = Context(
+        device=device,
+        remapping=remapping,
+        lut=torch.from_numpy(remapping.lut.astype(np.int64)).to(device),
+        height=train_split.rgb.shape[1],
+        width=train_split.rgb.shape[2],
+        latent_dim=latent_dim,
+        batch_size=config.batch_size,
+        encoder=perception.model.to(device) if recipe.perception else None,
+    )
+    model = recipe.model(context).to(device)
+    train_examples = recipe.examples(context, train_split)
+    val_examples = recipe.examples(context, val_split)
 
-    splits = {"train": train_split, "val": val_split}
-
-    def step(rows: np.ndarray, training: bool) -> torch.Tensor:
-        split = splits["train" if training else "val"]
-        if kind == "perception":
-            target = lut[torch.from_numpy(split.semantic[rows].astype(np.int64)).to(device)]
-            _, logits = model(rgb_tensor(split.rgb[rows], device))
-            return F.cross_entropy(logits, target)
-        target = torch.from_numpy(split.steer[rows]).to(device)
-        if kind == "control":
-            prediction = model(latents["train" if training else "val"][rows])
-        else:
-            prediction = model(inputs(split, rows))
-        return F.mse_loss(prediction, target)
-
-    history = fit(model, step, len(train_split), len(val_split), config, on_progress)
-    model.eval()
-    with torch.no_grad():  # the best weights on the training split, dropout off
-        train_eval = sum(
-            float(step(rows, True)) * len(rows)
-            for rows in batches(len(train_split), config.batch_size, None)
-        ) / len(train_split)
+    history = fit(model, train_examples, val_examples, config, on_progress)
     metrics: dict[str, Any] = {
-        "train_loss": train_eval,
+        "train_loss": evaluate(model, train_examples, config.batch_size),  # the best weights
         "val_loss": history.val_loss[history.best_epoch],
         "best_epoch": history.best_epoch,
         "samples_per_s": history.samples_per_s,
     }
-    if kind == "perception":
-        metrics |= segmentation_metrics(model, val_split, remapping, device, config.batch_size)
+    if recipe.metrics is not None:
+        metrics |= recipe.metrics(model, val_split, context)
     with Dataset(data) as ds:
         has_test = len(split_indices(ds, "test")) > 0
-    if has_test and kind != "control":  # control's test loss needs latents: see evaluate()
-        test_split = load_split(data, "test", needs_semantic)
-        splits["val"] = test_split
-        model.eval()
-        with torch.no_grad():
-            metrics["test_loss"] = sum(
-                float(step(rows, False)) * len(rows)
-                for rows in batches(len(test_split), config.batch_size, None)
-            ) / len(test_split)
-        metrics["test_frames"] = len(test_split)
-    elif has_test:
-        test_split = load_split(data, "test", False)
-        test_latents = encode_all(encoder, test_split, device, config.batch_size)
-        with torch.no_grad():
-            prediction = torch.cat(
-                [
-                    model(test_latents[rows])
-                    for rows in batches(len(test_split), config.batch_size, None)
-                ]
-            )
-        metrics["test_loss"] = float(
-            F.mse_loss(prediction.cpu(), torch.from_numpy(test_split.steer))
-        )
-        metrics["test_frames"] = len(test_split)
+    if has_test:
+        test_examples = recipe.examples(context, load_split(data, "test", recipe.semantic))
+        metrics["test_loss"] = evaluate(model, test_examples, config.batch_size)
+        metrics["test_frames"] = test_examples.size
     history.val_metrics = metrics
     extra = {"perception": str(perception.path)} if perception is not None else None
     path = save_checkpoint(
@@ -369,13 +453,13 @@ def train(
         ),
         metrics,
     )
-    from services.models.checkpoint import load_checkpoint
-
     return load_checkpoint(path), history
 
 
 @torch.no_grad()
-def encode_all(model: PerceptionNet, split: Split, device, batch_size: int) -> torch.Tensor:
+def encode_all(
+    model: PerceptionNet, split: Split, device: torch.device, batch_size: int
+) -> torch.Tensor:
     model.eval()
     out = [
         model.encode(rgb_tensor(split.rgb[rows], device))
@@ -386,7 +470,11 @@ def encode_all(model: PerceptionNet, split: Split, device, batch_size: int) -> t
 
 @torch.no_grad()
 def segmentation_metrics(
-    model: PerceptionNet, split: Split, remapping: RemappingTable, device, batch_size: int
+    model: PerceptionNet,
+    split: Split,
+    remapping: RemappingTable,
+    device: torch.device,
+    batch_size: int,
 ) -> dict[str, Any]:
     """Pixel accuracy and per-class IoU of the reconstructed maps."""
     k = len(remapping.target_labels)

@@ -1,13 +1,21 @@
+import shutil
+
+import h5py
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from services.core.labels import PAPER
 from services.core.schemas import Camera
-from services.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from services.models.checkpoint import KINDS, CheckpointError, load_checkpoint, save_checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore
-from services.models.train import TrainConfig, train
+from services.models.train import RECIPES, TrainConfig, load_split, rgb_tensor, train
+
+
+def test_every_kind_has_a_recipe():
+    assert RECIPES.keys() == KINDS.keys()
 
 
 def test_training_lowers_the_loss(tiny_dataset, tmp_path):
@@ -34,6 +42,27 @@ def test_same_seed_same_weights(tiny_dataset, tmp_path):
     sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+
+
+def test_validation_and_test_splits_are_each_scored_on_their_own_frames(tiny_dataset, tmp_path):
+    data = tmp_path / "with-test.h5"
+    shutil.copy(tiny_dataset, data)
+    with h5py.File(data, "r+") as f:
+        held_out = f["episode"][:] == 3
+        split = f["split"].asstr()[:]
+        split[held_out] = "test"
+        f["split"][...] = split
+    checkpoint, _ = train(
+        "steering-rgb", data, tmp_path / "m.safetensors", TrainConfig(epochs=2, batch_size=16)
+    )
+    metrics = checkpoint.metrics
+    assert metrics["test_frames"] == held_out.sum()
+    with torch.no_grad():
+        for name in ("val", "test"):
+            frames = load_split(data, name, needs_semantic=False)
+            prediction = checkpoint.model(rgb_tensor(frames.rgb, torch.device("cpu")))
+            loss = float(F.mse_loss(prediction, torch.from_numpy(frames.steer)))
+            assert metrics[f"{name}_loss"] == pytest.approx(loss, rel=1e-4), name
 
 
 @pytest.mark.slow
