@@ -257,8 +257,43 @@ def reconstruction_loss(
     return F.cross_entropy(logits, target)
 
 
-def validation_segmentation(model: nn.Module, split: Split, context: Context) -> dict[str, Any]:
-    return segmentation_metrics(model, split, context.remapping, context.device, context.batch_size)
+@torch.no_grad()
+def encode_all(
+    model: PerceptionNet, split: Split, device: torch.device, batch_size: int
+) -> torch.Tensor:
+    """The latent of every frame of a split, dropout off."""
+    model.eval()
+    out = [
+        model.encode(rgb_tensor(split.rgb[rows], device))
+        for rows in batches(len(split), batch_size, None)
+    ]
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def segmentation_metrics(model: PerceptionNet, split: Split, context: Context) -> dict[str, Any]:
+    """Pixel accuracy and per-class IoU of the reconstructed maps."""
+    remapping, k = context.remapping, context.classes
+    confusion = torch.zeros((k, k), dtype=torch.int64)
+    for rows in batches(len(split), context.batch_size, None):
+        target = torch.from_numpy(remapping.apply(split.semantic[rows]).astype(np.int64))
+        _, logits = model(rgb_tensor(split.rgb[rows], context.device))
+        predicted = logits.argmax(1).cpu()
+        confusion += torch.bincount(
+            target.flatten() * k + predicted.flatten(), minlength=k * k
+        ).view(k, k)
+    tp = confusion.diag().double()
+    union = confusion.sum(0).double() + confusion.sum(1).double() - tp
+    iou = {
+        remapping.target_labels[i].name: (float(tp[i] / union[i]) if union[i] > 0 else None)
+        for i in range(k)
+    }
+    present = [v for v in iou.values() if v is not None]
+    return {
+        "pixel_accuracy": float(tp.sum() / confusion.sum()),
+        "iou": iou,
+        "miou": float(np.mean(present)) if present else 0.0,
+    }
 
 
 RECIPES: dict[str, Recipe] = {
@@ -283,7 +318,7 @@ RECIPES: dict[str, Recipe] = {
         targets=class_targets,
         criterion=reconstruction_loss,
         semantic=True,
-        metrics=validation_segmentation,
+        metrics=segmentation_metrics,
     ),
     "control": Recipe(
         model=lambda c: ControlNet(ControlConfig(c.encoder.config.latent_dim)),
@@ -454,47 +489,3 @@ def train(
         metrics,
     )
     return load_checkpoint(path), history
-
-
-@torch.no_grad()
-def encode_all(
-    model: PerceptionNet, split: Split, device: torch.device, batch_size: int
-) -> torch.Tensor:
-    model.eval()
-    out = [
-        model.encode(rgb_tensor(split.rgb[rows], device))
-        for rows in batches(len(split), batch_size, None)
-    ]
-    return torch.cat(out)
-
-
-@torch.no_grad()
-def segmentation_metrics(
-    model: PerceptionNet,
-    split: Split,
-    remapping: RemappingTable,
-    device: torch.device,
-    batch_size: int,
-) -> dict[str, Any]:
-    """Pixel accuracy and per-class IoU of the reconstructed maps."""
-    k = len(remapping.target_labels)
-    confusion = torch.zeros((k, k), dtype=torch.int64)
-    for rows in batches(len(split), batch_size, None):
-        target = torch.from_numpy(remapping.apply(split.semantic[rows]).astype(np.int64))
-        _, logits = model(rgb_tensor(split.rgb[rows], device))
-        predicted = logits.argmax(1).cpu()
-        confusion += torch.bincount(
-            target.flatten() * k + predicted.flatten(), minlength=k * k
-        ).view(k, k)
-    tp = confusion.diag().double()
-    union = confusion.sum(0).double() + confusion.sum(1).double() - tp
-    iou = {
-        remapping.target_labels[i].name: (float(tp[i] / union[i]) if union[i] > 0 else None)
-        for i in range(k)
-    }
-    present = [v for v in iou.values() if v is not None]
-    return {
-        "pixel_accuracy": float(tp.sum() / confusion.sum()),
-        "iou": iou,
-        "miou": float(np.mean(present)) if present else 0.0,
-    }
