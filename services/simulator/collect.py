@@ -12,7 +12,8 @@ import numpy as np
 
 from services.core.datasets import DatasetWriter
 from services.core.schemas import CollectSpec, Frame
-from services.simulator.town import Props, load_town
+from services.simulator.props import Props
+from services.simulator.town import load_town
 from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS, WEATHERS
 from services.simulator.world import World
 

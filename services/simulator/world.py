@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.core.schemas import Camera, DriveState, Frame
+from services.simulator.ground import Material
+from services.simulator.props import CAR_COLOURS, CLOTHES, Props, box_row
 from services.simulator.render import Renderer
-from services.simulator.town import CAR_COLOURS, CLOTHES, Material, Props, Town, box_row
+from services.simulator.town import Town
 from services.simulator.vehicle import (
     CAR_LENGTH_M,
     CAR_WIDTH_M,
@@ -43,7 +45,7 @@ class DriveMetrics:
     sq_deviation_sum: float = 0.0
     first_departure_m: float | None = None
 
-    def add_state(self, state: DriveState, previous: DriveState | None) -> None:
+    def add_state(self, state: DriveState) -> None:
         """Accumulate a DriveState from the bus (the same measures the world keeps itself)."""
         self.samples += 1
         self.in_lane_samples += state.in_lane
@@ -275,10 +277,6 @@ class World:
             episode=max(0, self.episode),
             paint=self.town.paint.profile,
         )
-
-    @property
-    def expert_steer(self) -> float:
-        return self._expert
 
     @property
     def noisy_expert(self) -> float:
