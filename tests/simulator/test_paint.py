@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from services.core.labels import CARLA_LABELS
-from services.core.schemas import Camera
+from services.core.schemas import PAINT_PROFILES, Camera
 from services.simulator import kernels, paint
 from services.simulator.ground import PAINT_FLAG, Material
 from services.simulator.opendrive import read_opendrive
@@ -111,7 +111,7 @@ def test_carla09_paints_the_opendrive_marks_as_written(town01):
 
 
 def test_no_paint_inside_junctions(town01):
-    for profile in paint.PAINT_PROFILES:
+    for profile in PAINT_PROFILES:
         network = town01.network
         assert all(
             not paint.road_lines(road, profile)
