@@ -2,7 +2,7 @@
 latency (p50/p99) and throughput through perception and control over the router, side by side
 with the same models called in one process in a plain loop.
 
-Goal (issue 4): the bus adds at most 10% latency and keeps at least 90% of the throughput.
+Goal: the bus adds at most 10% latency and keeps at least 90% of the throughput.
 """
 
 from __future__ import annotations

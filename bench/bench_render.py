@@ -1,6 +1,6 @@
 """Simulator render rate: RGB + semantic map on one core, at 200x88 and 800x600.
 
-Goal (issue 3): at least 1000 frames/s at 200x88 and 40 at 800x600, with the default camera
+Goal: at least 1000 frames/s at 200x88 and 40 at 800x600, with the default camera
 (corl2017 at 200x88, pinhole at 800x600) and paint (carla08). Poses follow a real route through
 Town01 with its traffic, under a dry, a wet and a rainy weather, interleaved. A context table
 sets carla08's double line beside carla09's broken one on the same poses.

@@ -1,6 +1,6 @@
 """Studies against Captum: label removal vs FeatureAblation (with the best batching Captum
 allows: every channel's perturbation in one forward pass) and Grad-CAM vs LayerGradCam, on the
-same model and data. Goal (issue 5): identical numbers, at least 2x faster."""
+same model and data. Goal: identical numbers, at least 2x faster."""
 
 from __future__ import annotations
 
@@ -18,8 +18,7 @@ from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import rgb_tensor
 
 FRAMES = 128
-# medians of pairs timed in alternation: label removal takes seconds a call, Grad-CAM ~0.1 s,
-# where one call is at the mercy of the shared machine
+# medians of pairs timed in alternation: a short call is at the mercy of the shared machine
 REMOVAL_REPEATS = 3
 GRADCAM_REPEATS = 11
 

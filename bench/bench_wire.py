@@ -1,6 +1,6 @@
 """Wire format: Frame encode+decode, and Frame vs raw-bytes throughput through a real router.
 
-Goal (issue 2): at 800x600, where the wire matters, Frame keeps at least 0.8 of raw throughput
+Goal: at 800x600, where the wire matters, Frame keeps at least 0.8 of raw throughput
 between two processes. 200x88 is reported without a goal: the pipeline runs at 10 Hz, where the
 codec's microseconds per message are invisible.
 """

@@ -5,7 +5,7 @@ declared from this host (so a container's check speaks for that container's proc
 namesake elsewhere); analysis must also answer `GET /health` over HTTP. With `SLR_HEALTH_FILE`
 set, each service runs a `HealthBeacon` that checks its router session and asks for its own
 token every 2 s, and touches the file when both hold: a container's healthcheck is then a file
-age, not a new Python process (~0.5 s of CPU per check, on every container, every interval).
+age, not a new Python process per check on every container, every interval.
 """
 
 from __future__ import annotations

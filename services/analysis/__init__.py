@@ -1,1 +1,1 @@
-"""The analysis service: sensitivity studies, remapping tables, comparisons (issue 5)."""
+"""The analysis service: sensitivity studies, remapping tables, comparisons."""

@@ -84,7 +84,7 @@ def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, kernels: torch.Tensor
     The first convolution is linear and one-hot channels are disjoint (so camouflage's clamp
     never binds): a perturbation changes its output by one kernel applied to one channel, and
     all k changes come from one grouped convolution the size of the layer itself, instead of
-    k more passes through the costliest layer (65% of the forward pass at 200x88)."""
+    k more passes through the costliest layer."""
     conv = model.layer(1)
     k = x.shape[1]
     base = conv(x)  # (n, out, h, w)

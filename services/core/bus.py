@@ -90,27 +90,25 @@ class Received:
 class Publisher:
     """Publishes messages of one topic's schema, with the topic's encoding and QoS."""
 
-    def __init__(self, publisher: zenoh.Publisher, topic: Topic | None, schema: str | None):
+    def __init__(self, publisher: zenoh.Publisher, topic: Topic):
         self._publisher = publisher
         self.topic = topic
-        self.schema = schema
+        self.schema = topic.schema
         self.key = str(publisher.key_expr)
         # large array messages are written into one reused buffer (zenoh copies it at put): a
-        # fresh megabyte payload per message costs page faults, ~1 ms per 800x600 Frame
+        # fresh megabyte payload per message costs page faults (docs/benchmarks.md, bench_wire)
         self._buffer = bytearray()
         self._buffer_lock = threading.Lock()
 
     def put(self, message: Any) -> None:
         schema = type(message).SCHEMA
-        if self.schema is not None and schema != self.schema:
+        if schema != self.schema:
             raise TypeError(f"{self.key} carries {self.schema}, not {schema}")
-        # an untyped key names the schema on each sample; a typed one was declared with it
-        encoding = codec_for(message).encoding if self.schema is None else None
         if isinstance(message, ARRAY_MESSAGES):
             with self._buffer_lock:
-                self.put_raw(message.encode(self._buffer), encoding)
+                self.put_raw(message.encode(self._buffer))
         else:
-            self.put_raw(message.encode(), encoding)
+            self.put_raw(message.encode())
 
     def put_raw(self, payload: bytes | bytearray, encoding: str | None = None) -> None:
         """Publish bytes as they are (benchmarks and fault-injection tests); without an
@@ -287,18 +285,20 @@ class Bus:
         return topic.key(self.namespace, **parts)
 
     def publisher(self, topic: Topic, delivery: Delivery | None = None, **parts: str) -> Publisher:
+        if topic.schema is None:
+            raise ValueError(f"{topic.name} is a liveliness key: it is declared, not published")
         delivery = delivery or topic.delivery
         reliable = delivery is Delivery.RELIABLE
         publisher = self.session.declare_publisher(
             self.key(topic, **parts),
-            encoding=CODECS[topic.schema].encoding if topic.schema else None,
+            encoding=CODECS[topic.schema].encoding,
             congestion_control=(
                 zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
             ),
             reliability=zenoh.Reliability.RELIABLE,
             express=topic.express,
         )
-        wrapped = Publisher(publisher, topic, topic.schema)
+        wrapped = Publisher(publisher, topic)
         self.own(wrapped)
         return wrapped
 

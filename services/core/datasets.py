@@ -4,7 +4,7 @@ Datasets: `rgb` (N, H, W, 3) uint8, `semantic` (N, H, W) uint8 CARLA 0.8 ids, `s
 expert label), `steer_applied`, `speed`, `episode`, `weather`, `town`, `seq`, `sim_time_s`,
 `pose_x`, `pose_y`, `pose_yaw`, and `split` (train | val | test, empty when unassigned).
 Attributes: `format`, `camera` (JSON), `paint` (the road paint profile the frames show; a file
-without it was written before profiles existed and shows `carla09`; empty: unknown),
+without it shows `carla09`; empty: unknown),
 `label_set`, `seed`, `source`, `versions` (JSON), `created`. A file may lack semantic maps
 (CoRL2017 imports): then `has_semantic` is false.
 """

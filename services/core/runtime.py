@@ -44,9 +44,9 @@ MALLOC_ENVIRONMENT = ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_T
 def keep_freed_memory() -> bool:
     """Have glibc's malloc serve blocks up to 32 MiB from its heap and trim the heap only once
     more than 64 MiB lies free at its top. By default a model's multi-megabyte activations go
-    back to the kernel after each forward pass and fault in again on the next: ~1,300 page
-    faults and ~1 ms per 200x88 perception frame on the development machine (bench_pipeline).
-    Work that frees more than 64 MiB at once is trimmed as before. Leaves malloc alone (False)
+    back to the kernel after each forward pass and fault in again on the next: about a
+    thousand page faults per 200x88 perception frame (docs/benchmarks.md, bench_pipeline).
+    Work that frees more than 64 MiB at once is still trimmed. Leaves malloc alone (False)
     where the C library is not glibc or the operator set its tunables."""
     if any(name in os.environ for name in MALLOC_ENVIRONMENT):
         return False

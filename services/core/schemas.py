@@ -275,7 +275,7 @@ CAMERA_KINDS = ("auto", "corl2017", "pinhole")
 # Road paint a frame shows (services/simulator/paint.py): CARLA 0.8's or 0.9.5+'s Town01/Town02.
 PAINT_PROFILES = ("carla08", "carla09")
 DEFAULT_PAINT = "carla08"
-LEGACY_PAINT = "carla09"  # data written before paint profiles existed shows this paint
+LEGACY_PAINT = "carla09"  # the paint of a dataset whose file names none
 
 
 def check_paint(name: str) -> str:

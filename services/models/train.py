@@ -155,7 +155,7 @@ def batches(n: int, batch_size: int, rng: np.random.Generator | None) -> Iterato
 
 def rgb_tensor(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
     """(N, H, W, 3) uint8 -> (N, 3, H, W) float in [0, 1], channels_last in memory (the permuted
-    view keeps the pixel layout): the small first convolution runs ~2x faster that way on CPU."""
+    view keeps the pixel layout): the small first convolution runs faster that way on CPU."""
     return torch.from_numpy(rgb).to(device).permute(0, 3, 1, 2).float().div_(255.0)
 
 
