@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from bench.harness import console
-from services.core.runtime import keep_freed_memory
+from services.runtime.process import keep_freed_memory
 
 
 def main() -> None:

@@ -9,9 +9,9 @@ import sys
 import time
 
 from services.core.bus import Bus, Subscription
-from services.core.runtime import keep_freed_memory
 from services.core.settings import Settings
 from services.core.topics import Delivery
+from services.runtime.process import keep_freed_memory
 
 
 def main() -> None:

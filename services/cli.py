@@ -60,9 +60,9 @@ def up(
     ] = None,
 ) -> None:
     """Run the router and every service on this machine until Ctrl-C."""
-    from services.core.runtime import shutdown_event
     from services.launcher import StartupError, Supervisor
     from services.processes import by_name
+    from services.runtime.process import shutdown_event
 
     settings = load_settings()
     try:
@@ -132,7 +132,7 @@ def tap(
 ) -> None:
     """Print every slr message on matching keys; arrays by shape, dtype, min and max."""
     from services.core.bus import Bus
-    from services.core.runtime import shutdown_event
+    from services.runtime.process import shutdown_event
     from services.tap import describe
 
     settings = load_settings()
@@ -285,7 +285,7 @@ def record_command(
 ) -> None:
     """Record frames from a running simulator over the bus; a sequence gap is an error."""
     from services.core.bus import Bus
-    from services.core.runtime import shutdown_event
+    from services.runtime.process import shutdown_event
     from services.simulator.record import RecordError, record
 
     settings = load_settings()
@@ -508,9 +508,9 @@ def drive(
     speed: Annotated[float, typer.Option(help="m/s")] = 6.0,
 ) -> None:
     """Closed loop over Zenoh: the learned pipeline drives, then the expert; both measured."""
-    from services.core.runtime import shutdown_event
     from services.drive import DriveSpec, drive_expert, drive_learned
     from services.launcher import StartupError
+    from services.runtime.process import shutdown_event
     from services.simulator.weather import weather_by
 
     settings = load_settings()

@@ -10,9 +10,9 @@ import threading
 from collections.abc import Iterator
 
 from services.core.bus import Bus
-from services.core.runtime import configure_logging, shutdown_event
 from services.core.settings import Settings
 from services.health import HealthBeacon, start_beacon
+from services.runtime.process import configure_logging, shutdown_event
 
 
 def announce(bus: Bus, service: str) -> HealthBeacon | None:

@@ -12,12 +12,12 @@ import torch
 import zenoh
 
 from services.core.bus import Bus, Publisher
-from services.core.runtime import keep_freed_memory
 from services.core.schemas import DecodeError, RemapCommand, RemapReply
 from services.core.settings import Settings
 from services.core.topics import REMAP, Topic
 from services.models.checkpoint import Checkpoint, CheckpointError
 from services.models.store import ModelStore
+from services.runtime.process import keep_freed_memory
 from services.runtime.service import Service, run_service
 
 

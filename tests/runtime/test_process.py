@@ -6,13 +6,13 @@ import sys
 
 import pytest
 
-from services.core.runtime import MALLOC_ENVIRONMENT, keep_freed_memory
+from services.runtime.process import MALLOC_ENVIRONMENT, keep_freed_memory
 from tests.conftest import REPO
 
 # one perception forward pass in a fresh process, counting the page faults of the later passes
 FORWARDS = """
 import resource, sys, torch
-from services.core.runtime import keep_freed_memory
+from services.runtime.process import keep_freed_memory
 from services.models.perception import PerceptionConfig, PerceptionNet
 if sys.argv[1] == "tuned" and not keep_freed_memory():
     sys.exit("glibc's malloc is not here, or its tunables are set")
