@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 from fastapi import Depends, HTTPException, Request, status
@@ -17,13 +17,16 @@ from services.core.labels import RemappingTable
 from services.core.settings import Settings
 from services.core.topics import CHUNK
 
+if TYPE_CHECKING:
+    from services.core.bus import Bus
+
 
 @dataclass
 class AnalysisState:
     settings: Settings
     store: Store
     runner: JobRunner
-    bus: Any | None = None  # services.core.bus.Bus
+    bus: Bus | None = None
     samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
     def remapping_samples(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -42,7 +45,7 @@ def analysis_state(request: Request) -> AnalysisState:
 State = Annotated[AnalysisState, Depends(analysis_state)]
 
 
-def require_bus(state: AnalysisState) -> Any:
+def require_bus(state: AnalysisState) -> Bus:
     if state.bus is None:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "not connected to the bus")
     return state.bus
