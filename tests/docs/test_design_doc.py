@@ -7,17 +7,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from services.analysis.routes import (
-    comparisons,
-    datasets,
-    health,
-    labels,
-    pipeline,
-    remappings,
-    studies,
-)
+from fastapi.routing import APIRoute
+
+from services.analysis.app import create_app
 from services.cli import app as cli_app
 from services.core.labels import CARLA_LABELS, PAPER
+from services.core.settings import Settings
 
 REPO = Path(__file__).resolve().parents[2]
 DESIGN = REPO / "docs" / "design.md"
@@ -77,15 +72,18 @@ def test_the_labels_table_is_the_code_s() -> None:
     assert table == code
 
 
-def test_the_rest_table_names_every_route() -> None:
+def test_the_rest_table_names_every_route(tmp_path) -> None:
     text = DESIGN.read_text()
     section = text[text.index("### 3.3 REST") : text.index("### 3.4 CLI")]
     mentioned = set()
     for methods, path in re.findall(r"`((?:[A-Z]+\\?\|?)+) (/[^` ]*)", section):
         for method in methods.replace("\\", "").split("|"):
             mentioned.add((method, re.sub(r"\{\w+\}", "{}", path)))
-    modules = (comparisons, datasets, health, labels, pipeline, remappings, studies)
-    for route in [route for module in modules for route in module.router.routes]:
+    app = create_app(Settings(data_dir=tmp_path))
+    documentation = ("/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc")
+    for route in app.routes:
+        if not isinstance(route, APIRoute) or route.path in documentation:
+            continue
         for method in route.methods - {"HEAD", "OPTIONS"}:
             path = re.sub(r"\{\w+\}", "{}", route.path)
             assert (method, path) in mentioned, f"{method} {route.path} not in design.md"
