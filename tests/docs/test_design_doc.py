@@ -7,8 +7,6 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from fastapi.routing import APIRoute
-
 from services.analysis.app import create_app
 from services.cli import app as cli_app
 from services.core.labels import CARLA_LABELS, PAPER
@@ -79,14 +77,15 @@ def test_the_rest_table_names_every_route(tmp_path) -> None:
     for methods, path in re.findall(r"`((?:[A-Z]+\\?\|?)+) (/[^` ]*)", section):
         for method in methods.replace("\\", "").split("|"):
             mentioned.add((method, re.sub(r"\{\w+\}", "{}", path)))
-    app = create_app(Settings(data_dir=tmp_path))
-    documentation = ("/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc")
-    for route in app.routes:
-        if not isinstance(route, APIRoute) or route.path in documentation:
-            continue
-        for method in route.methods - {"HEAD", "OPTIONS"}:
-            path = re.sub(r"\{\w+\}", "{}", route.path)
-            assert (method, path) in mentioned, f"{method} {route.path} not in design.md"
+    paths = create_app(Settings(data_dir=tmp_path)).openapi()["paths"]
+    served = {
+        (method.upper(), re.sub(r"\{\w+\}", "{}", path))
+        for path, operations in paths.items()
+        for method in operations
+    }
+    assert len(served) > 10
+    missing = sorted(served - mentioned)
+    assert not missing, f"routes not in design.md: {missing}"
 
 
 def test_the_cli_table_names_every_command() -> None:
