@@ -95,6 +95,19 @@ class JobPublic(BaseModel):
     updated: str
 
 
+class ModelPublic(BaseModel):
+    """A model in the cache: what trained it and how well it did."""
+
+    id: str
+    kind: str
+    labels: str  # the label set (remapping) it reads or predicts
+    dataset: str  # content id of its training data
+    dataset_path: str
+    seed: int | None
+    metrics: dict
+    created: str
+
+
 class ComparisonRequest(BaseModel):
     """Table II for one remapping table, as POST /comparisons takes it and `slr compare`
     builds it."""

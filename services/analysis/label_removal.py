@@ -101,29 +101,34 @@ def batches(n: int, size: int) -> Iterator[slice]:
         yield slice(start, min(n, start + size))
 
 
-@torch.no_grad()
-def label_removal(
+def camouflage_targets(labels: LabelSet, camouflage: dict[str, str] | None) -> list[int | None]:
+    """For each label id, the id its pixels fold into (None: zeroed)."""
+    into: list[int | None] = [None] * len(labels)
+    for name, target in (camouflage or {}).items():
+        if name in labels and target in labels and target != name:
+            into[labels.by_name(name).id] = labels.by_name(target).id
+    return into
+
+
+@torch.inference_mode()
+def removal_errors(
     model: nn.Module,
     semantic: np.ndarray,  # (N, H, W) label ids in `labels`
     steer: np.ndarray,  # (N,)
     labels: LabelSet = CARLA_LABELS,
     camouflage: dict[str, str] | None = None,
     batch_size: int = 64,
-) -> RemovalResult:
-    """Zero each label's channel in turn (or fold it into `camouflage[label]`) over the data."""
+) -> np.ndarray:
+    """(K + 1, N) squared steering errors frame by frame: row 0 unperturbed, row 1 + c with
+    label c zeroed (or folded into `camouflage[label]`)."""
     model.eval()
     k = len(labels)
-    into = [None] * k
-    if camouflage is not None:
-        for name, target in camouflage.items():
-            if name in labels and target in labels and target != name:
-                into[labels.by_name(name).id] = labels.by_name(target).id
+    into = camouflage_targets(labels, camouflage)
     target = torch.from_numpy(np.asarray(steer, dtype=np.float32))
     ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
-    sq_base = torch.zeros(())
-    sq = torch.zeros(k)
     fig2 = isinstance(model, SteeringCNN)
     kernels = perturbation_kernels(model.layer(1), into) if fig2 else None
+    errors = []
     for part in batches(len(ids), batch_size):
         x = one_hot(ids[part], k)
         t = target[part]
@@ -133,14 +138,25 @@ def label_removal(
             out = perturbed_outputs(model, x, kernels).view(k + 1, n)
         else:
             out = model(torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])).view(k + 1, n)
-        err = (out - t[None]) ** 2
-        sq_base += err[0].sum()
-        sq += err[1:].sum(1)
-    n_total = len(ids)
-    baseline = float(sq_base / n_total)
+        errors.append((out - t[None]) ** 2)
+    return torch.cat(errors, dim=1).numpy()
+
+
+def label_removal(
+    model: nn.Module,
+    semantic: np.ndarray,
+    steer: np.ndarray,
+    labels: LabelSet = CARLA_LABELS,
+    camouflage: dict[str, str] | None = None,
+    batch_size: int = 64,
+) -> RemovalResult:
+    """One model's MSE increase per label over the data, largest first."""
+    errors = removal_errors(model, semantic, steer, labels, camouflage, batch_size)
+    mse = errors.mean(axis=1, dtype=np.float64)
+    baseline = float(mse[0])
     results = [
-        LabelResult(labels[c].name, float(sq[c] / n_total), float(sq[c] / n_total) - baseline)
-        for c in range(k)
+        LabelResult(labels[c].name, float(mse[1 + c]), float(mse[1 + c]) - baseline)
+        for c in range(len(labels))
     ]
     results.sort(key=lambda r: r.increase, reverse=True)
     return RemovalResult(baseline, results)

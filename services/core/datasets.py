@@ -11,6 +11,7 @@ without it shows `carla09`; empty: unknown),
 
 from __future__ import annotations
 
+import hashlib
 import json
 import platform
 import time
@@ -43,10 +44,38 @@ FRAME_COLUMNS: dict[str, tuple[str, Any]] = {
 SCALARS: dict[str, Any] = dict(FRAME_COLUMNS.values())
 TEXT = h5py.string_dtype("utf-8")
 CHUNK_FRAMES = 16
+CONTENT_ATTRS = ("camera", "paint", "label_set", "has_semantic")  # what frames mean
+
+
+def content_id(f: h5py.File) -> str:
+    """A hash of a dataset's frames and of the attributes that give them meaning (not of when
+    or by what command it was made): two files with the same id train the same models."""
+    digest = hashlib.blake2b(digest_size=12)
+    for key in CONTENT_ATTRS:
+        digest.update(f"{key}={f.attrs.get(key, '')};".encode())
+    for name in sorted(f):
+        data = f[name]
+        digest.update(f"{name}:{data.dtype}:{data.shape};".encode())
+        for start in range(0, data.shape[0], 256):
+            block = data[start : start + 256]
+            if block.dtype == object:  # variable-length strings: hash the text, not pointers
+                digest.update("\0".join(map(str, block)).encode())
+            else:
+                digest.update(np.ascontiguousarray(block).tobytes())
+    return digest.hexdigest()
 
 
 class DatasetError(ValueError):
     """A dataset file that slr cannot use; the message says which file and why."""
+
+
+def source_version(*folders: Path) -> str:
+    """A hash of the Python sources in `folders`: which code made a cached file."""
+    digest = hashlib.blake2b(digest_size=8)
+    for folder in folders:
+        for path in sorted(folder.glob("*.py")):
+            digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()
 
 
 def versions() -> dict[str, str]:
@@ -179,6 +208,7 @@ class DatasetWriter:
         if self.file.id.valid:
             self.flush()
             self.file.attrs["frames"] = self.count
+            self.file.attrs["content_id"] = content_id(self.file)
             self.file.close()
             self.partial.replace(self.path)
 
@@ -235,6 +265,11 @@ class Dataset:
     def attrs(self) -> dict[str, Any]:
         return dict(self.file.attrs)
 
+    @property
+    def content_id(self) -> str:
+        """The id written when the file was closed, or computed now for a file without one."""
+        return str(self.file.attrs.get("content_id") or content_id(self.file))
+
     def column(self, name: str) -> np.ndarray:
         data = self.file[name][:]
         return data.astype(str) if name in ("town", "split") else data
@@ -249,6 +284,7 @@ class Dataset:
             "has_semantic": self.has_semantic,
             "source": str(attrs.get("source", "")),
             "seed": int(attrs["seed"]) if "seed" in attrs else None,
+            "content_id": self.content_id,
         }
         if len(self):
             out["towns"] = sorted({str(t) for t in self.column("town")})

@@ -27,6 +27,7 @@ from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 
 MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
+EVAL_BATCH = 256  # no gradients kept: evaluation takes larger batches than training
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,10 @@ def seed_everything(seed: int) -> None:
     np.random.seed(seed)
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
+    # every new tensor is written before it is read here: filling it with NaN first (the
+    # deterministic mode's default, a guard for kernels that read uninitialised memory)
+    # costs a sixth of a perception training step
+    torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 def code_version() -> str:
@@ -177,12 +182,30 @@ class Context:
     height: int
     width: int
     latent_dim: int  # of a perception model trained here
-    batch_size: int
     encoder: PerceptionNet | None  # the trained perception model whose latents control reads
 
     @property
     def classes(self) -> int:
         return len(self.remapping.target_labels)
+
+    @classmethod
+    def of(
+        cls,
+        device: torch.device,
+        remapping: RemappingTable,
+        split: Split,
+        latent_dim: int = 64,
+        perception: Checkpoint | None = None,
+    ) -> Context:
+        return cls(
+            device=device,
+            remapping=remapping,
+            lut=torch.from_numpy(remapping.lut.astype(np.int64)).to(device),
+            height=split.rgb.shape[1],
+            width=split.rgb.shape[2],
+            latent_dim=latent_dim,
+            encoder=perception.model.to(device) if perception is not None else None,
+        )
 
 
 Rows = np.ndarray  # row indices of a batch within its split
@@ -234,7 +257,7 @@ def semantic_inputs(context: Context, split: Split) -> ByRow:
 
 def latent_inputs(context: Context, split: Split) -> ByRow:
     """The perception encoder's latents, computed once for the whole split."""
-    latents = encode_all(context.encoder, split, context.device, context.batch_size)
+    latents = encode_all(context.encoder, split, context.device)
     return lambda rows: latents[rows]
 
 
@@ -257,25 +280,23 @@ def reconstruction_loss(
     return F.cross_entropy(logits, target)
 
 
-@torch.no_grad()
-def encode_all(
-    model: PerceptionNet, split: Split, device: torch.device, batch_size: int
-) -> torch.Tensor:
+@torch.inference_mode()
+def encode_all(model: PerceptionNet, split: Split, device: torch.device) -> torch.Tensor:
     """The latent of every frame of a split, dropout off."""
     model.eval()
     out = [
         model.encode(rgb_tensor(split.rgb[rows], device))
-        for rows in batches(len(split), batch_size, None)
+        for rows in batches(len(split), EVAL_BATCH, None)
     ]
     return torch.cat(out)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def segmentation_metrics(model: PerceptionNet, split: Split, context: Context) -> dict[str, Any]:
     """Pixel accuracy and per-class IoU of the reconstructed maps."""
     remapping, k = context.remapping, context.classes
     confusion = torch.zeros((k, k), dtype=torch.int64)
-    for rows in batches(len(split), context.batch_size, None):
+    for rows in batches(len(split), EVAL_BATCH, None):
         target = torch.from_numpy(remapping.apply(split.semantic[rows]).astype(np.int64))
         _, logits = model(rgb_tensor(split.rgb[rows], context.device))
         predicted = logits.argmax(1).cpu()
@@ -333,14 +354,14 @@ RECIPES: dict[str, Recipe] = {
 # ---------------------------------------------------------------- the loop
 
 
-@torch.no_grad()
-def evaluate(model: nn.Module, examples: Examples, batch_size: int) -> float:
+@torch.inference_mode()
+def evaluate(model: nn.Module, examples: Examples) -> float:
     """The mean loss over a split, dropout off."""
     model.eval()
     return (
         sum(
             float(examples.loss(model, rows)) * len(rows)
-            for rows in batches(examples.size, batch_size, None)
+            for rows in batches(examples.size, EVAL_BATCH, None)
         )
         / examples.size
     )
@@ -374,7 +395,7 @@ def fit(
             if on_progress is not None:
                 on_progress(epoch, k + 1, {"loss": float(loss.detach()), "steps": steps_per_epoch})
         history.train_loss.append(total / train.size)
-        val_loss = evaluate(model, val, config.batch_size)
+        val_loss = evaluate(model, val)
         history.val_loss.append(val_loss)
         if val_loss < best - 1e-9:
             best, best_state, waited = val_loss, copy.deepcopy(model.state_dict()), 0
@@ -430,6 +451,7 @@ def train(
     perception: Checkpoint | None = None,
     on_progress: Callable[[int, int, dict[str, float]], None] | None = None,
     latent_dim: int = 64,
+    extra_provenance: dict[str, Any] | None = None,
 ) -> tuple[Checkpoint, History]:
     """Train one model of `kind` on `data` and save it to `out`."""
     if kind not in KINDS:
@@ -447,23 +469,17 @@ def train(
     seed_everything(config.seed)
     train_split = load_split(data, "train", recipe.semantic, config.max_train)
     val_split = load_split(data, "val", recipe.semantic)
-    context = Context(
-        device=device,
-        remapping=remapping,
-        lut=torch.from_numpy(remapping.lut.astype(np.int64)).to(device),
-        height=train_split.rgb.shape[1],
-        width=train_split.rgb.shape[2],
-        latent_dim=latent_dim,
-        batch_size=config.batch_size,
-        encoder=perception.model.to(device) if recipe.perception else None,
+    context = Context.of(
+        device, remapping, train_split, latent_dim, perception if recipe.perception else None
     )
-    model = recipe.model(context).to(device)
+    # the convolutions run faster on CPU with channels last (the inputs come that way)
+    model = recipe.model(context).to(device, memory_format=torch.channels_last)
     train_examples = recipe.examples(context, train_split)
     val_examples = recipe.examples(context, val_split)
 
     history = fit(model, train_examples, val_examples, config, on_progress)
     metrics: dict[str, Any] = {
-        "train_loss": evaluate(model, train_examples, config.batch_size),  # the best weights
+        "train_loss": evaluate(model, train_examples),  # the best weights
         "val_loss": history.val_loss[history.best_epoch],
         "best_epoch": history.best_epoch,
         "samples_per_s": history.samples_per_s,
@@ -474,10 +490,11 @@ def train(
         has_test = len(split_indices(ds, "test")) > 0
     if has_test:
         test_examples = recipe.examples(context, load_split(data, "test", recipe.semantic))
-        metrics["test_loss"] = evaluate(model, test_examples, config.batch_size)
+        metrics["test_loss"] = evaluate(model, test_examples)
         metrics["test_frames"] = test_examples.size
     history.val_metrics = metrics
-    extra = {"perception": str(perception.path)} if perception is not None else None
+    extra = {"perception": str(perception.path)} if perception is not None else {}
+    extra |= extra_provenance or {}
     path = save_checkpoint(
         out,
         kind,
@@ -489,3 +506,24 @@ def train(
         metrics,
     )
     return load_checkpoint(path), history
+
+
+@torch.inference_mode()
+def squared_errors(
+    checkpoint: Checkpoint, data: str | Path, split: str, perception: Checkpoint | None = None
+) -> np.ndarray:
+    """(N,) squared steering error, frame by frame, of a steering or control model on a split
+    (a control model reads the latents of `perception`)."""
+    recipe = RECIPES[checkpoint.kind]
+    if recipe.criterion is not F.mse_loss:
+        raise ValueError(f"a {checkpoint.kind} model does not predict steering")
+    frames = load_split(data, split, recipe.semantic)
+    context = Context.of(torch.device("cpu"), checkpoint.remapping, frames, perception=perception)
+    examples = recipe.examples(context, frames)
+    model = checkpoint.model.eval()
+    return torch.cat(
+        [
+            (model(examples.inputs(rows)) - examples.targets(rows)) ** 2
+            for rows in batches(examples.size, EVAL_BATCH, None)
+        ]
+    ).numpy()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -10,7 +12,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from services.core.datasets import DatasetWriter
+from services.core.datasets import DatasetWriter, source_version
 from services.core.schemas import CollectSpec, Frame
 from services.simulator.props import Props
 from services.simulator.town import load_town
@@ -155,3 +157,27 @@ def write_dataset(
             frames_before += spec.frames
             episodes_before += spec.episodes
     return results
+
+
+def simulated_dataset(
+    specs: list[CollectSpec],
+    cache: Path,
+    *,
+    source: str,
+    split_rule: SplitRule = "",
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """The dataset `specs` simulate, from `cache` when the same specs were simulated by the
+    same code before (collection is deterministic from the spec), else written there now."""
+    key = json.dumps(
+        {
+            "specs": [spec.model_dump(mode="json") for spec in specs],
+            "split_rule": split_rule,
+            "code": source_version(Path(__file__).parent, Path(__file__).parents[1] / "core"),
+        },
+        sort_keys=True,
+    )
+    out = cache / f"{hashlib.blake2b(key.encode(), digest_size=10).hexdigest()}.h5"
+    if not out.exists():
+        write_dataset(specs, out, source=source, split_rule=split_rule, progress=progress)
+    return out

@@ -1,0 +1,109 @@
+"""Uncertainty for label rankings and paired comparisons: a seeded bootstrap over evaluation
+frames and training seeds (frames and seeds drawn with replacement, the same draw for every
+label, so labels stay comparable), percentile 95% intervals, rank ranges, and Kendall's tau
+between the seeds' rankings."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+from scipy.stats import kendalltau
+
+RESAMPLES = 1000
+CONFIDENCE = 0.95
+BOOTSTRAP_SEED = 0
+
+Statistic = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (seed rows, frame rows) -> (K,)
+
+
+def bootstrap(
+    statistic: Statistic,
+    seeds: int,
+    frames: int,
+    resamples: int = RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> np.ndarray:
+    """(resamples, K): `statistic` on `resamples` draws of seeds and frames with replacement.
+    With one seed only frames are drawn."""
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(resamples):
+        seed_rows = rng.integers(0, seeds, seeds)
+        frame_rows = rng.integers(0, frames, frames)
+        draws.append(statistic(seed_rows, frame_rows))
+    return np.asarray(draws)
+
+
+def interval(draws: np.ndarray) -> np.ndarray:
+    """(2, ...) percentile interval of bootstrap draws along axis 0."""
+    tail = (1 - CONFIDENCE) / 2 * 100
+    return np.percentile(draws, [tail, 100 - tail], axis=0)
+
+
+def ranks(values: np.ndarray) -> np.ndarray:
+    """1 for the largest value along the last axis."""
+    order = np.argsort(-values, axis=-1, kind="stable")
+    out = np.empty_like(order)
+    np.put_along_axis(out, order, np.arange(1, values.shape[-1] + 1), axis=-1)
+    return out
+
+
+def mean_kendall_tau(per_seed: np.ndarray) -> float | None:
+    """Mean Kendall's tau over every pair of seeds' values (S, K); None with one seed."""
+    taus = [kendalltau(a, b).statistic for a, b in combinations(per_seed, 2)]
+    return float(np.mean(taus)) if taus else None
+
+
+def ranked_rows(
+    names: Sequence[str],
+    estimate: np.ndarray,  # (K,)
+    draws: np.ndarray,  # (resamples, K)
+    value: str,
+    important: np.ndarray,  # (K,) bool
+    extra: dict[str, np.ndarray] | None = None,
+) -> list[dict[str, Any]]:
+    """One row per label, best first: the estimate, its interval, its rank and rank range."""
+    lo, hi = interval(draws)
+    rank_lo, rank_hi = interval(ranks(draws))
+    point_ranks = ranks(estimate)
+    rows = [
+        {
+            "label": names[k],
+            value: float(estimate[k]),
+            f"{value}_ci": [float(lo[k]), float(hi[k])],
+            "rank": int(point_ranks[k]),
+            "rank_range": [int(np.floor(rank_lo[k])), int(np.ceil(rank_hi[k]))],
+            "important": bool(important[k]),
+            **{key: float(column[k]) for key, column in (extra or {}).items()},
+        }
+        for k in range(len(names))
+    ]
+    return sorted(rows, key=lambda r: r["rank"])
+
+
+def paired_difference(
+    treated: np.ndarray, control: np.ndarray, by_frame: bool, resamples: int = RESAMPLES
+) -> dict[str, Any]:
+    """Mean of treated minus control, paired, with a 95% interval. `by_frame`: the arrays are
+    (seeds, frames) of per-frame values and both seeds and frames are drawn; otherwise they are
+    (seeds,) and seeds are drawn (no interval from one seed)."""
+    treated, control = np.asarray(treated, float), np.asarray(control, float)
+    difference = treated - control
+    estimate = float(difference.mean())
+    seeds = difference.shape[0]
+    if by_frame:
+        draws = bootstrap(
+            lambda s, f: np.array([difference[s][:, f].mean()]),
+            seeds,
+            difference.shape[1],
+            resamples,
+        )[:, 0]
+    elif seeds > 1:
+        draws = bootstrap(lambda s, f: np.array([difference[s].mean()]), seeds, 1, resamples)[:, 0]
+    else:
+        return {"difference": estimate, "ci": None}
+    lo, hi = interval(draws)
+    return {"difference": estimate, "ci": [float(lo), float(hi)]}

@@ -1,0 +1,248 @@
+"""The model cache: every model a study, comparison or reproduction trains is filed under an id
+that hashes everything that determines its weights (kind, label set, the training data's
+content id, training settings and seed, the perception model a control model reads, and the
+training code itself), so any later study that needs the same model loads it instead.
+
+Missing models train in worker processes, one torch thread each, when there are several to
+train: on a small CPU two single-threaded trainings get more done than one with two threads."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import queue
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import safetensors
+
+from services.core.datasets import Dataset, source_version
+from services.core.labels import IDENTITY, RemappingTable
+from services.models.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+
+Progress = Callable[[float, str], None]
+TRAINING_CODE = (Path(__file__).parent, Path(__file__).parents[1] / "core")  # data to weights
+CONTEXT = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One model to train: what `services.models.train.train` is called with."""
+
+    kind: str
+    data: Path
+    config: Any  # TrainConfig; typed loosely so this module imports no torch training code
+    remapping: RemappingTable = IDENTITY
+    perception: TrainJob | None = None  # the model whose latents a control model reads
+    latent_dim: int = 64
+
+    def key(self, dataset_id: str, code: str) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "dataset": dataset_id,
+            "labels": {"name": self.remapping.name, "mapping": self.remapping.as_dict()},
+            "train": asdict(self.config),
+            "latent_dim": self.latent_dim,
+            "code": code,
+        }
+
+    @property
+    def describe(self) -> str:
+        return f"{self.kind} ({self.remapping.name}, seed {self.config.seed})"
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    """A cached model as `GET /models` and `slr models ls` show it."""
+
+    id: str
+    kind: str
+    labels: str
+    dataset: str  # content id of the training data
+    dataset_path: str
+    seed: int | None
+    metrics: dict[str, Any]
+    created: str
+    path: Path
+
+    def public(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if k != "path"}
+
+
+class ModelCache:
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.code = source_version(*TRAINING_CODE)
+        self._dataset_ids: dict[Path, str] = {}
+
+    @classmethod
+    def default(cls, data_dir: Path) -> ModelCache:
+        return cls(data_dir / "cache" / "models")
+
+    def dataset_id(self, data: Path) -> str:
+        if data not in self._dataset_ids:
+            with Dataset(data) as ds:
+                self._dataset_ids[data] = ds.content_id
+        return self._dataset_ids[data]
+
+    def model_id(self, job: TrainJob) -> str:
+        key = job.key(self.dataset_id(job.data), self.code)
+        if job.perception is not None:
+            key["perception"] = self.model_id(job.perception)
+        text = json.dumps(key, sort_keys=True, default=str)
+        return hashlib.blake2b(text.encode(), digest_size=10).hexdigest()
+
+    def path(self, model_id: str) -> Path:
+        return self.root / f"{model_id}.safetensors"
+
+    def has(self, job: TrainJob) -> bool:
+        return self.path(self.model_id(job)).exists()
+
+    def fetch(self, job: TrainJob, on_progress: Progress | None = None) -> Checkpoint:
+        """The job's model: from the cache, or trained now (its perception model first)."""
+        path = self.path(self.model_id(job))
+        if path.exists():
+            return load_checkpoint(path)
+        from services.models.train import train  # torch training code, only when training
+
+        report = on_progress or (lambda fraction, what: None)
+        perception = None
+        if job.perception is not None:  # the first half of this job's progress
+            perception = self.fetch(job.perception, lambda p, what: report(p / 2, what))
+            report = (lambda outer: lambda p, what: outer(0.5 + p / 2, what))(report)
+        epochs = job.config.epochs
+
+        def on_epoch(epoch: int, step: int, info: dict) -> None:
+            report((epoch + step / info["steps"]) / epochs, job.describe)
+
+        checkpoint, _ = train(
+            job.kind,
+            job.data,
+            path,
+            job.config,
+            remapping=job.remapping,
+            perception=perception,
+            on_progress=on_epoch,
+            latent_dim=job.latent_dim,
+            extra_provenance={
+                "model_id": path.stem,
+                "dataset_id": self.dataset_id(job.data),
+                "training_code": self.code,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            },
+        )
+        return checkpoint
+
+    def ensure(self, jobs: list[TrainJob], progress: Progress, workers: int = 0) -> int:
+        """Train every job's model that is not cached yet; returns how many were trained.
+        `workers`: processes to train in (0: one per CPU core)."""
+        missing: dict[str, TrainJob] = {}
+        for job in jobs:
+            model_id = self.model_id(job)
+            if not self.path(model_id).exists():
+                missing.setdefault(model_id, job)
+        # a model another missing job depends on trains in that job's worker, before it
+        needed_by_others = {
+            self.model_id(job.perception) for job in missing.values() if job.perception
+        }
+        todo = [job for model_id, job in missing.items() if model_id not in needed_by_others]
+        if not todo:
+            return 0
+        workers = min(workers or os.cpu_count() or 1, len(todo))
+        if workers == 1:
+            for k, job in enumerate(todo):
+                self.fetch(job, lambda p, what, k=k: progress((k + p) / len(todo), what))
+        else:
+            self._train_in_workers(todo, progress, workers)
+        return len(missing)
+
+    def _train_in_workers(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+        updates = CONTEXT.Queue()
+        done = [0.0] * len(todo)
+        with ProcessPoolExecutor(
+            workers, mp_context=CONTEXT, initializer=start_worker, initargs=(updates,)
+        ) as pool:
+            running: dict[Future, int] = {
+                pool.submit(train_in_worker, str(self.root), job, k): k
+                for k, job in enumerate(todo)
+            }
+            while running:
+                finished, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    done[running.pop(future)] = 1.0
+                    future.result()  # a failed training fails the whole request, loudly
+                message = ""
+                while True:
+                    try:
+                        k, fraction, message = updates.get_nowait()
+                    except queue.Empty:
+                        break
+                    done[k] = max(done[k], fraction)
+                progress(sum(done) / len(todo), message or f"training {len(todo)} models")
+
+    def entries(self) -> list[ModelEntry]:
+        out = []
+        for path in sorted(self.root.glob("*.safetensors")):
+            try:
+                out.append(self.entry(path.stem))
+            except CheckpointError:
+                continue  # a file that is not a readable checkpoint is no cache entry
+        return sorted(out, key=lambda e: e.created, reverse=True)
+
+    def entry(self, model_id: str) -> ModelEntry:
+        path = self.path(model_id)
+        if not model_id.isalnum() or not path.exists():
+            raise CheckpointError(f"no cached model {model_id!r}")
+        try:
+            with safetensors.safe_open(str(path), "pt") as f:
+                metadata = f.metadata() or {}
+            provenance = json.loads(metadata.get("provenance", "{}"))
+            metrics = json.loads(metadata.get("metrics", "{}"))
+            labels = json.loads(metadata.get("remapping", "{}")).get("name", "")
+        except Exception as err:  # safetensors raises its own error types for bad files
+            raise CheckpointError(f"{path} is not a readable checkpoint ({err})") from None
+        seed = provenance.get("train_config", {}).get("seed")
+        return ModelEntry(
+            id=model_id,
+            kind=metadata.get("kind", ""),
+            labels=labels,
+            dataset=provenance.get("dataset_id", ""),
+            dataset_path=provenance.get("dataset", ""),
+            seed=seed,
+            metrics=metrics,
+            created=provenance.get("created", ""),
+            path=path,
+        )
+
+    def remove(self, model_id: str) -> ModelEntry:
+        entry = self.entry(model_id)
+        entry.path.unlink()
+        return entry
+
+
+_updates: Any = None
+
+
+def start_worker(updates: Any) -> None:
+    """A training worker: one torch thread, freed memory kept for the next batch."""
+    global _updates
+    import torch
+
+    from services.runtime.process import keep_freed_memory
+
+    torch.set_num_threads(1)
+    keep_freed_memory()
+    _updates = updates
+
+
+def train_in_worker(root: str, job: TrainJob, k: int) -> str:
+    def report(fraction: float, what: str) -> None:
+        _updates.put((k, fraction, what))
+
+    return str(ModelCache(root).fetch(job, report).path)
