@@ -92,7 +92,8 @@ class LabelHeat:
 def heat_per_label(
     heat: np.ndarray, semantic: np.ndarray, labels: LabelSet = CARLA_LABELS
 ) -> list[LabelHeat]:
-    """Mean heat on each label's pixels and its share of all heat, ranked by mean heat."""
+    """Each label's share of all heat and the mean heat on its pixels, ranked by share: ranked
+    by mean heat, a label on a few hot pixels (Fences, 1% of the heat) would come first."""
     heat = np.asarray(heat, dtype=np.float64)
     total = heat.sum()
     out = []
@@ -103,5 +104,5 @@ def heat_per_label(
             continue
         mass = float(heat[mask].sum())
         out.append(LabelHeat(label.name, mass / count, mass / total if total > 0 else 0.0, count))
-    out.sort(key=lambda r: r.mean_heat, reverse=True)
+    out.sort(key=lambda r: r.share, reverse=True)
     return out

@@ -46,3 +46,16 @@ def test_heat_per_label_is_mean_heat_and_share():
     assert ranked[0].mean_heat == pytest.approx(0.5) and ranked[0].pixels == 8
     assert ranked[1].label == "None" and ranked[1].mean_heat == 0.0
     assert {r.label for r in ranked} <= set(CARLA_LABELS.names)
+
+
+def test_heat_per_label_ranks_by_share_not_by_mean_heat():
+    semantic = np.full((10, 10), CARLA_LABELS.by_name("Roads").id, np.uint8)
+    semantic[0, 0] = CARLA_LABELS.by_name("Fences").id  # one hot pixel of a rare label
+    heat = np.full((10, 10), 0.1)
+    heat[0, 0] = 1.0
+    ranked = heat_per_label(heat, semantic)
+    assert [r.label for r in ranked] == ["Roads", "Fences"]
+    roads, fences = ranked
+    assert fences.mean_heat > roads.mean_heat  # the old ranking would have put Fences first
+    assert fences.share == pytest.approx(1.0 / 10.9) and fences.pixels == 1
+    assert roads.share + fences.share == pytest.approx(1.0)
