@@ -45,6 +45,17 @@ def spec_errors() -> Iterator[None]:
         raise fail(str(err), 2) from None
 
 
+@contextlib.contextmanager
+def dataset_errors() -> Iterator[None]:
+    """A dataset that cannot serve the work (no such split, no semantic maps) is bad input."""
+    from services.core.datasets import DatasetError
+
+    try:
+        yield
+    except DatasetError as err:
+        raise fail(str(err), 2) from None
+
+
 def load_settings() -> Settings:
     try:
         return Settings()
@@ -597,9 +608,14 @@ def study(
     out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
         "study"
     ),
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
+    seeds: Annotated[
+        int | None, typer.Option(help="training seeds (default: the preset's)")
+    ] = None,
+    split: Annotated[str, typer.Option(help="frames measured on: test or val")] = "test",
 ) -> None:
-    """Run one sensitivity study in this process; prints the labels ranked."""
+    """Run one sensitivity study in this process (models from the cache, trained when
+    missing); prints the labels ranked with their 95% intervals."""
     import json
 
     from services.analysis.api import StudyRequest
@@ -611,20 +627,36 @@ def study(
         raise fail(f"no dataset at {data}", 2)
     study_kind, perturbation = STUDY_KINDS[kind]
     with spec_errors():
-        request = StudyRequest(kind=study_kind, perturbation=perturbation, preset=preset, seed=seed)
-    result = with_percent_bar(kind, lambda progress: run_study(request, data, out, progress))
+        request = StudyRequest(
+            kind=study_kind,
+            perturbation=perturbation,
+            preset=preset,
+            seed=seed,
+            seeds=seeds,
+            split=split,
+        )
+    settings = load_settings()
+    with dataset_errors():
+        result = with_percent_bar(
+            kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
+        )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    table = Table(title=f"{kind}, preset {preset}")
-    if request.kind == "label_removal":
-        for column in ("label", "MSE", "increase"):
-            table.add_column(column)
-        for row in result["labels"]:
-            table.add_row(row["label"], f"{row['mse']:.3e}", f"{row['increase']:+.3e}")
-    else:
-        for column in ("label", "mean heat", "share"):
-            table.add_column(column)
-        for row in result["labels"]:
-            table.add_row(row["label"], f"{row['mean_heat']:.3g}", f"{row['share']:.1%}")
+    value, spec = ("increase", "+.3e") if request.kind == "label_removal" else ("share", ".1%")
+    table = Table(
+        title=f"{kind}, preset {preset}, seeds {result['seeds']}, {result['split']} split "
+        f"({result['trained']} models trained)"
+    )
+    for column in ("rank (95% range)", "label", value, "95% interval", "important"):
+        table.add_column(column)
+    for row in result["labels"]:
+        lo, hi = row[f"{value}_ci"]
+        table.add_row(
+            f"{row['rank']} ({row['rank_range'][0]}-{row['rank_range'][1]})",
+            row["label"],
+            f"{row[value]:{spec}}",
+            f"[{lo:{spec}}, {hi:{spec}}]",
+            "yes" if row["important"] else "no",
+        )
     console.print(table)
     console.print(f"figure: {out / 'figure.png'}")
 
@@ -635,7 +667,9 @@ def compare(
         str, typer.Option(help="label table to compare with all labels")
     ] = "paper",
     preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
-    seeds: Annotated[int, typer.Option(help="seeds to average")] = 1,
+    seeds: Annotated[
+        int | None, typer.Option(help="training seeds to average (default: the preset's)")
+    ] = None,
     data: Annotated[Path | None, typer.Option(help="CoRL2017-split dataset")] = None,
     out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
         "comparison"
@@ -655,11 +689,16 @@ def compare(
         raise fail(f"no dataset at {data}", 2)
     with spec_errors():
         request = ComparisonRequest(remapping=remapping, preset=preset, seeds=seeds)
-    result = with_percent_bar(
-        "Table II", lambda progress: run_comparison(request, table_, data, out, progress)
-    )
+    settings = load_settings()
+    with dataset_errors():
+        result = with_percent_bar(
+            "Table II",
+            lambda progress: run_comparison(
+                request, table_, data, out, progress, settings.data_dir
+            ),
+        )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    table = Table(title=f"Table II: all labels vs {remapping} ({preset}, {seeds} seed(s))")
+    table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result['seeds']})")
     for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane"):
         table.add_column(column)
     for row in result["rows"]:
@@ -670,6 +709,10 @@ def compare(
             f"{row['closed_loop']['time_in_lane']:.0%}",
         )
     console.print(table)
+    for d in result["differences"]:
+        console.print(
+            f"{d['metric']}: remapped - all labels {d['difference']:+.3g}: {d['verdict']}"
+        )
     console.print(f"figure: {out / 'figure.png'}")
 
 
@@ -679,21 +722,73 @@ def reproduce_command(
     out: Annotated[Path, typer.Option(help="folder for report.md, results.json, figures")] = Path(
         "reproduction"
     ),
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
+    seeds: Annotated[
+        int | None, typer.Option(help="training seeds (default: the preset's)", min=1, max=10)
+    ] = None,
 ) -> None:
-    """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop."""
+    """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop,
+    over several training seeds with 95% intervals."""
     from services.analysis.presets import PRESETS
     from services.analysis.reproduce import reproduce
 
     if preset not in PRESETS:
         raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
+    data_dir = load_settings().data_dir
     results = with_percent_bar(
-        f"reproducing ({preset})", lambda progress: reproduce(preset, out, seed, progress)
+        f"reproducing ({preset})",
+        lambda progress: reproduce(preset, out, data_dir, seed, seeds, progress),
     )
     console.print(
         f"wrote {out / 'report.md'} and {out / 'results.json'} in "
         f"{results['timings_s']['total']:.0f} s"
     )
+
+
+models_app = typer.Typer(help="The model cache: every model a study or comparison trained.")
+app.add_typer(models_app, name="models")
+
+
+@models_app.command("ls")
+def models_ls() -> None:
+    """List the cached models, newest first."""
+    from services.models.cache import ModelCache
+
+    table = Table(title="cached models")
+    for column in ("id", "kind", "labels", "seed", "dataset", "val loss", "created"):
+        table.add_column(column)
+    for entry in ModelCache.default(load_settings().data_dir).entries():
+        val = entry.metrics.get("val_loss")
+        table.add_row(
+            entry.id,
+            entry.kind,
+            entry.labels,
+            str(entry.seed),
+            entry.dataset,
+            "-" if val is None else f"{val:.3e}",
+            entry.created,
+        )
+    console.print(table)
+
+
+@models_app.command("rm")
+def models_rm(
+    model_ids: Annotated[list[str], typer.Argument(help="ids from `slr models ls`")],
+) -> None:
+    """Remove cached models (a later study trains them again)."""
+    from services.models.cache import ModelCache
+    from services.models.checkpoint import CheckpointError
+
+    cache = ModelCache.default(load_settings().data_dir)
+    unknown = []
+    for model_id in model_ids:
+        try:
+            entry = cache.remove(model_id)
+            console.print(f"removed {entry.id} ({entry.kind}, {entry.labels}, seed {entry.seed})")
+        except CheckpointError as err:
+            unknown.append(str(err))
+    if unknown:
+        raise fail("; ".join(unknown), 2)
 
 
 def main() -> None:

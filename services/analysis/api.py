@@ -50,6 +50,7 @@ class PipelineState(BaseModel):
 
 
 StudyKind = Literal["label_removal", "gradcam"]
+EvaluationSplit = Literal["test", "val"]
 
 
 class StudyRequest(BaseModel):
@@ -68,7 +69,13 @@ class StudyRequest(BaseModel):
         description="a stored dataset id; without it "
         "the preset's data is simulated in-process, deterministically",
     )
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, description="data seed and first training seed")
+    seeds: int | None = Field(
+        default=None, ge=1, le=10, description="training seeds (default: the preset's)"
+    )
+    split: EvaluationSplit = Field(
+        default="test", description="frames measured on: test (Town02, test weathers) or val"
+    )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
 
@@ -116,18 +123,13 @@ class ComparisonRequest(BaseModel):
 
     remapping: str = "paper"
     preset: PresetName = "smoke"
-    seeds: int = Field(default=1, description="training seeds to average, 1..10")
+    seeds: int | None = Field(
+        default=None, ge=1, le=10, description="training seeds to average (default: the preset's)"
+    )
     dataset: str | None = None
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, description="data seed and first training seed")
 
     known_preset = field_validator("preset", mode="before")(check_preset)
-
-    @field_validator("seeds")
-    @classmethod
-    def seeds_in_range(cls, seeds: int) -> int:
-        if not 1 <= seeds <= 10:
-            raise ValueError(f"expected seeds >= 1 and <= 10, got {seeds}")
-        return seeds
 
 
 class DatasetCreate(CollectSpec):

@@ -27,6 +27,9 @@ def work(
 ) -> None:
     """The worker process's body."""
     from services.core.schemas import JobEvent
+    from services.runtime.process import keep_freed_memory
+
+    keep_freed_memory()  # training and evaluation reuse their buffers instead of faulting
 
     store = Store(db_path)
     bus = publisher = None
@@ -91,10 +94,10 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
         mapping = fields.pop("mapping")
         comparison = ComparisonRequest.model_validate(fields)
         table = RemappingTable.from_mapping(comparison.remapping, mapping)
-        return run_comparison(comparison, table, data, workdir, report)
+        return run_comparison(comparison, table, data, workdir, report, data_dir)
     from services.analysis.studies import run_study
 
-    return run_study(StudyRequest.model_validate(fields), data, workdir, report)
+    return run_study(StudyRequest.model_validate(fields), data, workdir, report, data_dir)
 
 
 def dataset_path(data_dir: Path, dataset_id: str) -> Path:

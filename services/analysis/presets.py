@@ -17,13 +17,20 @@ class Preset:
     perception_epochs: int  # Table II's encoder-decoders
     control_epochs: int  # Table II's control on latents
     km: float  # Table II's closed-loop drive per model
+    seeds: int  # training seeds a ranking or comparison averages over
     collect_noise: float = 0.3  # fraction of episodes with steering noise
 
 
 PRESETS: dict[str, Preset] = {
-    "smoke": Preset(250, 50, study_epochs=3, perception_epochs=2, control_epochs=5, km=0.03),
-    "default": Preset(3000, 150, study_epochs=10, perception_epochs=8, control_epochs=30, km=1.0),
-    "paper": Preset(20000, 200, study_epochs=30, perception_epochs=30, control_epochs=60, km=5.0),
+    "smoke": Preset(
+        250, 50, study_epochs=3, perception_epochs=2, control_epochs=5, km=0.03, seeds=1
+    ),
+    "default": Preset(
+        3000, 150, study_epochs=10, perception_epochs=8, control_epochs=30, km=1.0, seeds=3
+    ),
+    "paper": Preset(
+        20000, 200, study_epochs=30, perception_epochs=30, control_epochs=60, km=5.0, seeds=5
+    ),
 }
 
 
@@ -31,3 +38,9 @@ def check_preset(name: object) -> object:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     return name
+
+
+def training_seeds(first: int, count: int | None, preset: PresetName) -> list[int]:
+    """The training seeds of a study or comparison: `count` (default: the preset's) from
+    `first` on, so asking for more seeds keeps the ones already trained."""
+    return list(range(first, first + (count or PRESETS[preset].seeds)))

@@ -15,13 +15,15 @@ matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
 from services.analysis.api import ComparisonRequest, StudyRequest  # noqa: E402
-from services.analysis.comparisons import run_comparison, simulate_corl2017  # noqa: E402
+from services.analysis.comparisons import comparison_jobs, run_comparison  # noqa: E402
+from services.analysis.data import preset_data  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
-from services.analysis.presets import PresetName  # noqa: E402
-from services.analysis.studies import run_study  # noqa: E402
+from services.analysis.presets import PresetName, training_seeds  # noqa: E402
+from services.analysis.studies import run_study, study_jobs  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.labels import PAPER, RemappingTable  # noqa: E402
+from services.models.cache import ModelCache  # noqa: E402
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
@@ -36,77 +38,135 @@ def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples:
     remapping_figure([(r["rgb"], r["semantic"]) for r in rows], table, path)
 
 
-def reproduce(preset: PresetName, out: Path, seed: int = 0, progress=lambda p, m: None) -> dict:
+def reproduce(
+    preset: PresetName,
+    out: Path,
+    data_dir: Path,
+    seed: int = 0,
+    seeds: int | None = None,
+    progress=lambda p, m: None,
+) -> dict:
+    """Every study and Table II over the preset's seeds. All models train first, in one pool
+    of worker processes (the cores stay busy across studies); each study then takes its
+    models from the cache."""
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     started = time.monotonic()
 
-    def stage(name: str, share: tuple[float, float]):
-        lo, hi = share
-
-        def report(p: float, message: str) -> None:
-            progress(lo + (hi - lo) * p, f"{name}: {message}")
-
-        return report
-
-    t = time.monotonic()
-    data = simulate_corl2017(preset, seed, out / "data.h5", stage("data", (0.0, 0.08)))
-    timings["data"] = time.monotonic() - t
-    removal = StudyRequest(kind="label_removal", preset=preset, seed=seed)
-    results: dict[str, Any] = {"preset": preset, "seed": seed}
-    for name, request, share in (
-        ("label_removal", removal, (0.08, 0.2)),
-        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), (0.2, 0.32)),
-        ("gradcam", StudyRequest(kind="gradcam", preset=preset, seed=seed), (0.32, 0.42)),
-    ):
+    def timed(name: str, lo: float, hi: float, work):
         t = time.monotonic()
-        results[name] = run_study(request, data, out / name, stage(name, share))
+        value = work(lambda p, message: progress(lo + (hi - lo) * p, f"{name}: {message}"))
         timings[name] = time.monotonic() - t
-    # The same recipe and seed under CARLA 0.9.5+'s paint: what the paint does to the answer.
-    t = time.monotonic()
-    data_other = simulate_corl2017(
-        preset,
-        seed,
-        out / f"data_{OTHER_PAINT}.h5",
-        stage(f"{OTHER_PAINT} data", (0.42, 0.45)),
-        paint=OTHER_PAINT,
+        return value
+
+    data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, data_dir, p))
+    data_other = timed(
+        f"data_{OTHER_PAINT}",
+        0.03,
+        0.06,
+        lambda p: preset_data(preset, seed, data_dir, p, paint=OTHER_PAINT),
     )
-    results[f"label_removal_{OTHER_PAINT}"] = run_study(
-        removal,
-        data_other,
-        out / f"label_removal_{OTHER_PAINT}",
-        stage(f"label removal, {OTHER_PAINT} paint", (0.45, 0.55)),
-    )
+    removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
+    gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
+    comparison = ComparisonRequest(remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds)
+    # the longest trainings first, so the pool does not end on one of them alone
+    jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
+    jobs += study_jobs(removal, data) + study_jobs(removal, data_other)
+    jobs += study_jobs(gradcam, data)
+    cache = ModelCache.default(data_dir)
+    trained = timed("models", 0.06, 0.85, lambda p: cache.ensure(jobs, p))
+    results: dict[str, Any] = {
+        "preset": preset,
+        "seed": seed,
+        "seeds": training_seeds(seed, seeds, preset),
+        "models_trained": trained,
+    }
+    for name, request, dataset, lo in (
+        ("label_removal", removal, data, 0.85),
+        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.87),
+        ("gradcam", gradcam, data, 0.89),
+        (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.91),
+    ):
+        results[name] = timed(
+            name,
+            lo,
+            lo + 0.02,
+            lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, data_dir),
+        )
     results["paint_fidelity"] = fidelity(data_other, data, out / "paint_fidelity")
-    timings[f"label_removal_{OTHER_PAINT}"] = time.monotonic() - t
-    t = time.monotonic()
     remap_figure(data, out / "fig5_remapping.png")
-    results["table2"] = run_comparison(
-        ComparisonRequest(remapping=PAPER.name, preset=preset, seed=seed),
-        PAPER,
-        data,
-        out / "table2",
-        stage("table2", (0.55, 1.0)),
+    results["table2"] = timed(
+        "table2",
+        0.93,
+        1.0,
+        lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, data_dir),
     )
-    timings["table2"] = time.monotonic() - t
     timings["total"] = time.monotonic() - started
     results["timings_s"] = timings
     with Dataset(data) as ds:
-        results["data"] = ds.info() | {"path": str(data)}
+        results["data"] = ds.info()
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
     (out / "report.md").write_text(report(results))
     return results
 
 
+AGREEMENT_RULE = (
+    "a paper label agrees where it counts as important here (its 95% interval of the MSE "
+    "increase lies above zero) and its 95% rank range reaches the top four"
+)
+
+
+def fmt_ci(ci: list[float] | None, scale: float = 1.0, spec: str = ".2e") -> str:
+    return "-" if ci is None else f"[{ci[0] * scale:{spec}}, {ci[1] * scale:{spec}}]"
+
+
+def ranking_table(rows: list[dict[str, Any]], value: str, spec: str) -> list[str]:
+    lines = [
+        f"| rank (95% range) | label | {value} | 95% interval | important |",
+        "|---|---|---|---|---|",
+    ]
+    for row in rows:
+        lo, hi = row["rank_range"]
+        lines.append(
+            f"| {row['rank']} ({lo}-{hi}) | {row['label']} | {row[value]:{spec}} | "
+            f"{fmt_ci(row[f'{value}_ci'], spec=spec)} | {'yes' if row['important'] else 'no'} |"
+        )
+    return lines
+
+
+def paper_agreement(removal: dict[str, Any]) -> tuple[list[str], str]:
+    """Each of the paper's top four, label by label, and the verdict by AGREEMENT_RULE."""
+    by_label = {row["label"]: row for row in removal["labels"]}
+    lines = [
+        "| paper's rank | label | our rank (95% range) | increase, 95% interval | agrees |",
+        "|---|---|---|---|---|",
+    ]
+    agreeing = []
+    for k, label in enumerate(PAPER_TOP, 1):
+        row = by_label[label]
+        agrees = row["important"] and row["rank_range"][0] <= len(PAPER_TOP)
+        agreeing += [label] if agrees else []
+        lo, hi = row["rank_range"]
+        lines.append(
+            f"| {k} | {label} | {row['rank']} ({lo}-{hi}) | {fmt_ci(row['increase_ci'])} | "
+            f"{'yes' if agrees else 'no'} |"
+        )
+    if len(agreeing) == len(PAPER_TOP):
+        verdict = "All four of the paper's most important labels agree: this agrees with the paper."
+    else:
+        verdict = (
+            f"{len(agreeing)} of the paper's four agree ({', '.join(agreeing) or 'none'}): "
+            "this does not fully agree with the paper."
+        )
+    return lines, verdict
+
+
 def paint_section(r: dict[str, Any]) -> str:
     """Label removal's ranking under the default paint beside the same run under the other."""
-    other = {
-        x["label"]: (k + 1, x["increase"])
-        for k, x in enumerate(r[f"label_removal_{OTHER_PAINT}"]["labels"])
-    }
+    other = {x["label"]: x for x in r[f"label_removal_{OTHER_PAINT}"]["labels"]}
     paint = r["paint_fidelity"]["datasets"]
     lines = [
-        f"The same recipe and seed with CARLA 0.9.5+'s paint (one broken centre line): "
+        f"The same recipe and seeds with CARLA 0.9.5+'s paint (one broken centre line): "
         f"RoadLines are {paint[0]['share']['RoadLines']:.2%} of pixels there against "
         f"{paint[1]['share']['RoadLines']:.2%} under {r['data']['paint']} "
         f"([fidelity](paint_fidelity/fidelity.md)).",
@@ -114,55 +174,98 @@ def paint_section(r: dict[str, Any]) -> str:
         f"| label | rank, {r['data']['paint']} | increase | rank, {OTHER_PAINT} | increase |",
         "|---|---|---|---|---|",
     ]
-    for k, row in enumerate(r["label_removal"]["labels"]):
-        rank, increase = other[row["label"]]
+    for row in r["label_removal"]["labels"]:
+        there = other[row["label"]]
         lines.append(
-            f"| {row['label']} | {k + 1} | {row['increase']:+.2e} | {rank} | {increase:+.2e} |"
+            f"| {row['label']} | {row['rank']} ({row['rank_range'][0]}-{row['rank_range'][1]}) "
+            f"| {row['increase']:+.2e} | {there['rank']} "
+            f"({there['rank_range'][0]}-{there['rank_range'][1]}) | {there['increase']:+.2e} |"
         )
     return "\n".join(lines)
 
 
-def report(r: dict[str, Any]) -> str:
-    removal = [x["label"] for x in r["label_removal"]["labels"]]
-    top = removal[:4]
-    agree = sorted(set(top) & set(PAPER_TOP))
-    rows = {row["model"]: row for row in r["table2"]["rows"]}
-    base, remap = rows["all_labels"], rows["remapped"]
-    degrade = remap["test_mse"] / base["test_mse"] if base["test_mse"] else float("nan")
-    splits = r["data"].get("splits", {})
+def table2_section(t: dict[str, Any]) -> list[str]:
+    rows = {row["model"]: row for row in t["rows"]}
 
-    def mse_row(name: str, row: dict) -> str:
-        ours = " / ".join(f"{row[k] * 1e3:.2f}" for k in ("train_mse", "val_mse", "test_mse"))
+    def mse_row(name: str) -> str:
+        row = rows[name]
+
+        def cell(key: str) -> str:
+            std = row.get(f"{key}_std")
+            return f"{row[key] * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
+
         theirs = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[name])
         cl = row["closed_loop"]
         return (
-            f"| {name} | {ours} | {theirs} | {row['miou']:.2f} | "
-            f"{cl['time_in_lane']:.0%} | {cl['rms_lateral_m']:.2f} | "
-            f"{cl['lane_departures']:.0f} |"
+            f"| {name} | {' / '.join(cell(k) for k in ('train_mse', 'val_mse', 'test_mse'))} "
+            f"| {theirs} | {row['miou']:.2f} | {cl['time_in_lane']:.0%} | "
+            f"{cl['rms_lateral_m']:.2f} | {cl['lane_departures']:.1f} |"
         )
 
     lines = [
-        f"# slr reproduce — preset `{r['preset']}`, seed {r['seed']}",
+        f"Control MSE in 1e-3 (train / val / test, mean ± std over {len(t['seeds'])} seeds), "
+        "ours beside the paper's; perception mIoU; closed loop on Town02 (test weather).",
+        "",
+        "| model | ours | paper | mIoU | in lane | RMS lateral m | departures |",
+        "|---|---|---|---|---|---|---|",
+        mse_row("all_labels"),
+        mse_row("remapped"),
+        "",
+        "![table 2](table2/figure.png)",
+        "",
+        "Remapped minus all labels, paired by seed (the MSEs also by frame), with 95% bootstrap "
+        'intervals. The verdict is "no measurable degradation" only where the interval '
+        "includes zero and its worse end lies within the tolerance: 10% of the all-labels value "
+        "for an MSE, 5 points of time in lane, 0.1 m of RMS lateral error, 1 lane departure or "
+        "off-road event per drive.",
+        "",
+        "| metric | all labels | difference | 95% interval | verdict |",
+        "|---|---|---|---|---|",
+    ]
+    for d in t["differences"]:
+        lines.append(
+            f"| {d['metric']} | {d['all_labels']:.3g} | {d['difference']:+.3g} | "
+            f"{fmt_ci(d['ci'], spec='.3g')} | {d['verdict']} |"
+        )
+    return lines
+
+
+def report(r: dict[str, Any]) -> str:
+    removal = r["label_removal"]
+    agreement, verdict = paper_agreement(removal)
+    splits = r["data"].get("splits", {})
+    gradcam = r["gradcam"]
+    empty = gradcam["empty_maps"]
+    sanity = gradcam["sanity_check"]
+    tau = removal["kendall_tau"]
+    lines = [
+        f"# slr reproduce — preset `{r['preset']}`, seeds {', '.join(map(str, r['seeds']))}",
         "",
         f"Data: {r['data']['frames']} frames of the embedded simulator, CoRL2017 splits "
         f"({', '.join(f'{k} {v}' for k, v in splits.items())}); Town01 trains, Town02 tests. "
+        f"Studies measure on the {removal['split']} split. {r['models_trained']} models trained. "
         f"Took {r['timings_s']['total']:.0f} s "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in r['timings_s'].items() if k != 'total')}).",
         "",
+        "Every ranking is the mean over the training seeds, with a 95% interval from a "
+        "bootstrap over evaluation frames and seeds (1,000 resamples) and each label's 95% "
+        "rank range.",
+        "",
         "## Label removal (Fig. 4)",
         "",
-        f"Baseline steering MSE {r['label_removal']['baseline_mse']:.2e}. Ranking by MSE "
-        f"increase: {', '.join(removal)}.",
+        f"Baseline steering MSE {removal['baseline_mse']:.2e} "
+        f"{fmt_ci(removal['baseline_mse_ci'])}. Kendall's tau between the seeds' rankings: "
+        + (f"{tau:.2f}." if tau is not None else "one seed."),
+        "",
+        *ranking_table(removal["labels"], "increase", ".2e"),
         "",
         "![label removal](label_removal/figure.png)",
         "",
-        f"The paper finds {', '.join(PAPER_TOP)} most important. Our top four: "
-        f"{', '.join(top)}; in common: {', '.join(agree) or 'none'}. "
-        + (
-            "This agrees with the paper."
-            if len(agree) >= 2
-            else "This does not agree well with the paper at this preset."
-        ),
+        f"The paper finds {', '.join(PAPER_TOP)} most important. Rule: {AGREEMENT_RULE}.",
+        "",
+        *agreement,
+        "",
+        verdict,
         "",
         f"## Label removal under {OTHER_PAINT} paint",
         "",
@@ -172,16 +275,33 @@ def report(r: dict[str, Any]) -> str:
         "",
         "## Camouflage",
         "",
-        "Folding each label into its nearest look-alike instead of zeroing it: "
-        + ", ".join(f"{x['label']} {x['increase']:+.1e}" for x in r["camouflage"]["labels"])
-        + ".",
+        "Folding each label into its nearest look-alike instead of zeroing it:",
+        "",
+        *ranking_table(r["camouflage"]["labels"], "increase", ".2e"),
         "",
         "![camouflage](camouflage/figure.png)",
         "",
         "## Grad-CAM at layer 7 (Fig. 3)",
         "",
-        "Labels ranked by mean heat (|steer| target): "
-        + ", ".join(f"{x['label']} ({x['share']:.0%} of heat)" for x in r["gradcam"]["labels"][:6])
+        "Labels ranked by their share of the |steer| heat (mean heat per pixel would put rare "
+        "labels first: a label on 1% of the pixels with a little heat on each outranks the "
+        "road). Important: the label's share of heat exceeds its share of pixels (95% interval "
+        "of the difference above zero).",
+        "",
+        *ranking_table(gradcam["labels"], "share", ".1%"),
+        "",
+        "![grad-cam shares](gradcam/bars.png)",
+        "",
+        f"Empty maps (no heat left after Grad-CAM's ReLU), over {empty['frames']} frame-model "
+        f"pairs: |steer| {empty['magnitude']}, heat pushing right {empty['right']}, heat "
+        f"pushing left {empty['left']}. Sanity check against the same network with randomised "
+        f"weights: mean Spearman rank correlation {sanity['spearman']:.2f} over "
+        f"{sanity['frames']} frames, {'passes' if sanity['passes'] else 'FAILS'} "
+        f"({sanity['rule']}).",
+        "",
+        "The figure shows, per frame, the heat that pushes the steer right (the signed target's "
+        "positive part) and left (its negative part): "
+        + ", ".join(f"{p['why']} (steer {p['steer']:+.2f})" for p in gradcam["panels"])
         + ".",
         "",
         "![grad-cam](gradcam/figure.png)",
@@ -192,23 +312,12 @@ def report(r: dict[str, Any]) -> str:
         "",
         "## Table II",
         "",
-        "Control MSE in 1e-3 (train / val / test), ours beside the paper's; perception mIoU; "
-        "closed loop on Town02 (test weather 4).",
+        *table2_section(r["table2"]),
         "",
-        "| model | ours | paper | mIoU | in lane | RMS lateral m | departures |",
-        "|---|---|---|---|---|---|---|",
-        mse_row("all_labels", base),
-        mse_row("remapped", remap),
-        "",
-        "![table 2](table2/figure.png)",
-        "",
-        f"Remapped test MSE is {degrade:.2f}x the all-labels one. The paper's conclusion — "
-        "remapping does not degrade control — "
-        + ("holds here." if degrade <= 1.1 else "does not hold at this preset (ratio > 1.1).")
-        + " Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
+        "Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
         "are reported.",
         "",
         "Caveats: the data is our embedded simulator, not CARLA; small presets train small "
-        "models briefly, so rankings can move with the seed (run `--preset default`).",
+        "models briefly, so rankings move with the seed: read the intervals.",
     ]
     return "\n".join(lines) + "\n"

@@ -1,0 +1,56 @@
+"""A preset's data: Town01 (train and validation, training weathers) and Town02 (test, test
+weathers) in the CoRL2017 split, simulated once per preset, seed and paint and then taken from
+the dataset cache."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from services.analysis.presets import PRESETS, PresetName
+from services.core.datasets import Dataset, DatasetError
+from services.core.schemas import DEFAULT_PAINT
+from services.simulator.collect import corl2017_specs, simulated_dataset
+
+Progress = Callable[[float, str], None]
+
+
+def dataset_cache(data_dir: Path) -> Path:
+    return data_dir / "cache" / "datasets"
+
+
+def preset_data(
+    preset: PresetName,
+    seed: int,
+    data_dir: Path,
+    progress: Progress,
+    paint: str = DEFAULT_PAINT,
+) -> Path:
+    p = PRESETS[preset]
+    specs = corl2017_specs(
+        p.frames,
+        max(20, p.frames // 4),
+        seed,
+        episode_frames=p.episode_frames,
+        noise=p.collect_noise,
+        paint=paint,
+    )
+    return simulated_dataset(
+        specs,
+        dataset_cache(data_dir),
+        source=f"slr preset {preset}",
+        split_rule="corl2017",
+        progress=lambda done, total: progress(done / total, "simulating"),
+    )
+
+
+def require_split(data: Path, split: str) -> None:
+    """A clear error before any training when the frames to measure on are missing."""
+    with Dataset(data) as ds:
+        splits = set(ds.column("split")) - {""}
+    if split not in splits and not (split == "val" and not splits):
+        hint = " (a CoRL2017 dataset has Town02 frames for it; or ask for split 'val')"
+        raise DatasetError(
+            f"{data} has no {split!r} split; it has {', '.join(sorted(splits)) or 'none'}"
+            + (hint if split == "test" else "")
+        )
