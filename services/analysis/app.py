@@ -14,6 +14,7 @@ from services.analysis.routes import (
     datasets,
     health,
     labels,
+    models,
     pipeline,
     remappings,
     studies,
@@ -40,6 +41,6 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
     worker_settings = settings.model_dump(mode="json") if bus is not None else None
     runner = JobRunner(store, settings.data_dir, worker_settings)
     app.state.analysis = AnalysisState(settings, store, runner, bus)
-    for module in (health, labels, remappings, pipeline, datasets, studies, comparisons):
+    for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
         app.include_router(module.router)
     return app
