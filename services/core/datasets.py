@@ -208,7 +208,6 @@ class DatasetWriter:
         if self.file.id.valid:
             self.flush()
             self.file.attrs["frames"] = self.count
-            self.file.attrs["content_id"] = content_id(self.file)
             self.file.close()
             self.partial.replace(self.path)
 
@@ -267,8 +266,8 @@ class Dataset:
 
     @property
     def content_id(self) -> str:
-        """The id written when the file was closed, or computed now for a file without one."""
-        return str(self.file.attrs.get("content_id") or content_id(self.file))
+        """Hashed from the frames on each call (seconds for thousands of frames)."""
+        return content_id(self.file)
 
     def column(self, name: str) -> np.ndarray:
         data = self.file[name][:]
@@ -284,7 +283,6 @@ class Dataset:
             "has_semantic": self.has_semantic,
             "source": str(attrs.get("source", "")),
             "seed": int(attrs["seed"]) if "seed" in attrs else None,
-            "content_id": self.content_id,
         }
         if len(self):
             out["towns"] = sorted({str(t) for t in self.column("town")})
@@ -308,6 +306,18 @@ class Dataset:
             out[name] = f[name][i]
         out["town"] = f["town"][i].decode() if isinstance(f["town"][i], bytes) else f["town"][i]
         return out
+
+
+def require_split(data: Path, split: str) -> None:
+    """A clear error before any training when the frames to measure on are missing."""
+    with Dataset(data) as ds:
+        splits = set(ds.column("split")) - {""}
+    if split not in splits and not (split == "val" and not splits):
+        hint = " (a CoRL2017 dataset has Town02 frames for it; or ask for split 'val')"
+        raise DatasetError(
+            f"{data} has no {split!r} split; it has {', '.join(sorted(splits)) or 'none'}"
+            + (hint if split == "test" else "")
+        )
 
 
 class TorchFrames:

@@ -21,13 +21,26 @@ from pathlib import Path
 from typing import Any
 
 import safetensors
+import torch
 
 from services.core.datasets import Dataset, source_version
 from services.core.labels import IDENTITY, RemappingTable
-from services.models.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 
 Progress = Callable[[float, str], None]
-TRAINING_CODE = (Path(__file__).parent, Path(__file__).parents[1] / "core")  # data to weights
+PACKAGE = Path(__file__).parents[1]
+TRAINING_CODE = tuple(  # the code that turns data into weights
+    PACKAGE / name
+    for name in (
+        "models/train.py",
+        "models/checkpoint.py",
+        "models/steering_cnn.py",
+        "models/perception.py",
+        "models/control.py",
+        "core/datasets.py",
+        "core/labels.py",
+    )
+)
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
 
 
@@ -43,11 +56,14 @@ class TrainJob:
     latent_dim: int = 64
 
     def key(self, dataset_id: str, code: str) -> dict[str, Any]:
+        train = asdict(self.config)
+        if train["device"] == "auto":  # the device it resolves to here: weights differ by device
+            train["device"] = "cuda" if torch.cuda.is_available() else "cpu"
         return {
             "kind": self.kind,
             "dataset": dataset_id,
             "labels": {"name": self.remapping.name, "mapping": self.remapping.as_dict()},
-            "train": asdict(self.config),
+            "train": train,
             "latent_dim": self.latent_dim,
             "code": code,
         }
@@ -79,17 +95,28 @@ class ModelCache:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         self.code = source_version(*TRAINING_CODE)
-        self._dataset_ids: dict[Path, str] = {}
+        self.index = self.root / "datasets.json"  # content ids by path, size and mtime
 
     @classmethod
     def default(cls, data_dir: Path) -> ModelCache:
         return cls(data_dir / "cache" / "models")
 
     def dataset_id(self, data: Path) -> str:
-        if data not in self._dataset_ids:
-            with Dataset(data) as ds:
-                self._dataset_ids[data] = ds.content_id
-        return self._dataset_ids[data]
+        """The content id of a dataset file, hashed again whenever the file changed."""
+        stat = data.stat()
+        known = json.loads(self.index.read_text()) if self.index.exists() else {}
+        where = str(data.resolve())
+        seen = known.get(where, {})
+        if seen.get("size") == stat.st_size and seen.get("mtime_ns") == stat.st_mtime_ns:
+            return seen["id"]
+        with Dataset(data) as ds:
+            found = ds.content_id
+        known[where] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "id": found}
+        self.root.mkdir(parents=True, exist_ok=True)
+        partial = self.index.with_name(f"{self.index.name}.{os.getpid()}.partial")
+        partial.write_text(json.dumps(known, indent=1))
+        partial.replace(self.index)
+        return found
 
     def model_id(self, job: TrainJob) -> str:
         key = job.key(self.dataset_id(job.data), self.code)
@@ -139,28 +166,43 @@ class ModelCache:
         )
         return checkpoint
 
-    def ensure(self, jobs: list[TrainJob], progress: Progress, workers: int = 0) -> int:
-        """Train every job's model that is not cached yet; returns how many were trained.
-        `workers`: processes to train in (0: one per CPU core)."""
-        missing: dict[str, TrainJob] = {}
+    def missing(self, jobs: list[TrainJob]) -> dict[str, TrainJob]:
+        """Every model the jobs need that is not cached yet, their perception models too,
+        each once, by id."""
+        out: dict[str, TrainJob] = {}
         for job in jobs:
-            model_id = self.model_id(job)
-            if not self.path(model_id).exists():
-                missing.setdefault(model_id, job)
-        # a model another missing job depends on trains in that job's worker, before it
-        needed_by_others = {
-            self.model_id(job.perception) for job in missing.values() if job.perception
-        }
-        todo = [job for model_id, job in missing.items() if model_id not in needed_by_others]
-        if not todo:
-            return 0
-        workers = min(workers or os.cpu_count() or 1, len(todo))
-        if workers == 1:
+            while job is not None:
+                model_id = self.model_id(job)
+                if not self.path(model_id).exists():
+                    out.setdefault(model_id, job)
+                job = job.perception
+        return out
+
+    def ensure(self, jobs: list[TrainJob], progress: Progress, workers: int = 0) -> int:
+        """Train every model the jobs need that is not cached yet; returns how many trained.
+        Models another one reads train first, so each trains once. `workers`: processes to
+        train in (0: one per CPU core)."""
+        missing = self.missing(jobs)
+        # what another model reads trains in the first round, the model reading it after
+        first = [j for j in missing.values() if j.perception is None or self.has(j.perception)]
+        later = [j for j in missing.values() if j not in first]
+        rounds = [todo for todo in (first, later) if todo]
+        done = 0
+        for todo in rounds:
+            start, share = done / len(missing), len(todo) / len(missing)
+            self._train_round(
+                todo, lambda p, what, a=start, b=share: progress(a + b * p, what), workers
+            )
+            done += len(todo)
+        return len(missing)
+
+    def _train_round(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+        count = min(workers or os.cpu_count() or 1, len(todo))
+        if count == 1:  # in this process, with all its torch threads
             for k, job in enumerate(todo):
                 self.fetch(job, lambda p, what, k=k: progress((k + p) / len(todo), what))
         else:
-            self._train_in_workers(todo, progress, workers)
-        return len(missing)
+            self._train_in_workers(todo, progress, count)
 
     def _train_in_workers(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
         updates = CONTEXT.Queue()
@@ -202,6 +244,8 @@ class ModelCache:
         try:
             with safetensors.safe_open(str(path), "pt") as f:
                 metadata = f.metadata() or {}
+            if metadata.get("format") != FORMAT:
+                raise ValueError(f"format {metadata.get('format')!r}, not {FORMAT!r}")
             provenance = json.loads(metadata.get("provenance", "{}"))
             metrics = json.loads(metadata.get("metrics", "{}"))
             labels = json.loads(metadata.get("remapping", "{}")).get("name", "")
