@@ -620,6 +620,7 @@ def study(
 
     from services.analysis.api import StudyRequest
     from services.analysis.studies import run_study
+    from services.core.datasets import require_split
 
     if kind not in STUDY_KINDS:
         raise fail(f"unknown study {kind!r}; known: {', '.join(STUDY_KINDS)}", 2)
@@ -637,6 +638,8 @@ def study(
         )
     settings = load_settings()
     with dataset_errors():
+        if data is not None:  # refused before anything trains
+            require_split(data, request.split)
         result = with_percent_bar(
             kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
         )

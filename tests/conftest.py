@@ -33,6 +33,15 @@ def bus_env(endpoint: str, **extra: str) -> dict[str, str]:
     return env
 
 
+@pytest.fixture(autouse=True)
+def own_data_dir(tmp_path_factory, monkeypatch) -> Path:
+    """Each test's slr, and the commands it starts, keep their caches and stores in a folder
+    of their own, never in the user's data directory."""
+    path = tmp_path_factory.mktemp("slr-data")
+    monkeypatch.setenv("SLR_DATA_DIR", str(path))
+    return path
+
+
 @pytest.fixture
 def router_endpoint() -> Iterator[str]:
     """A real router (`python -m services.router`) on a free loopback port."""

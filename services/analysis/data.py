@@ -8,7 +8,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 from services.analysis.presets import PRESETS, PresetName
-from services.core.datasets import Dataset, DatasetError
 from services.core.schemas import DEFAULT_PAINT
 from services.simulator.collect import corl2017_specs, simulated_dataset
 
@@ -42,15 +41,3 @@ def preset_data(
         split_rule="corl2017",
         progress=lambda done, total: progress(done / total, "simulating"),
     )
-
-
-def require_split(data: Path, split: str) -> None:
-    """A clear error before any training when the frames to measure on are missing."""
-    with Dataset(data) as ds:
-        splits = set(ds.column("split")) - {""}
-    if split not in splits and not (split == "val" and not splits):
-        hint = " (a CoRL2017 dataset has Town02 frames for it; or ask for split 'val')"
-        raise DatasetError(
-            f"{data} has no {split!r} split; it has {', '.join(sorted(splits)) or 'none'}"
-            + (hint if split == "test" else "")
-        )

@@ -13,6 +13,7 @@ from fastapi.responses import FileResponse
 
 from services.analysis.jobs import JobRunner, artifacts, dataset_path
 from services.analysis.store import Store
+from services.core.datasets import DatasetError, require_split
 from services.core.labels import RemappingTable
 from services.core.settings import Settings
 from services.core.topics import CHUNK
@@ -65,11 +66,16 @@ def job_or_404(state: AnalysisState, job_id: str, kinds: tuple[str, ...], noun: 
     return job
 
 
-def stored_dataset(state: AnalysisState, dataset_id: str) -> Path:
-    """The file of a dataset recorded by POST /datasets; 404 when there is none."""
+def stored_dataset(state: AnalysisState, dataset_id: str, split: str) -> Path:
+    """The file of a dataset recorded by POST /datasets; 404 when there is none, 422 when it
+    lacks the split the work measures on."""
     path = dataset_path(state.settings.data_dir, dataset_id)
     if not CHUNK.match(dataset_id) or not path.exists():
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset with id {dataset_id!r}")
+    try:
+        require_split(path, split)
+    except DatasetError as err:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, str(err)) from None
     return path
 
 

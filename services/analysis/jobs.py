@@ -5,6 +5,8 @@ result to the SQLite store and, when the service has a bus, publishes slr.JobEve
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
 import traceback
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,7 @@ def work(
     from services.runtime.process import keep_freed_memory
 
     keep_freed_memory()  # training and evaluation reuse their buffers instead of faulting
+    os.setpgid(0, 0)  # a group of its own: stopping the job stops its training workers too
 
     store = Store(db_path)
     bus = publisher = None
@@ -149,9 +152,8 @@ class JobRunner:
         if table is not None:
             stored["mapping"] = table.as_dict()
         job_id = self.store.create_job(kind, stored)
-        process = CONTEXT.Process(
+        process = CONTEXT.Process(  # not a daemon: a job may train in worker processes of its own
             target=work,
-            daemon=True,
             args=(job_id, kind, stored, str(self.store.path), str(self.data_dir), self.settings),
         )
         process.start()
@@ -164,16 +166,26 @@ class JobRunner:
         if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
             return False
         if process is not None and process.is_alive():
-            process.terminate()
-            process.join(5)
+            stop(process)
         self.store.update_job(job_id, status=JobStatus.CANCELLED, message="cancelled on request")
         return True
 
     def shutdown(self) -> None:
         for job_id, process in self.processes.items():
             if process.is_alive():
-                process.terminate()
-                process.join(5)
+                stop(process)
                 self.store.update_job(
                     job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
                 )
+
+
+def stop(process: multiprocessing.process.BaseProcess) -> None:
+    """Terminate a job and every process it started (its process group)."""
+    try:
+        os.killpg(process.pid, signal.SIGTERM)
+    except ProcessLookupError:  # it has not made its group yet
+        process.terminate()
+    process.join(5)
+    if process.is_alive():
+        os.killpg(process.pid, signal.SIGKILL)
+        process.join(5)

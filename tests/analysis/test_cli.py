@@ -34,10 +34,13 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         str(data),
     )
     assert made.returncode == 0, made.stderr
-    run = slr("study", "gradcam", "--data", str(data), "--out", str(tmp_path / "s"))
+    out = str(tmp_path / "s")
+    refused = slr("study", "gradcam", "--data", str(data), "--out", out)
+    assert refused.returncode == 2 and "no 'test' split" in " ".join(refused.stderr.split())
+    run = slr("study", "gradcam", "--data", str(data), "--split", "val", "--out", out)
     assert run.returncode == 0, run.stderr
     result = json.loads((tmp_path / "s" / "result.json").read_text())
-    assert result["labels"] and "mean heat" in run.stdout
+    assert result["labels"] and result["split"] == "val" and "share" in run.stdout
     assert (tmp_path / "s" / "figure.png").exists()
 
 
@@ -48,7 +51,8 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         (["study", "gradcam", "--preset", "huge"], "unknown preset"),
         (["study", "gradcam", "--data", "/nowhere.h5"], "no dataset"),
         (["compare", "--remapping", "nope"], "unknown remapping"),
-        (["compare", "--seeds", "0"], "seeds >= 1"),
+        (["compare", "--seeds", "0"], "greater than or equal to 1"),
+        (["study", "gradcam", "--split", "train"], "split"),
         (["reproduce", "--preset", "huge"], "unknown preset"),
     ],
 )

@@ -69,7 +69,7 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                 assert job["result"]["weathers"] == [1, 3] and job["result"]["paint"] == "carla09"
                 events = bus.subscribe(JOB, delivery=Delivery.RELIABLE)
                 study = client.post(
-                    "/studies", json={"kind": "label_removal", "dataset": job["id"]}
+                    "/studies", json={"kind": "label_removal", "dataset": job["id"], "split": "val"}
                 ).json()
                 study = wait(client, f"/studies/{study['id']}")
                 assert study["status"] == "done", study["message"]

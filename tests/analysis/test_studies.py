@@ -40,9 +40,16 @@ def test_label_removal_study_end_to_end(client, perturbation):
     assert job["status"] == "done", job["message"]
     result = job["result"]
     assert result["baseline_mse"] >= 0 and result["perturbation"] == perturbation
+    assert result["seeds"] == [0] and result["split"] == "test" and len(result["models"]) == 1
     increases = [r["increase"] for r in result["labels"]]
     assert increases == sorted(increases, reverse=True)
+    assert [r["rank"] for r in result["labels"]] == list(range(1, len(CARLA_LABELS) + 1))
     assert {r["label"] for r in result["labels"]} == set(CARLA_LABELS.names)
+    for row in result["labels"]:
+        lo, hi = row["increase_ci"]
+        assert lo <= row["increase"] <= hi and row["important"] == (lo > 0)
+    models = {m["id"] for m in client.get("/models").json()}
+    assert set(result["models"]) <= models
     figure = client.get(f"/studies/{job['id']}/figure.png")
     assert figure.status_code == 200 and figure.content[:8] == b"\x89PNG\r\n\x1a\n"
     assert job["id"] in [j["id"] for j in client.get("/studies").json()]
@@ -53,11 +60,20 @@ def test_gradcam_study_ranks_labels_by_heat(client):
     job = client.post("/studies", json={"kind": "gradcam", "preset": "smoke"}).json()
     job, _ = wait_done(client, job["id"])
     assert job["status"] == "done", job["message"]
-    for target in ("signed", "magnitude"):
-        ranked = job["result"][target]["labels"]
-        heats = [r["mean_heat"] for r in ranked]
-        assert heats == sorted(heats, reverse=True)
-        assert sum(r["share"] for r in ranked) == pytest.approx(1.0, abs=1e-6)
+    result = job["result"]
+    shares = [r["share"] for r in result["labels"]]
+    assert shares == sorted(shares, reverse=True)
+    assert sum(shares) == pytest.approx(1.0, abs=1e-6)
+    assert all(r["share_ci"][0] <= r["share"] <= r["share_ci"][1] for r in result["labels"])
+    empty = result["empty_maps"]
+    assert 0 <= empty["magnitude"] <= empty["frames"] and empty["frames"] > 0
+    assert isinstance(result["sanity_check"]["passes"], bool)
+    assert {p["why"] for p in result["panels"]} <= {
+        "left turn",
+        "straight",
+        "right turn",
+        "vehicle ahead",
+    }
     assert client.get(f"/studies/{job['id']}/figure.png").status_code == 200
 
 
@@ -130,6 +146,11 @@ def test_table_two_comparison_end_to_end(client):
         assert all(row[k] is not None and row[k] >= 0 for k in ("train_mse", "val_mse", "test_mse"))
         assert 0 < row["pixel_accuracy"] <= 1 and row["closed_loop"]["distance_km"] >= 0.03
     assert rows["remapped"]["remapping"] == "paper"
+    differences = {d["metric"]: d for d in job["result"]["differences"]}
+    assert set(differences) >= {"test_mse", "time_in_lane"}
+    test = differences["test_mse"]  # paired by frame: an interval even from one seed
+    assert test["ci"][0] <= test["difference"] <= test["ci"][1] and test["verdict"]
+    assert differences["time_in_lane"]["ci"] is None  # one seed: no interval
     assert client.get(f"/comparisons/{job_id}/figure.png").status_code == 200
 
 
@@ -137,3 +158,21 @@ def test_comparison_requests_are_checked(client):
     assert client.post("/comparisons", json={"remapping": "nope"}).status_code == 404
     assert client.post("/comparisons", json={"seeds": 0}).status_code == 422
     assert client.get("/comparisons/nope").status_code == 404
+
+
+def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, settings):
+    from services.analysis.jobs import dataset_path
+    from services.core.datasets import DatasetWriter
+    from services.core.schemas import CollectSpec
+    from services.simulator.collect import collect
+
+    path = dataset_path(settings.data_dir, "town01only")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    spec = CollectSpec(frames=20, seed=0, town="Town01", episode_frames=10)
+    with DatasetWriter(path, spec.render_camera, seed=0, paint=spec.paint) as writer:
+        collect(spec, lambda f, e: writer.append_frame(f, e, "train" if e == 0 else "val"))
+    answer = client.post("/studies", json={"kind": "gradcam", "dataset": "town01only"})
+    assert answer.status_code == 422 and "no 'test' split" in answer.json()["detail"]
+    assert client.post("/comparisons", json={"dataset": "town01only"}).status_code == 422
+    body = {"kind": "gradcam", "dataset": "town01only", "split": "val"}
+    assert client.post("/studies", json=body).status_code == 202

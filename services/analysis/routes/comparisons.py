@@ -12,7 +12,7 @@ KINDS = ("comparison",)
 def start_comparison(body: ComparisonRequest, state: State) -> JobPublic:
     """Table II for a remapping table: all labels vs remapped, trained and driven alike."""
     table = table_or_404(state, body.remapping)
-    data = stored_dataset(state, body.dataset) if body.dataset is not None else None
+    data = stored_dataset(state, body.dataset, "test") if body.dataset is not None else None
     job_id = state.runner.start("comparison", body, data, table)
     return JobPublic(**state.store.job(job_id))
 

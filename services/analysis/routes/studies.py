@@ -14,7 +14,7 @@ KINDS = get_args(StudyKind)
 @router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
 def start_study(body: StudyRequest, state: State) -> JobPublic:
     """Start a study; it answers at once with the job, whose progress GET shows."""
-    data = stored_dataset(state, body.dataset) if body.dataset is not None else None
+    data = stored_dataset(state, body.dataset, body.split) if body.dataset is not None else None
     job_id = state.runner.start(body.kind, body, data)
     return JobPublic(**state.store.job(job_id))
 
