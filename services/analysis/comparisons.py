@@ -16,9 +16,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.analysis.api import ComparisonRequest  # noqa: E402
-from services.analysis.data import preset_data, require_split  # noqa: E402
+from services.analysis.data import preset_data
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
 from services.analysis.stats import paired_difference  # noqa: E402
+from services.core.datasets import require_split  # noqa: E402
 from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
 from services.core.settings import Settings  # noqa: E402
 from services.drive import DriveSpec, drive_learned  # noqa: E402

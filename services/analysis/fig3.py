@@ -26,13 +26,14 @@ from services.core.labels import CARLA_LABELS, LabelSet, colourise  # noqa: E402
 # Above this the randomised network's maps still rank pixels like the trained one's: the maps
 # would then show the architecture or the input, not what training learnt.
 SANITY_MAX_SPEARMAN = 0.5
+AHEAD_TOP = 0.3  # the rows above the region ahead of the car: the CoRL2017 crop's horizon
 
 
 def vehicles_ahead(semantic: np.ndarray, labels: LabelSet = CARLA_LABELS) -> np.ndarray:
-    """(N,) Vehicles pixels in the region ahead of the car: central third of columns, lower half
-    of rows."""
+    """(N,) Vehicles pixels in the region ahead of the car: central third of columns, rows below
+    `AHEAD_TOP`."""
     _, height, width = semantic.shape
-    ahead = semantic[:, height // 2 :, width // 3 : 2 * width // 3]
+    ahead = semantic[:, int(AHEAD_TOP * height) :, width // 3 : 2 * width // 3]
     return (ahead == labels.by_name("Vehicles").id).sum(axis=(1, 2))
 
 
@@ -41,8 +42,8 @@ def pick_frames(
 ) -> list[tuple[int, str]]:
     """Up to 4 (index, why), in the figure's order: "left turn" (most negative steer),
     "straight" (smallest |steer|), "right turn" (most positive steer), "vehicle ahead" (most
-    Vehicles pixels ahead). A reason with no frame to show it is skipped (no negative steer, no
-    vehicle ahead, ...); no frame is shown twice."""
+    Vehicles pixels ahead, up to half of that region). A reason with no frame to show it is
+    skipped (no negative steer, no vehicle ahead, ...); no frame is shown twice."""
     steer = np.asarray(steer, dtype=np.float64)
     if len(steer) != len(semantic):
         raise ValueError(f"{len(steer)} steers for {len(semantic)} semantic maps")
@@ -63,7 +64,12 @@ def pick_frames(
         "right turn": best(steer, steer > 0),
     }
     chosen["straight"] = best(-np.abs(steer), np.ones(len(steer), bool))
-    chosen["vehicle ahead"] = best(vehicles.astype(np.float64), vehicles > 0)
+    # a car ahead, not the camera inside one: at most half of the region ahead
+    _, height, width = semantic.shape
+    region = (height - int(AHEAD_TOP * height)) * (width // 3)
+    chosen["vehicle ahead"] = best(
+        vehicles.astype(np.float64), (vehicles > 0) & (vehicles <= region // 2)
+    )
     order = ("left turn", "straight", "right turn", "vehicle ahead")
     return [(chosen[why], why) for why in order if chosen[why] is not None]
 
@@ -125,7 +131,7 @@ def fig3(
 ) -> None:
     """One row per picked frame: RGB + heat pushing right, RGB + heat pushing left, semantic map.
     Both heat panels of a row share one colour scale, so their strengths compare. `empty` (maps
-    with no heat, per target, over the frames passed) goes into the suptitle."""
+    with no heat per target, and the "frames" they were counted over) goes into the suptitle."""
     if not picks:
         raise ValueError("no frames to show")
     fig, axes = plt.subplots(len(picks), 3, figsize=(9, 1.9 * len(picks)), squeeze=False)
@@ -147,8 +153,8 @@ def fig3(
             ax.set_yticks([])
     title = "Grad-CAM at layer 7; colour scale shared within a row"
     if empty:
-        counts = ", ".join(f"{target} {count}" for target, count in empty.items())
-        title += f"\nempty maps (no heat left after the ReLU) of {len(steer)} frames: {counts}"
+        counts = ", ".join(f"{t} {n}" for t, n in empty.items() if t != "frames")
+        title += f"\nempty maps (no heat left after the ReLU) of {empty['frames']} maps: {counts}"
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

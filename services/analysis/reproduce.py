@@ -297,7 +297,9 @@ def report(r: dict[str, Any]) -> str:
         f"pushing left {empty['left']}. Sanity check against the same network with randomised "
         f"weights: mean Spearman rank correlation {sanity['spearman']:.2f} over "
         f"{sanity['frames']} frames, {'passes' if sanity['passes'] else 'FAILS'} "
-        f"({sanity['rule']}).",
+        f"({sanity['rule']}); before the ReLU the correlation is "
+        f"{sanity['spearman_before_relu']:.2f}, and {sanity['empty_randomised']} of the "
+        "randomised network's maps are empty.",
         "",
         "The figure shows, per frame, the heat that pushes the steer right (the signed target's "
         "positive part) and left (its negative part): "

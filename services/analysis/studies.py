@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.analysis.api import StudyRequest  # noqa: E402
-from services.analysis.data import preset_data, require_split  # noqa: E402
+from services.analysis.data import preset_data
 from services.analysis.fig3 import fig3, pick_frames, sanity_check  # noqa: E402
 from services.analysis.gradcam import (  # noqa: E402
     empty_maps,
@@ -31,6 +31,7 @@ from services.analysis.stats import (  # noqa: E402
     mean_kendall_tau,
     ranked_rows,
 )
+from services.core.datasets import require_split  # noqa: E402
 from services.core.labels import CARLA_LABELS  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
 from services.models.checkpoint import Checkpoint  # noqa: E402

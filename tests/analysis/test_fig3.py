@@ -20,7 +20,7 @@ def test_pick_frames_spans_the_steering_range_and_finds_the_vehicle_ahead():
     semantic = road_maps(5)
     semantic[4, 60:80, 90:110] = VEHICLES  # ahead: lower half, central third
     semantic[2, 60:88, 0:60] = VEHICLES  # more vehicle pixels, but off to the left
-    semantic[0, 0:30, 90:110] = VEHICLES  # central but in the upper half: not ahead
+    semantic[0, 0:20, 90:110] = VEHICLES  # central but above the horizon: not ahead
     assert vehicles_ahead(semantic).tolist() == [0, 0, 0, 0, 400]
     assert pick_frames(steer, semantic) == [
         (1, "left turn"),
@@ -28,6 +28,8 @@ def test_pick_frames_spans_the_steering_range_and_finds_the_vehicle_ahead():
         (2, "right turn"),
         (4, "vehicle ahead"),
     ]
+    semantic[0, 26:88, 66:133] = VEHICLES  # the whole region: the camera inside a car
+    assert pick_frames(steer, semantic)[-1] == (4, "vehicle ahead")
 
 
 def test_pick_frames_skips_what_the_frames_do_not_show_and_never_repeats():
@@ -88,7 +90,13 @@ def test_fig3_writes_a_png(tmp_path):
     assert len(picks) == 4
     path = tmp_path / "fig3.png"
     fig3(
-        rgb, semantic, steer, parts, picks, path, empty={k: empty_maps(v) for k, v in parts.items()}
+        rgb,
+        semantic,
+        steer,
+        parts,
+        picks,
+        path,
+        empty={"frames": len(steer)} | {k: empty_maps(v) for k, v in parts.items()},
     )
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
     with pytest.raises(ValueError):

@@ -28,6 +28,11 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         r["label"] for r in results["label_removal"]["labels"]
     }
     assert [r["model"] for r in results["table2"]["rows"]] == ["all_labels", "remapped"]
+    # smoke, one seed: two perception and control pairs, three steering CNNs
+    assert results["seeds"] == [0] and results["models_trained"] == 7
+    for row in results["label_removal"]["labels"]:
+        assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
+    assert set(results["timings_s"]) >= {"data", "models", "label_removal", "table2", "total"}
     report = (out / "report.md").read_text()
     for section in (
         "Label removal (Fig. 4)",
@@ -49,3 +54,14 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         assert (out / figure).read_bytes()[:4] == b"\x89PNG", figure
         assert f"]({figure})" in report
     assert "the paper" in report  # it says where it agrees and where not
+    assert "Rule: " in report and "95% interval" in report and "no verdict" in report
+    # a second run finds every model in the cache and trains none
+    again = subprocess.run(
+        [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert json.loads((out / "results.json").read_text())["models_trained"] == 0
