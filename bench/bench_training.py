@@ -89,11 +89,13 @@ def run() -> list[str]:
                 for n in names
             ],
         )
-    by = {(r[0], r[1]): r[3] for r in rows}
+    # the training loop's own rate: what decides long trainings, where starting the workers and
+    # loading the data (the wall column's difference) no longer weigh
+    per_model = {(r[0], r[1]): r[2] for r in rows}
     return [
         verdict(
-            f"{kind}: two worker processes over one process, samples/s",
-            by[(kind, "2 x 1 threads")] / by[(kind, "1 x 2 threads")],
+            f"{kind}: training loop, two workers (one thread each) over one process (two threads)",
+            2 * per_model[(kind, "2 x 1 threads")] / per_model[(kind, "1 x 2 threads")],
             1.0,
         )
         for kind in KINDS
