@@ -45,17 +45,6 @@ def spec_errors() -> Iterator[None]:
         raise fail(str(err), 2) from None
 
 
-@contextlib.contextmanager
-def dataset_errors() -> Iterator[None]:
-    """A dataset that cannot serve the work (no such split, no semantic maps) is bad input."""
-    from services.core.datasets import DatasetError
-
-    try:
-        yield
-    except DatasetError as err:
-        raise fail(str(err), 2) from None
-
-
 def load_settings() -> Settings:
     try:
         return Settings()
@@ -636,13 +625,12 @@ def study(
             seeds=seeds,
             split=split,
         )
-    settings = load_settings()
-    with dataset_errors():
         if data is not None:  # refused before anything trains
             require_split(data, request.split)
-        result = with_percent_bar(
-            kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
-        )
+    settings = load_settings()
+    result = with_percent_bar(
+        kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
+    )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     value, spec = ("increase", "+.3e") if request.kind == "label_removal" else ("share", ".1%")
     table = Table(
@@ -683,6 +671,7 @@ def compare(
 
     from services.analysis.api import ComparisonRequest
     from services.analysis.comparisons import run_comparison
+    from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES
 
     table_ = BUILTIN_TABLES.get(remapping)
@@ -692,14 +681,13 @@ def compare(
         raise fail(f"no dataset at {data}", 2)
     with spec_errors():
         request = ComparisonRequest(remapping=remapping, preset=preset, seeds=seeds)
+        if data is not None:  # Table II measures on the test split: refused before training
+            require_split(data, "test")
     settings = load_settings()
-    with dataset_errors():
-        result = with_percent_bar(
-            "Table II",
-            lambda progress: run_comparison(
-                request, table_, data, out, progress, settings.data_dir
-            ),
-        )
+    result = with_percent_bar(
+        "Table II",
+        lambda progress: run_comparison(request, table_, data, out, progress, settings.data_dir),
+    )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result['seeds']})")
     for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane"):

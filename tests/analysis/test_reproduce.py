@@ -11,8 +11,7 @@ from tests.conftest import REPO
 pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(900)]
 
 
-def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
-    out = tmp_path / "repro"
+def reproduce_smoke(out) -> None:
     run = subprocess.run(
         [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
         cwd=REPO,
@@ -21,6 +20,11 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         timeout=600,
     )
     assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
+    out = tmp_path / "repro"
+    reproduce_smoke(out)
     results = json.loads((out / "results.json").read_text())
     assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
     assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
@@ -56,12 +60,5 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
     assert "the paper" in report  # it says where it agrees and where not
     assert "Rule: " in report and "95% interval" in report and "no verdict" in report
     # a second run finds every model in the cache and trains none
-    again = subprocess.run(
-        [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert again.returncode == 0, again.stderr[-2000:]
+    reproduce_smoke(out)
     assert json.loads((out / "results.json").read_text())["models_trained"] == 0
