@@ -747,7 +747,7 @@ def models_ls() -> None:
 
     table = Table(title="cached models")
     for column in ("id", "kind", "labels", "seed", "dataset", "val loss", "created"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")  # whole ids, to copy into `slr models rm`
     for entry in ModelCache.default(load_settings().data_dir).entries():
         val = entry.metrics.get("val_loss")
         table.add_row(

@@ -54,6 +54,7 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         (["compare", "--seeds", "0"], "greater than or equal to 1"),
         (["study", "gradcam", "--split", "train"], "split"),
         (["reproduce", "--preset", "huge"], "unknown preset"),
+        (["models", "rm", "nosuch"], "no cached model 'nosuch'"),
     ],
 )
 def test_bad_arguments_are_refused(args, message):
