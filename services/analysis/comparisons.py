@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.analysis.api import ComparisonRequest  # noqa: E402
-from services.analysis.data import preset_data
+from services.analysis.data import preset_data, within  # noqa: E402
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
 from services.analysis.stats import paired_difference  # noqa: E402
 from services.core.datasets import require_split  # noqa: E402
@@ -80,13 +80,11 @@ def run_comparison(
     preset = PRESETS[request.preset]
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
-        data = preset_data(
-            request.preset, request.seed, data_dir, lambda p, m: progress(0.1 * p, m)
-        )
+        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
     require_split(data, "test")
     cache = ModelCache.default(data_dir)
     jobs = comparison_jobs(request, table, data)
-    trained = cache.ensure([job for _, _, job in jobs], lambda p, m: progress(0.1 + 0.6 * p, m))
+    trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.1, 0.7))
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in MODELS}
     errors: dict[str, dict[str, list[np.ndarray]]] = {
         name: {key: [] for key in MSE_SPLITS} for name in MODELS

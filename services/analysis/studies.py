@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.analysis.api import StudyRequest  # noqa: E402
-from services.analysis.data import preset_data
+from services.analysis.data import preset_data, within  # noqa: E402
 from services.analysis.fig3 import fig3, pick_frames, sanity_check  # noqa: E402
 from services.analysis.gradcam import (  # noqa: E402
     empty_maps,
@@ -40,11 +40,6 @@ from services.models.train import Split, TrainConfig, load_split, rgb_tensor  # 
 Progress = Callable[[float, str], None]
 GRADCAM_BATCH = 32
 SANITY_FRAMES = 64
-
-
-def within(progress: Progress, lo: float, hi: float) -> Progress:
-    """`progress` of a part of the work that spans lo..hi of the whole."""
-    return lambda p, message: progress(lo + (hi - lo) * p, message)
 
 
 def study_jobs(request: StudyRequest, data: Path) -> list[TrainJob]:

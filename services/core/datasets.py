@@ -266,7 +266,7 @@ class Dataset:
 
     @property
     def content_id(self) -> str:
-        """Hashed from the frames on each call (seconds for thousands of frames)."""
+        """Hashed from the frames on each call: it reads the whole file."""
         return content_id(self.file)
 
     def column(self, name: str) -> np.ndarray:

@@ -4,7 +4,8 @@ content id, training settings and seed, the perception model a control model rea
 training code itself), so any later study that needs the same model loads it instead.
 
 Missing models train in worker processes, one torch thread each, when there are several to
-train: on a small CPU two single-threaded trainings get more done than one with two threads."""
+train, so every core has a training of its own (docs/benchmarks.md, bench_training, measures
+what that gains against one process using all cores)."""
 
 from __future__ import annotations
 

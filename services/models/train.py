@@ -68,8 +68,8 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     # every new tensor is written before it is read here: filling it with NaN first (the
-    # deterministic mode's default, a guard for kernels that read uninitialised memory)
-    # costs a sixth of a perception training step
+    # deterministic mode's default, a guard for kernels that read uninitialised memory) is
+    # pure cost, and a large one on perception's decoder
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 
