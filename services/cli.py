@@ -45,6 +45,20 @@ def spec_errors() -> Iterator[None]:
         raise fail(str(err), 2) from None
 
 
+def tool_bus(settings: Settings, name: str, stop=None):
+    """A command's bus session, saying on stderr which router it waits for until it answers;
+    Ctrl-C while it waits leaves with 130."""
+    from services.core.bus import connect_waiting
+
+    def say(line: str) -> None:
+        errors.print(f"{name}: {line}")
+
+    bus = connect_waiting(settings, name, say=say, stop=stop)
+    if bus is None:
+        raise typer.Exit(130)
+    return bus
+
+
 def load_settings() -> Settings:
     try:
         return Settings()
@@ -131,7 +145,6 @@ def tap(
     timeout: Annotated[float | None, typer.Option(help="exit after this many seconds")] = None,
 ) -> None:
     """Print every slr message on matching keys; arrays by shape, dtype, min and max."""
-    from services.core.bus import Bus
     from services.runtime.process import shutdown_event
     from services.tap import describe
 
@@ -140,7 +153,7 @@ def tap(
     stop = shutdown_event()
     seen = malformed = 0
     deadline = None if timeout is None else time.monotonic() + timeout
-    with Bus.connect(settings, "tap") as bus:
+    with tool_bus(settings, "tap", stop) as bus:
         subscription = bus.subscribe(key_expr=key_expr, decode_messages=False)
         errors.print(f"tapping {key_expr} via {', '.join(settings.zenoh_connect)}")
         while not stop.is_set() and (count is None or seen < count):
@@ -284,7 +297,6 @@ def record_command(
     timeout: Annotated[float, typer.Option(help="seconds to wait for a frame")] = 30.0,
 ) -> None:
     """Record frames from a running simulator over the bus; a sequence gap is an error."""
-    from services.core.bus import Bus
     from services.runtime.process import shutdown_event
     from services.simulator.record import RecordError, record
 
@@ -316,7 +328,7 @@ def record_command(
     stop = shutdown_event()
     try:
         with (
-            Bus.connect(settings, "recorder") as bus,
+            tool_bus(settings, "recorder", stop) as bus,
             progress_bar(frames, f"recording {sim}") as bar,
         ):
             task = bar.add_task("frames", total=frames)
@@ -561,12 +573,11 @@ def remap(
     name: Annotated[str, typer.Argument(help="remapping table the live pipeline switches to")],
 ) -> None:
     """Switch the running perception and control to the models trained for a table."""
-    from services.core.bus import Bus
     from services.core.schemas import RemapCommand, RemapReply
     from services.core.topics import REMAP
 
     settings = load_settings()
-    with Bus.connect(settings, "remap") as bus:
+    with tool_bus(settings, "remap") as bus:
         replies = bus.ask(REMAP, RemapCommand(name=name), RemapReply.SCHEMA, timeout_s=10)
     if not replies:
         raise fail("no perception or control service answered (is `slr up` running?)")

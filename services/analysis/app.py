@@ -4,6 +4,7 @@ store, jobs, bus), which routes receive through `services.analysis.deps`."""
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
 
@@ -22,8 +23,13 @@ from services.analysis.routes import (
 from services.analysis.store import Store
 from services.core.settings import Settings
 
+if TYPE_CHECKING:
+    from services.core.bus import Bus
 
-def create_app(settings: Settings, bus=None) -> FastAPI:
+
+def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool = False) -> FastAPI:
+    """The app over `bus`; with `waits_for_bus`, a bus that `AnalysisState.connected` hands
+    over later (the service serves before its router answers)."""
     store = Store(settings.data_dir / "analysis.sqlite")
     store.interrupt_unfinished()  # what was running when the service last stopped
 
@@ -38,9 +44,12 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
     )
-    worker_settings = settings.model_dump(mode="json") if bus is not None else None
-    runner = JobRunner(store, settings.data_dir, worker_settings)
-    app.state.analysis = AnalysisState(settings, store, runner, bus)
+    runner = JobRunner(store, settings.data_dir, None)
+    app.state.analysis = state = AnalysisState(settings, store, runner)
+    if bus is not None:
+        state.connected(bus)
+    elif waits_for_bus:
+        state.bus_wait = ", ".join(settings.zenoh_connect)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
         app.include_router(module.router)
     return app

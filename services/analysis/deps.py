@@ -28,7 +28,21 @@ class AnalysisState:
     store: Store
     runner: JobRunner
     bus: Bus | None = None
+    bus_wait: str | None = None  # the router endpoints while the service waits for them
     samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def connected(self, bus: Bus) -> None:
+        """The bus is up: routes use it, and jobs started from now on publish their events."""
+        self.bus, self.bus_wait = bus, None
+        self.runner.settings = self.settings.model_dump(mode="json")
+
+    @property
+    def bus_status(self) -> str:
+        if self.bus is not None:
+            return "connected"
+        if self.bus_wait is not None:
+            return f"waiting for {self.bus_wait}"
+        return "not connected"
 
     def remapping_samples(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Fig. 5's sample frames, rendered on first use and kept for the service's life."""
@@ -47,9 +61,14 @@ State = Annotated[AnalysisState, Depends(analysis_state)]
 
 
 def require_bus(state: AnalysisState) -> Bus:
-    if state.bus is None:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "not connected to the bus")
-    return state.bus
+    """The bus, or 503 naming the router the service waits for."""
+    if state.bus is not None:
+        return state.bus
+    if state.bus_wait is not None:
+        detail = f"this needs the bus: waiting for the Zenoh router at {state.bus_wait}"
+    else:
+        detail = "this needs the bus: the service runs without one"
+    raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail)
 
 
 def table_or_404(state: AnalysisState, name: str) -> RemappingTable:

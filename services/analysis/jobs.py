@@ -4,6 +4,7 @@ result to the SQLite store and, when the service has a bus, publishes slr.JobEve
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -14,10 +15,12 @@ from typing import Any
 from pydantic import BaseModel
 
 from services.analysis.store import Store
+from services.core.bus import Publisher
 from services.core.labels import RemappingTable
 from services.core.schemas import CollectSpec, JobStatus
 
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
+BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
 
 
 def artifacts(data_dir: Path, job_id: str) -> Path:
@@ -35,14 +38,28 @@ def work(
     os.setpgid(0, 0)  # a group of its own: stopping the job stops its training workers too
 
     store = Store(db_path)
-    bus = publisher = None
+    opening = None
     if settings is not None:
-        from services.core.bus import Bus
+        from services.core.bus import BusOpening
         from services.core.settings import Settings
-        from services.core.topics import JOB
 
-        bus = Bus.connect(Settings(**settings), "analysis-worker")
-        publisher = bus.publisher(JOB, job=job_id)
+        opening = BusOpening(Settings(**settings), "analysis-worker")
+        # a recording needs the bus; other work goes on without its events when the router
+        # has gone, and publishes them once it answers again
+        if kind == "dataset":
+            opening.wait()
+        else:
+            with contextlib.suppress(Exception):  # the events wait; the work does not
+                opening.wait(BUS_GRACE_S)
+    publishers: dict[str, Publisher] = {}
+
+    def events() -> Publisher | None:
+        bus = opening.bus if opening is not None else None
+        if bus is not None and not publishers:
+            from services.core.topics import JOB
+
+            publishers[job_id] = bus.publisher(JOB, job=job_id)
+        return publishers.get(job_id)
 
     def report(
         progress: float, message: str, status: JobStatus = JobStatus.RUNNING, result=None
@@ -54,6 +71,7 @@ def work(
             message=message,
             **({"result": result} if result is not None else {}),
         )
+        publisher = events()
         if publisher is not None:
             publisher.put(
                 JobEvent(
@@ -68,6 +86,7 @@ def work(
 
     try:
         report(0.0, "starting")
+        bus = opening.bus if opening is not None else None
         result = run_job(kind, request, Path(data_dir), job_id, bus, report)
         report(1.0, "done", JobStatus.DONE, result)
     except Exception as err:  # the job failed: say why, keep the traceback for the log
@@ -75,8 +94,8 @@ def work(
         traceback.print_exc()
     finally:
         store.close()
-        if bus is not None:
-            bus.close()
+        if opening is not None and opening.bus is not None:
+            opening.bus.close()
 
 
 def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:

@@ -406,3 +406,69 @@ class Bus:
         self._owned.clear()
         if not self.session.is_closed():
             self.session.close()
+
+
+WAIT_REPORT_EVERY_S = 10.0
+
+
+class BusOpening:
+    """A session opening in a thread of its own. A client waits for its router without end
+    inside `zenoh.open` (connect timeout -1), where no signal or deadline reaches it; from a
+    thread, the caller can say what it waits for, serve what needs no bus, or give up."""
+
+    def __init__(self, settings: Settings, service: str = "tool", mode: str | None = None):
+        self.settings, self.service, self.mode = settings, service, mode
+        self._opened = threading.Event()
+        self._bus: Bus | None = None
+        self._error: Exception | None = None
+        threading.Thread(target=self._open, name=f"{service}-bus", daemon=True).start()
+
+    @property
+    def endpoints(self) -> str:
+        return ", ".join(self.settings.zenoh_connect)
+
+    def _open(self) -> None:
+        try:
+            self._bus = Bus.connect(self.settings, self.service, self.mode)
+        except Exception as err:  # zenoh's own error type, raised in the caller's thread
+            self._error = err
+        finally:
+            self._opened.set()
+
+    @property
+    def bus(self) -> Bus | None:
+        """The bus if it is open by now; None while it opens or when opening failed."""
+        return self._bus
+
+    def wait(self, timeout_s: float | None = None) -> Bus | None:
+        """The bus once open (None while `timeout_s` passes first); the open's error, raised."""
+        self._opened.wait(timeout_s)
+        if self._error is not None:
+            raise self._error
+        return self._bus
+
+
+def connect_waiting(
+    settings: Settings,
+    service: str = "tool",
+    mode: str | None = None,
+    say=log.info,
+    stop: threading.Event | None = None,
+) -> Bus | None:
+    """Open a session, saying at once and every 10 s until the router answers which endpoints
+    it waits for; None when `stop` is set first. A router's own session opens without waiting."""
+    if (mode or settings.zenoh_mode) == "router":
+        return Bus.connect(settings, service, mode)
+    opening = BusOpening(settings, service, mode)
+    started = time.monotonic()
+    next_report = started + WAIT_REPORT_EVERY_S
+    say(f"waiting for the Zenoh router at {opening.endpoints}")
+    while (bus := opening.wait(0.2)) is None:
+        if stop is not None and stop.is_set():
+            return None
+        if time.monotonic() >= next_report:
+            waited = time.monotonic() - started
+            say(f"still waiting for the Zenoh router at {opening.endpoints} ({waited:.0f} s)")
+            next_report += WAIT_REPORT_EVERY_S
+    say(f"connected to the Zenoh router at {opening.endpoints}")
+    return bus

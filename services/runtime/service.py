@@ -9,7 +9,7 @@ import logging
 import threading
 from collections.abc import Iterator
 
-from services.core.bus import Bus
+from services.core.bus import Bus, connect_waiting
 from services.core.settings import Settings
 from services.health import HealthBeacon, start_beacon
 from services.runtime.process import configure_logging, shutdown_event
@@ -42,12 +42,17 @@ class Service:
         self._bus: Bus | None = None
 
     def connect(self) -> Bus:
-        """Open the service's session. A separate step from `run_service`, so that work which can
-        fail (loading models) fails before a client waits for its router."""
+        """Open the service's session, logging what it waits for until the router answers; a
+        stop signal while it waits ends the service. A separate step from `run_service`, so
+        that work which can fail (loading models) fails before a client waits for its router."""
         if self._bus is not None:
             raise RuntimeError(f"{self.name} is already connected")
-        self._bus = Bus.connect(self.settings, self.name, self.mode)
-        return self._bus
+        bus = connect_waiting(self.settings, self.name, self.mode, self.log.info, self.stop)
+        if bus is None:
+            self.log.info("%s stopped before the router answered", self.name)
+            raise SystemExit(0)
+        self._bus = bus
+        return bus
 
     @property
     def bus(self) -> Bus:
