@@ -8,6 +8,8 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import threading
+import time
 import traceback
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,7 @@ def work(
 
     keep_freed_memory()  # training and evaluation reuse their buffers instead of faulting
     os.setpgid(0, 0)  # a group of its own: stopping the job stops its training workers too
+    die_with_service()
 
     store = Store(db_path)
     opening = None
@@ -96,6 +99,22 @@ def work(
         store.close()
         if opening is not None and opening.bus is not None:
             opening.bus.close()
+
+
+PARENT_CHECK_S = 1.0
+
+
+def die_with_service() -> None:
+    """Stop this job's whole group once the service that started it is gone (killed, say): a
+    job left running would write over the `interrupted` its restarted service records."""
+    service = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == service:
+            time.sleep(PARENT_CHECK_S)
+        os.killpg(0, signal.SIGKILL)
+
+    threading.Thread(target=watch, name="watch-service", daemon=True).start()
 
 
 def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:

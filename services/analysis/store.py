@@ -30,6 +30,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     updated TEXT NOT NULL DEFAULT (datetime('now'))
 );
 """
+BUSY_TIMEOUT_S = 30.0
 JOB_FIELDS = (
     "id",
     "kind",
@@ -57,7 +58,10 @@ class Store:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(self.path, check_same_thread=False)
+        # the service and its job processes write the same file: with WAL, readers never wait
+        # for a writer, and a writer waits for another instead of failing at once
+        self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
+        self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(SCHEMA)
         self._db.commit()
 

@@ -11,9 +11,12 @@ without it shows `carla09`; empty: unknown),
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 import platform
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import asdict
@@ -89,6 +92,14 @@ def versions() -> dict[str, str]:
     return out
 
 
+def write_failure(err: Exception) -> str:
+    """What the operating system said when HDF5 could not write (it quotes it in its own text)."""
+    if isinstance(err, OSError) and err.errno:
+        return os.strerror(err.errno)
+    found = re.search(r"error message = '([^']+)'", str(err))
+    return found.group(1) if found else str(err)
+
+
 class DatasetWriter:
     """Appends frames to a new HDF5 file. It writes `path.partial` and renames it to `path`
     when closed, so a reader never finds a half-written file under `path`. As a context
@@ -114,7 +125,9 @@ class DatasetWriter:
         self.keep_partial = keep_partial
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera = camera
-        self.file = h5py.File(self.partial, "w")
+        # no chunk cache: rows go out in whole chunks anyway, and a cached chunk that cannot be
+        # written (a full disk) fails in a destructor that tells nobody, then crashes HDF5
+        self.file = h5py.File(self.partial, "w", rdcc_nbytes=0)
         h, w = camera.height, camera.width
         f = self.file
         f.attrs.update(
@@ -154,6 +167,7 @@ class DatasetWriter:
         for name in ("town", "split"):
             f.create_dataset(name, (0,), TEXT, maxshape=(None,), chunks=(1024,))
         self.count = 0
+        self.failed = False  # a write failed: the partial file is not kept
         self._buffer: list[dict[str, Any]] = []
 
     def __enter__(self) -> DatasetWriter:
@@ -194,32 +208,47 @@ class DatasetWriter:
         n, start = len(rows), self.count
         f = self.file
         names = ["rgb", *(["semantic"] if "semantic" in f else []), *SCALARS, "town", "split"]
-        for name in names:
-            data = f[name]
-            data.resize(start + n, axis=0)
-            values = [r.get(name, "" if name in ("town", "split") else 0) for r in rows]
-            data[start : start + n] = (
-                np.asarray(values, dtype=data.dtype) if name not in ("town", "split") else values
-            )
+        try:
+            for name in names:
+                data = f[name]
+                data.resize(start + n, axis=0)
+                text = name in ("town", "split")
+                values = [r.get(name, "" if text else 0) for r in rows]
+                data[start : start + n] = values if text else np.asarray(values, data.dtype)
+        except (OSError, RuntimeError) as err:
+            self.failed = True
+            raise DatasetError(f"could not write {self.path}: {write_failure(err)}") from None
         self.count += n
 
     def close(self) -> None:
-        """Write what is buffered and move the file to `path`."""
+        """Write what is buffered and move the file to `path`; a file that cannot be written
+        (a full disk, a file-size limit) is removed, and `path` keeps what it held."""
         if self.file.id.valid:
             self.flush()
-            self.file.attrs["frames"] = self.count
-            self.file.close()
+            try:
+                self.file.attrs["frames"] = self.count
+                self.file.close()
+            except (OSError, RuntimeError) as err:
+                self.failed = True
+                self.abort()
+                raise DatasetError(f"could not write {self.path}: {write_failure(err)}") from None
             self.partial.replace(self.path)
 
     def abort(self) -> None:
-        """Stop writing: the partial file is removed, or kept (closed) with `keep_partial`."""
+        """Stop writing: the partial file is removed, or kept (closed) with `keep_partial`
+        unless writing it failed, when what it holds cannot be trusted."""
+        keep = self.keep_partial and not self.failed
         if self.file.id.valid:
-            if self.keep_partial:
-                self.flush()
-                self.file.attrs["frames"] = self.count
-            self.file.close()
-            if not self.keep_partial:
-                self.partial.unlink(missing_ok=True)
+            with contextlib.suppress(DatasetError):
+                if keep:
+                    self.flush()
+            keep = keep and not self.failed
+            with contextlib.suppress(OSError, RuntimeError):  # its writes failed already
+                if keep:
+                    self.file.attrs["frames"] = self.count
+                self.file.close()
+        if not keep:
+            self.partial.unlink(missing_ok=True)
 
 
 class Dataset:

@@ -1,3 +1,7 @@
+import resource
+import subprocess
+import sys
+
 import h5py
 import numpy as np
 import pytest
@@ -5,6 +9,7 @@ import torch
 
 from services.core.datasets import Dataset, DatasetError, DatasetWriter, TorchFrames
 from services.core.schemas import Camera
+from tests.conftest import REPO
 
 
 def write(path, n=40, camera: Camera | None = None):
@@ -101,3 +106,60 @@ def test_torch_dataset_streams_from_disk(tmp_path, workers):
     assert first["rgb"].shape == (8, 3, 88, 200) and first["rgb"].dtype == torch.uint8
     assert first["semantic"].dtype == torch.int64 and first["semantic"][1].max() == 2
     assert frames._file is None or workers == 0  # workers opened their own handles
+
+
+# a process whose files may not grow past 200 kB: the disk is full for it
+WRITE_UNDER_LIMIT = """
+import resource, sys
+resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+from services.core.datasets import DatasetError
+from tests.core.test_datasets import write
+try:
+    write(sys.argv[1], n=200)
+except DatasetError as err:
+    sys.exit(f"DatasetError: {err}")
+"""
+
+
+def files_of(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def test_a_write_that_fails_leaves_earlier_files_untouched_and_says_why(tmp_path):
+    earlier = write(tmp_path / "earlier.h5")
+    write(tmp_path / "other.h5", n=10)
+    before = files_of(tmp_path)
+    for target in ("earlier.h5", "new.h5"):  # over an earlier file, and beside it
+        run = subprocess.run(
+            [sys.executable, "-c", WRITE_UNDER_LIMIT, str(tmp_path / target)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert run.returncode == 1, run.stderr  # not a crash: the error, said
+        assert f"could not write {tmp_path / target}: File too large" in run.stderr
+        assert files_of(tmp_path) == before, "no partial file stays, nothing earlier changed"
+    with Dataset(earlier) as ds:
+        assert len(ds) == 40
+
+
+def test_slr_simulate_on_a_full_disk_exits_with_the_reason(tmp_path):
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "simulate", "--frames", "200", "--out", "d.h5"],
+        cwd=tmp_path,
+        preexec_fn=limit,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={
+            **__import__("os").environ,
+            "PYTHONPATH": str(__import__("tests.conftest").conftest.REPO),
+        },
+    )
+    assert run.returncode == 2, run.stderr
+    assert "could not write d.h5: File too large" in " ".join(run.stderr.split())
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,111 @@
+"""No data lost: a service killed mid-study keeps every finished result, its running job reads
+`interrupted` after the restart, and the job's processes go with it."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.analysis.store import BUSY_TIMEOUT_S, Store
+from services.core.schemas import JobStatus
+from services.launcher import free_port
+from tests.analysis.test_no_router import get_when_up
+from tests.conftest import bus_env
+
+
+def test_the_store_writes_ahead_and_waits_for_a_busy_writer(tmp_path):
+    store = Store(tmp_path / "analysis.sqlite")
+    try:
+        assert store._db.execute("PRAGMA journal_mode").fetchone() == ("wal",)
+        busy_ms = store._db.execute("PRAGMA busy_timeout").fetchone()[0]
+        assert busy_ms == BUSY_TIMEOUT_S * 1000
+    finally:
+        store.close()
+
+
+def children_of(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
+def group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def analysis(data_dir: Path, port: int) -> subprocess.Popen:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # no router: none is needed for studies
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.analysis"],
+        env=bus_env(endpoint, SLR_API_PORT=str(port), SLR_DATA_DIR=str(data_dir)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+@pytest.mark.slow
+def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_running_job(tmp_path):
+    data = tmp_path / "data"
+    store = Store(data / "analysis.sqlite")
+    finished = {}
+    for seed in range(20):
+        job_id = store.create_job("label_removal", {"kind": "label_removal", "seed": seed})
+        result = {"rows": [{"label": "Roads", "increase": seed / 10}], "seed": seed}
+        store.update_job(job_id, status=JobStatus.DONE, progress=1.0, message="done", result=result)
+        finished[job_id] = result
+    store.close()
+
+    port = free_port()
+    api = f"http://127.0.0.1:{port}"
+    service = analysis(data, port)
+    try:
+        get_when_up(f"{api}/health")
+        job_id = httpx.post(f"{api}/studies", json={"kind": "label_removal", "preset": "smoke"})
+        job_id = job_id.json()["id"]
+        deadline = time.monotonic() + 90
+        while httpx.get(f"{api}/studies/{job_id}").json()["progress"] == 0:
+            assert time.monotonic() < deadline, "the study made no progress"
+            time.sleep(0.2)
+        workers = children_of(service.pid)
+        assert workers, "the study runs in a process of its own"
+        service.send_signal(signal.SIGKILL)  # while the job writes its progress
+        service.wait(10)
+        deadline = time.monotonic() + 10
+        while any(group_alive(w) for w in workers):
+            assert time.monotonic() < deadline, "the job outlived its service"
+            time.sleep(0.2)
+    finally:
+        service.kill()
+        service.wait()
+
+    with sqlite3.connect(data / "analysis.sqlite") as db:
+        assert db.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+    service = analysis(data, port)
+    try:
+        get_when_up(f"{api}/health")
+        jobs = {job["id"]: job for job in httpx.get(f"{api}/studies").json()}
+        for finished_id, result in finished.items():
+            assert jobs[finished_id]["status"] == "done"
+            assert jobs[finished_id]["result"] == result
+        assert jobs[job_id]["status"] == "interrupted"
+        assert jobs[job_id]["message"] == "the service restarted"
+    finally:
+        service.terminate()
+        service.wait(15)
