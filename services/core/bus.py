@@ -42,7 +42,51 @@ def zenoh_config(settings: Settings, mode: str | None = None) -> zenoh.Config:
         config.insert_json5("connect/timeout_ms", json.dumps(settings.zenoh_connect_timeout_ms))
         listen = settings.zenoh_listen if mode == "peer" else []
         config.insert_json5("listen/endpoints", json.dumps(listen))
+    for path, value in secure_options(settings, mode).items():
+        config.insert_json5(path, json.dumps(value))
     return config
+
+
+def secure_options(settings: Settings, mode: str) -> dict[str, object]:
+    """The Zenoh options of the secure profile (TLS, user/password, the router's access control)
+    that `settings` ask for; a ValueError when they do not fit the endpoints."""
+    options: dict[str, object] = {}
+    tls = "transport/link/tls"
+    if mode == "router":
+        listen_tls = [e for e in settings.zenoh_listen if e.startswith("tls/")]
+        if settings.zenoh_tls_cert is not None:
+            plain = [e for e in settings.zenoh_listen if not e.startswith("tls/")]
+            if plain:  # a client could reach the router past TLS
+                raise ValueError(
+                    f"SLR_ZENOH_TLS_CERT is set but SLR_ZENOH_LISTEN has {', '.join(plain)}: "
+                    "a router with a certificate listens on tls/host:port only"
+                )
+            options[f"{tls}/listen_certificate"] = str(settings.zenoh_tls_cert)
+            options[f"{tls}/listen_private_key"] = str(settings.zenoh_tls_key)
+        elif listen_tls:
+            raise ValueError(
+                f"{', '.join(listen_tls)} needs the router's SLR_ZENOH_TLS_CERT and "
+                "SLR_ZENOH_TLS_KEY (`slr certs DIR` makes them)"
+            )
+        if settings.zenoh_users_file is not None:
+            options["transport/auth/usrpwd/dictionary_file"] = str(settings.zenoh_users_file)
+        if settings.zenoh_access_control:
+            from services.core.secure import access_control
+
+            options["access_control"] = access_control(settings.namespace)
+    elif settings.zenoh_tls_root_ca is not None:
+        plain = [e for e in settings.zenoh_connect if not e.startswith("tls/")]
+        if plain:
+            raise ValueError(
+                f"SLR_ZENOH_TLS_ROOT_CA is set but SLR_ZENOH_CONNECT has {', '.join(plain)}: "
+                "connect to the router with tls/host:port"
+            )
+    if settings.zenoh_tls_root_ca is not None:
+        options[f"{tls}/root_ca_certificate"] = str(settings.zenoh_tls_root_ca)
+    if settings.zenoh_user and mode != "router":
+        options["transport/auth/usrpwd/user"] = settings.zenoh_user
+        options["transport/auth/usrpwd/password"] = settings.zenoh_secret()
+    return options
 
 
 def open_session(settings: Settings, mode: str | None = None) -> zenoh.Session:

@@ -8,7 +8,7 @@ import socket
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, PAINT_PROFILES
@@ -16,6 +16,26 @@ from services.core.topics import CHUNK
 
 Endpoints = Annotated[list[str], NoDecode]
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+SECURITY_ENV = tuple(  # the variables of the secure profile
+    f"SLR_{name.upper()}"
+    for name in (
+        "zenoh_tls_root_ca",
+        "zenoh_tls_cert",
+        "zenoh_tls_key",
+        "zenoh_user",
+        "zenoh_password",
+        "zenoh_password_file",
+        "zenoh_users_file",
+        "zenoh_access_control",
+    )
+)
+SECURITY_FILES = (
+    "zenoh_tls_root_ca",
+    "zenoh_tls_cert",
+    "zenoh_tls_key",
+    "zenoh_password_file",
+    "zenoh_users_file",
+)
 
 
 def default_instance() -> str:
@@ -31,6 +51,15 @@ class Settings(BaseSettings):
     zenoh_listen: Endpoints = Field(default_factory=lambda: [DEFAULT_ENDPOINT])
     zenoh_connect_timeout_ms: int = -1  # -1: a client waits for the router instead of failing
     zenoh_multicast_scouting: bool = False  # off: cross-talk, and it does not cross Docker nets
+    # the secure bus profile (README "Running the bus securely"; `slr certs DIR` makes the files)
+    zenoh_tls_root_ca: Path | None = None  # a client verifies the router's certificate with it
+    zenoh_tls_cert: Path | None = None  # the router's certificate and key: it listens on tls/
+    zenoh_tls_key: Path | None = None
+    zenoh_user: str | None = None  # user/password authentication with the router
+    zenoh_password: SecretStr | None = None
+    zenoh_password_file: Path | None = None  # or the password as a file's one line
+    zenoh_users_file: Path | None = None  # the router: `user:password` lines it admits
+    zenoh_access_control: bool = False  # the router: each user only to its own keys
     namespace: str = "slr"
     instance: str = Field(default_factory=default_instance)
     sim_id: str = "sim0"
@@ -91,3 +120,50 @@ class Settings(BaseSettings):
     @classmethod
     def expand(cls, value: Path | None) -> Path | None:
         return value.expanduser() if value is not None else None
+
+    @field_validator(*SECURITY_FILES)
+    @classmethod
+    def existing_file(cls, value: Path | None) -> Path | None:
+        if value is None:
+            return None
+        path = value.expanduser()
+        if not path.is_file():
+            raise ValueError(f"no file at {path}")
+        return path
+
+    @model_validator(mode="after")
+    def check_security(self) -> Settings:
+        if self.zenoh_password is not None and self.zenoh_password_file is not None:
+            raise ValueError("set SLR_ZENOH_PASSWORD or SLR_ZENOH_PASSWORD_FILE, not both")
+        has_password = self.zenoh_password is not None or self.zenoh_password_file is not None
+        if has_password and not self.zenoh_user:
+            raise ValueError("a password needs its user: set SLR_ZENOH_USER")
+        if self.zenoh_user and not has_password:
+            raise ValueError(
+                f"user {self.zenoh_user!r} needs a password: set SLR_ZENOH_PASSWORD_FILE "
+                "(or SLR_ZENOH_PASSWORD)"
+            )
+        if (self.zenoh_tls_cert is None) != (self.zenoh_tls_key is None):
+            raise ValueError("SLR_ZENOH_TLS_CERT and SLR_ZENOH_TLS_KEY go together")
+        if self.zenoh_access_control and self.zenoh_users_file is None:
+            raise ValueError(
+                "access control tells users apart: SLR_ZENOH_ACCESS_CONTROL needs "
+                "SLR_ZENOH_USERS_FILE"
+            )
+        return self
+
+    def zenoh_secret(self) -> str | None:
+        """The password to log in with, read from its file when it comes as one."""
+        if self.zenoh_password_file is not None:
+            from services.core.secure import read_password
+
+            return read_password(self.zenoh_password_file)
+        return self.zenoh_password.get_secret_value() if self.zenoh_password else None
+
+    def dump_for_child(self) -> dict:
+        """The settings as JSON-able values for another process, the password included (a
+        JSON dump masks it)."""
+        values = self.model_dump(mode="json")
+        if self.zenoh_password is not None:
+            values["zenoh_password"] = self.zenoh_password.get_secret_value()
+        return values
