@@ -58,19 +58,27 @@ def up(
         str | None,
         typer.Option(help="comma-separated services to run (default: all); the router always runs"),
     ] = None,
+    secure: Annotated[
+        Path | None,
+        typer.Option(
+            help="a `slr certs` folder: TLS, one user per service, the router's access control"
+        ),
+    ] = None,
 ) -> None:
     """Run the router and every service on this machine until Ctrl-C."""
+    from services.core.secure import CertSet, CertSetError
     from services.launcher import StartupError, Supervisor
     from services.processes import by_name
     from services.runtime.process import shutdown_event
 
     settings = load_settings()
     try:
+        certs = CertSet(secure.expanduser().resolve()).check() if secure else None
         specs = by_name([s.strip() for s in services.split(",")] if services else None)
         supervisor = Supervisor(
-            settings, specs, lambda line: print(line, flush=True), shutdown_event()
+            settings, specs, lambda line: print(line, flush=True), shutdown_event(), certs
         )
-    except (ValueError, StartupError) as err:
+    except (ValueError, StartupError, CertSetError) as err:
         raise fail(str(err), 2) from None
     started = time.monotonic()
     try:
@@ -83,7 +91,7 @@ def up(
         table.add_column(column)
     for child in supervisor.children:
         where = (
-            ", ".join(settings.zenoh_listen)
+            ", ".join(supervisor.listen)
             if child.spec.name == "router"
             else f"http://{settings.api_host}:{settings.api_port} (OpenAPI at /docs)"
             if child.spec.name == "analysis"
@@ -91,9 +99,10 @@ def up(
         )
         table.add_row(child.spec.name, str(child.pid), child.spec.module, where)
     console.print(table)
+    as_viewer = f"set -a; . {certs.env_file('viewer')}; set +a; " if certs else ""
     console.print(
         f"namespace [bold]{settings.namespace}[/]; watch it with "
-        f"`slr tap '{settings.namespace}/**'`; Ctrl-C stops everything."
+        f"`{as_viewer}slr tap '{settings.namespace}/**'`; Ctrl-C stops everything."
     )
     dead = supervisor.watch()
     if dead is not None:
@@ -119,6 +128,39 @@ def health(
     print(report.reason, flush=True)
     if not report.healthy:
         raise typer.Exit(1)
+
+
+@app.command()
+def certs(
+    directory: Annotated[Path, typer.Argument(help="folder for the set (made if missing)")],
+    host: Annotated[
+        list[str] | None,
+        typer.Option(help="another name or IP the router is reached by (repeatable)"),
+    ] = None,
+    port: Annotated[int, typer.Option(help="the router's port in the env files", min=1)] = 7447,
+    owner: Annotated[
+        int | None,
+        typer.Option(help="uid to hand the services' files to (compose: the image's 10001)"),
+    ] = None,
+    force: Annotated[bool, typer.Option(help="replace an existing set")] = False,
+) -> None:
+    """Make the secure bus profile's files: a CA, the router's certificate (localhost,
+    127.0.0.1, router and each --host), one password per service and for `viewer`, the
+    router's user dictionary, and an env file per process."""
+    from services.core.secure import CertSet, CertSetError, write_cert_set
+
+    try:
+        written = write_cert_set(directory, host or [], force=force, port=port, owner=owner)
+    except CertSetError as err:
+        raise fail(str(err), 2) from None
+    certs = CertSet(directory.expanduser().resolve())
+    for path in written:
+        mode = path.stat().st_mode & 0o777
+        console.print(f"{mode:04o}  {path}")
+    console.print(
+        f"wrote {len(written)} files. `slr up --secure {certs.root}` runs the stack with them; "
+        f"outside tools log in as viewer ({certs.viewer_config}, {certs.env_file('viewer')})."
+    )
 
 
 @app.command()

@@ -20,7 +20,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 from services.core.bus import Bus
-from services.core.settings import Settings
+from services.core.secure import VIEWER, CertSet
+from services.core.settings import SECURITY_ENV, Settings
 from services.processes import ProcessSpec
 
 STOP_GRACE_S = 4.0  # SIGTERM, then SIGKILL: everything is gone within 5 s
@@ -51,11 +52,14 @@ class Child:
         return f"{self.spec.name} ({self.spec.module}) stopped with {reason}; last output:\n{last}"
 
 
+SOCKET_PROTOCOLS = ("tcp", "tls")  # both a TCP socket: a port probe says the router listens
+
+
 def tcp_endpoint(endpoints: list[str]) -> tuple[str, int] | None:
-    """(host, port) of the first tcp endpoint, with wildcard hosts made local."""
+    """(host, port) of the first tcp or tls endpoint, with wildcard hosts made local."""
     for endpoint in endpoints:
         proto, _, address = endpoint.partition("/")
-        if proto != "tcp":
+        if proto not in SOCKET_PROTOCOLS:
             continue
         host, _, port = address.rpartition(":")
         host = host.strip("[]")
@@ -65,6 +69,12 @@ def tcp_endpoint(endpoints: list[str]) -> tuple[str, int] | None:
     return None
 
 
+def as_tls(endpoint: str) -> str:
+    """`tcp/host:port` as `tls/host:port`: the secure router listens on the same address."""
+    proto, _, address = endpoint.partition("/")
+    return f"tls/{address}" if proto in SOCKET_PROTOCOLS else endpoint
+
+
 def port_open(host: str, port: int) -> bool:
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
         probe.settimeout(0.2)
@@ -72,42 +82,59 @@ def port_open(host: str, port: int) -> bool:
 
 
 class Supervisor:
+    """Runs the router and the services; with `secure` (a `slr certs` set), the router listens
+    on tls/ with users and access control, and each service logs in as its own user."""
+
     def __init__(
         self,
         settings: Settings,
         specs: list[ProcessSpec],
         echo: Callable[[str], None],
         stop: threading.Event,
+        secure: CertSet | None = None,
     ):
         self.settings = settings
         self.specs = specs
         self.echo = echo
         self.children: list[Child] = []
         self.stop = stop
+        self.secure = secure
         self.extra_env: dict[str, str] = {}
         router = tcp_endpoint(settings.zenoh_listen)
         if router is None:
             raise StartupError("SLR_ZENOH_LISTEN names no tcp endpoint for the router")
         self.router_host, self.router_port = router
-        self.connect = f"tcp/{self.router_host}:{self.router_port}"
+        proto = "tls" if secure is not None else "tcp"
+        self.connect = f"{proto}/{self.router_host}:{self.router_port}"
+        self.listen = [
+            as_tls(endpoint) if secure is not None else endpoint
+            for endpoint in settings.zenoh_listen
+        ]
 
-    def child_env(self) -> dict[str, str]:
+    def child_env(self, spec: ProcessSpec | None = None) -> dict[str, str]:
         env = dict(os.environ)
         if any(s.name == "control" for s in self.specs):  # the learned pipeline drives
             env.setdefault("SLR_SIM_CLOSED_LOOP", "true")
         env.update(self.extra_env)
         env.update(
             SLR_ZENOH_CONNECT=self.connect,
-            SLR_ZENOH_LISTEN=",".join(self.settings.zenoh_listen),
+            SLR_ZENOH_LISTEN=",".join(self.listen),
             SLR_NAMESPACE=self.settings.namespace,
             PYTHONUNBUFFERED="1",
         )
+        if self.secure is not None and spec is not None:
+            for name in SECURITY_ENV:  # the operator's own login must not reach a service
+                env.pop(name, None)
+            if spec.name == "router":
+                env.update(self.secure.router_env(",".join(self.listen)))
+            else:
+                env.update(self.secure.client_env(spec.name, self.connect))
         return env
 
     def spawn(self, spec: ProcessSpec) -> Child:
         process = subprocess.Popen(
             [sys.executable, "-m", spec.module],
-            env=self.child_env(),
+            env=self.child_env(spec),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -158,6 +185,8 @@ class Supervisor:
         if services:
             wanted = {s.name for s in services}
             client = self.settings.model_copy(update={"zenoh_connect": [self.connect]})
+            if self.secure is not None:  # asks only who is alive: the viewer may
+                client = client.model_copy(update=self.secure.client_settings(VIEWER, self.connect))
             with Bus.connect(client, "launcher") as bus:
                 self.wait_until(
                     lambda: wanted <= {p["service"] for p in bus.alive(timeout_s=0.5)},

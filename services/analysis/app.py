@@ -38,7 +38,7 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
     )
-    worker_settings = settings.model_dump(mode="json") if bus is not None else None
+    worker_settings = settings.dump_for_child() if bus is not None else None
     runner = JobRunner(store, settings.data_dir, worker_settings)
     app.state.analysis = AnalysisState(settings, store, runner, bus)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):

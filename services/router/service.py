@@ -11,8 +11,21 @@ def main() -> None:
     with run_service(SERVICE, mode="router") as service:
         bus = service.connect()
         service.ready()
+        settings = service.settings
+        guards = [
+            name
+            for name, on in (
+                ("TLS", settings.zenoh_tls_cert is not None),
+                ("user/password", settings.zenoh_users_file is not None),
+                ("access control", settings.zenoh_access_control),
+            )
+            if on
+        ]
         service.log.info(
-            "router %s listening on %s", bus.session.zid(), ", ".join(service.settings.zenoh_listen)
+            "router %s listening on %s%s",
+            bus.session.zid(),
+            ", ".join(settings.zenoh_listen),
+            f" ({', '.join(guards)})" if guards else "",
         )
         while not service.stop.wait(0.5):
             pass
