@@ -138,10 +138,6 @@ def certs(
         typer.Option(help="another name or IP the router is reached by (repeatable)"),
     ] = None,
     port: Annotated[int, typer.Option(help="the router's port in the env files", min=1)] = 7447,
-    owner: Annotated[
-        int | None,
-        typer.Option(help="uid to hand the services' files to (compose: the image's 10001)"),
-    ] = None,
     force: Annotated[bool, typer.Option(help="replace an existing set")] = False,
 ) -> None:
     """Make the secure bus profile's files: a CA, the router's certificate (localhost,
@@ -150,16 +146,17 @@ def certs(
     from services.core.secure import CertSet, CertSetError, write_cert_set
 
     try:
-        written = write_cert_set(directory, host or [], force=force, port=port, owner=owner)
+        written = write_cert_set(directory, host or [], force=force, port=port)
     except CertSetError as err:
         raise fail(str(err), 2) from None
     certs = CertSet(directory.expanduser().resolve())
+    print(f"wrote {len(written)} files to {certs.root}:")  # plain: paths must not be wrapped
     for path in written:
-        mode = path.stat().st_mode & 0o777
-        console.print(f"{mode:04o}  {path}")
-    console.print(
-        f"wrote {len(written)} files. `slr up --secure {certs.root}` runs the stack with them; "
-        f"outside tools log in as viewer ({certs.viewer_config}, {certs.env_file('viewer')})."
+        print(f"  {path.stat().st_mode & 0o777:04o}  {path.relative_to(certs.root)}")
+    print(
+        f"`slr up --secure {certs.root}` runs the stack with them; outside tools log in as "
+        f"viewer with {certs.viewer_config} or {certs.env_file('viewer')}",
+        flush=True,
     )
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from services.core.secure import CertSet, write_cert_set
 from services.core.settings import Settings
 from services.launcher import free_port, router_process
 
@@ -54,4 +55,31 @@ def router_endpoint() -> Iterator[str]:
 def bus_settings(router_endpoint: str) -> Settings:
     return Settings(
         zenoh_connect=[router_endpoint], zenoh_listen=[router_endpoint], instance="pytest"
+    )
+
+
+@pytest.fixture(scope="session")
+def cert_set(tmp_path_factory) -> CertSet:
+    """A `slr certs` set: CA, router certificate, a password for every user."""
+    root = tmp_path_factory.mktemp("certs")
+    write_cert_set(root)
+    return CertSet(root)
+
+
+@pytest.fixture
+def secure_router(cert_set: CertSet) -> Iterator[str]:
+    """A real router with TLS, user/password authentication and access control on a free
+    loopback port; its tls/ endpoint."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    with router_process(endpoint, bus_env(endpoint, **cert_set.router_env(endpoint))):
+        yield endpoint
+
+
+def secure_settings(cert_set: CertSet, endpoint: str, user: str, **extra) -> Settings:
+    """Settings of a client that logs in to `endpoint` as `user`."""
+    return Settings(
+        **cert_set.client_settings(user, endpoint),
+        zenoh_listen=[endpoint],
+        instance="pytest",
+        **extra,
     )

@@ -9,18 +9,22 @@ import time
 
 import pytest
 
+from services.core.bus import Bus
+from services.core.schemas import DriveState
+from services.core.secure import VIEWER, CertSet
 from services.core.settings import Settings
-from services.launcher import StartupError, Supervisor, free_port
+from services.core.topics import STATE, Delivery
+from services.launcher import StartupError, Supervisor, free_port, stop_process
 from services.processes import PROCESSES, ProcessSpec, by_name
-from tests.conftest import REPO, bus_env
+from tests.conftest import REPO, bus_env, secure_settings
 
 pytestmark = pytest.mark.bus
 
 
-def slr_up(endpoint: str) -> subprocess.Popen:
+def slr_up(endpoint: str, *args: str, **env: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up"],
-        env=bus_env(endpoint, SLR_API_PORT=str(free_port())),
+        [sys.executable, "-m", "services.cli", "up", *args],
+        env=bus_env(endpoint, SLR_API_PORT=str(free_port()), **env),
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -102,3 +106,31 @@ def test_service_selection():
     assert by_name(["router"])[0].name == "router"
     with pytest.raises(ValueError, match="unknown service 'radar'"):
         by_name(["radar"])
+
+
+@pytest.mark.slow
+def test_slr_up_secure_drives_the_closed_loop_over_tls(cert_set: CertSet):
+    port = free_port()
+    process = slr_up(
+        f"tcp/127.0.0.1:{port}",
+        "--secure",
+        str(cert_set.root),
+        SLR_SIM_TOWN="Town02",
+        SLR_SIM_STEER_TIMEOUT_S="2.0",  # a loaded machine still answers in time
+    )
+    try:
+        shown = read_until(process, "Ctrl-C stops everything", timeout_s=90)
+        assert f"tls/127.0.0.1:{port}" in shown, shown
+        viewer = secure_settings(cert_set, f"tls/127.0.0.1:{port}", VIEWER)
+        with Bus.connect(viewer, "pytest") as bus:
+            states = bus.subscribe(STATE, delivery=Delivery.RELIABLE)
+            driven: list[DriveState] = []
+            while len(driven) < 20:
+                received = states.recv(timeout=30)
+                assert received is not None, "no state from the secure stack"
+                driven.append(received.message)
+    finally:
+        stop_process(process)
+    assert all(state.driver == "bus" for state in driven), [s.driver for s in driven]
+    assert driven[-1].expert_takeovers == 0  # the learned pipeline steered every tick
+    assert len({round(state.steer_applied, 6) for state in driven}) > 1  # the model's steering

@@ -224,15 +224,6 @@ class CertSet:
             self.viewer_config,
         ]
 
-    def service_files(self) -> list[Path]:
-        """What the router and the services read; the viewer's files stay the operator's."""
-        return [
-            self.router_cert,
-            self.router_key,
-            self.users_file,
-            *(self.password_file(u) for u in SERVICE_USERS),
-        ]
-
     def check(self) -> CertSet:
         """This set, when every file of it is there; else a CertSetError that says what lacks."""
         missing = [str(p.relative_to(self.root)) for p in self.files() if not p.is_file()]
@@ -376,13 +367,10 @@ def write_cert_set(
     hosts: Iterable[str] = (),
     force: bool = False,
     port: int = DEFAULT_PORT,
-    owner: int | None = None,
 ) -> list[Path]:
     """Make a CA, the router's certificate (for localhost, 127.0.0.1, router and `hosts`), one
     password per user, the router's dictionary, password, env and viewer files; the paths
-    written. An existing set is replaced only with `force`. `owner`: the uid that the files
-    the services read (router key, dictionary, the services' passwords) are handed to, for
-    containers that run as another user than the operator (docker-compose.secure.yml)."""
+    written. An existing set is replaced only with `force`."""
     certs = CertSet(root.expanduser().resolve())
     present = [p for p in certs.files() if p.exists()]
     if present and not force:
@@ -410,15 +398,6 @@ def write_cert_set(
         write_file(path, data, PUBLIC_MODE)
     for path, data in secrets_.items():
         write_file(path, data, SECRET_MODE)
-    if owner is not None:
-        for path in certs.service_files():
-            try:
-                os.chown(path, owner, -1)
-            except PermissionError:
-                raise CertSetError(
-                    f"cannot hand {path} to uid {owner}: that needs root (the set is written; "
-                    f"run again as root with --force, or chown the service files yourself)"
-                ) from None
     return [certs.ca, certs.router_cert, *secrets_]
 
 

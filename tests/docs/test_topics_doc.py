@@ -32,8 +32,10 @@ from services.core.schemas import (
     SimReply,
     Steering,
 )
+from services.core.secure import CertSet
 from services.core.settings import Settings
 from services.core.topics import FRAME, STEERING, TOPICS
+from tests.conftest import secure_settings
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "topics.md"
 OUTSIDE_TOOL_MODULES = {"json", "os", "numpy", "zenoh", "safetensors", "safetensors.numpy"}
@@ -117,56 +119,105 @@ def outside_env(router: str) -> dict[str, str]:
     return {**env, "ZENOH_ROUTER": router}
 
 
-@pytest.mark.bus
-def test_the_frame_snippet_decodes_a_published_frame(
-    router_endpoint: str, bus_settings: Settings, tmp_path: Path
-) -> None:
+def run_frame_snippet(publisher: Settings, env: dict[str, str], cwd: Path) -> str:
+    """The snippet's output while `publisher` publishes frames."""
     stop = threading.Event()
-    publisher = threading.Thread(
-        target=publish_until, args=(stop, bus_settings, FRAME, a_frame), daemon=True
+    thread = threading.Thread(
+        target=publish_until, args=(stop, publisher, FRAME, a_frame), daemon=True
     )
-    publisher.start()
+    thread.start()
     try:
         done = subprocess.run(
             [sys.executable, "-c", snippet()],
-            cwd=tmp_path,  # not the repository: `services` must not be importable
-            env=outside_env(router_endpoint),
+            cwd=cwd,  # not the repository: `services` must not be importable
+            env=env,
             capture_output=True,
             text=True,
             timeout=60,
         )
     finally:
         stop.set()
-        publisher.join(timeout=5)
+        thread.join(timeout=5)
     assert done.returncode == 0, done.stderr
-    assert "slr.Frame/1" in done.stdout
-    assert "rgb (88, 200, 3) uint8" in done.stdout
-    assert "semantic (88, 200) uint8" in done.stdout
-    assert "label ids in view: {0: 8800, 7: 8800}" in done.stdout
+    return done.stdout
+
+
+def assert_decoded(stdout: str) -> None:
+    assert "slr.Frame/1" in stdout
+    assert "rgb (88, 200, 3) uint8" in stdout
+    assert "semantic (88, 200) uint8" in stdout
+    assert "label ids in view: {0: 8800, 7: 8800}" in stdout
 
 
 @pytest.mark.bus
-def test_the_zenoh_cli_command_prints_steering(
-    router_endpoint: str, bus_settings: Settings
+def test_the_frame_snippet_decodes_a_published_frame(
+    router_endpoint: str, bus_settings: Settings, tmp_path: Path
 ) -> None:
-    command = shlex.split(block("zenoh-cli").replace("\\\n", " "))
-    command = [router_endpoint if arg == "tcp/127.0.0.1:7447" else arg for arg in command]
+    assert_decoded(run_frame_snippet(bus_settings, outside_env(router_endpoint), tmp_path))
+
+
+def first_cli_line(command: list[str], publisher: Settings) -> str:
+    """The first line zenoh-cli prints while `publisher` publishes steering."""
     command[0] = str(Path(sys.executable).with_name(command[0]))
     cli = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stop = threading.Event()
     steering = lambda seq: Steering(sim="sim0", seq=seq, steer=0.25, model="doc-test")  # noqa: E731
-    publisher = threading.Thread(
-        target=publish_until, args=(stop, bus_settings, STEERING, steering), daemon=True
+    thread = threading.Thread(
+        target=publish_until, args=(stop, publisher, STEERING, steering), daemon=True
     )
-    publisher.start()
+    thread.start()
     try:
         line = cli.stdout.readline()
     finally:
         stop.set()
         cli.terminate()
         cli.wait(timeout=10)
-        publisher.join(timeout=5)
+        thread.join(timeout=5)
+    return line if line else cli.stderr.read()
+
+
+def assert_steering_line(line: str) -> None:
     key, _, value = line.partition(" ")
-    assert key == "slr/control/sim0/steering", (line, cli.stderr.read())
+    assert key == "slr/control/sim0/steering", line
     message = json.loads(value)
     assert message["schema"] == "slr.Steering/1" and message["steer"] == 0.25
+
+
+def cli_command(name: str, replace: dict[str, str]) -> list[str]:
+    command = shlex.split(block(name).replace("\\\n", " "))
+    return [replace.get(arg, arg) for arg in command]
+
+
+@pytest.mark.bus
+def test_the_zenoh_cli_command_prints_steering(
+    router_endpoint: str, bus_settings: Settings
+) -> None:
+    command = cli_command("zenoh-cli", {"tcp/127.0.0.1:7447": router_endpoint})
+    assert_steering_line(first_cli_line(command, bus_settings))
+
+
+@pytest.mark.bus
+def test_the_zenoh_cli_command_prints_steering_as_viewer_over_tls(
+    secure_router: str, cert_set: CertSet
+) -> None:
+    command = cli_command(
+        "zenoh-cli-viewer",
+        {"tls/localhost:7447": secure_router, "certs/viewer.json5": str(cert_set.viewer_config)},
+    )
+    control = secure_settings(cert_set, secure_router, "control")
+    assert_steering_line(first_cli_line(command, control))
+
+
+@pytest.mark.bus
+def test_the_frame_snippet_decodes_a_frame_as_viewer_over_tls(
+    secure_router: str, cert_set: CertSet, tmp_path: Path
+) -> None:
+    env = {**outside_env(secure_router), "ZENOH_CONFIG": str(cert_set.viewer_config)}
+    simulator = secure_settings(cert_set, secure_router, "simulator")
+    assert_decoded(run_frame_snippet(simulator, env, tmp_path))
+
+
+def test_the_secure_commands_name_the_files_slr_certs_writes(tmp_path: Path) -> None:
+    certs = CertSet(tmp_path / "certs")  # `slr certs certs`, as the commands assume
+    for path in (certs.viewer_config, certs.env_file("viewer")):
+        assert path.relative_to(tmp_path).as_posix() in DOC.read_text(), path.name
