@@ -608,7 +608,12 @@ def remap(
     with Bus.connect(settings, "remap") as bus:
         replies = bus.ask(REMAP, RemapCommand(name=name), RemapReply.SCHEMA, timeout_s=10)
     if not replies:
-        raise fail("no perception or control service answered (is `slr up` running?)")
+        from services.core.secure import OPERATOR
+
+        login = settings.zenoh_user
+        refused = login is not None and login != OPERATOR
+        why = f"; on the secure bus only {OPERATOR!r} may ask, not {login!r}" if refused else ""
+        raise fail(f"no perception or control service answered (is `slr up` running?){why}")
     for reply in replies:
         state = "switched to" if reply.ok else "kept"
         console.print(

@@ -134,3 +134,18 @@ def test_slr_up_secure_drives_the_closed_loop_over_tls(cert_set: CertSet):
     assert all(state.driver == "bus" for state in driven), [s.driver for s in driven]
     assert driven[-1].expert_takeovers == 0  # the learned pipeline steered every tick
     assert len({round(state.steer_applied, 6) for state in driven}) > 1  # the model's steering
+
+
+def test_secure_children_get_their_own_login_and_never_the_operators(cert_set, monkeypatch):
+    monkeypatch.setenv("SLR_ZENOH_USER", "viewer")
+    monkeypatch.setenv("SLR_ZENOH_PASSWORD", "the-operators")
+    settings = Settings(zenoh_listen=["tcp/0.0.0.0:7447"], zenoh_user=None, zenoh_password=None)
+    supervisor = Supervisor(settings, by_name(None), lambda line: None, threading.Event(), cert_set)
+    assert supervisor.connect == "tls/127.0.0.1:7447" and supervisor.listen == ["tls/0.0.0.0:7447"]
+    router = supervisor.child_env(by_name(["router"])[0])
+    assert router["SLR_ZENOH_LISTEN"] == "tls/0.0.0.0:7447"
+    assert router["SLR_ZENOH_ACCESS_CONTROL"] == "true" and "SLR_ZENOH_USER" not in router
+    for spec in by_name(None)[1:]:
+        env = supervisor.child_env(spec)
+        assert env["SLR_ZENOH_USER"] == spec.name and "SLR_ZENOH_PASSWORD" not in env
+        assert env["SLR_ZENOH_PASSWORD_FILE"] == str(cert_set.password_file(spec.name))

@@ -7,7 +7,7 @@ mode 0600, the certificates 0644). `access_control(namespace)` is the router's Z
 registry names it the publisher of, declare only its own queryables and liveliness token, and
 only `analysis` (the operator's user) may query a service's queryables; everyone may subscribe,
 and `viewer`, the user for outside tools, may do nothing else but ask who is alive and query
-every service's status.
+what every service answers (a queryable on each service's own `{service}` key).
 """
 
 from __future__ import annotations

@@ -24,6 +24,8 @@ from services.core.secure import (
     CertSet,
     CertSetError,
     access_control,
+    is_every_service,
+    own_key,
     publishers,
     write_cert_set,
 )
@@ -349,3 +351,18 @@ def next_message(subscription, kind: type, timeout_s: float = 10.0):
     received = subscription.recv(timeout=timeout_s)
     assert received is not None, f"no {kind.__name__} within {timeout_s} s"
     return received.message
+
+
+def test_the_readme_table_shows_what_each_user_may_put_and_declare():
+    readme = (REPO / "README.md").read_text()
+    section = readme[readme.index("## Running the bus securely") :]
+    config = access_control("slr")
+    for user in USERS:
+        row = next(line for line in section.splitlines() if line.startswith(f"| `{user}` |"))
+        # what every service declares the text below the table covers
+        shared = {own_key(t, "slr", user) for t in TOPICS.values() if is_every_service(t)}
+        for kind in ("put", "queryables"):
+            for key in set(rule_keys(config, f"{user}:{kind}")) - shared:
+                assert f"`{key}`" in row, (user, key)
+        if not rule_keys(config, f"{user}:put"):
+            assert "| nothing |" in row, row
