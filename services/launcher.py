@@ -102,9 +102,10 @@ class Supervisor:
         self.extra_env: dict[str, str] = {}
         router = tcp_endpoint(settings.zenoh_listen)
         if router is None:
-            raise StartupError("SLR_ZENOH_LISTEN names no tcp endpoint for the router")
+            raise StartupError("SLR_ZENOH_LISTEN names no tcp or tls endpoint for the router")
         self.router_host, self.router_port = router
-        proto = "tls" if secure is not None else "tcp"
+        sockets = [e for e in settings.zenoh_listen if e.partition("/")[0] in SOCKET_PROTOCOLS]
+        proto = "tls" if secure is not None else sockets[0].partition("/")[0]
         self.connect = f"{proto}/{self.router_host}:{self.router_port}"
         self.listen = [
             as_tls(endpoint) if secure is not None else endpoint
