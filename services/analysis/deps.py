@@ -34,7 +34,7 @@ class AnalysisState:
     def connected(self, bus: Bus) -> None:
         """The bus is up: routes use it, and jobs started from now on publish their events."""
         self.bus, self.bus_wait = bus, None
-        self.runner.settings = self.settings.model_dump(mode="json")
+        self.runner.settings = self.settings.dump_for_child()
 
     @property
     def bus_status(self) -> str:
