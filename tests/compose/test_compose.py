@@ -13,6 +13,7 @@ import sys
 import time
 
 import pytest
+import zenoh
 
 from services.core.bus import Bus
 from services.core.labels import CARLA_LABELS
@@ -153,3 +154,47 @@ def test_a_restarted_router_is_rejoined_by_every_client(stack: Stack) -> None:
     stack.record("router restarted: every client rejoined", time.monotonic() - started)
     stack.record("router restarted: loop resumes", wait_for_loop(stack, started))
     stack.wait_healthy()
+
+
+def test_the_secure_profile_drives_the_loop_and_admits_only_logged_in_tls_clients(
+    stack: Stack, tmp_path_factory
+) -> None:
+    """Last, as it replaces the stack: the same image under docker-compose.secure.yml."""
+    from services.core.secure import SERVICE_USERS, CertSet, write_cert_set
+    from services.core.settings import Settings
+
+    certs = CertSet(tmp_path_factory.mktemp("certs"))
+    write_cert_set(certs.root)
+    image_user = 10001  # the Dockerfile's `slr`: a bind mount keeps the host's owner and mode
+    for secret in (certs.router_key, certs.users_file, *map(certs.password_file, SERVICE_USERS)):
+        os.chown(secret, image_user, -1)
+    stack.env["SLR_CERTS"] = str(certs.root)
+    secure = ("-f", "docker-compose.yml", "-f", "docker-compose.secure.yml")
+    stack.run("down", "--timeout", "10")
+    started = time.monotonic()
+    stack.run(*secure, "up", "-d", "--no-build")
+    stack.wait_healthy(timeout=300)
+    stack.record("secure profile: up until every healthcheck passes", time.monotonic() - started)
+
+    viewer = Settings(
+        zenoh_connect=[f"tls/localhost:{stack.router_port}"],
+        zenoh_tls_root_ca=certs.ca,
+        zenoh_user="viewer",
+        zenoh_password_file=certs.password_file("viewer"),
+        instance="host-viewer",
+    )
+    got: list[Steering] = []
+    deadline = time.monotonic() + 60
+    with Bus.connect(viewer, "host-viewer") as bus:
+        steering, states = bus.subscribe(STEERING), bus.subscribe(STATE)
+        while len(got) < 5 and time.monotonic() < deadline:
+            received = steering.recv(timeout=0.5)
+            if received is not None:
+                got.append(received.message)
+        state = states.recv(timeout=10)
+    assert len(got) == 5 and all(c.model.startswith("control:") for c in got)
+    assert state is not None and state.message.driver == "bus"
+
+    plain = stack.bus_settings().model_copy(update={"zenoh_connect_timeout_ms": 3000})
+    with pytest.raises(zenoh.ZError):  # a tcp client cannot join a tls router
+        Bus.connect(plain, "host-tool").close()

@@ -17,6 +17,8 @@ from services.core.settings import Settings
 from services.processes import PROCESSES
 from tests.compose.conftest import REPO
 
+pytestmark = pytest.mark.compose
+
 
 def compose_cli() -> list[str]:
     docker = shutil.which("docker")
