@@ -17,11 +17,12 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from enum import StrEnum
 from functools import cache, cached_property, lru_cache
 from operator import index
-from typing import Any, ClassVar, Literal, get_type_hints
+from typing import Annotated, Any, ClassVar, Literal, get_type_hints
 
 import numpy as np
 import orjson
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -31,6 +32,7 @@ from pydantic import (
 )
 
 from services.core.labels import NUM_CARLA_LABELS
+from services.core.topics import CHUNK
 
 SAFETENSORS = "application/safetensors"
 JSON = "application/json"
@@ -73,6 +75,34 @@ def check_steer(name: str, value: float) -> float:
         raise DecodeError("steer_range", f"{name} is {value}, not a finite number")
     if not -1.0 <= value <= 1.0:
         raise DecodeError("steer_range", f"{name}={value} is outside [-1, 1]")
+    return value
+
+
+def check_finite(name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise DecodeError("nan", f"{name} is {value}, not a finite number")
+    return value
+
+
+def check_not_negative(name: str, value: float) -> float:
+    check_finite(name, value)
+    if value < 0:
+        raise DecodeError("range", f"{name}={value} is negative")
+    return value
+
+
+def check_count(name: str, value: int) -> int:
+    if value < 0:
+        raise DecodeError("range", f"{name}={value} is negative")
+    return value
+
+
+def check_sim_id(name: str, value: str) -> str:
+    """A simulator id names keys (`sim/{sim}/frame`, and the stages' outputs): one key chunk."""
+    if not CHUNK.match(value):
+        raise DecodeError(
+            "field", f"{name}={value!r} is not one key chunk (letters, digits, '_', '-', '.')"
+        )
     return value
 
 
@@ -175,9 +205,9 @@ def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, d
     data_len = len(payload) - 8 - header_len
     for name, info in header.items():
         offsets = info.get("data_offsets") if isinstance(info, dict) else None
-        if not (isinstance(offsets, list) and len(offsets) == 2):
+        if not (isinstance(offsets, list) and len(offsets) == 2 and all(map(is_integer, offsets))):
             raise DecodeError("garbage", f"tensor {name!r} has no data offsets")
-        if int(offsets[1]) > data_len:
+        if offsets[1] > data_len:
             raise DecodeError(
                 "truncated",
                 f"tensor {name!r} needs {offsets[1]} data bytes, payload has {data_len}",
@@ -185,18 +215,24 @@ def read_safetensors_header(payload: bytes) -> tuple[dict[str, str], dict[str, d
     return metadata, header, 8 + header_len
 
 
+def is_integer(value: Any) -> bool:
+    """A JSON integer (a bool is not one, though Python counts it as an int)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def load_tensors(payload: bytes, table: dict[str, dict], data_start: int) -> dict[str, np.ndarray]:
     """Zero-copy views of every tensor (read-only where the payload is bytes)."""
     tensors = {}
     for name, info in table.items():
-        dtype = NUMPY_DTYPES.get(info.get("dtype"))
+        code = info.get("dtype")
+        dtype = NUMPY_DTYPES.get(code) if isinstance(code, str) else None
         if dtype is None:
-            raise DecodeError("dtype", f"{name} has unsupported dtype {info.get('dtype')!r}")
-        try:
-            shape = tuple(map(int, info["shape"]))
-            begin, end = map(int, info["data_offsets"])
-        except (KeyError, TypeError, ValueError):
-            raise DecodeError("garbage", f"tensor {name!r} has no valid shape") from None
+            raise DecodeError("dtype", f"{name} has unsupported dtype {code!r}")
+        shape = info.get("shape")
+        if not (isinstance(shape, list) and all(map(is_integer, shape))):
+            raise DecodeError("garbage", f"tensor {name!r} has no valid shape")
+        shape = tuple(shape)
+        begin, end = info["data_offsets"]  # integers: read_safetensors_header checked them
         if (
             end - begin != dtype.itemsize * math.prod(shape)
             or begin < 0
@@ -395,7 +431,8 @@ class Camera:
 def camera_from_json(text: str) -> Camera:
     try:
         return Camera(**json.loads(text))
-    except (TypeError, ValueError) as err:  # JSONDecodeError is a ValueError
+    # JSONDecodeError is a ValueError; the json module recurses per nesting level
+    except (TypeError, ValueError, RecursionError) as err:
         raise DecodeError("field", f"camera {text!r} is not a camera ({err})") from None
 
 
@@ -456,11 +493,15 @@ def read_metadata(cls: type, metadata: dict[str, str]) -> dict[str, Any]:
 
 def check_num_classes(name: str, value: int) -> int:
     if not 1 <= value <= NUM_CARLA_LABELS:
-        raise DecodeError("field", f"{name}={value} is outside 1..{NUM_CARLA_LABELS}")
+        raise DecodeError("range", f"{name}={value} is outside 1..{NUM_CARLA_LABELS}")
     return value
 
 
 IN_STEER_RANGE = {"check": check_steer}
+FINITE = {"check": check_finite}
+NOT_NEGATIVE = {"check": check_not_negative}
+COUNT = {"check": check_count}
+SIM_ID = {"check": check_sim_id}
 
 
 @dataclass(slots=True)  # not frozen: a frozen init costs a setattr per field
@@ -471,21 +512,22 @@ class Frame:
 
     rgb: np.ndarray  # (H, W, 3) uint8
     semantic: np.ndarray  # (H, W) uint8, CARLA 0.8 ids 0..12
-    sim: str
-    seq: int
-    sim_time_s: float
+    sim: str = field(metadata=SIM_ID)
+    seq: int = field(metadata=COUNT)
+    sim_time_s: float = field(metadata=FINITE)
     # clean expert command in [-1, 1]: the label
     steer_expert: float = field(default=0.0, metadata=IN_STEER_RANGE)
     # what drove the car (noisy or learned) in [-1, 1]
     steer_applied: float = field(default=0.0, metadata=IN_STEER_RANGE)
-    speed_mps: float = 0.0
+    speed_mps: float = field(default=0.0, metadata=NOT_NEGATIVE)
     weather: int = 1
     town: str = ""
-    pose_x_m: float = 0.0
-    pose_y_m: float = 0.0
-    pose_yaw_rad: float = 0.0
+    pose_x_m: float = field(default=0.0, metadata=FINITE)
+    pose_y_m: float = field(default=0.0, metadata=FINITE)
+    pose_yaw_rad: float = field(default=0.0, metadata=FINITE)
     camera: Camera = field(default_factory=Camera)  # travels as its JSON text
-    episode: int = 0  # data-collection episode (gained field: absent reads as 0)
+    # data-collection episode (gained field: absent reads as 0)
+    episode: int = field(default=0, metadata=COUNT)
     paint: str = ""  # road paint profile of the world (gained field: absent reads as "")
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
@@ -503,6 +545,8 @@ class Frame:
         semantic = expect_array(tensors, "semantic", np.uint8, 2)
         if rgb.shape[2] != 3:
             raise DecodeError("shape", f"rgb has shape {rgb.shape}, expected (H, W, 3)")
+        if 0 in rgb.shape:
+            raise DecodeError("shape", f"rgb has shape {rgb.shape}: a frame has pixels")
         if rgb.shape[:2] != semantic.shape:
             raise DecodeError(
                 "size_mismatch", f"rgb is {rgb.shape[:2]} but semantic is {semantic.shape}"
@@ -526,9 +570,9 @@ class Latent:
     SCHEMA = "slr.Latent/1"
 
     latent: np.ndarray  # (D,) float32
-    sim: str
-    seq: int
-    sim_time_s: float
+    sim: str = field(metadata=SIM_ID)
+    seq: int = field(metadata=COUNT)
+    sim_time_s: float = field(metadata=FINITE)
     model: str = ""  # absent reads as ""
     remapping: str = ""  # absent reads as ""
     # size of the label set the map is in
@@ -548,6 +592,8 @@ class Latent:
         metadata, tensors = unpack_safetensors(payload)
         check_schema(metadata.get("schema"), cls.SCHEMA)
         latent = expect_array(tensors, "latent", np.float32, 1)
+        if not latent.size:
+            raise DecodeError("shape", "latent is empty")
         if not np.isfinite(latent).all():
             raise DecodeError("nan", "latent holds NaN or infinite values")
         values = read_metadata(cls, metadata)
@@ -579,6 +625,8 @@ class JsonMessage(BaseModel):
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
             kind = "truncated" if payload[:1] == b"{" and not payload.endswith(b"}") else "garbage"
             raise DecodeError(kind, f"not a JSON object ({err})") from None
+        except RecursionError:  # the json module recurses per nesting level
+            raise DecodeError("garbage", "JSON nested too deep") from None
         if not isinstance(body, dict):
             raise DecodeError("garbage", "not a JSON object")
         check_schema(body.pop("schema", None), cls.SCHEMA)
@@ -587,11 +635,36 @@ class JsonMessage(BaseModel):
         except ValidationError as err:
             problem = err.errors()[0]
             where = ".".join(str(p) for p in problem["loc"])
-            kind = "steer_range" if where == "steer" else "field"
+            kind = json_error_kind(where, problem["type"])
             raise DecodeError(kind, f"{where}: {problem['msg']}") from None
 
 
+STEER_FIELDS = ("steer", "steer_applied", "steer_expert")
+BOUND_ERRORS = ("greater_than", "greater_than_equal", "less_than", "less_than_equal")
+
+
+def json_error_kind(where: str, error_type: str) -> str:
+    """The DecodeError kind of a field a JSON message refused, as the array messages name it."""
+    if where in STEER_FIELDS:
+        return "steer_range"
+    if error_type == "finite_number":
+        return "nan"
+    if error_type in BOUND_ERRORS:
+        return "range"
+    return "field"
+
+
+def sim_chunk(value: str) -> str:
+    if not CHUNK.match(value):
+        raise ValueError(f"{value!r} is not one key chunk (letters, digits, '_', '-', '.')")
+    return value
+
+
 SteerValue = Field(ge=-1.0, le=1.0, allow_inf_nan=False)
+SimId = Annotated[str, AfterValidator(sim_chunk)]  # it names keys, as the array messages' sim
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NotNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=0)]
 
 
 class Steering(JsonMessage):
@@ -599,8 +672,8 @@ class Steering(JsonMessage):
 
     SCHEMA = "slr.Steering/1"
 
-    sim: str
-    seq: int = Field(ge=0)
+    sim: SimId
+    seq: Count
     steer: float = SteerValue
     sim_time_s: float = Field(default=0.0, allow_inf_nan=False)
     model: str = ""  # which control model produced it ("expert" for the simulator's own)
@@ -611,23 +684,23 @@ class DriveState(JsonMessage):
 
     SCHEMA = "slr.DriveState/1"
 
-    sim: str
-    seq: int = Field(ge=0)
-    sim_time_s: float = Field(allow_inf_nan=False)
+    sim: SimId
+    seq: Count
+    sim_time_s: Finite
     town: str = ""
     weather: int = 1
-    x_m: float = 0.0
-    y_m: float = 0.0
-    yaw_rad: float = 0.0
-    speed_mps: float = 0.0
+    x_m: Finite = 0.0
+    y_m: Finite = 0.0
+    yaw_rad: Finite = 0.0
+    speed_mps: NotNegative = 0.0
     steer_applied: float = SteerValue
     driver: str = "expert"  # expert | bus (closed loop on received steering)
-    lateral_deviation_m: float = 0.0
+    lateral_deviation_m: Finite = 0.0
     in_lane: bool = True
-    distance_m: float = 0.0
-    lane_departures: int = 0
-    offroad_events: int = 0
-    expert_takeovers: int = 0
+    distance_m: NotNegative = 0.0
+    lane_departures: Count = 0
+    offroad_events: Count = 0
+    expert_takeovers: Count = 0
 
 
 class JobStatus(StrEnum):
@@ -847,12 +920,18 @@ def schema_of_encoding(encoding: str) -> str | None:
     return schema if sep and schema else None
 
 
+def looks_like_schema(text: str) -> bool:
+    """'slr.Steering/1' is a schema id; an encoding's other parameters ('charset=utf-8') are not."""
+    name, sep, version = text.rpartition("/")
+    return bool(sep and name and version.isdigit())
+
+
 def sniff_schema(payload: bytes) -> str:
     """The schema id written inside a payload (JSON field or safetensors metadata)."""
     if payload[:1] == b"{":
         try:
             body = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
             raise DecodeError("garbage", f"not a JSON object ({err})") from None
         schema = body.get("schema") if isinstance(body, dict) else None
     else:
@@ -865,7 +944,15 @@ def sniff_schema(payload: bytes) -> str:
 def decode(payload: bytes, encoding: str | None = None, expected: str | None = None) -> Any:
     """Decode any slr message. The schema comes from `expected`, else the Zenoh encoding, else
     the payload itself; the payload's own schema id must agree."""
-    schema = expected or (schema_of_encoding(encoding) if encoding else None)
+    named = schema_of_encoding(encoding) if encoding else None
+    if expected is not None and named is not None and looks_like_schema(named):
+        try:
+            check_schema(named, expected)
+        except DecodeError as err:
+            raise DecodeError(
+                err.kind, f"the encoding names {named!r}, this key carries {expected!r}"
+            ) from None
+    schema = expected or named
     if schema is None:
         schema = sniff_schema(payload)
     codec = CODECS.get(schema)

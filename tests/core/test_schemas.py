@@ -1,3 +1,4 @@
+import collections
 import json
 
 import numpy as np
@@ -13,11 +14,14 @@ from services.core.schemas import (
     JobEvent,
     JobStatus,
     Latent,
+    RemapCommand,
+    SimCommand,
     Steering,
     decode,
     read_safetensors_header,
     schema_of_encoding,
 )
+from tests.helpers.fuzz import FUZZED_TOPICS, STRATEGIES, Fuzzer
 
 # Frame's scalar metadata fields as the wire names them (the camera travels beside them)
 SCALARS = (
@@ -109,15 +113,15 @@ def test_frame_is_plain_safetensors_with_schema_metadata():
 
 def test_frame_metadata_names_every_field_once_and_escapes_text():
     frame = make_frame()
-    frame.sim, frame.town = 'sim "quoted" \\ \u00e9\n', "Town\t01"
+    frame.town = 'Town "quoted" \\ \u00e9\n\t01'
     blob = frame.encode()
     header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")], object_pairs_hook=list)
     names = [name for name, _ in dict(header)["__metadata__"]]  # a key written twice counts twice
     assert sorted(names) == sorted(["schema", "camera", *SCALARS])
     metadata = dict(dict(header)["__metadata__"])
-    assert metadata["sim"] == frame.sim and metadata["town"] == frame.town
+    assert metadata["town"] == frame.town
     assert Camera.from_json(metadata["camera"]) == frame.camera
-    assert decode(frame.encode()).sim == frame.sim
+    assert decode(frame.encode()).town == frame.town
 
 
 def test_latent_round_trip_with_and_without_map():
@@ -250,7 +254,7 @@ def test_rejects_nan_latent_and_bad_fields():
     assert_rejected(nan.encode(), "nan")
     rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
     assert_rejected(frame_blob(rgb, sem, seq="seven"), "field", "seq")
-    assert_rejected(b'{"schema":"slr.Steering/1","sim":"a","seq":-1,"steer":0}', "field", "seq")
+    assert_rejected(b'{"schema":"slr.Steering/1","sim":"a","seq":-1,"steer":0}', "range", "seq")
 
 
 def test_encoding_refuses_to_write_nan_json():
@@ -412,6 +416,153 @@ def test_every_odd_metadata_value_reads_or_is_an_error_naming_its_field(name):
         try:
             back = decode(forged, expected=Frame.SCHEMA)
         except DecodeError as err:
-            assert err.kind in ("field", "steer_range") and name in str(err), (value, err)
+            assert err.kind in ("field", "steer_range", "nan", "range"), (value, err)
+            assert name in str(err), (value, err)
         else:
             assert all(type(getattr(back, k)) in (int, float, str) for k in SCALARS), value
+
+
+# ---------------------------------------------------------------- out-of-range values
+
+
+def frame_with(**metadata: str) -> bytes:
+    return forge_metadata(make_frame(4, 4).encode(), metadata)
+
+
+def forge_metadata(blob: bytes, changes: dict) -> bytes:
+    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
+    header["__metadata__"] = header["__metadata__"] | changes
+    return forge(blob, json.dumps(header).encode())
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "kind"),
+    [
+        ("sim_time_s", "nan", "nan"),
+        ("sim_time_s", "inf", "nan"),
+        ("speed_mps", "-inf", "nan"),
+        ("speed_mps", "-0.5", "range"),
+        ("pose_x_m", "1e400", "nan"),
+        ("pose_yaw_rad", "nan", "nan"),
+        ("seq", "-1", "range"),
+        ("episode", "-3", "range"),
+        ("steer_applied", "inf", "steer_range"),
+        ("sim", "", "field"),
+        ("sim", "a/b", "field"),
+        ("sim", "*", "field"),
+    ],
+)
+def test_a_frame_with_an_out_of_range_value_is_malformed_of_a_clear_kind(field, value, kind):
+    err = assert_rejected(frame_with(**{field: value}), kind, expected=Frame.SCHEMA)
+    assert field in str(err)
+
+
+def test_a_frame_or_latent_without_pixels_or_values_is_a_shape_error():
+    empty = frame_blob(np.zeros((0, 4, 3), np.uint8), np.zeros((0, 4), np.uint8))
+    assert_rejected(empty, "shape", "pixels")
+    blob = safetensors.numpy.save(
+        {"latent": np.zeros(0, np.float32)},
+        metadata={"schema": "slr.Latent/1", "sim": "s", "seq": "1", "sim_time_s": "0"},
+    )
+    assert_rejected(blob, "shape", "empty")
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "kind"),
+    [
+        ("seq", "-2", "range"),
+        ("sim", "x y", "field"),
+        ("sim_time_s", "-inf", "nan"),
+        ("num_classes", "0", "range"),
+        ("num_classes", "14", "range"),
+        ("steer_expert", "nan", "steer_range"),
+    ],
+)
+def test_a_latent_with_an_out_of_range_value_is_malformed(field, value, kind):
+    blob = latent_with_map(np.zeros(4, np.float32), np.zeros((2, 2), np.uint8)).encode()
+    assert_rejected(forge_metadata(blob, {field: value}), kind, field, expected=Latent.SCHEMA)
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize(
+    ("schema", "field", "value", "kind"),
+    [
+        ("slr.Steering/1", "sim_time_s", NAN, "nan"),
+        ("slr.Steering/1", "sim", "a/b", "field"),
+        ("slr.Steering/1", "sim", "", "field"),
+        ("slr.Steering/1", "steer", -INF, "steer_range"),
+        ("slr.DriveState/1", "x_m", NAN, "nan"),
+        ("slr.DriveState/1", "lateral_deviation_m", INF, "nan"),
+        ("slr.DriveState/1", "speed_mps", -1, "range"),
+        ("slr.DriveState/1", "distance_m", -0.1, "range"),
+        ("slr.DriveState/1", "lane_departures", -1, "range"),
+        ("slr.DriveState/1", "expert_takeovers", -4, "range"),
+        ("slr.DriveState/1", "steer_applied", 1.5, "steer_range"),
+        ("slr.DriveState/1", "steer_applied", NAN, "steer_range"),
+        ("slr.DriveState/1", "seq", -1, "range"),
+        ("slr.DriveState/1", "sim", "*", "field"),
+    ],
+)
+def test_json_messages_with_out_of_range_values_are_malformed(schema, field, value, kind):
+    body = {"schema": schema, "sim": "sim0", "seq": 1, "sim_time_s": 0.5, "steer": 0.0}
+    payload = json.dumps(body | {"steer_applied": 0.0, field: value}).encode()  # NaN: bare
+    assert_rejected(payload, kind, field, expected=schema)
+
+
+def test_valid_messages_at_the_edges_of_their_ranges_decode():
+    state = DriveState(sim="sim-0.a_b", seq=0, sim_time_s=0.0, steer_applied=-1.0, speed_mps=0.0)
+    assert decode(state.encode()) == state
+    frame = make_frame(2, 2, seq=0)
+    frame.steer_expert, frame.speed_mps = 1.0, 0.0
+    assert decode(frame.encode()).seq == 0
+
+
+def test_an_encoding_that_names_another_schema_is_refused_even_over_a_valid_payload():
+    steering = Steering(sim="sim0", seq=1, steer=0.0).encode()
+    err = assert_rejected(
+        steering, "schema", encoding="application/json;slr.Latent/1", expected=Steering.SCHEMA
+    )
+    assert "encoding names 'slr.Latent/1'" in str(err)
+    assert_rejected(
+        steering, "version", encoding="application/json;slr.Steering/2", expected=Steering.SCHEMA
+    )
+    # an encoding with no schema id (a plain tool's) or another parameter leaves the key's
+    for encoding in ("application/json", "text/plain;charset=utf-8", "zenoh/bytes"):
+        assert decode(steering, encoding, Steering.SCHEMA).seq == 1
+
+
+@pytest.mark.parametrize("opening", [b"[", b'{"a":'])
+def test_json_nested_past_the_recursion_limit_is_garbage(opening):
+    assert_rejected(opening * 100_000, "garbage", expected=Steering.SCHEMA)
+    assert_rejected(opening * 100_000, "garbage")  # sniffing the schema, too
+    rgb, sem = np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint8)
+    camera = (opening * 100_000).decode()
+    assert_rejected(frame_blob(rgb, sem, camera=camera), "field", "camera")
+
+
+@pytest.mark.parametrize("entry", ["data_offsets", "shape", "dtype"])
+def test_a_tensor_table_entry_of_another_type_is_malformed(entry):
+    blob = make_frame(4, 4).encode()
+    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
+    for value in [["a", "b"], [0, None], [0, [1]], [True, 48], [4, 4, 3.5], None, 5, [1], {}]:
+        forged = json.loads(json.dumps(header))
+        forged["rgb"][entry] = value
+        with pytest.raises(DecodeError) as err:
+            decode(forge(blob, json.dumps(forged).encode()), expected=Frame.SCHEMA)
+        assert err.value.kind in ("garbage", "truncated", "dtype"), (value, err.value)
+
+
+def test_thousands_of_fuzzed_samples_are_all_decode_errors():
+    # every strategy of the bus fuzz's generator, on every live key: a decoder bug would raise
+    # something other than DecodeError here (the generator decodes each sample it makes)
+    fuzzer = Fuzzer(seed=7)
+    made = collections.Counter(
+        (sample.topic.name, sample.strategy) for sample in fuzzer.samples(3000)
+    )
+    assert {strategy for _, strategy in made} == set(STRATEGIES)
+    assert {topic for topic, _ in made} == {t.name for t in FUZZED_TOPICS}
+    for schema in (SimCommand.SCHEMA, RemapCommand.SCHEMA):
+        for _ in range(200):
+            fuzzer.request(schema)
