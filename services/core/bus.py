@@ -2,9 +2,11 @@
 
 Practice (docs/design.md section 2.3): client mode against explicit router endpoints, multicast
 scouting off, connect timeout -1, sessions always closed. Callbacks never block on the consumer
-nor call Zenoh: they only queue the raw sample. Live streams keep the newest `depth` samples;
-reliable streams are published with blocking congestion control and queue without loss.
-Malformed samples are counted per kind, logged once per kind, and dropped.
+nor call Zenoh: they only queue the sample. Live streams keep the newest `depth` valid samples
+(decoded as they arrive, so garbage never pushes a valid sample out); reliable streams are
+published with blocking congestion control and queue raw samples without loss. Malformed
+samples are counted per kind (per subscription and per bus), logged once per kind, and dropped;
+queryables hold a bounded ring of queries.
 """
 
 from __future__ import annotations
@@ -15,18 +17,28 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
-from services.core.schemas import ARRAY_MESSAGES, CODECS, DecodeError, codec_for, decode
+from services.core.schemas import (
+    ARRAY_MESSAGES,
+    CODECS,
+    DecodeError,
+    SubscriptionStatus,
+    codec_for,
+    decode,
+)
 from services.core.settings import Settings
 from services.core.topics import ALIVE, Delivery, Topic
 
 log = logging.getLogger(__name__)
 RELIABLE_QUEUE_BYTES = 256 * 2**20  # a reliable subscription holds this much, then pushes back
+# queries a queryable holds until its service polls; past that the oldest go unanswered (their
+# senders time out), where zenoh's default FIFO would block the session's receiving thread
+QUERY_QUEUE = 64
 
 
 def zenoh_config(settings: Settings, mode: str | None = None) -> zenoh.Config:
@@ -51,10 +63,12 @@ def open_session(settings: Settings, mode: str | None = None) -> zenoh.Session:
 
 
 class MalformedCounter:
-    """Counts malformed samples per kind and logs the first of each kind."""
+    """Counts malformed samples per kind and logs the first of each kind. A counter with a
+    `parent` (a subscription's, under its bus's) also counts into the parent, which logs."""
 
-    def __init__(self, where: str):
+    def __init__(self, where: str, parent: MalformedCounter | None = None):
         self.where = where
+        self.parent = parent
         self.counts: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
 
@@ -62,7 +76,9 @@ class MalformedCounter:
         with self._lock:
             self.counts[error.kind] += 1
             first = self.counts[error.kind] == 1
-        if first:
+        if self.parent is not None:
+            self.parent.add(key, error)
+        elif first:
             log.warning(
                 "%s: dropped malformed sample on %s (%s); further ones of this kind "
                 "are counted silently",
@@ -74,6 +90,10 @@ class MalformedCounter:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
 
 
 class SequenceGapError(RuntimeError):
@@ -126,14 +146,25 @@ class Publisher:
         self._publisher.undeclare()
 
 
-class Subscription:
-    """Queues raw samples from a callback and decodes them in the consumer's thread.
+class Queued(NamedTuple):
+    key: str
+    body: Any  # the raw payload, or the message a live ring decoded at arrival
+    encoding: str
+    size: int  # payload bytes
+    decoded: bool
 
-    `Delivery.LATEST`: a ring of `depth` samples; older ones are overwritten (`dropped` counts
-    them), so a slow consumer keeps bounded memory and sees the newest data.
-    `Delivery.RELIABLE`: a FIFO that never drops; past RELIABLE_QUEUE_BYTES the callback waits,
-    which pushes back on a publisher using blocking congestion control. With `check_sequence`, a gap
-    in the `seq` field raises `SequenceGapError` from `recv`.
+
+class Subscription:
+    """Queues samples from a callback for a consumer that waits with a deadline.
+
+    `Delivery.LATEST`: a ring of `depth` valid messages; older ones are overwritten (`dropped`
+    counts them), so a slow consumer keeps bounded memory and sees the newest data. The callback
+    decodes each sample as it arrives, so a malformed one is counted by kind and never pushes a
+    valid one out of the ring (a flood of garbage on a live key cannot starve its consumer).
+    `Delivery.RELIABLE`: a FIFO of raw samples that never drops, decoded in the consumer's
+    thread; past RELIABLE_QUEUE_BYTES the callback waits, which pushes back on a publisher using
+    blocking congestion control. With `check_sequence`, a gap in the `seq` field raises
+    `SequenceGapError` from `recv`.
 
     The queue is our own, not zenoh's RingChannel or FifoChannel: their handler has a `recv()`
     that blocks with no timeout, and `try_recv()`, where every consumer here waits with a deadline
@@ -152,17 +183,21 @@ class Subscription:
         malformed: MalformedCounter,
         check_sequence: bool = False,
         decode_messages: bool = True,
+        check: Callable[[Any], None] | None = None,
     ):
         self.key_expr = key_expr
+        self.check = check
         self.delivery = delivery
         self.depth = depth
         self.expected_schema = expected_schema
-        self.malformed = malformed
         self.check_sequence = check_sequence
         self.decode_messages = decode_messages
-        self.dropped = 0
+        self.malformed = MalformedCounter(key_expr, parent=malformed)
+        self.dropped = 0  # valid messages overwritten in a LATEST ring before the consumer came
         self.received = 0
-        self._queue: collections.deque[tuple[str, bytes, str]] = collections.deque()
+        self.delivered = 0  # handed to the consumer (and, when decoding, valid)
+        self._decode_at_arrival = delivery is Delivery.LATEST and decode_messages
+        self._queue: collections.deque[Queued] = collections.deque()
         self._queued_bytes = 0
         self._cond = threading.Condition()
         self._closed = False
@@ -170,18 +205,29 @@ class Subscription:
         self._subscriber = session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding))
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        encoding = str(sample.encoding)
+        item = Queued(key, payload, encoding, len(payload), decoded=False)
+        if self._decode_at_arrival:
+            try:
+                message = self._decode(payload, encoding)
+            except DecodeError as error:
+                with self._cond:
+                    self.received += 1
+                self.malformed.add(key, error)
+                return
+            item = Queued(key, message, encoding, len(payload), decoded=True)
         with self._cond:
             if self.delivery is Delivery.LATEST:
                 if len(self._queue) >= self.depth:
-                    self._queued_bytes -= len(self._queue.popleft()[1])
+                    self._queued_bytes -= self._queue.popleft().size
                     self.dropped += 1
             else:
-                while self._queue and self._full(len(item[1])) and not self._closed:
+                while self._queue and self._full(item.size) and not self._closed:
                     self._cond.wait(0.1)
             self.received += 1
             self._queue.append(item)
-            self._queued_bytes += len(item[1])
+            self._queued_bytes += item.size
             self._cond.notify_all()
 
     def _full(self, incoming: int) -> bool:
@@ -190,7 +236,7 @@ class Subscription:
     def __len__(self) -> int:
         return len(self._queue)
 
-    def _take(self, timeout: float | None) -> tuple[str, bytes, str] | None:
+    def _take(self, timeout: float | None) -> Queued | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             while not self._queue:
@@ -201,7 +247,7 @@ class Subscription:
                     return None
                 self._cond.wait(remaining if remaining is not None else 0.5)
             item = self._queue.popleft()
-            self._queued_bytes -= len(item[1])
+            self._queued_bytes -= item.size
             self._cond.notify_all()
             return item
 
@@ -213,17 +259,51 @@ class Subscription:
             item = self._take(remaining)
             if item is None:
                 return None
-            key, payload, encoding = item
-            if not self.decode_messages:
-                return Received(key, payload, encoding)
-            try:
-                message = decode(payload, encoding, self.expected_schema)
-            except DecodeError as error:
-                self.malformed.add(key, error)
-                continue
+            message = item.body
+            if self.decode_messages and not item.decoded:
+                try:
+                    message = self._decode(item.body, item.encoding)
+                except DecodeError as error:
+                    self.malformed.add(item.key, error)
+                    continue
+            self.delivered += 1
             if self.check_sequence:
                 self._check_seq(message)
-            return Received(key, message, encoding)
+            return Received(item.key, message, item.encoding)
+
+    def _decode(self, payload: bytes, encoding: str) -> Any:
+        message = decode(payload, encoding, self.expected_schema)
+        if self.check is not None:
+            self.check(message)
+        return message
+
+    def reject(self, received: Received, error: DecodeError) -> None:
+        """Count a message its consumer cannot use (a frame of a size its model does not take)
+        as malformed of `error`'s kind, not as delivered: it then shows as the rest do."""
+        self.delivered -= 1
+        self.malformed.add(received.key, error)
+
+    def status(self) -> SubscriptionStatus:
+        """Counters and queue of this subscription; received = delivered + malformed +
+        dropped + queued, once the consumer has decoded what it took."""
+        with self._cond:
+            queued, queued_bytes = len(self._queue), self._queued_bytes
+            received, dropped, delivered = self.received, self.dropped, self.delivered
+        return SubscriptionStatus(
+            key_expr=self.key_expr,
+            delivery=self.delivery.value,
+            depth=self.depth,
+            queued=queued,
+            queued_bytes=queued_bytes,
+            received=received,
+            delivered=delivered,
+            dropped=dropped,
+            malformed=self.malformed.snapshot(),
+        )
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def _check_seq(self, message: Any) -> None:
         sim, seq = getattr(message, "sim", ""), message.seq
@@ -268,7 +348,8 @@ class Bus:
         self.mode = mode or settings.zenoh_mode  # what the session was opened as
         self.namespace = settings.namespace
         self.service = service
-        self.malformed = MalformedCounter(service)
+        self.malformed = MalformedCounter(service)  # every malformed sample, request and reply
+        self.malformed_requests = MalformedCounter(f"{service} requests", parent=self.malformed)
         self._owned: list[Any] = []
 
     @classmethod
@@ -311,9 +392,12 @@ class Bus:
         depth: int | None = None,
         check_sequence: bool = False,
         decode_messages: bool = True,
+        check: Callable[[Any], None] | None = None,
         **parts: str,
     ) -> Subscription:
-        """Subscribe to a topic (parts not given match anything) or to a raw key expression."""
+        """Subscribe to a topic (parts not given match anything) or to a raw key expression.
+        `check` raises DecodeError for a valid message the consumer cannot use: it is then
+        counted and dropped as a malformed one (in a live ring, as it arrives)."""
         if key_expr is None:
             if topic is None:
                 raise ValueError("subscribe needs a topic or a key expression")
@@ -327,14 +411,16 @@ class Bus:
             self.malformed,
             check_sequence=check_sequence,
             decode_messages=decode_messages,
+            check=check,
         )
         self.own(subscription)
         return subscription
 
     def queryable(self, topic: Topic, **parts: str) -> tuple[zenoh.Queryable, str]:
-        """A queryable (polled with try_recv, so no callback ever blocks) and its key."""
+        """A queryable (polled with try_recv; its ring of QUERY_QUEUE queries never blocks
+        zenoh's thread) and its key."""
         key = self.key(topic, **parts)
-        queryable = self.session.declare_queryable(key)
+        queryable = self.session.declare_queryable(key, zenoh.handlers.RingChannel(QUERY_QUEUE))
         self.own(queryable)
         return queryable, key
 
@@ -343,25 +429,34 @@ class Bus:
         query.reply(key, message.encode(), encoding=codec_for(message).encoding)
         query.drop()
 
-    @staticmethod
-    def request_of(query: zenoh.Query, schema: str) -> Any:
-        """The decoded payload of a query; DecodeError when it is missing or malformed."""
-        if query.payload is None:
-            raise DecodeError("field", f"the request needs a {schema} payload")
-        return decode(query.payload.to_bytes(), expected=schema)
+    def request_of(self, query: zenoh.Query, schema: str) -> Any:
+        """The decoded payload of a query; DecodeError when it is missing or malformed, counted
+        in `malformed_requests`."""
+        try:
+            if query.payload is None:
+                raise DecodeError("field", f"the request needs a {schema} payload")
+            return decode(query.payload.to_bytes(), expected=schema)
+        except DecodeError as error:
+            self.malformed_requests.add(str(query.key_expr), error)
+            raise
 
     def ask(
-        self, topic: Topic, message: Any, reply_schema: str, timeout_s: float = 10.0, **parts: str
+        self,
+        topic: Topic,
+        message: Any | None,
+        reply_schema: str,
+        timeout_s: float = 10.0,
+        **parts: str,
     ) -> list[Any]:
-        """Send a request to every queryable matching the topic; the decoded replies."""
+        """Send a request (None: a query without payload) to every queryable matching the
+        topic; the decoded replies."""
         key = topic.wildcard(self.namespace, **parts)
         answers = []
+        request = {}
+        if message is not None:
+            request = {"payload": message.encode(), "encoding": codec_for(message).encoding}
         replies = self.session.get(
-            key,
-            payload=message.encode(),
-            encoding=codec_for(message).encoding,
-            timeout=timeout_s,
-            consolidation=zenoh.ConsolidationMode.NONE,
+            key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE, **request
         )
         for reply in replies:
             if reply.ok is not None:
@@ -370,6 +465,15 @@ class Bus:
                 except DecodeError as error:
                     self.malformed.add(str(reply.ok.key_expr), error)
         return answers
+
+    @property
+    def subscriptions(self) -> list[Subscription]:
+        return [s for s in list(self._owned) if isinstance(s, Subscription) and not s.closed]
+
+    @property
+    def declared(self) -> int:
+        """Publishers, subscriptions, queryables, tokens and helpers the bus holds."""
+        return len(self._owned)
 
     def own(self, resource: Any) -> None:
         """Close `resource` (it has `close()` or `undeclare()`) with the bus, before anything

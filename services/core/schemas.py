@@ -877,6 +877,50 @@ class RemapReply(JsonMessage):
     message: str = ""
 
 
+class SubscriptionStatus(BaseModel):
+    """One subscription of a service: its queue and what became of every sample it received
+    (`received` = `delivered` + malformed + `dropped` + `queued`, once its consumer decoded
+    what it took)."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    key_expr: str
+    delivery: str  # latest | reliable
+    depth: int  # samples a latest ring keeps
+    queued: int
+    queued_bytes: int
+    received: int
+    delivered: int  # decoded and used by the service
+    dropped: int  # overwritten in a latest ring before the service took them
+    malformed: dict[str, int] = Field(default_factory=dict)  # per DecodeError kind
+
+
+class ServiceStatus(JsonMessage):
+    """What a service counts, as its status queryable answers it."""
+
+    SCHEMA = "slr.ServiceStatus/1"
+
+    service: str
+    instance: str
+    pid: int
+    uptime_s: float
+    rss_bytes: int
+    open_fds: int
+    threads: int
+    declared: int  # publishers, subscriptions, queryables and tokens its session holds
+    malformed: dict[str, int] = Field(default_factory=dict)  # samples, requests and replies
+    malformed_requests: dict[str, int] = Field(default_factory=dict)  # queries among them
+    subscriptions: list[SubscriptionStatus] = Field(default_factory=list)
+
+    @property
+    def queued(self) -> int:
+        return sum(s.queued for s in self.subscriptions)
+
+    @property
+    def dropped(self) -> int:
+        return sum(s.dropped for s in self.subscriptions)
+
+
 # ---------------------------------------------------------------- registry of codecs
 
 
@@ -902,6 +946,7 @@ MESSAGE_TYPES: tuple[type, ...] = (
     SimReply,
     RemapCommand,
     RemapReply,
+    ServiceStatus,
 )
 ARRAY_MESSAGES = (Frame, Latent)  # safetensors payloads, encodable into a reused buffer
 CODECS: dict[str, Codec] = {

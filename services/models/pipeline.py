@@ -1,13 +1,15 @@
 """The live pipeline's model logic, apart from the bus: perception turns a Frame into a Latent
 (with its reconstructed map), control turns a Latent into Steering. Both switch remapping as a
-pair: a table is accepted only when both models are trained for it."""
+pair: a table is accepted only when both models are trained for it. A message of a size the
+model does not take is refused with a DecodeError of kind `model_input`, which the stage counts
+as it counts malformed samples."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from services.core.schemas import Frame, Latent, Steering
+from services.core.schemas import DecodeError, Frame, Latent, Steering
 from services.models.checkpoint import Checkpoint, CheckpointError
 from services.models.store import ModelStore
 
@@ -47,8 +49,19 @@ class PerceptionRuntime(PairedRuntime):
         self.reconstruct = reconstruct
         super().__init__(store, remapping)
 
+    def check(self, frame: Frame) -> None:
+        """DecodeError (`model_input`) for a frame of a size the model does not take."""
+        config = self.checkpoint.model.config
+        if frame.rgb.shape[:2] != (config.height, config.width):
+            raise DecodeError(
+                "model_input",
+                f"frame is {frame.rgb.shape[1]}x{frame.rgb.shape[0]}; {self.checkpoint.id} "
+                f"takes {config.width}x{config.height}",
+            )
+
     @torch.no_grad()
     def process(self, frame: Frame) -> Latent:
+        self.check(frame)
         model = self.checkpoint.model
         # decoded frames are read-only views of the payload: copy before torch takes them
         rgb = torch.from_numpy(np.array(frame.rgb)).permute(2, 0, 1)[None].float()
@@ -76,11 +89,21 @@ class ControlRuntime(PairedRuntime):
         self.mismatched = 0  # latents of another remapping (during a switch), skipped
         super().__init__(store, remapping)
 
+    def check(self, latent: Latent) -> None:
+        """DecodeError (`model_input`) for a latent of a width the model does not take."""
+        width = self.checkpoint.config.latent_dim
+        if latent.latent.shape != (width,):
+            raise DecodeError(
+                "model_input",
+                f"latent has {latent.latent.shape[0]} values; {self.checkpoint.id} takes {width}",
+            )
+
     @torch.no_grad()
     def process(self, latent: Latent) -> Steering | None:
         if latent.remapping != self.checkpoint.remapping.name:
             self.mismatched += 1
             return None
+        self.check(latent)
         steer = float(self.checkpoint.model(torch.tensor(latent.latent)[None])[0])
         return Steering(
             sim=latent.sim,

@@ -24,6 +24,8 @@ from services.runtime.service import Service, run_service
 class Runtime(Protocol):
     checkpoint: Checkpoint
 
+    def check(self, message: Any) -> None: ...  # DecodeError for what the model cannot take
+
     def process(self, message: Any) -> Any | None: ...
 
     def switch(self, remapping: str) -> Checkpoint: ...
@@ -54,7 +56,9 @@ def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) 
     """Loop until the service's stop event; returns the number of messages published."""
     bus, name, log = service.bus, service.name, service.log
     torch.set_num_threads(bus.settings.torch_threads)
-    inputs = bus.subscribe(source, depth=1)
+    # the ring checks each message as it arrives: one the model cannot take never pushes a
+    # frame it can out of the ring
+    inputs = bus.subscribe(source, depth=1, check=runtime.check)
     publishers: dict[str, Publisher] = {}
     remaps, remap_key = bus.queryable(REMAP, service=name)
     service.ready()
@@ -69,11 +73,15 @@ def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) 
     while not service.stop.is_set():
         query = remaps.try_recv()
         if query is not None:
-            answer_switch(query, remap_key, name, runtime, log)
+            answer_switch(bus, query, remap_key, name, runtime, log)
         received = inputs.recv(timeout=0.05)
         if received is None:
             continue
-        out = runtime.process(received.message)
+        try:
+            out = runtime.process(received.message)
+        except DecodeError as error:  # taken before a switch to a model that does not take it
+            inputs.reject(received, error)
+            continue
         if out is None:
             continue
         publisher = publishers.get(out.sim)
@@ -85,10 +93,10 @@ def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) 
 
 
 def answer_switch(
-    query: zenoh.Query, key: str, service: str, runtime: Runtime, log: logging.Logger
+    bus: Bus, query: zenoh.Query, key: str, service: str, runtime: Runtime, log: logging.Logger
 ) -> None:
     try:
-        command = Bus.request_of(query, RemapCommand.SCHEMA)
+        command = bus.request_of(query, RemapCommand.SCHEMA)
         checkpoint = runtime.switch(command.name)
     except (DecodeError, CheckpointError) as err:
         Bus.reply(

@@ -116,7 +116,7 @@ def simulate(service: Service) -> None:
     while not stop.is_set():
         query = commands.try_recv()
         if query is not None:
-            handle(query, command_key, world, settings, reliable_frames.put, stop, log)
+            handle(bus, query, command_key, world, settings, reliable_frames.put, stop, log)
             continue
         loop.tick()
         pacer.wait()
@@ -141,11 +141,11 @@ def wait_for_drivers(bus: Bus, frames, stop, log, patience_s: float = 30.0) -> N
 
 
 def handle(
-    query: zenoh.Query, key: str, world: World, settings: Settings, publish, stop, log
+    bus: Bus, query: zenoh.Query, key: str, world: World, settings: Settings, publish, stop, log
 ) -> None:
     """Answer one command; a collection is answered first, then published reliably."""
     try:
-        command = Bus.request_of(query, SimCommand.SCHEMA)
+        command = bus.request_of(query, SimCommand.SCHEMA)
         if command.action == "status":
             status = {
                 "seq": world.seq,

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.core.bus import Bus, SequenceGapError, zenoh_config
-from services.core.schemas import Frame, Steering
-from services.core.topics import FRAME, STEERING, Delivery
+from services.core.bus import QUERY_QUEUE, Bus, SequenceGapError, zenoh_config
+from services.core.schemas import DecodeError, Frame, SimCommand, SimReply, Steering
+from services.core.topics import COMMAND, FRAME, STEERING, Delivery
 from services.launcher import stop_process
 from tests.conftest import REPO, bus_env
 from tests.helpers.publish_frames import pattern
@@ -189,3 +189,125 @@ def test_a_reused_publish_buffer_never_mixes_messages(bus_settings):
         assert received.message.seq == frame.seq
         assert np.array_equal(received.message.rgb, frame.rgb)
         assert np.array_equal(received.message.semantic, frame.semantic)
+
+
+def wait_until(condition, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return condition()
+
+
+def a_frame(seq: int) -> Frame:
+    rgb, semantic = pattern(seq, 88, 200)
+    return Frame(rgb=rgb, semantic=semantic, sim="sim0", seq=seq, sim_time_s=seq * 0.1)
+
+
+def test_garbage_never_pushes_a_valid_sample_out_of_a_live_ring(bus_settings):
+    with Bus.connect(bus_settings, "pytest") as bus:
+        live = bus.subscribe(FRAME, depth=1)  # a stage's input: the newest frame only
+        publisher = bus.publisher(FRAME, delivery=Delivery.RELIABLE, sim="sim0")
+        assert wait_until(lambda: publisher.has_subscribers)
+        publisher.put(a_frame(3))
+        valid = a_frame(4).encode()
+        for cut in range(1, 201):  # 200 truncated frames after the valid one
+            publisher.put_raw(valid[: cut * 300])
+        assert wait_until(lambda: live.status().received == 201)
+        received = live.recv(timeout=1)
+        status = live.status()
+    assert received is not None and received.message.seq == 3
+    assert status.malformed == {"truncated": 200} and status.dropped == 0
+    assert (status.received, status.delivered, status.queued) == (201, 1, 0)
+
+
+def test_a_subscription_accounts_for_every_sample_it_received(bus_settings):
+    with Bus.connect(bus_settings, "pytest") as bus:
+        inbox = bus.subscribe(STEERING, delivery=Delivery.RELIABLE, sim="sim0")
+        ring = bus.subscribe(STEERING, delivery=Delivery.LATEST, depth=2, sim="sim0")
+        publisher = bus.publisher(STEERING, sim="sim0")
+        assert wait_until(lambda: publisher.has_subscribers)
+        for seq in range(5):
+            publisher.put(Steering(sim="sim0", seq=seq, steer=0.0))
+        publisher.put_raw(b'{"schema":"slr.Steering/1","sim":"sim0"}')  # no seq, no steer
+        publisher.put(Steering(sim="sim0", seq=9, steer=0.0))
+        publisher.put_raw(  # a valid payload, its encoding naming another schema
+            Steering(sim="sim0", seq=9, steer=0.0).encode(), "application/json;slr.Latent/1"
+        )
+        assert wait_until(lambda: inbox.status().received == 8 == ring.status().received)
+        got = [inbox.recv(timeout=1).message.seq for _ in range(6)]
+        assert inbox.recv(timeout=0.2) is None  # the two malformed ones are counted, not given
+        reliable, live = inbox.status(), ring.status()
+        malformed = dict(bus.malformed.counts)
+    assert got == [0, 1, 2, 3, 4, 9]
+    assert reliable.malformed == {"field": 1, "schema": 1} == live.malformed
+    assert (reliable.delivered, reliable.dropped, reliable.queued) == (6, 0, 0)
+    assert (live.delivered, live.dropped, live.queued) == (0, 4, 2)  # the newest two wait
+    assert live.key_expr == "slr/control/sim0/steering" and live.delivery == "latest"
+    assert malformed == {"field": 2, "schema": 2}  # the bus counts both subscriptions
+
+
+def next_query(queryable, timeout_s: float = 5.0):
+    deadline = time.monotonic() + timeout_s
+    while (query := queryable.try_recv()) is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return query
+
+
+def until_queries_arrive(sender: Bus, key: str, queryable) -> None:
+    """Ask until a query reaches `queryable` (and answer it): the router knows the route."""
+    for _ in range(20):
+        replies = sender.session.get(key, payload=b"ping", timeout=0.5)
+        query = next_query(queryable, timeout_s=0.5)
+        if query is not None:
+            query.drop()
+            list(replies)
+            return
+    raise AssertionError(f"no query reached {key}")
+
+
+def test_a_flood_of_queries_never_blocks_the_session_that_holds_the_queryable(bus_settings):
+    with Bus.connect(bus_settings, "service") as service, Bus.connect(bus_settings) as sender:
+        queryable, key = service.queryable(COMMAND, sim="sim0")  # polled only at the end
+        until_queries_arrive(sender, key, queryable)
+        inbox = service.subscribe(STEERING, delivery=Delivery.RELIABLE, sim="sim0")
+        publisher = sender.publisher(STEERING, sim="sim0")
+        assert wait_until(lambda: publisher.has_subscribers)
+        pending = [sender.session.get(key, payload=b"x", timeout=2.0) for _ in range(600)]
+        publisher.put(Steering(sim="sim0", seq=1, steer=0.0))
+        received = inbox.recv(timeout=5)  # zenoh's default FIFO would hold its thread by now
+        held = 0
+        while queryable.try_recv() is not None:
+            held += 1
+        del pending
+    assert received is not None and received.message.seq == 1
+    assert 0 < held <= QUERY_QUEUE
+
+
+def test_malformed_requests_are_counted_apart_and_in_the_bus_total(bus_settings):
+    requests = [
+        None,
+        b"\x00",
+        b'{"schema":"slr.SimCommand/1","action":"explode"}',
+        SimCommand(action="status").encode(),
+    ]
+    kinds = []
+    with Bus.connect(bus_settings, "service") as service, Bus.connect(bus_settings) as sender:
+        queryable, key = service.queryable(COMMAND, sim="sim0")
+        until_queries_arrive(sender, key, queryable)
+        for payload in requests:
+            replies = sender.session.get(
+                key, timeout=5.0, **({"payload": payload} if payload else {})
+            )
+            query = next_query(queryable)
+            try:
+                service.request_of(query, SimCommand.SCHEMA)
+                kinds.append(None)
+            except DecodeError as err:
+                kinds.append(err.kind)
+            Bus.reply(query, key, SimReply(ok=True))
+            assert [r.ok is not None for r in replies] == [True]
+    assert kinds == ["field", "garbage", "field", None]
+    assert service.malformed_requests.counts == {"field": 2, "garbage": 1}
+    assert service.malformed.counts == {"field": 2, "garbage": 1}

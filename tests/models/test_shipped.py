@@ -1,12 +1,14 @@
 """The checkpoints shipped with slr (so `make up` drives at once) load, say how they were made,
 and drive the closed loop."""
 
+import numpy as np
 import pytest
 
+from services.core.schemas import DecodeError, Frame, Latent
 from services.core.settings import Settings
 from services.drive import DriveSpec, drive_learned
 from services.models.checkpoint import load_checkpoint
-from services.models.pipeline import trained_pairs
+from services.models.pipeline import ControlRuntime, PerceptionRuntime, trained_pairs
 from services.models.store import SHIPPED, ModelStore
 
 SHIPPED_FILES = sorted(SHIPPED.glob("*.safetensors"))
@@ -34,3 +36,23 @@ def test_shipped_models_drive_the_closed_loop(tmp_path):
         DriveSpec(km=0.1, remapping="paper", timeout_s=5.0), settings, lambda line: None
     )
     assert metrics["distance_km"] >= 0.1 and metrics["expert_takeovers"] == 0
+
+
+def test_a_message_the_shipped_models_cannot_take_is_a_model_input_error():
+    store = ModelStore(SHIPPED)
+    frame = Frame(
+        rgb=np.zeros((44, 100, 3), np.uint8),
+        semantic=np.zeros((44, 100), np.uint8),
+        sim="sim0",
+        seq=1,
+        sim_time_s=0.1,
+    )
+    with pytest.raises(DecodeError, match="frame is 100x44; .* takes 200x88") as err:
+        PerceptionRuntime(store, "paper").process(frame)
+    assert err.value.kind == "model_input"
+    latent = Latent(
+        latent=np.zeros(10, np.float32), sim="sim0", seq=1, sim_time_s=0.1, remapping="paper"
+    )
+    with pytest.raises(DecodeError, match="latent has 10 values; .* takes 64") as err:
+        ControlRuntime(store, "paper").process(latent)
+    assert err.value.kind == "model_input"
