@@ -108,15 +108,25 @@ def up(
 def health(
     service: Annotated[str, typer.Argument(help="a service of `slr up`, e.g. perception")],
     timeout: Annotated[float, typer.Option(help="seconds to wait for the bus")] = 3.0,
+    verbose: Annotated[
+        bool,
+        typer.Option(
+            "--verbose", "-v", help="also every service's malformed counts, queues and drops"
+        ),
+    ] = False,
 ) -> None:
     """Exit 0 when SERVICE runs on this host and is on the bus (analysis: and answers HTTP)."""
-    from services.health import check
+    from services.health import check, describe_status, statuses
 
+    settings = load_settings()
     try:
-        report = check(load_settings(), service, timeout)
+        report = check(settings, service, timeout)
     except ValueError as err:
         raise fail(str(err), 2) from None
     print(report.reason, flush=True)
+    if verbose and report.healthy:
+        for status in statuses(settings, timeout):
+            print("\n".join(describe_status(status)), flush=True)
     if not report.healthy:
         raise typer.Exit(1)
 

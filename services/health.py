@@ -6,6 +6,9 @@ namesake elsewhere); analysis must also answer `GET /health` over HTTP. With `SL
 set, each service runs a `HealthBeacon` that checks its router session and asks for its own
 token every 2 s, and touches the file when both hold: a container's healthcheck is then a file
 age, not a new Python process per check on every container, every interval.
+
+`statuses` asks every service for its `slr.ServiceStatus/1` (`slr health --verbose`): what it
+counted as malformed, per kind, and each subscription's queue and drops.
 """
 
 from __future__ import annotations
@@ -21,7 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.core.bus import Bus
+from services.core.schemas import ServiceStatus
 from services.core.settings import Settings
+from services.core.topics import STATUS
 from services.processes import PROCESSES
 
 SERVICES = tuple(p.name for p in PROCESSES)
@@ -83,6 +88,37 @@ def check(settings: Settings, service: str, timeout_s: float = 3.0) -> HealthRep
         if not api.healthy:
             return api
     return HealthReport(True, f"{service} {', '.join(ours)} is on the bus")
+
+
+def statuses(settings: Settings, timeout_s: float = 3.0) -> list[ServiceStatus]:
+    """The status of every service on the bus, in `slr up`'s order."""
+    quick = settings.model_copy(update={"zenoh_connect_timeout_ms": int(timeout_s * 1000)})
+    with Bus.connect(quick, "health") as bus:
+        answers = bus.ask(STATUS, None, ServiceStatus.SCHEMA, timeout_s=timeout_s)
+    order = {name: index for index, name in enumerate(SERVICES)}
+    return sorted(answers, key=lambda s: (order.get(s.service, len(order)), s.service, s.instance))
+
+
+def kinds(counts: dict[str, int]) -> str:
+    return ", ".join(f"{kind} {n}" for kind, n in sorted(counts.items())) or "none"
+
+
+def describe_status(status: ServiceStatus) -> list[str]:
+    """Lines for one service: the process, its malformed counts, then each subscription."""
+    lines = [
+        f"{status.service} {status.instance} (pid {status.pid}): up {status.uptime_s:.0f} s, "
+        f"RSS {status.rss_bytes / 2**20:.1f} MiB, {status.open_fds} fds, "
+        f"{status.threads} threads, {status.declared} declared on the bus",
+        f"  malformed: {kinds(status.malformed)}"
+        + (f" (requests: {kinds(status.malformed_requests)})" if status.malformed_requests else ""),
+    ]
+    for sub in status.subscriptions:
+        lines.append(
+            f"  {sub.key_expr} ({sub.delivery}, depth {sub.depth}): queued {sub.queued} "
+            f"({sub.queued_bytes} B), received {sub.received}, delivered {sub.delivered}, "
+            f"dropped {sub.dropped}, malformed {kinds(sub.malformed)}"
+        )
+    return lines
 
 
 class HealthBeacon:

@@ -143,8 +143,18 @@ REMAP = Topic(
     description="switch the live pipeline to the models trained for a remapping table",
 )
 
+STATUS = Topic(
+    "status",
+    "status/{service}/{instance}",
+    "slr.ServiceStatus/1",
+    "every service (queryable)",
+    rate_hz=None,
+    delivery=Delivery.RELIABLE,
+    description="a service's counters: malformed samples per kind, subscription queues, drops",
+)
+
 TOPICS: dict[str, Topic] = {
-    t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND, REMAP)
+    t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND, REMAP, STATUS)
 }
 
 

@@ -13,11 +13,14 @@ from services.core.bus import Bus
 from services.core.settings import Settings
 from services.health import HealthBeacon, start_beacon
 from services.runtime.process import configure_logging, shutdown_event
+from services.runtime.status import start_status
 
 
 def announce(bus: Bus, service: str) -> HealthBeacon | None:
-    """Declare `service`'s liveliness token and, when SLR_HEALTH_FILE asks for one, start its
-    health beacon; both close with the bus (the beacon first, while the token still stands)."""
+    """Answer `service`'s status queries, declare its liveliness token (so whoever sees the
+    token can ask for the status) and, when SLR_HEALTH_FILE asks for one, start its health
+    beacon; all close with the bus (the beacon first, while the token still stands)."""
+    start_status(bus, service)
     bus.declare_alive(service)
     beacon = start_beacon(bus, service)
     if beacon is not None:

@@ -28,9 +28,11 @@ from services.core.schemas import (
     Latent,
     RemapCommand,
     RemapReply,
+    ServiceStatus,
     SimCommand,
     SimReply,
     Steering,
+    SubscriptionStatus,
 )
 from services.core.settings import Settings
 from services.core.topics import FRAME, STEERING, TOPICS
@@ -77,7 +79,17 @@ def test_every_field_of_every_message_is_named() -> None:
         "Camera": [f.name for f in dataclasses.fields(Camera)],
     }
     fields["SimCommand.spec"] = list(CollectSpec.model_fields)
-    for model in (Steering, DriveState, JobEvent, SimCommand, SimReply, RemapCommand, RemapReply):
+    fields["ServiceStatus.subscriptions"] = list(SubscriptionStatus.model_fields)
+    for model in (
+        Steering,
+        DriveState,
+        JobEvent,
+        SimCommand,
+        SimReply,
+        RemapCommand,
+        RemapReply,
+        ServiceStatus,
+    ):
         fields[model.__name__] = list(model.model_fields)
     for message, names in fields.items():
         missing = [n for n in names if f"`{n}`" not in text]
