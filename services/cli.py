@@ -166,6 +166,67 @@ def tap(
     errors.print(f"{seen} sample(s), {malformed} malformed")
 
 
+@app.command()
+def soak(
+    minutes: Annotated[float, typer.Option(help="how long the loop runs, after it starts")] = 10.0,
+    interval_s: Annotated[
+        float, typer.Option("--interval-s", help="seconds between samples")
+    ] = 60.0,
+    json_file: Annotated[
+        Path | None, typer.Option("--json", help="also write the samples and verdict here")
+    ] = None,
+) -> None:
+    """Run the closed-loop stack and watch each process for leaks; exit 1 when one grows."""
+    import json
+
+    from services.launcher import StartupError
+    from services.runtime.process import shutdown_event
+    from services.soak import soak as run_soak
+
+    def show(sample) -> None:
+        table = Table(
+            title=f"{sample.elapsed_s / 60:.1f} min: loop {sample.rate_hz:.2f} Hz",
+            title_justify="left",
+        )
+        for column in ("process", "pid", "RSS MiB", "fds", "threads", "queued", "dropped"):
+            table.add_column(column, justify="left" if column == "process" else "right")
+        for p in sample.processes:
+            table.add_row(
+                p.process,
+                str(p.pid),
+                f"{p.rss_bytes / 2**20:.1f}",
+                str(p.open_fds),
+                str(p.threads),
+                "-" if p.queued is None else str(p.queued),
+                "-" if p.dropped is None else str(p.dropped),
+            )
+        console.print(table)
+        sys.stdout.flush()  # each sample as it comes, also into a pipe
+
+    settings = load_settings()
+    stop = shutdown_event()
+    errors.print(f"soak: {minutes:g} min of the closed loop, a sample every {interval_s:g} s")
+    try:
+        result = run_soak(settings, minutes, interval_s, show, stop)
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    except StartupError as err:
+        raise fail(str(err)) from None
+    if json_file is not None:
+        json_file.parent.mkdir(parents=True, exist_ok=True)
+        json_file.write_text(json.dumps(result.to_json(), indent=2))
+    if not result.checks:
+        raise fail("stopped before the soak had two samples: no verdict")
+    for check in result.checks:
+        console.print(("" if check.ok else "[bold red]") + check.describe())
+    failed = [c for c in result.checks if not c.ok]
+    console.print(
+        "verdict: ok" if not failed else f"[bold red]verdict: FAILED[/] ({len(failed)} checks)"
+    )
+    if failed:
+        raise typer.Exit(1)
+
+
 def progress_bar(total: int, description: str):
     from rich.progress import (
         BarColumn,
