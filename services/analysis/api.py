@@ -2,13 +2,38 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from annotated_types import Ge, Le
+from fastapi import Path
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    WithJsonSchema,
+    field_validator,
+)
 
 from services.analysis.presets import PresetName, check_preset
-from services.core.labels import CARLA_LABELS, PAPER
-from services.core.schemas import CollectSpec, JobStatus
+from services.analysis.store import JOB_ID_PATTERN
+from services.core.labels import CARLA_LABELS, PAPER, TABLE_NAME_PATTERN
+from services.core.schemas import CollectSpec, Count, JobStatus, integral
+from services.core.topics import CHUNK
+from services.models.ids import MODEL_ID_PATTERN
+
+# What names a stored thing: checked against these before it reaches the store or a file path
+NAME = TABLE_NAME_PATTERN.pattern  # a remapping table, or a dataset file's stem
+TableName = Annotated[str, Path(pattern=NAME, description="a remapping table's name")]
+JobId = Annotated[str, Path(pattern=JOB_ID_PATTERN.pattern, description="a job's id")]
+ModelId = Annotated[str, Path(pattern=MODEL_ID_PATTERN.pattern, description="a cached model's id")]
+# the largest seed a request may give: the seeds derived from it (the test town's data, one
+# per training seed) stay within what numpy and torch take
+REQUEST_SEED_MAX = 2**31 - 1
+# bounds ahead of the validator that reads 5.0 as 5, so that the schema carries them
+TrainingSeeds = Annotated[int, Strict(), Ge(1), Le(10), BeforeValidator(integral)]
+LabelName = Literal[tuple(CARLA_LABELS.names)]
 
 
 class LabelPublic(BaseModel):
@@ -17,10 +42,22 @@ class LabelPublic(BaseModel):
     color: list[int]
 
 
+# the schema names all 13 labels; the route checks them itself, so that a 422 names the one
+# label that is missing or unknown
+FULL_MAPPING_SCHEMA = {
+    "type": "object",
+    "properties": {name: {"enum": list(CARLA_LABELS.names)} for name in CARLA_LABELS.names},
+    "required": list(CARLA_LABELS.names),
+    "additionalProperties": False,
+}
+
+
 class RemappingCreate(BaseModel):
     """Every one of the 13 CARLA labels mapped to a target label name."""
 
-    mapping: dict[str, str] = Field(
+    model_config = ConfigDict(extra="forbid")
+
+    mapping: Annotated[dict[str, str], WithJsonSchema(FULL_MAPPING_SCHEMA)] = Field(
         description="source label name -> target label name, all 13 labels",
         examples=[PAPER.as_dict()],
     )
@@ -41,7 +78,9 @@ class Health(BaseModel):
 
 
 class PipelineRemap(BaseModel):
-    name: str
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(pattern=NAME, description="a remapping table's name")
 
 
 class PipelineState(BaseModel):
@@ -60,34 +99,27 @@ class StudyRequest(BaseModel):
 
     kind: StudyKind
     perturbation: Literal["zero", "camouflage"] = "zero"
-    camouflage: dict[str, str] | None = Field(
+    camouflage: dict[LabelName, LabelName] | None = Field(
         default=None, description="label -> the label it is folded into (camouflage only)"
     )
     preset: PresetName = "smoke"
     dataset: str | None = Field(
         default=None,
+        pattern=NAME,
         description="a stored dataset id; without it "
         "the preset's data is simulated in-process, deterministically",
     )
-    seed: int = Field(default=0, ge=0, description="data seed and first training seed")
-    seeds: int | None = Field(
-        default=None, ge=1, le=10, description="training seeds (default: the preset's)"
+    seed: Count = Field(
+        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
+    )
+    seeds: TrainingSeeds | None = Field(
+        default=None, description="training seeds (default: the preset's)"
     )
     split: EvaluationSplit = Field(
         default="test", description="frames measured on: test (Town02, test weathers) or val"
     )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
-
-    @field_validator("camouflage")
-    @classmethod
-    def known_labels(cls, camouflage: dict[str, str] | None) -> dict[str, str] | None:
-        for name, target in (camouflage or {}).items():
-            for label in (name, target):
-                if label not in CARLA_LABELS:
-                    known = ", ".join(CARLA_LABELS.names)
-                    raise ValueError(f"unknown label {label!r}; known: {known}")
-        return camouflage
 
 
 class JobPublic(BaseModel):
@@ -121,13 +153,15 @@ class ComparisonRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    remapping: str = "paper"
+    remapping: str = Field(default="paper", pattern=NAME, description="a remapping table")
     preset: PresetName = "smoke"
-    seeds: int | None = Field(
-        default=None, ge=1, le=10, description="training seeds to average (default: the preset's)"
+    seeds: TrainingSeeds | None = Field(
+        default=None, description="training seeds to average (default: the preset's)"
     )
-    dataset: str | None = None
-    seed: int = Field(default=0, ge=0, description="data seed and first training seed")
+    dataset: str | None = Field(default=None, pattern=NAME, description="a stored dataset id")
+    seed: Count = Field(
+        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
+    )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
 
@@ -136,10 +170,84 @@ class DatasetCreate(CollectSpec):
     """Episodes to collect from a running simulator over the bus. Fields left out take the
     simulator's settings (town, weathers, seed, size, speed, paint, camera)."""
 
-    frames: int = Field(le=1_000_000)
-    sim: str | None = Field(default=None, description="simulator id (default SLR_SIM_ID)")
+    frames: Count = Field(ge=1, le=1_000_000)
+    sim: str | None = Field(
+        default=None,
+        pattern=CHUNK.pattern,
+        max_length=64,
+        description="simulator id (default SLR_SIM_ID)",
+    )
 
     def spec(self) -> CollectSpec:
         """The collection spec alone, with only the fields the request set."""
         fields = self.model_dump(exclude_unset=True, exclude={"sim"})
         return CollectSpec.model_validate(fields)
+
+
+# ---------------------------------------------------------------- errors, as routes declare them
+
+
+class Problem(BaseModel):
+    """An error, in words."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    """One field or parameter that is wrong: where (`loc`), what (`msg`, `type`), and the
+    value that was sent (`input`; a number JSON cannot carry, such as inf, as a string)."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+    input: Any = None
+    ctx: dict[str, Any] | None = None
+
+
+class ValidationProblem(BaseModel):
+    """422: each problem with the request, or why the request cannot be served as it is."""
+
+    detail: list[ValidationIssue] | str
+
+
+class TableIssue(BaseModel):
+    message: str
+    label: str | None  # the label that is missing or unknown
+
+
+class TableProblem(BaseModel):
+    """422 for a remapping table: the request's shape, or the one label that is wrong."""
+
+    detail: list[ValidationIssue] | TableIssue
+
+
+class PipelineRefusal(BaseModel):
+    message: str
+    services: list[dict[str, Any]]  # every reply: service, ok, model, message
+
+
+class PipelineConflict(BaseModel):
+    detail: PipelineRefusal
+
+
+ERRORS: dict[int, tuple[type[BaseModel], str]] = {
+    404: (Problem, "No such resource; the message names it"),
+    409: (Problem, "The resource's state does not allow it"),
+    422: (ValidationProblem, "The request is invalid; each problem is named"),
+    503: (Problem, "Not connected to the bus, or no service on it answered"),
+}
+
+
+def errors(*codes: int, **models: type[BaseModel]) -> dict[int | str, dict[str, Any]]:
+    """The `responses` of a route for these error codes; `models` (`e409=...`) override the
+    default model of a code."""
+    declared: dict[int | str, dict[str, Any]] = {}
+    for code in codes:
+        model, description = ERRORS[code]
+        declared[code] = {"model": models.get(f"e{code}", model), "description": description}
+    return declared
+
+
+def png(description: str) -> dict[int | str, dict[str, Any]]:
+    """The 200 of a route that answers with a PNG image."""
+    return {200: {"content": {"image/png": {}}, "description": description}}

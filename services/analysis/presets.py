@@ -35,7 +35,9 @@ PRESETS: dict[str, Preset] = {
 
 
 def check_preset(name: object) -> object:
-    if name not in PRESETS:
+    """An unknown preset's name is refused naming the known ones; what is no name at all is
+    left to the field's type to refuse."""
+    if isinstance(name, str) and name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     return name
 

@@ -4,6 +4,7 @@ jobs and results as they land)."""
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 import threading
 import uuid
@@ -30,6 +31,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     updated TEXT NOT NULL DEFAULT (datetime('now'))
 );
 """
+JOB_ID_LENGTH = 12
+JOB_ID_PATTERN = re.compile(rf"^[0-9a-f]{{{JOB_ID_LENGTH}}}$")  # a uuid4's first hex digits
 JOB_FIELDS = (
     "id",
     "kind",
@@ -67,7 +70,7 @@ class Store:
     # ------------------------------------------------------------ jobs
 
     def create_job(self, kind: str, request: dict) -> str:
-        job_id = uuid.uuid4().hex[:12]
+        job_id = uuid.uuid4().hex[:JOB_ID_LENGTH]
         with self._lock:
             self._db.execute(
                 "INSERT INTO jobs (id, kind, status, request) VALUES (?, ?, ?, ?)",

@@ -17,16 +17,21 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from enum import StrEnum
 from functools import cache, cached_property, lru_cache
 from operator import index
-from typing import Any, ClassVar, Literal, get_type_hints
+from typing import Annotated, Any, ClassVar, Literal, get_type_hints
 
 import numpy as np
 import orjson
+from annotated_types import Ge, Le
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    Strict,
     ValidationError,
+    ValidationInfo,
     field_serializer,
+    field_validator,
     model_validator,
 )
 
@@ -278,6 +283,12 @@ DEFAULT_PAINT = "carla08"
 LEGACY_PAINT = "carla09"  # the paint of a dataset whose file names none
 
 
+def check_camera_kind(kind: str) -> str:
+    if kind not in CAMERA_KINDS:
+        raise ValueError(f"unknown camera {kind!r}; known: {', '.join(CAMERA_KINDS)}")
+    return kind
+
+
 def check_paint(name: str) -> str:
     if name not in PAINT_PROFILES:
         raise ValueError(f"unknown paint profile {name!r}; known: {', '.join(PAINT_PROFILES)}")
@@ -337,8 +348,7 @@ class Camera:
     @classmethod
     def of_kind(cls, kind: str, width: int, height: int) -> Camera:
         """`corl2017`, `pinhole`, or `auto`: corl2017 at 200x88 (CIL's size), else pinhole."""
-        if kind not in CAMERA_KINDS:
-            raise ValueError(f"unknown camera {kind!r}; known: {', '.join(CAMERA_KINDS)}")
+        check_camera_kind(kind)
         if kind == "corl2017" or (kind == "auto" and (width, height) == (200, 88)):
             return cls.corl2017(width, height)
         return cls(width=width, height=height)
@@ -653,6 +663,20 @@ class JobEvent(JsonMessage):
 
 
 COLLECT_SIZES = ((200, 88), (800, 600))  # the smallest and largest camera a spec may ask for
+(MIN_WIDTH, MIN_HEIGHT), (MAX_WIDTH, MAX_HEIGHT) = COLLECT_SIZES
+SEED_MAX = 2**32 - 1  # numpy's legacy seeding takes no more
+
+
+def integral(value: Any) -> Any:
+    """JSON's integers include 5.0; true and "5" are not numbers."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+# numbers in specs and requests are JSON numbers as JSON Schema reads them
+Count = Annotated[int, Strict(), BeforeValidator(integral)]
+Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+WeatherId = Annotated[int, Strict(), Ge(0), Le(14), BeforeValidator(integral)]  # CARLA 0.8's
+TOWN_PATTERN = r"^(Town01|Town02|procedural:[0-9]{1,18})$"  # the towns the simulator builds
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -680,19 +704,21 @@ class CollectSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    frames: int
-    seed: int = 0
-    town: str = "Town01"
-    weathers: tuple[int, ...] = (1,)
-    noise: float = 0.2  # fraction of episodes with steering noise (CARLA's collector: ~20%)
-    episode_frames: int = 200
-    width: int = 200
-    height: int = 88
-    speed_mps: float = 6.0
-    vehicles: int = 25
-    pedestrians: int = 40
-    paint: str = DEFAULT_PAINT  # road paint profile: carla08 | carla09
-    camera: str = "auto"  # corl2017 | pinhole | auto (corl2017 at 200x88, else pinhole)
+    frames: Count = Field(ge=1)
+    seed: Count = Field(default=0, ge=0, le=SEED_MAX)
+    town: str = Field(default="Town01", pattern=TOWN_PATTERN)
+    weathers: tuple[WeatherId, ...] = Field(default=(1,), min_length=1, max_length=64)
+    # fraction of episodes with steering noise (CARLA's collector: ~20%)
+    noise: Real = Field(default=0.2, ge=0.0, le=1.0)
+    episode_frames: Count = Field(default=200, ge=1, le=100_000)
+    width: Count = Field(default=200, ge=MIN_WIDTH, le=MAX_WIDTH)
+    height: Count = Field(default=88, ge=MIN_HEIGHT, le=MAX_HEIGHT)
+    speed_mps: Real = Field(default=6.0, ge=0.5, le=30.0)
+    # traffic and pedestrians spawned per episode, bounded so a frame stays quick to render
+    vehicles: Count = Field(default=25, ge=0, le=200)
+    pedestrians: Count = Field(default=40, ge=0, le=400)
+    paint: Literal[PAINT_PROFILES] = DEFAULT_PAINT  # road paint profile
+    camera: Literal[CAMERA_KINDS] = "auto"  # auto: corl2017 at 200x88, else pinhole
 
     @model_validator(mode="before")
     @classmethod
@@ -710,34 +736,21 @@ class CollectSpec(BaseModel):
             data["weathers"] = parse_weathers(data["weathers"])
         return data
 
-    @model_validator(mode="after")
-    def check(self) -> CollectSpec:
-        from services.simulator.town import check_town_name  # the towns the simulator builds
-        from services.simulator.weather import weather_by
+    @field_validator("town", "paint", "camera", mode="before")
+    @classmethod
+    def known_name(cls, value: Any, info: ValidationInfo) -> Any:
+        """An unknown town, paint or camera is refused naming the known ones (the bounds and
+        patterns of the fields refuse the rest)."""
+        if isinstance(value, str):
+            if info.field_name == "town":
+                from services.simulator.town import check_town_name  # the towns it builds
 
-        if self.frames < 1:
-            raise ValueError(f"frames must be at least 1, not {self.frames}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be 0 or more, not {self.seed}")
-        check_town_name(self.town)
-        if self.episode_frames < 1:
-            raise ValueError(f"episode_frames must be at least 1, not {self.episode_frames}")
-        if not self.weathers:
-            raise ValueError("at least one weather is needed")
-        for weather in self.weathers:
-            weather_by(weather)
-        if not 0.0 <= self.noise <= 1.0:
-            raise ValueError(f"noise is a fraction of episodes in [0, 1], not {self.noise}")
-        (min_w, min_h), (max_w, max_h) = COLLECT_SIZES
-        if not (min_w <= self.width <= max_w and min_h <= self.height <= max_h):
-            raise ValueError(f"camera {self.width}x{self.height} is outside 200x88..800x600")
-        if not 0.5 <= self.speed_mps <= 30:
-            raise ValueError(f"speed {self.speed_mps} m/s is outside 0.5..30")
-        if self.vehicles < 0 or self.pedestrians < 0:
-            raise ValueError("vehicles and pedestrians must be 0 or more")
-        check_paint(self.paint)
-        self.render_camera  # noqa: B018 (an unknown camera kind raises, naming the known ones)
-        return self
+                check_town_name(value)
+            elif info.field_name == "paint":
+                check_paint(value)
+            else:
+                check_camera_kind(value)
+        return value
 
     @property
     def render_camera(self) -> Camera:

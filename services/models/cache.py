@@ -9,7 +9,6 @@ what that gains against one process using all cores)."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing
 import os
@@ -27,6 +26,7 @@ import torch
 from services.core.datasets import Dataset, source_version
 from services.core.labels import IDENTITY, RemappingTable
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
+from services.models.ids import MODEL_ID_PATTERN, model_id_of
 
 Progress = Callable[[float, str], None]
 PACKAGE = Path(__file__).parents[1]
@@ -123,8 +123,7 @@ class ModelCache:
         key = job.key(self.dataset_id(job.data), self.code)
         if job.perception is not None:
             key["perception"] = self.model_id(job.perception)
-        text = json.dumps(key, sort_keys=True, default=str)
-        return hashlib.blake2b(text.encode(), digest_size=10).hexdigest()
+        return model_id_of(json.dumps(key, sort_keys=True, default=str))
 
     def path(self, model_id: str) -> Path:
         return self.root / f"{model_id}.safetensors"
@@ -240,7 +239,7 @@ class ModelCache:
 
     def entry(self, model_id: str) -> ModelEntry:
         path = self.path(model_id)
-        if not model_id.isalnum() or not path.exists():
+        if not MODEL_ID_PATTERN.match(model_id) or not path.exists():
             raise CheckpointError(f"no cached model {model_id!r}")
         try:
             with safetensors.safe_open(str(path), "pt") as f:

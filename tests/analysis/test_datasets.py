@@ -91,5 +91,6 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
 def test_without_a_bus_recording_is_unavailable(tmp_path):
     with TestClient(create_app(Settings(data_dir=tmp_path))) as client:
         assert client.post("/datasets", json={"frames": 10}).status_code == 503
-        assert client.get("/datasets/nope").status_code == 404
+        assert client.get("/datasets/0123456789ab").status_code == 404
+        assert client.get("/datasets/nope").status_code == 422
         assert client.get("/datasets").json() == []

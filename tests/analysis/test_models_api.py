@@ -41,17 +41,25 @@ def test_a_cached_model_is_listed_and_read(client, settings):
     assert one.status_code == 200 and one.json() == model
 
 
-@pytest.mark.parametrize("model_id", ["0123456789abcdef0123", "not-a-model", "x y", "a.b"])
-def test_an_unknown_or_malformed_id_is_a_404_naming_it(client, model_id):
-    answer = client.get(f"/models/{model_id}")
+def test_an_unknown_id_is_a_404_naming_it(client):
+    answer = client.get("/models/0123456789abcdef0123")
     assert answer.status_code == 404
-    assert answer.json()["detail"] == f"no cached model {model_id!r}"
+    assert answer.json()["detail"] == "no cached model '0123456789abcdef0123'"
+
+
+@pytest.mark.parametrize("model_id", ["not-a-model", "x y", "a.b", "0123456789ABCDEF0123"])
+def test_a_malformed_id_is_a_422_naming_it(client, model_id):
+    answer = client.get(f"/models/{model_id}")
+    assert answer.status_code == 422
+    (issue,) = answer.json()["detail"]
+    assert issue["loc"] == ["path", "model_id"] and issue["input"] == model_id
 
 
 def test_a_file_that_is_no_checkpoint_is_no_model(client, settings):
     root = ModelCache.default(settings.data_dir).root
     root.mkdir(parents=True)
-    (root / "junk.safetensors").write_bytes(b"not a checkpoint")
+    junk = "0123456789abcdef0123"  # a well-formed id
+    (root / f"{junk}.safetensors").write_bytes(b"not a checkpoint")
     assert client.get("/models").json() == []
-    answer = client.get("/models/junk")
+    answer = client.get(f"/models/{junk}")
     assert answer.status_code == 404 and "not a readable checkpoint" in answer.json()["detail"]

@@ -98,10 +98,15 @@ def test_bad_study_requests(client, body, code):
     assert client.post("/studies", json=body).status_code == code
 
 
-def test_unknown_ids_are_404(client):
-    assert client.get("/studies/nope").status_code == 404
-    assert client.get("/studies/nope/figure.png").status_code == 404
-    assert client.post("/studies/nope/cancel").status_code == 404
+def test_unknown_ids_are_404_and_malformed_ones_422(client):
+    unknown = "0123456789ab"
+    assert client.get(f"/studies/{unknown}").json()["detail"] == f"no study with id {unknown!r}"
+    assert client.get(f"/studies/{unknown}/figure.png").status_code == 404
+    assert client.post(f"/studies/{unknown}/cancel").status_code == 404
+    for path in ("/studies/nope", "/studies/nope/figure.png"):
+        (issue,) = client.get(path).json()["detail"]
+        assert issue["loc"] == ["path", "job_id"] and issue["input"] == "nope"
+    assert client.post("/studies/nope/cancel").status_code == 422
 
 
 def test_a_running_study_can_be_cancelled(client):
@@ -157,7 +162,8 @@ def test_table_two_comparison_end_to_end(client):
 def test_comparison_requests_are_checked(client):
     assert client.post("/comparisons", json={"remapping": "nope"}).status_code == 404
     assert client.post("/comparisons", json={"seeds": 0}).status_code == 422
-    assert client.get("/comparisons/nope").status_code == 404
+    assert client.get("/comparisons/0123456789ab").status_code == 404
+    assert client.get("/comparisons/nope").status_code == 422
 
 
 def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, settings):

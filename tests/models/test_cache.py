@@ -180,17 +180,21 @@ def test_an_unknown_or_malformed_id_is_a_checkpoint_error(cached, model_id):
 def test_entries_skip_files_that_are_no_checkpoints_and_remove_deletes_one(cached, tmp_path):
     root, job, model_id = cached
     shutil.copytree(root, tmp_path, dirs_exist_ok=True)
-    (tmp_path / "garbage.safetensors").write_bytes(b"not a checkpoint")
+    garbage = "e" * 20  # named like a model
+    (tmp_path / f"{garbage}.safetensors").write_bytes(b"not a checkpoint")
+    (tmp_path / "junk.safetensors").write_bytes(b"not named like one")
     (tmp_path / "notes.txt").write_text("not a model")
     (tmp_path / f"{'f' * 20}.safetensors.partial").write_bytes(b"half written")
     cache = ModelCache(tmp_path)
     assert [e.id for e in cache.entries()] == [model_id]
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
-        cache.entry("garbage")
+        cache.entry(garbage)
+    with pytest.raises(CheckpointError, match="no cached model 'junk'"):
+        cache.entry("junk")
 
     removed = cache.remove(model_id)
     assert removed.id == model_id and not removed.path.exists()
     assert not cache.has(job) and cache.entries() == []
     with pytest.raises(CheckpointError, match="no cached model"):
         cache.entry(model_id)
-    assert (tmp_path / "garbage.safetensors").exists()  # only the model's file went
+    assert (tmp_path / f"{garbage}.safetensors").exists()  # only the model's file went

@@ -57,12 +57,12 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--frames", "0"], "frames must be at least 1"),
+        (["--frames", "0"], "frames: Input should be greater than or equal to 1"),
         (["--weather", "Snow"], "unknown weather"),
-        (["--size", "100x50"], "outside 200x88..800x600"),
+        (["--size", "100x50"], "width: Input should be greater than or equal to 200"),
         (["--size", "big"], "not WIDTHxHEIGHT"),
         (["--town", "Atlantis"], "unknown town"),
-        (["--noise", "2"], "noise is a fraction"),
+        (["--noise", "2"], "noise: Input should be less than or equal to 1"),
         (["--paint", "carla10"], "unknown paint profile 'carla10'; known: carla08, carla09"),
         (["--camera", "fisheye"], "unknown camera 'fisheye'; known: auto, corl2017, pinhole"),
     ],

@@ -1,14 +1,19 @@
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import ComparisonRequest, JobPublic
+from services.analysis.api import ComparisonRequest, JobId, JobPublic, errors, png
 from services.analysis.deps import State, job_figure, job_or_404, stored_dataset, table_or_404
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"])
 KINDS = ("comparison",)
 
 
-@router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobPublic,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=errors(404, 422),
+)
 def start_comparison(body: ComparisonRequest, state: State) -> JobPublic:
     """Table II for a remapping table: all labels vs remapped, trained and driven alike."""
     table = table_or_404(state, body.remapping)
@@ -17,12 +22,16 @@ def start_comparison(body: ComparisonRequest, state: State) -> JobPublic:
     return JobPublic(**state.store.job(job_id))
 
 
-@router.get("/{job_id}", response_model=JobPublic)
-def read_comparison(job_id: str, state: State) -> JobPublic:
+@router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
+def read_comparison(job_id: JobId, state: State) -> JobPublic:
     """`{"rows": [{"model": "all_labels"|"remapped", "train_mse", "val_mse", "test_mse", ...}]}`"""
     return JobPublic(**job_or_404(state, job_id, KINDS, "comparison"))
 
 
-@router.get("/{job_id}/figure.png", response_class=FileResponse)
-def comparison_figure(job_id: str, state: State) -> FileResponse:
+@router.get(
+    "/{job_id}/figure.png",
+    response_class=FileResponse,
+    responses=png("Table II as bars") | errors(404, 422),
+)
+def comparison_figure(job_id: JobId, state: State) -> FileResponse:
     return job_figure(state, job_or_404(state, job_id, KINDS, "comparison"), "comparison")

@@ -1,13 +1,18 @@
 from fastapi import APIRouter, status
 
-from services.analysis.api import DatasetCreate, JobPublic
+from services.analysis.api import DatasetCreate, JobId, JobPublic, errors
 from services.analysis.deps import State, job_or_404, require_bus
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 KINDS = ("dataset",)
 
 
-@router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobPublic,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=errors(422, 503),
+)
 def create_dataset(body: DatasetCreate, state: State) -> JobPublic:
     """Collect episodes from a running simulator over the bus into a stored dataset (the body
     is checked as the simulator will check it: 422 names what is wrong)."""
@@ -23,7 +28,7 @@ def list_datasets(state: State) -> list[JobPublic]:
     return [JobPublic(**job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{dataset_id}", response_model=JobPublic)
-def read_dataset(dataset_id: str, state: State) -> JobPublic:
+@router.get("/{dataset_id}", response_model=JobPublic, responses=errors(404, 422))
+def read_dataset(dataset_id: JobId, state: State) -> JobPublic:
     """The recording job; when done, its result describes the stored dataset."""
     return JobPublic(**job_or_404(state, dataset_id, KINDS, "dataset"))

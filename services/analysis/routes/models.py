@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 from fastapi import APIRouter, HTTPException, status
 
-from services.analysis.api import ModelPublic
+from services.analysis.api import ModelId, ModelPublic, errors
 from services.analysis.deps import AnalysisState, State
 
 if TYPE_CHECKING:
@@ -29,8 +29,8 @@ def list_models(state: State) -> list[ModelPublic]:
     return [ModelPublic(**entry.public()) for entry in model_cache(state).entries()]
 
 
-@router.get("/{model_id}", response_model=ModelPublic)
-def read_model(model_id: str, state: State) -> ModelPublic:
+@router.get("/{model_id}", response_model=ModelPublic, responses=errors(404, 422))
+def read_model(model_id: ModelId, state: State) -> ModelPublic:
     """One cached model: its kind, label set, training data, seed and metrics."""
     from services.models.checkpoint import CheckpointError
 

@@ -1,6 +1,6 @@
 from fastapi import APIRouter, HTTPException, status
 
-from services.analysis.api import PipelineRemap, PipelineState
+from services.analysis.api import PipelineConflict, PipelineRemap, PipelineState, errors
 from services.analysis.deps import State, require_bus, table_or_404
 from services.core.schemas import RemapCommand, RemapReply
 from services.core.topics import REMAP
@@ -8,7 +8,11 @@ from services.core.topics import REMAP
 router = APIRouter(prefix="/pipeline", tags=["pipeline"])
 
 
-@router.put("/remapping", response_model=PipelineState)
+@router.put(
+    "/remapping",
+    response_model=PipelineState,
+    responses=errors(404, 409, 422, 503, e409=PipelineConflict),
+)
 def switch_remapping(body: PipelineRemap, state: State) -> PipelineState:
     """Switch the live perception and control to the models trained for a table (409 when
     they are not trained for it, 503 when no pipeline is running)."""

@@ -1,6 +1,14 @@
 from fastapi import APIRouter, HTTPException, Response, status
 
-from services.analysis.api import LabelPublic, RemappingCreate, RemappingPublic
+from services.analysis.api import (
+    LabelPublic,
+    RemappingCreate,
+    RemappingPublic,
+    TableName,
+    TableProblem,
+    errors,
+    png,
+)
 from services.analysis.deps import State, table_or_404
 from services.analysis.store import BuiltinTableError
 from services.core.labels import BUILTIN_TABLES, RemappingError, RemappingTable
@@ -25,14 +33,18 @@ def list_remappings(state: State) -> list[RemappingPublic]:
     return [public(t) for t in state.store.tables()]
 
 
-@router.get("/{name}", response_model=RemappingPublic)
-def read_remapping(name: str, state: State) -> RemappingPublic:
+@router.get("/{name}", response_model=RemappingPublic, responses=errors(404, 422))
+def read_remapping(name: TableName, state: State) -> RemappingPublic:
     """One table and its target label set."""
     return public(table_or_404(state, name))
 
 
-@router.get("/{name}/figure.png", response_class=Response)
-def remapping_picture(name: str, state: State) -> Response:
+@router.get(
+    "/{name}/figure.png",
+    response_class=Response,
+    responses=png("Fig. 5 for this table") | errors(404, 422),
+)
+def remapping_picture(name: TableName, state: State) -> Response:
     """Fig. 5: RGB, the 13-label map and this table's remapped map for sample frames."""
     from services.analysis.figures import remapping_figure
 
@@ -40,9 +52,14 @@ def remapping_picture(name: str, state: State) -> Response:
     return Response(remapping_figure(state.remapping_samples(), table), media_type="image/png")
 
 
-@router.put("/{name}", response_model=RemappingPublic)
+@router.put(
+    "/{name}",
+    response_model=RemappingPublic,
+    responses={201: {"model": RemappingPublic, "description": "Created"}}
+    | errors(409, 422, e422=TableProblem),
+)
 def put_remapping(
-    name: str, body: RemappingCreate, state: State, response: Response
+    name: TableName, body: RemappingCreate, state: State, response: Response
 ) -> RemappingPublic:
     """Create or replace a table; 422 names the label that is missing or unknown."""
     try:
@@ -58,8 +75,8 @@ def put_remapping(
     return public(table)
 
 
-@router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_remapping(name: str, state: State) -> Response:
+@router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT, responses=errors(404, 409, 422))
+def delete_remapping(name: TableName, state: State) -> Response:
     """Delete a user table; the built-in ones cannot be deleted (409)."""
     try:
         deleted = state.store.delete_table(name)

@@ -3,7 +3,7 @@ from typing import get_args
 from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobPublic, StudyKind, StudyRequest
+from services.analysis.api import JobId, JobPublic, StudyKind, StudyRequest, errors, png
 from services.analysis.deps import State, job_figure, job_or_404, stored_dataset
 from services.core.schemas import JobStatus
 
@@ -11,7 +11,12 @@ router = APIRouter(prefix="/studies", tags=["studies"])
 KINDS = get_args(StudyKind)
 
 
-@router.post("", response_model=JobPublic, status_code=status.HTTP_202_ACCEPTED)
+@router.post(
+    "",
+    response_model=JobPublic,
+    status_code=status.HTTP_202_ACCEPTED,
+    responses=errors(404, 422),
+)
 def start_study(body: StudyRequest, state: State) -> JobPublic:
     """Start a study; it answers at once with the job, whose progress GET shows."""
     data = stored_dataset(state, body.dataset, body.split) if body.dataset is not None else None
@@ -24,14 +29,14 @@ def list_studies(state: State) -> list[JobPublic]:
     return [JobPublic(**job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{job_id}", response_model=JobPublic)
-def read_study(job_id: str, state: State) -> JobPublic:
+@router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
+def read_study(job_id: JobId, state: State) -> JobPublic:
     """Status, progress and, when done, the result (labels ranked)."""
     return JobPublic(**job_or_404(state, job_id, KINDS, "study"))
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic)
-def cancel_study(job_id: str, state: State) -> JobPublic:
+@router.post("/{job_id}/cancel", response_model=JobPublic, responses=errors(404, 409, 422))
+def cancel_study(job_id: JobId, state: State) -> JobPublic:
     job_or_404(state, job_id, KINDS, "study")
     if not state.runner.cancel(job_id):
         raise HTTPException(
@@ -41,7 +46,11 @@ def cancel_study(job_id: str, state: State) -> JobPublic:
     return JobPublic(**job_or_404(state, job_id, KINDS, "study"))
 
 
-@router.get("/{job_id}/figure.png", response_class=FileResponse)
-def study_figure(job_id: str, state: State) -> FileResponse:
+@router.get(
+    "/{job_id}/figure.png",
+    response_class=FileResponse,
+    responses=png("Fig. 4 or Fig. 3") | errors(404, 422),
+)
+def study_figure(job_id: JobId, state: State) -> FileResponse:
     """Fig. 4 (label removal) or Fig. 3 (Grad-CAM overlays) as PNG, once the study is done."""
     return job_figure(state, job_or_404(state, job_id, KINDS, "study"), "study")
