@@ -39,7 +39,7 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
         lifespan=lifespan,
     )
     worker_settings = settings.model_dump(mode="json") if bus is not None else None
-    runner = JobRunner(store, settings.data_dir, worker_settings)
+    runner = JobRunner(store, settings.data_dir, worker_settings, settings.api_max_running_jobs)
     app.state.analysis = AnalysisState(settings, store, runner, bus)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
         app.include_router(module.router)

@@ -7,7 +7,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import threading
 import traceback
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -130,11 +132,23 @@ def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> dict:
 
 
 class JobRunner:
-    def __init__(self, store: Store, data_dir: Path, settings: dict | None):
+    """Runs each job in a worker process of its own, at most `max_running` at a time: a job
+    started beyond that waits `queued` (in the order they came) until one ends."""
+
+    POLL_S = 0.5  # how soon a finished job's slot goes to the next one
+
+    def __init__(self, store: Store, data_dir: Path, settings: dict | None, max_running: int = 1):
+        if max_running < 1:
+            raise ValueError(f"max_running must be at least 1, not {max_running}")
         self.store = store
         self.data_dir = data_dir
         self.settings = settings
+        self.max_running = max_running
         self.processes: dict[str, Any] = {}
+        self.waiting: deque[tuple[str, str, dict]] = deque()
+        self._lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._dispatcher: threading.Thread | None = None
 
     def start(
         self,
@@ -144,7 +158,7 @@ class JobRunner:
         table: RemappingTable | None = None,
     ) -> str:
         """Store the job (its request, the dataset it reads, a comparison's table as it is
-        now) and start its worker."""
+        now) and start its worker, or queue it while `max_running` jobs run."""
         # a collection spec keeps only its set fields: the simulator fills in the rest
         stored = request.model_dump(mode="json", exclude_unset=isinstance(request, CollectSpec))
         if data is not None:
@@ -152,31 +166,68 @@ class JobRunner:
         if table is not None:
             stored["mapping"] = table.as_dict()
         job_id = self.store.create_job(kind, stored)
-        process = CONTEXT.Process(  # not a daemon: a job may train in worker processes of its own
-            target=work,
-            args=(job_id, kind, stored, str(self.store.path), str(self.data_dir), self.settings),
-        )
-        process.start()
-        self.processes[job_id] = process
+        with self._lock:
+            self.waiting.append((job_id, kind, stored))
+            self._launch_waiting()
+            if self.waiting and self._dispatcher is None:
+                self._dispatcher = threading.Thread(
+                    target=self._dispatch, name="job-dispatcher", daemon=True
+                )
+                self._dispatcher.start()
         return job_id
 
+    def running(self) -> list[str]:
+        return [job_id for job_id, p in self.processes.items() if p.is_alive()]
+
+    def _launch_waiting(self) -> None:
+        """Start queued jobs while there are free slots (the caller holds the lock)."""
+        self.processes = {j: p for j, p in self.processes.items() if p.is_alive()}  # reaped
+        while self.waiting and len(self.processes) < self.max_running:
+            job_id, kind, stored = self.waiting.popleft()
+            db, data_dir = str(self.store.path), str(self.data_dir)
+            process = CONTEXT.Process(  # no daemon: a job may train in worker processes
+                target=work, args=(job_id, kind, stored, db, data_dir, self.settings)
+            )
+            process.start()
+            self.processes[job_id] = process
+
+    def _dispatch(self) -> None:
+        while not self._stopping.wait(self.POLL_S):
+            with self._lock:
+                if not self._stopping.is_set():
+                    self._launch_waiting()
+
     def cancel(self, job_id: str) -> bool:
-        process = self.processes.get(job_id)
-        job = self.store.job(job_id)
-        if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
-            return False
-        if process is not None and process.is_alive():
-            stop(process)
-        self.store.update_job(job_id, status=JobStatus.CANCELLED, message="cancelled on request")
+        with self._lock:
+            job = self.store.job(job_id)
+            if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
+                return False
+            self.waiting = deque(w for w in self.waiting if w[0] != job_id)
+            process = self.processes.get(job_id)
+            if process is not None and process.is_alive():
+                stop(process)
+            self.store.update_job(
+                job_id, status=JobStatus.CANCELLED, message="cancelled on request"
+            )
         return True
 
     def shutdown(self) -> None:
-        for job_id, process in self.processes.items():
-            if process.is_alive():
-                stop(process)
+        """Stop every running job and leave the queued ones: both read `interrupted`."""
+        self._stopping.set()
+        with self._lock:
+            for job_id, _, _ in self.waiting:
                 self.store.update_job(
                     job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
                 )
+            self.waiting.clear()
+            for job_id, process in self.processes.items():
+                if process.is_alive():
+                    stop(process)
+                    self.store.update_job(
+                        job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
+                    )
+        if self._dispatcher is not None:
+            self._dispatcher.join()
 
 
 def stop(process: multiprocessing.process.BaseProcess) -> None:

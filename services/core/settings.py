@@ -37,6 +37,8 @@ class Settings(BaseSettings):
     data_dir: Path = Path("~/.local/share/slr")
     api_host: str = "127.0.0.1"
     api_port: int = Field(default=8000, ge=1, le=65535)
+    # jobs run one at a time by default (training takes every core); later ones wait queued
+    api_max_running_jobs: int = Field(default=1, ge=1, le=64)
     live_depth: int = Field(default=2, ge=1, le=1024)  # samples a latest-only stream keeps
     # simulator service
     sim_town: str = "Town01"

@@ -6,7 +6,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from services.analysis.api import StudyRequest
 from services.analysis.app import create_app
+from services.analysis.jobs import JobRunner
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
 
@@ -182,3 +184,24 @@ def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, setti
     assert client.post("/comparisons", json={"dataset": "town01only"}).status_code == 422
     body = {"kind": "gradcam", "dataset": "town01only", "split": "val"}
     assert client.post("/studies", json=body).status_code == 202
+
+
+def test_jobs_past_the_limit_wait_queued_and_start_in_turn(settings, tmp_path):
+    store = Store(settings.data_dir / "analysis.sqlite")
+    runner = JobRunner(store, settings.data_dir, None, max_running=1)
+    missing = tmp_path / "missing.h5"  # each job fails at once: there is no such dataset
+    try:
+        first, second = (
+            runner.start("label_removal", StudyRequest(kind="label_removal"), missing)
+            for _ in range(2)
+        )
+        assert store.job(second)["status"] == "queued" and runner.running() == [first]
+        deadline = time.monotonic() + 120
+        while {store.job(j)["status"] for j in (first, second)} != {"failed"}:
+            assert len(runner.running()) <= 1
+            assert time.monotonic() < deadline, [store.job(j) for j in (first, second)]
+            time.sleep(0.2)
+        assert "missing.h5" in store.job(second)["message"]
+    finally:
+        runner.shutdown()
+        store.close()
