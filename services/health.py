@@ -41,10 +41,14 @@ def instance_is_ours(settings: Settings, instance: str) -> bool:
 
 
 def api_answers(settings: Settings, timeout_s: float) -> HealthReport:
+    from services.analysis.security import bearer_headers  # imported here: it brings FastAPI
+
     host = "127.0.0.1" if settings.api_host in ("0.0.0.0", "::", "") else settings.api_host
     url = f"http://{host}:{settings.api_port}/health"
+    # slr sends the token with every call to the API it has one for, reads (open) included
+    request = urllib.request.Request(url, headers=bearer_headers(settings))
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as response:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
             body = json.loads(response.read())
     except (urllib.error.URLError, OSError, json.JSONDecodeError) as err:
         return HealthReport(False, f"{url} does not answer: {err}")

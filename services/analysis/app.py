@@ -19,6 +19,7 @@ from services.analysis.routes import (
     remappings,
     studies,
 )
+from services.analysis.security import harden
 from services.analysis.store import Store
 from services.core.settings import Settings
 
@@ -43,4 +44,5 @@ def create_app(settings: Settings, bus=None) -> FastAPI:
     app.state.analysis = AnalysisState(settings, store, runner, bus)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
         app.include_router(module.router)
+    harden(app, settings)
     return app

@@ -5,12 +5,15 @@ from __future__ import annotations
 import uvicorn
 
 from services.analysis.app import create_app
+from services.analysis.security import check_bind
+from services.core.settings import Settings
 from services.runtime.service import run_service
 
 SERVICE = "analysis"
 
 
 def main() -> None:
+    check_bind(Settings())  # before anything starts: the API would be open to the network
     with run_service(SERVICE) as service:
         settings = service.settings
         bus = service.connect()

@@ -7,8 +7,9 @@ import os
 import socket
 from pathlib import Path
 from typing import Annotated, Literal
+from urllib.parse import urlsplit
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, PAINT_PROFILES
@@ -37,6 +38,17 @@ class Settings(BaseSettings):
     data_dir: Path = Path("~/.local/share/slr")
     api_host: str = "127.0.0.1"
     api_port: int = Field(default=8000, ge=1, le=65535)
+    # analysis API hardening (services/analysis/security.py): with a token, every POST, PUT,
+    # PATCH and DELETE needs `Authorization: Bearer <token>`; without one the API serves only
+    # loopback unless api_insecure says so
+    api_token: SecretStr | None = Field(default=None, exclude=True)  # never in a dump
+    api_insecure: bool = False
+    # where the API is reachable when that is not api_host: a container binds 0.0.0.0 inside
+    # and its port is published on this address (compose: SLR_BIND); the bind rule judges it
+    api_published_host: str | None = None
+    api_max_body_bytes: int = Field(default=1 << 20, ge=1024, le=1 << 30)
+    # origins a browser page may call the API from; empty: no CORS headers at all
+    api_cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # jobs run one at a time by default (training takes every core); later ones wait queued
     api_max_running_jobs: int = Field(default=1, ge=1, le=64)
     live_depth: int = Field(default=2, ge=1, le=1024)  # samples a latest-only stream keeps
@@ -80,6 +92,44 @@ class Settings(BaseSettings):
             proto, sep, address = endpoint.partition("/")
             if not sep or not proto or not address:
                 raise ValueError(f"endpoint {endpoint!r} is not of the form proto/host:port")
+        return value
+
+    @field_validator("api_token", mode="before")
+    @classmethod
+    def check_token(cls, value: object) -> object:
+        """An empty token (compose passes `${SLR_API_TOKEN:-}`) is no token; a set one must be
+        hard to guess and fit in a header."""
+        raw = value.get_secret_value() if isinstance(value, SecretStr) else value
+        if raw is None or (isinstance(raw, str) and not raw.strip()):
+            return None
+        header_safe = isinstance(raw, str) and raw.isascii() and raw.isprintable()
+        if not header_safe or len(raw) < 16 or " " in raw:
+            raise ValueError(
+                "SLR_API_TOKEN must be at least 16 printable ASCII characters without spaces, "
+                "e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))'"
+            )
+        return raw
+
+    @field_validator("api_cors_origins", mode="before")
+    @classmethod
+    def split_origins(cls, value: object) -> object:
+        """Accept `https://a.example,http://localhost:3000` or a JSON list."""
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [o.strip() for o in text.split(",") if o.strip()]
+        return value
+
+    @field_validator("api_cors_origins")
+    @classmethod
+    def check_origins(cls, value: list[str]) -> list[str]:
+        for origin in value:
+            parts = urlsplit(origin)
+            if origin != "*" and (
+                parts.scheme not in ("http", "https") or not parts.netloc or parts.path
+            ):
+                raise ValueError(f"CORS origin {origin!r} is not '*' or scheme://host[:port]")
         return value
 
     @field_validator("namespace", "sim_id", "instance")

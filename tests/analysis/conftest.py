@@ -1,8 +1,20 @@
+import contextlib
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
 from services.analysis.app import create_app
 from services.core.settings import Settings
+from services.launcher import free_port, stop_process
+from tests.conftest import REPO
 
 
 @pytest.fixture
@@ -14,3 +26,48 @@ def settings(tmp_path):
 def client(settings):
     with TestClient(create_app(settings)) as c:
         yield c
+
+
+@dataclass
+class ServedApi:
+    url: str
+    process: subprocess.Popen
+
+
+@contextlib.contextmanager
+def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
+    """The analysis app without a bus, served by uvicorn in a process of its own on a free
+    loopback port (`tests/helpers/serve_api.py`), with these SLR_* settings."""
+    port = free_port()
+    child_env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}
+    child_env.update(
+        PYTHONPATH=str(REPO),
+        SLR_API_HOST="127.0.0.1",
+        SLR_API_PORT=str(port),
+        SLR_DATA_DIR=str(data_dir),
+        **env,
+    )
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tests.helpers.serve_api"],
+        cwd=REPO,
+        env=child_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if process.poll() is not None:
+                raise AssertionError(f"the API exited at start: {process.stderr.read()}")
+            assert time.monotonic() < deadline, "the API did not come up"
+            time.sleep(0.2)
+        yield ServedApi(url, process)
+    finally:
+        stop_process(process)
