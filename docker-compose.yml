@@ -103,6 +103,14 @@ services:
       <<: *client-env
       SLR_API_HOST: 0.0.0.0
       SLR_API_PORT: 8000  # inside the container; SLR_API_PORT on the host picks the published one
+      # The API refuses to serve beyond loopback without a token. Inside the container it must
+      # bind 0.0.0.0 for the published port to reach it, so it is told where that port is
+      # published (SLR_BIND) and judges that: with the default 127.0.0.1 the stack starts
+      # without a token; SLR_BIND=0.0.0.0 needs SLR_API_TOKEN (or SLR_API_INSECURE=1).
+      SLR_API_PUBLISHED_HOST: ${SLR_BIND:-127.0.0.1}
+      SLR_API_TOKEN: ${SLR_API_TOKEN:-}  # empty: no token
+      SLR_API_INSECURE: ${SLR_API_INSECURE:-false}
+      SLR_API_CORS_ORIGINS: ${SLR_API_CORS_ORIGINS:-}  # empty: CORS closed
     ports:
       - "${SLR_BIND:-127.0.0.1}:${SLR_API_PORT:-8000}:8000"
     depends_on:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import subprocess
 import time
@@ -20,6 +21,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from services.analysis.security import bearer_headers
 from services.core.settings import Settings
 from services.launcher import free_port
 from services.processes import PROCESSES
@@ -108,7 +110,9 @@ class Stack:
         return f"http://127.0.0.1:{self.api_port}"
 
     def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.api, timeout=30.0)
+        """A REST client with the stack's token, as `slr` sends it."""
+        headers = bearer_headers(Settings(api_token=self.env.get("SLR_API_TOKEN")))
+        return httpx.Client(base_url=self.api, timeout=30.0, headers=headers)
 
     def bus_settings(self) -> Settings:
         """Settings for a tool on this host that joins the stack through the published port."""
@@ -174,6 +178,7 @@ def stack() -> Iterator[Stack]:
             SLR_TORCH_INDEX_URL=torch_index,
             SLR_ROUTER_PORT=str(stack.router_port),
             SLR_API_PORT=str(stack.api_port),
+            SLR_API_TOKEN=secrets.token_urlsafe(24),  # compose passes it to the analysis API
         )
         started = time.monotonic()
         stack.run("build", "router")  # one image serves all five services

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 
+import httpx
 import pytest
 
 from services.core.bus import Bus
@@ -88,7 +89,9 @@ def test_the_topics_doc_snippet_decodes_a_frame_from_the_stack(stack: Stack) -> 
 def test_a_smoke_study_over_rest(stack: Stack) -> None:
     started = time.monotonic()
     with stack.client() as client:
-        job = client.post("/studies", json={"kind": "label_removal", "preset": "smoke"})
+        body = {"kind": "label_removal", "preset": "smoke"}
+        assert httpx.post(f"{stack.api}/studies", json=body).status_code == 401  # no token
+        job = client.post("/studies", json=body)
         assert job.status_code == 202, job.text
         job_id = job.json()["id"]
         deadline = time.monotonic() + 900
