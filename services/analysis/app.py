@@ -20,6 +20,7 @@ from services.analysis.routes import (
     remappings,
     studies,
 )
+from services.analysis.security import harden
 from services.analysis.store import Store
 from services.core.settings import Settings
 
@@ -44,7 +45,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         version="0.1.0",
         lifespan=lifespan,
     )
-    runner = JobRunner(store, settings.data_dir, None)
+    runner = JobRunner(store, settings.data_dir, None, settings.api_max_running_jobs)
     app.state.analysis = state = AnalysisState(settings, store, runner)
     if bus is not None:
         state.connected(bus)
@@ -52,4 +53,5 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         state.bus_wait = ", ".join(settings.zenoh_connect)
     for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
         app.include_router(module.router)
+    harden(app, settings)
     return app

@@ -10,6 +10,7 @@ import uvicorn
 
 from services.analysis.app import create_app
 from services.analysis.deps import AnalysisState
+from services.analysis.security import check_bind
 from services.runtime.service import Service, run_service
 
 SERVICE = "analysis"
@@ -26,6 +27,7 @@ def join_bus(service: Service, state: AnalysisState) -> None:
 def main() -> None:
     with run_service(SERVICE) as service:
         settings = service.settings
+        check_bind(settings)  # before anything listens: the API would be open to the network
         app = create_app(settings, waits_for_bus=True)
         threading.Thread(
             target=join_bus, args=(service, app.state.analysis), name="join-bus", daemon=True

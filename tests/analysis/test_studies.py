@@ -6,7 +6,9 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from services.analysis.api import StudyRequest
 from services.analysis.app import create_app
+from services.analysis.jobs import JobRunner
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
 
@@ -98,10 +100,15 @@ def test_bad_study_requests(client, body, code):
     assert client.post("/studies", json=body).status_code == code
 
 
-def test_unknown_ids_are_404(client):
-    assert client.get("/studies/nope").status_code == 404
-    assert client.get("/studies/nope/figure.png").status_code == 404
-    assert client.post("/studies/nope/cancel").status_code == 404
+def test_unknown_ids_are_404_and_malformed_ones_422(client):
+    unknown = "0123456789ab"
+    assert client.get(f"/studies/{unknown}").json()["detail"] == f"no study with id {unknown!r}"
+    assert client.get(f"/studies/{unknown}/figure.png").status_code == 404
+    assert client.post(f"/studies/{unknown}/cancel").status_code == 404
+    for path in ("/studies/nope", "/studies/nope/figure.png"):
+        (issue,) = client.get(path).json()["detail"]
+        assert issue["loc"] == ["path", "job_id"] and issue["input"] == "nope"
+    assert client.post("/studies/nope/cancel").status_code == 422
 
 
 def test_a_running_study_can_be_cancelled(client):
@@ -157,7 +164,8 @@ def test_table_two_comparison_end_to_end(client):
 def test_comparison_requests_are_checked(client):
     assert client.post("/comparisons", json={"remapping": "nope"}).status_code == 404
     assert client.post("/comparisons", json={"seeds": 0}).status_code == 422
-    assert client.get("/comparisons/nope").status_code == 404
+    assert client.get("/comparisons/0123456789ab").status_code == 404
+    assert client.get("/comparisons/nope").status_code == 422
 
 
 def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, settings):
@@ -176,3 +184,24 @@ def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, setti
     assert client.post("/comparisons", json={"dataset": "town01only"}).status_code == 422
     body = {"kind": "gradcam", "dataset": "town01only", "split": "val"}
     assert client.post("/studies", json=body).status_code == 202
+
+
+def test_jobs_past_the_limit_wait_queued_and_start_in_turn(settings, tmp_path):
+    store = Store(settings.data_dir / "analysis.sqlite")
+    runner = JobRunner(store, settings.data_dir, None, max_running=1)
+    missing = tmp_path / "missing.h5"  # each job fails at once: there is no such dataset
+    try:
+        first, second = (
+            runner.start("label_removal", StudyRequest(kind="label_removal"), missing)
+            for _ in range(2)
+        )
+        assert store.job(second)["status"] == "queued" and runner.running() == [first]
+        deadline = time.monotonic() + 120
+        while {store.job(j)["status"] for j in (first, second)} != {"failed"}:
+            assert len(runner.running()) <= 1
+            assert time.monotonic() < deadline, [store.job(j) for j in (first, second)]
+            time.sleep(0.2)
+        assert "missing.h5" in store.job(second)["message"]
+    finally:
+        runner.shutdown()
+        store.close()
