@@ -103,10 +103,11 @@ class Settings(BaseSettings):
     # a file each service touches while it is on the bus: the containers' healthcheck
     health_file: Path | None = None
 
-    @field_validator("zenoh_connect", "zenoh_listen", mode="before")
+    @field_validator("zenoh_connect", "zenoh_listen", "api_cors_origins", mode="before")
     @classmethod
-    def split_endpoints(cls, value: object) -> object:
-        """Accept `tcp/a:1,tcp/b:2` or a JSON list."""
+    def split_list(cls, value: object) -> object:
+        """Accept `tcp/a:1,tcp/b:2` (or `https://a.example,http://localhost:3000`) or a JSON
+        list."""
         if isinstance(value, str):
             text = value.strip()
             if text.startswith("["):
@@ -138,17 +139,6 @@ class Settings(BaseSettings):
                 "e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))'"
             )
         return raw
-
-    @field_validator("api_cors_origins", mode="before")
-    @classmethod
-    def split_origins(cls, value: object) -> object:
-        """Accept `https://a.example,http://localhost:3000` or a JSON list."""
-        if isinstance(value, str):
-            text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [o.strip() for o in text.split(",") if o.strip()]
-        return value
 
     @field_validator("api_cors_origins")
     @classmethod

@@ -37,7 +37,8 @@ class ServedApi:
 @contextlib.contextmanager
 def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
     """The analysis service (`python -m services.analysis`) on a free loopback port with these
-    SLR_* settings, and no router at its endpoint: it serves, waiting for the bus."""
+    SLR_* settings; without SLR_ZENOH_CONNECT, no router at its endpoint: it serves, waiting for
+    the bus."""
     port = free_port()
     child_env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}
     child_env.update(
@@ -46,8 +47,8 @@ def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
         SLR_API_PORT=str(port),
         SLR_DATA_DIR=str(data_dir),
         SLR_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}",
-        **env,
     )
+    child_env.update(env)
     process = subprocess.Popen(
         [sys.executable, "-m", "services.analysis"],
         cwd=REPO,

@@ -1,7 +1,5 @@
 """The REST API: TestClient for the contract, and once over real HTTP with a real router."""
 
-import subprocess
-import sys
 import time
 
 import httpx
@@ -10,8 +8,7 @@ from fastapi.testclient import TestClient
 
 from services.analysis.app import create_app
 from services.core.labels import CARLA_LABELS, PAPER
-from services.launcher import free_port, stop_process
-from tests.conftest import REPO, bus_env
+from tests.analysis.conftest import served_api
 
 
 def full(**changes):
@@ -92,29 +89,14 @@ def test_health_without_a_bus(client):
 
 @pytest.mark.bus
 def test_over_real_http_with_a_real_router(router_endpoint, tmp_path):
-    port = free_port()
-    env = bus_env(router_endpoint, SLR_API_PORT=str(port), SLR_DATA_DIR=str(tmp_path))
-    process = subprocess.Popen(
-        [sys.executable, "-m", "services.analysis"],
-        env=env,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
+    with served_api(tmp_path, SLR_ZENOH_CONNECT=router_endpoint) as api:
         deadline = time.monotonic() + 60
         while True:
-            try:
-                health = httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).json()
-                if any(s["service"] == "analysis" for s in health["services"]):
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.monotonic() < deadline, "the analysis service did not come up"
+            health = httpx.get(f"{api.url}/health").json()
+            if any(s["service"] == "analysis" for s in health["services"]):
+                break
+            assert time.monotonic() < deadline, "the analysis service did not join the bus"
             time.sleep(0.3)
         assert health["bus"] == "connected"
-        assert httpx.get(f"http://127.0.0.1:{port}/docs", timeout=5).status_code == 200
-        assert len(httpx.get(f"http://127.0.0.1:{port}/labels", timeout=5).json()) == 13
-    finally:
-        stop_process(process)
+        assert httpx.get(f"{api.url}/docs", timeout=5).status_code == 200
+        assert len(httpx.get(f"{api.url}/labels", timeout=5).json()) == 13

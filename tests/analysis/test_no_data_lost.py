@@ -4,8 +4,6 @@
 import os
 import signal
 import sqlite3
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,9 +12,7 @@ import pytest
 
 from services.analysis.store import BUSY_TIMEOUT_S, Store
 from services.core.schemas import JobStatus
-from services.launcher import free_port
-from tests.analysis.test_no_router import get_when_up
-from tests.conftest import bus_env
+from tests.analysis.conftest import served_api
 
 
 def test_the_store_writes_ahead_and_waits_for_a_busy_writer(tmp_path):
@@ -50,16 +46,6 @@ def group_alive(pgid: int) -> bool:
     return True
 
 
-def analysis(data_dir: Path, port: int) -> subprocess.Popen:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"  # no router: none is needed for studies
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.analysis"],
-        env=bus_env(endpoint, SLR_API_PORT=str(port), SLR_DATA_DIR=str(data_dir)),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-
-
 @pytest.mark.slow
 def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_running_job(tmp_path):
     data = tmp_path / "data"
@@ -72,11 +58,8 @@ def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_runnin
         finished[job_id] = result
     store.close()
 
-    port = free_port()
-    api = f"http://127.0.0.1:{port}"
-    service = analysis(data, port)
-    try:
-        get_when_up(f"{api}/health")
+    with served_api(data) as served:
+        api, service = served.url, served.process
         job_id = httpx.post(f"{api}/studies", json={"kind": "label_removal", "preset": "smoke"})
         job_id = job_id.json()["id"]
         deadline = time.monotonic() + 90
@@ -91,21 +74,13 @@ def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_runnin
         while any(group_alive(w) for w in workers):
             assert time.monotonic() < deadline, "the job outlived its service"
             time.sleep(0.2)
-    finally:
-        service.kill()
-        service.wait()
 
     with sqlite3.connect(data / "analysis.sqlite") as db:
         assert db.execute("PRAGMA integrity_check").fetchone() == ("ok",)
-    service = analysis(data, port)
-    try:
-        get_when_up(f"{api}/health")
-        jobs = {job["id"]: job for job in httpx.get(f"{api}/studies").json()}
-        for finished_id, result in finished.items():
-            assert jobs[finished_id]["status"] == "done"
-            assert jobs[finished_id]["result"] == result
-        assert jobs[job_id]["status"] == "interrupted"
-        assert jobs[job_id]["message"] == "the service restarted"
-    finally:
-        service.terminate()
-        service.wait(15)
+    with served_api(data) as served:
+        jobs = {job["id"]: job for job in httpx.get(f"{served.url}/studies").json()}
+    for finished_id, result in finished.items():
+        assert jobs[finished_id]["status"] == "done"
+        assert jobs[finished_id]["result"] == result
+    assert jobs[job_id]["status"] == "interrupted"
+    assert jobs[job_id]["message"] == "the service restarted"
