@@ -20,17 +20,12 @@ import pytest
 
 from services.core.bus import Bus
 from services.core.schemas import (
+    ARRAY_MESSAGES,
+    MESSAGE_TYPES,
     Camera,
     CollectSpec,
-    DriveState,
     Frame,
-    JobEvent,
     Latent,
-    RemapCommand,
-    RemapReply,
-    ServiceStatus,
-    SimCommand,
-    SimReply,
     Steering,
     SubscriptionStatus,
 )
@@ -82,17 +77,9 @@ def test_every_field_of_every_message_is_named() -> None:
     }
     fields["SimCommand.spec"] = list(CollectSpec.model_fields)
     fields["ServiceStatus.subscriptions"] = list(SubscriptionStatus.model_fields)
-    for model in (
-        Steering,
-        DriveState,
-        JobEvent,
-        SimCommand,
-        SimReply,
-        RemapCommand,
-        RemapReply,
-        ServiceStatus,
-    ):
-        fields[model.__name__] = list(model.model_fields)
+    for model in MESSAGE_TYPES:
+        if model not in ARRAY_MESSAGES:  # JSON messages: pydantic models
+            fields[model.__name__] = list(model.model_fields)
     for message, names in fields.items():
         missing = [n for n in names if f"`{n}`" not in text]
         assert not missing, f"{message} fields not in docs/topics.md: {missing}"
