@@ -152,7 +152,9 @@ def test_reads_need_no_token(api, routes):
     for method, path, _ in routes:
         if method == "GET":
             answer = httpx.get(f"{api.url}{filled(path)}", timeout=120)  # /models loads torch
-            assert answer.status_code in (200, 404), (path, answer.text)
+            # /health: 503 while the service waits for its router, as this one does
+            expected = (200, 404, 503) if path == "/health" else (200, 404)
+            assert answer.status_code in expected, (path, answer.text)
 
 
 def test_the_token_is_compared_in_constant_time(tmp_path, monkeypatch):
