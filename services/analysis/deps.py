@@ -94,7 +94,7 @@ def stored_dataset(state: AnalysisState, dataset_id: str, split: str) -> Path:
     try:
         require_split(path, split)
     except DatasetError as err:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, str(err)) from None
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(err)) from None
     return path
 
 
