@@ -55,15 +55,16 @@ def work(
         else:
             with contextlib.suppress(Exception):  # the events wait; the work does not
                 opening.wait(BUS_GRACE_S)
-    publishers: dict[str, Publisher] = {}
+    publisher: Publisher | None = None
 
     def events() -> Publisher | None:
+        nonlocal publisher
         bus = opening.bus if opening is not None else None
-        if bus is not None and not publishers:
+        if bus is not None and publisher is None:
             from services.core.topics import JOB
 
-            publishers[job_id] = bus.publisher(JOB, job=job_id)
-        return publishers.get(job_id)
+            publisher = bus.publisher(JOB, job=job_id)
+        return publisher
 
     def report(
         progress: float, message: str, status: JobStatus = JobStatus.RUNNING, result=None
@@ -75,9 +76,8 @@ def work(
             message=message,
             **({"result": result} if result is not None else {}),
         )
-        publisher = events()
-        if publisher is not None:
-            publisher.put(
+        if (events_publisher := events()) is not None:
+            events_publisher.put(
                 JobEvent(
                     job=job_id,
                     kind=kind,

@@ -34,6 +34,18 @@ class ServedApi:
     process: subprocess.Popen
 
 
+def analysis_process(env: dict[str, str], output=subprocess.PIPE) -> subprocess.Popen:
+    """`python -m services.analysis` with `env`; its log (stderr) to `output`."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.analysis"],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=output,
+        text=True,
+    )
+
+
 @contextlib.contextmanager
 def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
     """The analysis service (`python -m services.analysis`) on a free loopback port with these
@@ -49,14 +61,7 @@ def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
         SLR_ZENOH_CONNECT=f"tcp/127.0.0.1:{free_port()}",
     )
     child_env.update(env)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "services.analysis"],
-        cwd=REPO,
-        env=child_env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    process = analysis_process(child_env)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import hmac
 import http.client
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,8 +24,8 @@ from services.analysis.security import STATE_CHANGING, InsecureBindError, check_
 from services.core.labels import PAPER
 from services.core.settings import Settings
 from services.launcher import free_port, stop_process
-from tests.analysis.conftest import ServedApi, served_api
-from tests.conftest import REPO, bus_env
+from tests.analysis.conftest import ServedApi, analysis_process, served_api
+from tests.conftest import bus_env
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -334,20 +332,9 @@ def test_the_bind_rule(host, published, token, insecure, refused):
         check_bind(settings)
 
 
-def run_service(env: dict[str, str]) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.analysis"],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
 def test_the_service_refuses_an_open_bind_without_a_token(tmp_path):
     env = bus_env("tcp/127.0.0.1:9", SLR_API_HOST="0.0.0.0", SLR_DATA_DIR=str(tmp_path))
-    process = run_service(env | {"SLR_API_PORT": str(free_port())})
+    process = analysis_process(env | {"SLR_API_PORT": str(free_port())})
     try:
         _, stderr = process.communicate(timeout=60)
     finally:
@@ -367,7 +354,7 @@ def test_a_token_or_insecure_lets_the_service_bind_every_address(router_endpoint
         SLR_DATA_DIR=str(tmp_path),
         **escape,
     )
-    process = run_service(env)
+    process = analysis_process(env)
     try:
         deadline = time.monotonic() + 60
         while True:

@@ -1,14 +1,13 @@
 """The analysis service serves REST before its router answers: `/health` says what it waits for,
 what needs the bus answers 503 naming the router, the rest works, and the bus joins later."""
 
-import subprocess
-import sys
 import time
 
 import httpx
 import pytest
 
 from services.launcher import free_port, router_process
+from tests.analysis.conftest import analysis_process
 from tests.conftest import bus_env
 
 
@@ -29,12 +28,8 @@ def test_analysis_serves_without_a_router_and_joins_the_bus_when_it_comes(tmp_pa
     endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     api = f"http://127.0.0.1:{port}"
     log = (tmp_path / "analysis.log").open("w")
-    service = subprocess.Popen(
-        [sys.executable, "-m", "services.analysis"],
-        env=bus_env(endpoint, SLR_API_PORT=str(port), SLR_DATA_DIR=str(tmp_path / "data")),
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    env = bus_env(endpoint, SLR_API_PORT=str(port), SLR_DATA_DIR=str(tmp_path / "data"))
+    service = analysis_process(env, output=log)
     try:
         health = get_when_up(f"{api}/health")
         assert health.status_code == 503
