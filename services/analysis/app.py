@@ -7,11 +7,13 @@ from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
 from services.analysis.deps import AnalysisState
 from services.analysis.jobs import JobRunner
 from services.analysis.routes import (
     comparisons,
+    dashboard,
     datasets,
     health,
     labels,
@@ -27,6 +29,8 @@ from services.core.settings import Settings
 if TYPE_CHECKING:
     from services.core.bus import Bus
 
+DOCS_ASSETS = "/docs-assets"
+
 
 def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool = False) -> FastAPI:
     """The app over `bus`; with `waits_for_bus`, a bus that `AnalysisState.connected` hands
@@ -39,11 +43,14 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         yield
         app.state.analysis.runner.shutdown()
 
-    app = FastAPI(
+    # /docs and /redoc from Swagger UI's and ReDoc's files in a package, not a CDN: they work
+    # on a lab machine or in a container without internet
+    app = FastAPIOffline(
         title="slr analysis",
         description="Label studies, remapping tables and comparisons for slr's pipeline.",
         version="0.1.0",
         lifespan=lifespan,
+        static_url=DOCS_ASSETS,
     )
     runner = JobRunner(store, settings.data_dir, None, settings.api_max_running_jobs)
     app.state.analysis = state = AnalysisState(settings, store, runner)
@@ -51,7 +58,18 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         state.connected(bus)
     elif waits_for_bus:
         state.bus_wait = ", ".join(settings.zenoh_connect)
-    for module in (health, labels, remappings, pipeline, datasets, studies, comparisons, models):
+    for module in (
+        health,
+        labels,
+        remappings,
+        pipeline,
+        datasets,
+        studies,
+        comparisons,
+        models,
+        dashboard,
+    ):
         app.include_router(module.router)
+    dashboard.mount_assets(app)
     harden(app, settings)
     return app
