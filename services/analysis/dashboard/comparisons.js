@@ -1,0 +1,233 @@
+// The Comparisons panel: the comparisons, Table II of a finished one as an HTML table, its
+// figure, and a form that starts one.
+
+import { ApiError, clear, get, post, show, showError } from "./api.js";
+import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId } from "./dom.js";
+import { jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { fillDatasets, fillPresets } from "./studies.js";
+import { on, shared } from "./shared.js";
+
+const KINDS = ["comparison"];
+const REFRESH_MS = 5000;
+const STARTED_KEY = "slr.comparisonIds"; // the ids this browser started, while the API lists none
+
+let comparisons = [];
+let shownKey = "";
+let detailId = null;
+let awaited = null;
+
+function started() {
+  try {
+    return JSON.parse(localStorage.getItem(STARTED_KEY) || "[]");
+  } catch {
+    return [];
+  }
+}
+
+function remember(id) {
+  const ids = started().filter((x) => x !== id);
+  localStorage.setItem(STARTED_KEY, JSON.stringify([id, ...ids].slice(0, 50)));
+}
+
+function forget(id) {
+  localStorage.setItem(STARTED_KEY, JSON.stringify(started().filter((x) => x !== id)));
+}
+
+function canList() {
+  return shared.routes.has("GET /comparisons");
+}
+
+async function refresh() {
+  const box = byId("comparisons-message");
+  try {
+    if (canList()) {
+      comparisons = await get("/comparisons");
+    } else {
+      // no list route: read each comparison this browser started or the live stream named
+      const ids = new Set(started());
+      for (const [id, job] of shared.liveJobs) if (job.kind === "comparison") ids.add(id);
+      const found = [];
+      for (const id of ids) {
+        try {
+          found.push(await get(`/comparisons/${id}`));
+        } catch (err) {
+          if (!(err instanceof ApiError && err.status === 404)) throw err;
+          forget(id); // from another data directory: the service no longer has it
+        }
+      }
+      comparisons = found.sort((a, b) => (a.created < b.created ? 1 : -1));
+    }
+    clear(box);
+  } catch (err) {
+    showError(box, err);
+  }
+  byId("comparisons-source").textContent = canList()
+    ? ""
+    : "This service has no GET /comparisons: the list shows the comparisons this browser started and those the live stream reports.";
+  render();
+}
+
+function render() {
+  const jobs = mergeJobs(comparisons, KINDS);
+  const key = jobsKey(jobs) + detailId;
+  if (key !== shownKey) {
+    shownKey = key;
+    const rows = jobs.map((job) =>
+      el(
+        "tr",
+        { dataset: { job: job.id, status: job.status }, class: job.id === detailId ? "selected" : undefined },
+        el("td", {}, el("code", { title: job.id, text: shortId(job.id) })),
+        el("td", { text: job.request?.remapping ?? "" }),
+        el("td", { text: job.request?.preset ?? "" }),
+        statusCell(job),
+        progressCell(job, `comparison ${shortId(job.id)}`),
+        el(
+          "td",
+          {},
+          job.status === "done"
+            ? el("button", { type: "button", dataset: { action: "show", id: job.id }, "aria-label": `Show Table II of comparison ${shortId(job.id)}`, text: "Show Table II", onclick: () => showDetail(job.id) })
+            : null,
+        ),
+      ),
+    );
+    replaceKeepingFocus(
+      byId("comparisons-table").tBodies[0],
+      rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: "6", text: "no comparisons yet" }))],
+    );
+  }
+  const awaitedJob = jobs.find((j) => j.id === awaited);
+  if (awaitedJob && awaitedJob.status === "done" && comparisons.some((c) => c.id === awaited && c.result)) {
+    awaited = null;
+    showDetail(awaitedJob.id);
+  }
+}
+
+function withStd(value, std, format) {
+  if (value === null || value === undefined) return "–";
+  return std === null || std === undefined ? format(value) : `${format(value)} \u00b1 ${format(std)}`;
+}
+
+const milli = (v) => (v * 1e3).toFixed(2);
+const fixed = (digits) => (v) => v.toFixed(digits);
+
+// Table II's columns: title, and how a row gives the cell
+const COLUMNS = [
+  ["model", (r) => r.model],
+  ["remapping", (r) => r.remapping],
+  ["train MSE (1e-3)", (r) => withStd(r.train_mse, r.train_mse_std, milli)],
+  ["val MSE (1e-3)", (r) => withStd(r.val_mse, r.val_mse_std, milli)],
+  ["test MSE (1e-3)", (r) => withStd(r.test_mse, r.test_mse_std, milli)],
+  ["pixel accuracy", (r) => withStd(r.pixel_accuracy, r.pixel_accuracy_std, fixed(3))],
+  ["mIoU", (r) => withStd(r.miou, r.miou_std, fixed(3))],
+  ["in lane", (r) => withStd(r.closed_loop?.time_in_lane, r.closed_loop_std?.time_in_lane, (v) => pct(v))],
+  ["RMS lateral (m)", (r) => withStd(r.closed_loop?.rms_lateral_m, r.closed_loop_std?.rms_lateral_m, fixed(2))],
+  ["lane departures", (r) => withStd(r.closed_loop?.lane_departures, r.closed_loop_std?.lane_departures, fixed(1))],
+  ["off-road events", (r) => withStd(r.closed_loop?.offroad_events, r.closed_loop_std?.offroad_events, fixed(1))],
+  ["km driven", (r) => (r.closed_loop?.distance_km === undefined ? "–" : r.closed_loop.distance_km.toFixed(2))],
+];
+
+function table2(rows) {
+  return [
+    el("thead", {}, el("tr", {}, COLUMNS.map(([title]) => el("th", { scope: "col", text: title })))),
+    el("tbody", {}, rows.map((row) => el("tr", { dataset: { model: row.model } }, COLUMNS.map(([, cell], i) => (i === 0 ? el("th", { scope: "row", text: cell(row) }) : el("td", { class: "num", text: cell(row) })))))),
+  ];
+}
+
+function differencesTable(differences) {
+  return [
+    el("thead", {}, el("tr", {}, ["metric", "all labels", "remapped \u2212 all labels", "95% interval", "verdict"].map((t) => el("th", { scope: "col", text: t })))),
+    el(
+      "tbody",
+      {},
+      differences.map((d) =>
+        el("tr", {}, el("th", { scope: "row", text: d.metric }), el("td", { class: "num", text: num(d.all_labels) }), el("td", { class: "num", text: num(d.difference) }), el("td", { text: interval(d.ci) }), el("td", { text: d.verdict })),
+      ),
+    ),
+  ];
+}
+
+async function showDetail(id) {
+  const box = byId("comparisons-message");
+  let job;
+  try {
+    job = await get(`/comparisons/${id}`);
+  } catch (err) {
+    showError(box, err);
+    return;
+  }
+  if (!job.result || !Array.isArray(job.result.rows)) {
+    show(box, "error", `Comparison ${shortId(id)} has no Table II rows in its result.`);
+    return;
+  }
+  detailId = id;
+  const result = job.result;
+  const section = byId("comparison-detail");
+  section.hidden = false;
+  section.dataset.job = id;
+  byId("comparison-detail-heading").textContent = `Table II: all labels vs ${result.remapping} (comparison ${shortId(id)})`;
+  byId("comparison-detail-summary").textContent = `preset ${result.preset} \u00b7 seeds ${(result.seeds || []).join(", ")} \u00b7 ${result.trained ?? 0} model(s) trained for it. MSE of control on the latents, mean \u00b1 std over seeds; closed loop on the embedded simulator.`;
+  byId("comparison-table2").replaceChildren(...table2(result.rows));
+  byId("comparison-differences").replaceChildren(...differencesTable(result.differences || []));
+  const link = byId("comparison-json");
+  link.href = `/comparisons/${id}`;
+  link.download = `comparison-${id}.json`;
+  const figure = byId("comparison-figure");
+  figure.src = `/comparisons/${id}/figure.png`;
+  figure.hidden = false;
+  shownKey = "";
+  render();
+}
+
+async function start(event) {
+  event.preventDefault();
+  const box = byId("comparison-form-message");
+  const button = byId("comparison-start");
+  clear(box);
+  const body = {
+    remapping: byId("comparison-remapping").value,
+    preset: byId("comparison-preset").value,
+    seed: integerOrRaw(byId("comparison-seed").value) ?? null,
+  };
+  const seeds = integerOrRaw(byId("comparison-seeds").value);
+  if (seeds !== undefined) body.seeds = seeds;
+  const dataset = byId("comparison-dataset").value;
+  if (dataset) body.dataset = dataset;
+  button.disabled = true;
+  try {
+    const job = await post("/comparisons", body);
+    remember(job.id);
+    awaited = job.id;
+    show(box, "ok", `Started comparison ${shortId(job.id)} (${job.request.remapping}, preset ${job.request.preset}); it is ${job.status}.`);
+  } catch (err) {
+    showError(box, err);
+  } finally {
+    button.disabled = false;
+  }
+  refresh();
+}
+
+function fillRemappings(tables) {
+  const select = byId("comparison-remapping");
+  const chosen = select.value || "paper";
+  select.replaceChildren(...tables.map((t) => el("option", { value: t.name, text: t.name })));
+  if (tables.some((t) => t.name === chosen)) select.value = chosen;
+}
+
+export function initComparisons() {
+  byId("comparison-form").addEventListener("submit", start);
+  on("presets", () => fillPresets(byId("comparison-preset")));
+  on("datasets", () => fillDatasets(byId("comparison-dataset")));
+  on("remappings", fillRemappings);
+  on("routes", refresh);
+  let lastStatuses = "";
+  on("jobs", () => {
+    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
+    if (statuses !== lastStatuses) {
+      lastStatuses = statuses;
+      refresh();
+    } else {
+      render();
+    }
+  });
+  setInterval(refresh, REFRESH_MS);
+}

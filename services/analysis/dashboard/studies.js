@@ -1,0 +1,223 @@
+// The Studies panel: the studies and their progress, a form that starts one, cancel, and a
+// finished study's ranked bars, figure and result JSON.
+
+import { clear, get, post, show, showError } from "./api.js";
+import { rankedBars } from "./bars.js";
+import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId, swatch } from "./dom.js";
+import { ACTIVE, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { labelColor, on, shared } from "./shared.js";
+
+const KINDS = ["label_removal", "gradcam"];
+const REFRESH_MS = 4000;
+const VALUE = { label_removal: "increase", gradcam: "share" };
+
+let studies = [];
+let shownKey = "";
+let detailId = null; // the study whose result is shown
+let awaited = null; // the study this page started: shown when it is done
+
+async function refresh() {
+  try {
+    studies = await get("/studies");
+    clear(byId("studies-message"));
+  } catch (err) {
+    showError(byId("studies-message"), err);
+  }
+  render();
+}
+
+function actions(job) {
+  const buttons = [];
+  if (ACTIVE.has(job.status)) {
+    buttons.push(el("button", { type: "button", dataset: { action: "cancel", id: job.id }, "aria-label": `Cancel study ${shortId(job.id)}`, text: "Cancel", onclick: () => cancel(job.id) }));
+  }
+  if (job.status === "done") {
+    buttons.push(el("button", { type: "button", dataset: { action: "show", id: job.id }, "aria-label": `Show the result of study ${shortId(job.id)}`, text: "Show result", onclick: () => showDetail(job.id) }));
+  }
+  return el("td", {}, el("div", { class: "actions" }, buttons));
+}
+
+function render() {
+  const jobs = mergeJobs(studies, KINDS);
+  const key = jobsKey(jobs) + detailId;
+  if (key !== shownKey) {
+    shownKey = key;
+    const rows = jobs.map((job) =>
+      el(
+        "tr",
+        { dataset: { job: job.id, status: job.status }, class: job.id === detailId ? "selected" : undefined },
+        el("td", {}, el("code", { title: job.id, text: shortId(job.id) })),
+        el("td", { text: job.kind + (job.request?.perturbation === "camouflage" ? " (camouflage)" : "") }),
+        el("td", { text: job.request?.preset ?? "" }),
+        statusCell(job),
+        progressCell(job, `study ${shortId(job.id)}`),
+        actions(job),
+      ),
+    );
+    replaceKeepingFocus(
+      byId("studies-table").tBodies[0],
+      rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: "6", text: "no studies yet" }))],
+    );
+  }
+  const awaitedJob = jobs.find((j) => j.id === awaited);
+  if (awaitedJob && awaitedJob.status === "done" && studies.some((s) => s.id === awaited && s.result)) {
+    awaited = null;
+    showDetail(awaitedJob.id);
+  }
+}
+
+async function cancel(id) {
+  const box = byId("studies-message");
+  try {
+    await post(`/studies/${id}/cancel`);
+    show(box, "ok", `Cancelled study ${shortId(id)}.`);
+  } catch (err) {
+    showError(box, err);
+  }
+  refresh();
+}
+
+function rankingTable(job) {
+  const value = VALUE[job.kind];
+  const rows = job.result.labels;
+  const extra = job.kind === "gradcam" ? [["pixel_share", "share of pixels", pct], ["excess", "excess", num]] : [["mse", "MSE", num]];
+  const head = el(
+    "tr",
+    {},
+    el("th", { scope: "col", text: "Rank" }),
+    el("th", { scope: "col", text: "Label" }),
+    el("th", { scope: "col", class: "num", text: value === "increase" ? "MSE increase" : "share of heat" }),
+    el("th", { scope: "col", text: "95% interval" }),
+    el("th", { scope: "col", text: "Rank range" }),
+    ...extra.map(([, title]) => el("th", { scope: "col", class: "num", text: title })),
+    el("th", { scope: "col", text: "Important" }),
+  );
+  const body = rows.map((row) =>
+    el(
+      "tr",
+      { dataset: { label: row.label } },
+      el("td", { class: "num", text: String(row.rank) }),
+      el("td", {}, swatch(labelColor(row.label)), " ", row.label),
+      el("td", { class: "num", text: num(row[value]) }),
+      el("td", { text: interval(row[`${value}_ci`]) }),
+      el("td", { text: Array.isArray(row.rank_range) ? `${row.rank_range[0]}\u2013${row.rank_range[1]}` : "–" }),
+      ...extra.map(([key, , format]) => el("td", { class: "num", text: format(row[key]) })),
+      el("td", { text: row.important ? "yes" : "no" }),
+    ),
+  );
+  return [el("thead", {}, head), el("tbody", {}, body)];
+}
+
+async function showDetail(id) {
+  const box = byId("studies-message");
+  let job;
+  try {
+    job = await get(`/studies/${id}`);
+  } catch (err) {
+    showError(box, err);
+    return;
+  }
+  if (!job.result || !Array.isArray(job.result.labels)) {
+    show(box, "error", `Study ${shortId(id)} has no ranked labels in its result.`);
+    return;
+  }
+  detailId = id;
+  const result = job.result;
+  const value = VALUE[job.kind];
+  const section = byId("study-detail");
+  section.hidden = false;
+  section.dataset.job = id;
+  byId("study-detail-heading").textContent = `Study ${shortId(id)}: ${job.kind === "gradcam" ? "Grad-CAM share of heat" : "label removal"}`;
+  const words = [
+    `preset ${job.request.preset}`,
+    job.request.perturbation && job.kind === "label_removal" ? `perturbation ${job.request.perturbation}` : null,
+    `seeds ${(result.seeds || []).join(", ")}`,
+    `measured on ${result.split} (${result.model?.frames?.eval ?? "?"} frames)`,
+    result.baseline_mse !== undefined ? `baseline MSE ${num(result.baseline_mse)} ${interval(result.baseline_mse_ci)}` : null,
+    typeof result.kendall_tau === "number" ? `Kendall \u03c4 between seeds ${num(result.kendall_tau, 2)}` : null,
+  ].filter(Boolean);
+  byId("study-detail-summary").textContent = `${words.join(" \u00b7 ")}. ${result.rule ?? ""}`;
+  const title = value === "increase"
+    ? `steering MSE increase when a label is ${job.request.perturbation === "camouflage" ? "folded into another" : "removed"} (95% intervals; hatched: not important)`
+    : "share of |steer| heat per label (95% intervals; hatched: no more heat than pixels)";
+  byId("study-bars").replaceChildren(rankedBars(result.labels, value, title));
+  byId("study-ranking").replaceChildren(...rankingTable(job));
+  const link = byId("study-json");
+  link.href = `/studies/${id}`;
+  link.download = `study-${id}.json`;
+  const figure = byId("study-figure");
+  figure.alt = job.kind === "gradcam" ? "Fig. 3: Grad-CAM overlays, as drawn by the service" : "Fig. 4: label removal bars, as drawn by the service";
+  figure.src = `/studies/${id}/figure.png`;
+  figure.hidden = false;
+  byId("study-figure-caption").textContent = job.kind === "gradcam" ? "Fig. 3 as the service draws it" : "Fig. 4 as the service draws it";
+  shownKey = "";
+  render();
+}
+
+function requestFromForm() {
+  const body = {
+    kind: byId("study-kind").value,
+    perturbation: byId("study-perturbation").value,
+    preset: byId("study-preset").value,
+    split: byId("study-split").value,
+    seed: integerOrRaw(byId("study-seed").value) ?? null,
+  };
+  const seeds = integerOrRaw(byId("study-seeds").value);
+  if (seeds !== undefined) body.seeds = seeds;
+  const dataset = byId("study-dataset").value;
+  if (dataset) body.dataset = dataset;
+  return body;
+}
+
+async function start(event) {
+  event.preventDefault();
+  const box = byId("study-form-message");
+  const button = byId("study-start");
+  clear(box);
+  button.disabled = true;
+  try {
+    const job = await post("/studies", requestFromForm());
+    awaited = job.id;
+    show(box, "ok", `Started study ${shortId(job.id)} (${job.kind}, preset ${job.request.preset}); it is ${job.status}.`);
+  } catch (err) {
+    showError(box, err);
+  } finally {
+    button.disabled = false;
+  }
+  refresh();
+}
+
+export function fillPresets(select) {
+  const chosen = select.value || shared.defaultPreset;
+  select.replaceChildren(...shared.presets.map((name) => el("option", { value: name, text: name })));
+  if (shared.presets.includes(chosen)) select.value = chosen;
+}
+
+export function fillDatasets(select) {
+  const chosen = select.value;
+  const done = shared.datasets.filter((d) => d.status === "done");
+  select.replaceChildren(
+    el("option", { value: "", text: "none: simulate the preset's data" }),
+    ...done.map((d) => el("option", { value: d.id, text: `${shortId(d.id)} (${d.result?.frames ?? "?"} frames, ${(d.result?.towns || []).join("+")})` })),
+  );
+  if (done.some((d) => d.id === chosen)) select.value = chosen;
+}
+
+export function initStudies() {
+  byId("study-form").addEventListener("submit", start);
+  on("presets", () => fillPresets(byId("study-preset")));
+  on("datasets", () => fillDatasets(byId("study-dataset")));
+  let lastStatuses = "";
+  on("jobs", () => {
+    // a study that changed status: read the list again (a finished one brings its result)
+    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
+    if (statuses !== lastStatuses) {
+      lastStatuses = statuses;
+      refresh();
+    } else {
+      render();
+    }
+  });
+  refresh();
+  setInterval(refresh, REFRESH_MS);
+}

@@ -1,0 +1,347 @@
+"""The dashboard in headless Chromium against a real `slr up`: it loads clean and only from
+its own origin, the live view moves, the forms start real work and show the service's errors
+(422, 409, 401) in the page, and the API's own documentation renders offline.
+
+With SLR_DASHBOARD_SCREENSHOTS=DIR the tests also save each panel as DIR/dashboard_<panel>.png,
+and a smoke comparison runs for the Comparisons panel's picture."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from urllib.parse import urlsplit
+
+import httpx
+import pytest
+from selenium.webdriver.common.by import By
+from selenium.webdriver.remote.webdriver import WebDriver
+from selenium.webdriver.remote.webelement import WebElement
+from selenium.webdriver.support.ui import Select, WebDriverWait
+
+from tests.analysis.conftest import served_api
+from tests.browser.conftest import SCREENSHOTS, Stack
+
+pytestmark = pytest.mark.browser
+
+STUDY_TIMEOUT_S = 420  # a smoke study trains on 2 cores beside the running pipeline
+COMPARISON_TIMEOUT_S = 900
+# every label of a table that keeps Poles apart from Fences: no shipped model reads it
+UNTRAINED = {
+    "None": "None",
+    "Buildings": "Other",
+    "Fences": "Fences",
+    "Other": "Other",
+    "Pedestrians": "Other",
+    "Poles": "Poles",
+    "RoadLines": "RoadLines",
+    "Roads": "Roads",
+    "Sidewalks": "Sidewalks",
+    "Vegetation": "Other",
+    "Vehicles": "Vehicles",
+    "Walls": "Other",
+    "TrafficSigns": "Poles",
+}
+
+
+def open_page(driver: WebDriver, url: str, panel: str = "live") -> None:
+    """A fresh load of the dashboard on `panel`, with the console log of earlier pages read
+    off first."""
+    driver.get("about:blank")
+    driver.get_log("browser")
+    driver.get(f"{url}/#{panel}")
+
+
+def wait_until(driver: WebDriver, condition: Callable[[WebDriver], object], timeout_s: float = 20):
+    return WebDriverWait(driver, timeout_s, poll_frequency=0.2).until(condition)
+
+
+def by_id(driver: WebDriver, element_id: str) -> WebElement:
+    return driver.find_element(By.ID, element_id)
+
+
+def shown_message(driver: WebDriver, box_id: str, kind: str, timeout_s: float = 30) -> WebElement:
+    """The message box once it shows a message of `kind` (error, ok)."""
+    box = by_id(driver, box_id)
+    wait_until(
+        driver,
+        lambda d: box.is_displayed() and box.get_attribute("data-kind") == kind,
+        timeout_s,
+    )
+    return box
+
+
+def severe_entries(driver: WebDriver) -> list[dict]:
+    return [entry for entry in driver.get_log("browser") if entry["level"] == "SEVERE"]
+
+
+def foreign_resources(driver: WebDriver, origin: str) -> list[str]:
+    names = driver.execute_script(
+        "return performance.getEntriesByType('resource').map(entry => entry.name)"
+    )
+    assert names, "the page loaded no resource at all"
+    return [name for name in names if origin_of(name) != origin]
+
+
+def origin_of(url: str) -> str:
+    parts = urlsplit(url)
+    return f"{parts.scheme}://{parts.netloc}"
+
+
+def editor_ready(driver: WebDriver) -> None:
+    """Until the editor has its 13 label selects (GET /labels answered)."""
+    selects = "#editor-labels select"
+    wait_until(driver, lambda d: len(d.find_elements(By.CSS_SELECTOR, selects)) == 13)
+
+
+def image_loaded(driver: WebDriver, image: WebElement) -> bool:
+    return image.is_displayed() and driver.execute_script(
+        "return arguments[0].complete && arguments[0].naturalWidth > 0", image
+    )
+
+
+def option_values(select: WebElement) -> list[str]:
+    return [option.get_attribute("value") for option in Select(select).options]
+
+
+def save_panel(driver: WebDriver, panel: str) -> None:
+    """docs/img's picture of a panel, when SLR_DASHBOARD_SCREENSHOTS asks for them."""
+    if not SCREENSHOTS:
+        return
+    folder = Path(SCREENSHOTS)
+    folder.mkdir(parents=True, exist_ok=True)
+    width, height = driver.get_window_size().values()
+    page_height = driver.execute_script("return document.documentElement.scrollHeight")
+    driver.set_window_size(width, min(max(page_height, 600), 2400))
+    try:
+        assert driver.save_screenshot(str(folder / f"dashboard_{panel}.png"))
+    finally:
+        driver.set_window_size(width, height)
+
+
+def live_camera(driver: WebDriver) -> WebElement:
+    camera = by_id(driver, "live-camera")
+    wait_until(driver, lambda d: camera.is_displayed() and camera.get_attribute("src"), 60)
+    return camera
+
+
+def test_the_page_loads_clean_and_only_from_its_own_origin(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url)
+    live_camera(browser)
+    for panel in ("studies", "comparisons", "remappings", "datasets"):
+        by_id(browser, f"tab-{panel}").click()
+        assert by_id(browser, f"panel-{panel}").is_displayed()
+    # what every panel reads at start has arrived
+    editor_ready(browser)
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#tables-table tr[data-table]"))
+    assert option_values(by_id(browser, "study-preset")) == ["smoke", "default", "paper"]
+    legend = browser.find_elements(By.CSS_SELECTOR, "#live-semantic-legend li")
+    assert [item.get_attribute("textContent").strip() for item in legend][:3] == [
+        "None",
+        "Buildings",
+        "Fences",
+    ]
+    assert severe_entries(browser) == []
+    assert foreign_resources(browser, stack.url) == []
+
+
+def test_the_live_camera_moves_and_the_metrics_fill(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url)
+    camera = live_camera(browser)
+    first = camera.screenshot_as_png
+    time.sleep(1.0)
+    second = camera.screenshot_as_png
+    assert first != second, "the camera image did not change in one second"
+    assert by_id(browser, "live-bus").text == "connected"
+    services = by_id(browser, "live-services").text
+    for service in ("simulator", "perception", "control", "analysis"):
+        assert service in services
+    assert "connected" in by_id(browser, "stream-status").text
+    in_lane = browser.find_element(By.CSS_SELECTOR, '[data-metric="in_lane_pct"]')
+    wait_until(browser, lambda d: in_lane.text.endswith("%"))
+    wait_until(browser, lambda d: by_id(d, "live-remapping").text == "paper")
+    if SCREENSHOTS:  # the plot with a few seconds of driving on it
+        time.sleep(12)
+        save_panel(browser, "live")
+
+
+def test_swagger_ui_lists_the_endpoints_from_the_service_alone(browser: WebDriver, stack: Stack):
+    browser.get("about:blank")
+    browser.get(f"{stack.url}/docs")
+    wait_until(
+        browser,
+        lambda d: d.find_elements(By.CSS_SELECTOR, '.opblock-summary-path[data-path="/studies"]'),
+        30,
+    )
+    operations = browser.find_elements(By.CSS_SELECTOR, ".opblock")
+    assert len(operations) > 10
+    assert foreign_resources(browser, stack.url) == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="ReDoc 2's bundle always draws its sidebar logo from "
+    "https://cdn.redoc.ly/redoc/logo-mini.svg; the service must stop it (see the dashboard notes)",
+)
+def test_redoc_renders_from_the_service_alone(browser: WebDriver, stack: Stack):
+    browser.get("about:blank")
+    browser.get(f"{stack.url}/redoc")
+    wait_until(browser, lambda d: "slr analysis" in d.find_element(By.TAG_NAME, "body").text, 30)
+    wait_until(browser, lambda d: "/studies" in d.find_element(By.TAG_NAME, "body").text, 30)
+    assert foreign_resources(browser, stack.url) == []
+
+
+def choose(select: WebElement, value: str) -> None:
+    Select(select).select_by_value(value)
+
+
+def test_the_editor_names_the_missing_label_then_saves_with_a_preview(
+    browser: WebDriver, stack: Stack
+):
+    open_page(browser, stack.url, "remappings")
+    editor_ready(browser)
+    by_id(browser, "editor-name").send_keys("no_poles_yet")
+    for label, target in UNTRAINED.items():
+        if label != "Poles":
+            choose(by_id(browser, f"map-{label}"), target)
+    by_id(browser, "editor-save").click()
+    box = shown_message(browser, "editor-message", "error")
+    assert box.get_attribute("data-status") == "422"
+    assert "'Poles' is not mapped" in box.text
+    poles = by_id(browser, "map-Poles")
+    assert poles.get_attribute("aria-invalid") == "true"
+    assert browser.switch_to.active_element == poles
+    others = browser.find_elements(By.CSS_SELECTOR, '#editor-labels select[aria-invalid="true"]')
+    assert others == [poles]
+
+    choose(poles, "Poles")
+    by_id(browser, "editor-save").click()
+    box = shown_message(browser, "editor-message", "ok", 90)
+    preview = by_id(browser, "editor-preview")
+    wait_until(browser, lambda d: image_loaded(d, preview), 90)
+    assert "Fig. 5 preview" in box.text
+    assert browser.find_elements(By.CSS_SELECTOR, '#tables-table tr[data-table="no_poles_yet"]')
+    save_panel(browser, "remappings")
+    assert severe_entries(browser) == []
+
+
+def test_switching_to_a_table_without_models_shows_the_409(browser: WebDriver, stack: Stack):
+    httpx.put(f"{stack.url}/remappings/untrained", json={"mapping": UNTRAINED}).raise_for_status()
+    open_page(browser, stack.url)
+    switch = by_id(browser, "pipeline-remapping")
+    wait_until(browser, lambda d: "untrained" in option_values(switch))
+    choose(switch, "untrained")
+    by_id(browser, "pipeline-switch").click()
+    box = shown_message(browser, "pipeline-message", "error", 30)
+    assert box.get_attribute("data-status") == "409"
+    replies = box.find_elements(By.CSS_SELECTOR, "ul.replies li")
+    assert replies, box.text
+    assert any("refused" in reply.text for reply in replies)
+    assert "untrained" in box.text
+    # the pipeline keeps the table it had
+    wait_until(browser, lambda d: by_id(d, "live-remapping").text == "paper")
+
+
+def test_without_the_token_a_change_says_so_and_with_it_succeeds(browser: WebDriver, tmp_path):
+    token = "dashboard-test-token"
+    with served_api(tmp_path, SLR_API_TOKEN=token) as api:
+        open_page(browser, api.url, "remappings")
+        editor_ready(browser)
+        choose(by_id(browser, "editor-start"), "paper")
+        by_id(browser, "editor-load").click()
+        by_id(browser, "editor-name").send_keys("paper_copy")
+        by_id(browser, "editor-save").click()
+        box = shown_message(browser, "editor-message", "error")
+        assert box.get_attribute("data-status") == "401"
+        assert "This needs the API token" in box.text
+        assert httpx.get(f"{api.url}/remappings/paper_copy").status_code == 404
+
+        by_id(browser, "api-token").send_keys(token)
+        by_id(browser, "editor-save").click()
+        shown_message(browser, "editor-message", "ok", 60)
+        assert httpx.get(f"{api.url}/remappings/paper_copy").status_code == 200
+        # the token stays with the tab, and is not in the page's address or storage for good
+        assert browser.execute_script("return sessionStorage.getItem('slr.apiToken')") == token
+        assert browser.execute_script("return localStorage.getItem('slr.apiToken')") is None
+        browser.execute_script("sessionStorage.clear()")
+
+
+def test_a_dataset_collected_from_the_form_is_listed_done(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url, "datasets")
+    frames = by_id(browser, "dataset-frames")
+    frames.clear()
+    frames.send_keys("abc")
+    by_id(browser, "dataset-start").click()
+    box = shown_message(browser, "dataset-form-message", "error")
+    assert box.get_attribute("data-status") == "422" and "frames" in box.text
+    frames.clear()
+    frames.send_keys("40")
+    by_id(browser, "dataset-start").click()
+    box = shown_message(browser, "dataset-form-message", "ok")
+    dataset_id = box.text.split("as dataset ")[1].split(";")[0]
+    row = f'#datasets-table tr[data-job="{dataset_id}"][data-status="done"]'
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row), 120)
+    cells = browser.find_element(By.CSS_SELECTOR, row).text
+    assert "Town01" in cells and "40" in cells
+    save_panel(browser, "datasets")
+    assert severe_entries(browser) == []
+
+
+def test_a_smoke_study_from_the_form_finishes_with_its_bars(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url, "studies")
+    wait_until(browser, lambda d: Select(by_id(d, "study-preset")).options)
+    choose(by_id(browser, "study-kind"), "label_removal")
+    choose(by_id(browser, "study-perturbation"), "zero")
+    choose(by_id(browser, "study-preset"), "smoke")
+    started = time.monotonic()
+    by_id(browser, "study-start").click()
+    box = shown_message(browser, "study-form-message", "ok")
+    assert "Started study" in box.text
+    wait_until(
+        browser,
+        lambda d: len(d.find_elements(By.CSS_SELECTOR, "#study-bars g.bar")) == 13,
+        STUDY_TIMEOUT_S,
+    )
+    took = time.monotonic() - started
+    print(f"\nsmoke label-removal study, form to bars: {took:.0f} s")
+    bars = browser.find_elements(By.CSS_SELECTOR, "#study-bars g.bar")
+    whiskers = browser.find_elements(By.CSS_SELECTOR, "#study-bars g.bar .whisker")
+    assert len(whiskers) == 3 * 13  # a stem and two caps per label
+    job_id = by_id(browser, "study-detail").get_attribute("data-job")
+    result = httpx.get(f"{stack.url}/studies/{job_id}").json()["result"]
+    assert [bar.get_attribute("data-label") for bar in bars] == [
+        row["label"] for row in result["labels"]
+    ]
+    figure = by_id(browser, "study-figure")
+    wait_until(browser, lambda d: image_loaded(d, figure))
+    assert by_id(browser, "study-json").get_attribute("href") == f"{stack.url}/studies/{job_id}"
+    row = browser.find_element(By.CSS_SELECTOR, f'#studies-table tr[data-job="{job_id}"]')
+    assert row.get_attribute("data-status") == "done"
+    save_panel(browser, "studies")
+    assert severe_entries(browser) == []
+
+
+@pytest.mark.skipif(not SCREENSHOTS, reason="minutes of training: only for the screenshots")
+def test_a_smoke_comparison_from_the_form_shows_table_ii(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url, "comparisons")
+    wait_until(browser, lambda d: Select(by_id(d, "comparison-remapping")).options)
+    choose(by_id(browser, "comparison-remapping"), "paper")
+    choose(by_id(browser, "comparison-preset"), "smoke")
+    started = time.monotonic()
+    by_id(browser, "comparison-start").click()
+    shown_message(browser, "comparison-form-message", "ok")
+    wait_until(
+        browser,
+        lambda d: len(d.find_elements(By.CSS_SELECTOR, "#comparison-table2 tbody tr")) == 2,
+        COMPARISON_TIMEOUT_S,
+    )
+    print(f"\nsmoke comparison, form to Table II: {time.monotonic() - started:.0f} s")
+    models = [
+        row.get_attribute("data-model")
+        for row in browser.find_elements(By.CSS_SELECTOR, "#comparison-table2 tbody tr")
+    ]
+    assert models == ["all_labels", "remapped"]
+    figure = by_id(browser, "comparison-figure")
+    wait_until(browser, lambda d: image_loaded(d, figure))
+    save_panel(browser, "comparisons")
+    assert severe_entries(browser) == []
