@@ -77,6 +77,19 @@ class Health(BaseModel):
     database: str
 
 
+class LiveViewer(BaseModel):
+    sent: int
+    skipped: int  # ticks built while this viewer still read an older one
+
+
+class LiveStatus(BaseModel):
+    hz: float  # SLR_DASHBOARD_HZ
+    watching: bool  # subscribed to the live keys (only while someone watches)
+    ticks: int
+    encoded: int  # images encoded, once per new frame or latent however many viewers
+    viewers: list[LiveViewer]
+
+
 class PipelineRemap(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

@@ -11,12 +11,14 @@ from fastapi_offline import FastAPIOffline
 
 from services.analysis.deps import AnalysisState
 from services.analysis.jobs import JobRunner
+from services.analysis.live import LiveFeed
 from services.analysis.routes import (
     comparisons,
     dashboard,
     datasets,
     health,
     labels,
+    live,
     models,
     pipeline,
     remappings,
@@ -41,6 +43,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         yield
+        await app.state.analysis.live.close()
         app.state.analysis.runner.shutdown()
 
     # /docs and /redoc from Swagger UI's and ReDoc's files in a package, not a CDN: they work
@@ -54,6 +57,13 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
     )
     runner = JobRunner(store, settings.data_dir, None, settings.api_max_running_jobs)
     app.state.analysis = state = AnalysisState(settings, store, runner)
+    state.live = LiveFeed(
+        settings.dashboard_hz,
+        settings.sim_id,
+        bus=lambda: state.bus,
+        bus_status=lambda: state.bus_status,
+        table_of=store.table,
+    )
     if bus is not None:
         state.connected(bus)
     elif waits_for_bus:
@@ -61,6 +71,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
     for module in (
         health,
         labels,
+        live,
         remappings,
         pipeline,
         datasets,

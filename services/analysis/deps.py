@@ -19,6 +19,7 @@ from services.core.settings import Settings
 from services.core.topics import CHUNK
 
 if TYPE_CHECKING:
+    from services.analysis.live import LiveFeed
     from services.core.bus import Bus
 
 
@@ -30,6 +31,7 @@ class AnalysisState:
     bus: Bus | None = None
     bus_wait: str | None = None  # the router endpoints while the service waits for them
     samples: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
+    live: LiveFeed | None = None  # the dashboard's live stream
 
     def connected(self, bus: Bus) -> None:
         """The bus is up: routes use it, and jobs started from now on publish their events."""

@@ -5,15 +5,32 @@ everything else (labels, remappings, studies, comparisons, results) works withou
 from __future__ import annotations
 
 import threading
+from types import FrameType
 
 import uvicorn
 
 from services.analysis.app import create_app
 from services.analysis.deps import AnalysisState
+from services.analysis.live import LiveFeed
 from services.analysis.security import check_bind
 from services.runtime.service import Service, run_service
 
 SERVICE = "analysis"
+# what still runs this long after a stop is cancelled, rather than waited for
+GRACEFUL_SHUTDOWN_S = 1
+
+
+class AnalysisServer(uvicorn.Server):
+    """uvicorn, ending the dashboards' live streams when a stop signal comes: an open stream
+    never ends on its own, and uvicorn's shutdown waits for every response to end."""
+
+    def __init__(self, config: uvicorn.Config, feed: LiveFeed):
+        super().__init__(config)
+        self.feed = feed
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        self.feed.end_streams()
+        super().handle_exit(sig, frame)
 
 
 def join_bus(service: Service, state: AnalysisState) -> None:
@@ -37,5 +54,12 @@ def main() -> None:
         )
         # uvicorn handles SIGINT/SIGTERM while it serves, then raises the signal again, which
         # only sets the service's stop event: the store and the bus still close
-        uvicorn.run(app, host=settings.api_host, port=settings.api_port, log_level="warning")
+        config = uvicorn.Config(
+            app,
+            host=settings.api_host,
+            port=settings.api_port,
+            log_level="warning",
+            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+        )
+        AnalysisServer(config, app.state.analysis.live).run()
         app.state.analysis.store.close()

@@ -524,6 +524,13 @@ class Bus:
         declared earlier."""
         self._owned.append(resource)
 
+    def release(self, resource: Any) -> None:
+        """Close a resource the bus owns before the bus closes (one a service declares and
+        drops again, such as the dashboard's subscriptions, would otherwise pile up)."""
+        with contextlib.suppress(ValueError):
+            self._owned.remove(resource)
+        resource.close() if hasattr(resource, "close") else resource.undeclare()
+
     def declare_alive(self, service: str | None = None) -> zenoh.LivelinessToken:
         """The liveliness token `slr health` and the other services look for; a service's health
         beacon comes with `services.runtime.service.announce`."""

@@ -90,7 +90,8 @@ def api_schema(tmp_path_factory):
     assert not left, f"processes left behind: {left}"
 
 
-schema = schemathesis.pytest.from_fixture("api_schema")
+# GET /live is an endless event stream: tests/analysis/test_live.py reads it
+schema = schemathesis.pytest.from_fixture("api_schema").exclude(path="/live")
 
 
 @schema.parametrize()

@@ -149,10 +149,11 @@ def test_every_state_changing_route_needs_the_token(api_of_its_own, routes):
 def test_reads_need_no_token(api, routes):
     for method, path, _ in routes:
         if method == "GET":
-            answer = httpx.get(f"{api.url}{filled(path)}", timeout=120)  # /models loads torch
-            # /health: 503 while the service waits for its router, as this one does
-            expected = (200, 404, 503) if path == "/health" else (200, 404)
-            assert answer.status_code in expected, (path, answer.text)
+            # /models loads torch; /live streams without end, so only its head is read
+            with httpx.stream("GET", f"{api.url}{filled(path)}", timeout=120) as answer:
+                # /health: 503 while the service waits for its router, as this one does
+                expected = (200, 404, 503) if path == "/health" else (200, 404)
+                assert answer.status_code in expected, (path, answer.read())
 
 
 def test_the_token_is_compared_in_constant_time(tmp_path, monkeypatch):

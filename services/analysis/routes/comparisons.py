@@ -22,6 +22,11 @@ def start_comparison(body: ComparisonRequest, state: State) -> JobPublic:
     return JobPublic(**state.store.job(job_id))
 
 
+@router.get("", response_model=list[JobPublic])
+def list_comparisons(state: State) -> list[JobPublic]:
+    return [JobPublic(**job) for job in state.store.jobs(KINDS)]
+
+
 @router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
 def read_comparison(job_id: JobId, state: State) -> JobPublic:
     """`{"rows": [{"model": "all_labels"|"remapped", "train_mse", "val_mse", "test_mse", ...}]}`"""
