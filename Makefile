@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install up test compose-test lint format bench clean
+.PHONY: install up test browser-test compose-test lint format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,12 @@ up: install
 
 test: install lint
 	$(BIN)/pytest
+
+# the dashboard in a real headless Chromium against a real `slr up` (Debian's chromium and
+# chromium-driver are installed first when missing)
+browser-test: install
+	scripts/browser/install.sh
+	$(BIN)/pytest tests/browser -m browser
 
 # docker compose for real: start a Docker engine if none runs (and stop only that one), build
 # the image from this checkout, bring the stack up, test REST, host subscribers and faults.

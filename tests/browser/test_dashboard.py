@@ -7,6 +7,7 @@ and a smoke comparison runs for the Comparisons panel's picture."""
 
 from __future__ import annotations
 
+import base64
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +16,7 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 from selenium.webdriver.common.by import By
+from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.remote.webelement import WebElement
 from selenium.webdriver.support.ui import Select, WebDriverWait
@@ -71,8 +73,18 @@ def shown_message(driver: WebDriver, box_id: str, kind: str, timeout_s: float = 
     return box
 
 
-def severe_entries(driver: WebDriver) -> list[dict]:
-    return [entry for entry in driver.get_log("browser") if entry["level"] == "SEVERE"]
+def severe_entries(driver: WebDriver, provoked: tuple[str, ...] = ()) -> list[dict]:
+    """The console's SEVERE entries, but for the failed requests a test provoked on purpose
+    (Chromium logs each 4xx answer as one): `provoked` names them "PATH STATUS"."""
+    expected = [
+        f"{path} - Failed to load resource: the server responded with a status of {status}"
+        for path, status in (p.rsplit(" ", 1) for p in provoked)
+    ]
+    return [
+        entry
+        for entry in driver.get_log("browser")
+        if entry["level"] == "SEVERE" and not any(e in entry["message"] for e in expected)
+    ]
 
 
 def foreign_resources(driver: WebDriver, origin: str) -> list[str]:
@@ -105,18 +117,18 @@ def option_values(select: WebElement) -> list[str]:
 
 
 def save_panel(driver: WebDriver, panel: str) -> None:
-    """docs/img's picture of a panel, when SLR_DASHBOARD_SCREENSHOTS asks for them."""
+    """docs/img's picture of a panel, the whole page tall, when SLR_DASHBOARD_SCREENSHOTS asks
+    for them."""
     if not SCREENSHOTS:
         return
     folder = Path(SCREENSHOTS)
     folder.mkdir(parents=True, exist_ok=True)
-    width, height = driver.get_window_size().values()
-    page_height = driver.execute_script("return document.documentElement.scrollHeight")
-    driver.set_window_size(width, min(max(page_height, 600), 2400))
-    try:
-        assert driver.save_screenshot(str(folder / f"dashboard_{panel}.png"))
-    finally:
-        driver.set_window_size(width, height)
+    size = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})["cssContentSize"]
+    clip = {"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1}
+    shot = driver.execute_cdp_cmd(
+        "Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True, "clip": clip}
+    )
+    (folder / f"dashboard_{panel}.png").write_bytes(base64.b64decode(shot["data"]))
 
 
 def live_camera(driver: WebDriver) -> WebElement:
@@ -143,6 +155,39 @@ def test_the_page_loads_clean_and_only_from_its_own_origin(browser: WebDriver, s
     ]
     assert severe_entries(browser) == []
     assert foreign_resources(browser, stack.url) == []
+
+
+UNNAMED_CONTROLS = """
+const name = (control) => {
+  const labelled = control.labels && [...control.labels].some((l) => l.textContent.trim());
+  return labelled || control.getAttribute("aria-label") || control.textContent.trim();
+};
+return [...document.querySelectorAll("button, select, input, a[href]")]
+  .filter((control) => control.type !== "hidden" && !name(control))
+  .map((control) => control.outerHTML.slice(0, 120));
+"""
+
+
+def test_every_control_is_named_and_the_panels_are_reached_by_keyboard(
+    browser: WebDriver, stack: Stack
+):
+    open_page(browser, stack.url)
+    editor_ready(browser)
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#tables-table tr[data-table]"))
+    assert browser.execute_script(UNNAMED_CONTROLS) == []
+    by_id(browser, "tab-live").send_keys(Keys.ARROW_RIGHT)
+    assert browser.switch_to.active_element == by_id(browser, "tab-studies")
+    assert by_id(browser, "panel-studies").is_displayed()
+    assert not by_id(browser, "panel-live").is_displayed()
+    by_id(browser, "tab-studies").send_keys(Keys.END)
+    assert by_id(browser, "panel-datasets").is_displayed()
+    # Tab alone walks from the tab row into the panel's form
+    reached = []
+    for _ in range(12):
+        browser.switch_to.active_element.send_keys(Keys.TAB)
+        reached.append(browser.switch_to.active_element.get_attribute("id"))
+    assert "dataset-frames" in reached and "dataset-start" in reached, reached
+    assert browser.execute_script("return location.hash") == "#datasets"
 
 
 def test_the_live_camera_moves_and_the_metrics_fill(browser: WebDriver, stack: Stack):
@@ -222,7 +267,7 @@ def test_the_editor_names_the_missing_label_then_saves_with_a_preview(
     assert "Fig. 5 preview" in box.text
     assert browser.find_elements(By.CSS_SELECTOR, '#tables-table tr[data-table="no_poles_yet"]')
     save_panel(browser, "remappings")
-    assert severe_entries(browser) == []
+    assert severe_entries(browser, provoked=("/remappings/no_poles_yet 422",)) == []
 
 
 def test_switching_to_a_table_without_models_shows_the_409(browser: WebDriver, stack: Stack):
@@ -284,7 +329,7 @@ def test_a_dataset_collected_from_the_form_is_listed_done(browser: WebDriver, st
     cells = browser.find_element(By.CSS_SELECTOR, row).text
     assert "Town01" in cells and "40" in cells
     save_panel(browser, "datasets")
-    assert severe_entries(browser) == []
+    assert severe_entries(browser, provoked=("/datasets 422",)) == []
 
 
 def test_a_smoke_study_from_the_form_finishes_with_its_bars(browser: WebDriver, stack: Stack):

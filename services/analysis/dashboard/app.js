@@ -1,7 +1,7 @@
 // The dashboard's entry point: the tabs, the API token field, what every panel reads at
-// start (labels, presets, routes, tables, datasets), then each panel.
+// start (labels, presets, tables, datasets), then each panel.
 
-import { get, setToken, token } from "./api.js";
+import { get, setToken, showError, token } from "./api.js";
 import { byId } from "./dom.js";
 import { emit, shared } from "./shared.js";
 import { initComparisons } from "./comparisons.js";
@@ -56,32 +56,22 @@ async function loadLabels() {
   try {
     shared.labels = await get("/labels");
   } catch (err) {
-    console.error("GET /labels failed", err);
+    showError(byId("tables-message"), err);
   }
   emit("labels", shared.labels);
 }
 
-// The presets and the routes the service has, from its OpenAPI schema: the page offers what
-// this service accepts, and lists comparisons only where it can.
+// The presets from the API's OpenAPI schema: the page offers what this service accepts.
 async function loadSchema() {
   try {
     const schema = await get("/openapi.json");
     const preset = schema.components.schemas.StudyRequest.properties.preset;
     shared.presets = preset.enum;
     shared.defaultPreset = preset.default ?? preset.enum[0];
-    shared.routes = new Set(
-      Object.entries(schema.paths).flatMap(([path, ops]) => Object.keys(ops).map((method) => `${method.toUpperCase()} ${path}`)),
-    );
   } catch (err) {
-    for (const id of ["study-form-message", "comparison-form-message"]) {
-      const box = byId(id);
-      box.hidden = false;
-      box.dataset.kind = "error";
-      box.textContent = `Could not read the API's presets from /openapi.json: ${err.message}`;
-    }
+    for (const id of ["study-form-message", "comparison-form-message"]) showError(byId(id), err);
   }
   emit("presets", shared.presets);
-  emit("routes", shared.routes);
 }
 
 initTabs();

@@ -14,13 +14,20 @@ function svg(tag, attrs = {}, text) {
   return node;
 }
 
+// About `count` round values (1, 2 or 5 times a power of ten apart) from lo to hi
 function ticks(lo, hi, count = 5) {
-  const step = (hi - lo) / (count - 1);
-  return Array.from({ length: count }, (_, i) => lo + i * step);
+  const rough = (hi - lo) / count;
+  const power = 10 ** Math.floor(Math.log10(rough));
+  const step = [1, 2, 5, 10].map((m) => m * power).find((s) => s >= rough);
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) {
+    out.push(Math.abs(v) < step * 1e-9 ? 0 : v);
+  }
+  return out;
 }
 
 // rows: [{label, <value>, <value>_ci, important, rank}], best first
-export function rankedBars(rows, value, title) {
+export function rankedBars(rows, value, title, axisTitle) {
   const width = 760;
   const height = 330;
   const pad = { left: 70, right: 16, top: 30, bottom: 96 };
@@ -56,6 +63,8 @@ export function rankedBars(rows, value, title) {
     root.append(svg("line", { class: "grid", x1: pad.left, x2: width - pad.right, y1: y(tick), y2: y(tick) }));
     root.append(svg("text", { x: pad.left - 6, y: y(tick) + 4, "text-anchor": "end" }, num(tick, 2)));
   }
+  const middle = pad.top + plotHeight / 2;
+  root.append(svg("text", { x: 14, y: middle, "text-anchor": "middle", transform: `rotate(-90 14 ${middle})` }, axisTitle));
   root.append(svg("line", { class: "axis", x1: pad.left, x2: width - pad.right, y1: y(0), y2: y(0) }));
   root.append(svg("line", { class: "axis", x1: pad.left, x2: pad.left, y1: pad.top, y2: pad.top + plotHeight }));
 

@@ -1,7 +1,7 @@
 // The Comparisons panel: the comparisons, Table II of a finished one as an HTML table, its
 // figure, and a form that starts one.
 
-import { ApiError, clear, get, post, show, showError } from "./api.js";
+import { clear, get, post, show, showError } from "./api.js";
 import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId } from "./dom.js";
 import { jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
 import { fillDatasets, fillPresets } from "./studies.js";
@@ -9,61 +9,20 @@ import { on, shared } from "./shared.js";
 
 const KINDS = ["comparison"];
 const REFRESH_MS = 5000;
-const STARTED_KEY = "slr.comparisonIds"; // the ids this browser started, while the API lists none
 
 let comparisons = [];
 let shownKey = "";
 let detailId = null;
 let awaited = null;
 
-function started() {
-  try {
-    return JSON.parse(localStorage.getItem(STARTED_KEY) || "[]");
-  } catch {
-    return [];
-  }
-}
-
-function remember(id) {
-  const ids = started().filter((x) => x !== id);
-  localStorage.setItem(STARTED_KEY, JSON.stringify([id, ...ids].slice(0, 50)));
-}
-
-function forget(id) {
-  localStorage.setItem(STARTED_KEY, JSON.stringify(started().filter((x) => x !== id)));
-}
-
-function canList() {
-  return shared.routes.has("GET /comparisons");
-}
-
 async function refresh() {
   const box = byId("comparisons-message");
   try {
-    if (canList()) {
-      comparisons = await get("/comparisons");
-    } else {
-      // no list route: read each comparison this browser started or the live stream named
-      const ids = new Set(started());
-      for (const [id, job] of shared.liveJobs) if (job.kind === "comparison") ids.add(id);
-      const found = [];
-      for (const id of ids) {
-        try {
-          found.push(await get(`/comparisons/${id}`));
-        } catch (err) {
-          if (!(err instanceof ApiError && err.status === 404)) throw err;
-          forget(id); // from another data directory: the service no longer has it
-        }
-      }
-      comparisons = found.sort((a, b) => (a.created < b.created ? 1 : -1));
-    }
+    comparisons = await get("/comparisons");
     clear(box);
   } catch (err) {
     showError(box, err);
   }
-  byId("comparisons-source").textContent = canList()
-    ? ""
-    : "This service has no GET /comparisons: the list shows the comparisons this browser started and those the live stream reports.";
   render();
 }
 
@@ -127,15 +86,17 @@ const COLUMNS = [
 ];
 
 function table2(rows) {
+  // the model's name heads its row; the remapping is words; the rest are numbers
+  const cell = (i, text) => (i === 0 ? el("th", { scope: "row", text }) : el("td", { class: i === 1 ? undefined : "num", text }));
   return [
-    el("thead", {}, el("tr", {}, COLUMNS.map(([title]) => el("th", { scope: "col", text: title })))),
-    el("tbody", {}, rows.map((row) => el("tr", { dataset: { model: row.model } }, COLUMNS.map(([, cell], i) => (i === 0 ? el("th", { scope: "row", text: cell(row) }) : el("td", { class: "num", text: cell(row) })))))),
+    el("thead", {}, el("tr", {}, COLUMNS.map(([title], i) => el("th", { scope: "col", class: i > 1 ? "num" : undefined, text: title })))),
+    el("tbody", {}, rows.map((row) => el("tr", { dataset: { model: row.model } }, COLUMNS.map(([, value], i) => cell(i, value(row)))))),
   ];
 }
 
 function differencesTable(differences) {
   return [
-    el("thead", {}, el("tr", {}, ["metric", "all labels", "remapped \u2212 all labels", "95% interval", "verdict"].map((t) => el("th", { scope: "col", text: t })))),
+    el("thead", {}, el("tr", {}, ["metric", "all labels", "remapped \u2212 all labels", "95% interval", "verdict"].map((t, i) => el("th", { scope: "col", class: i === 1 || i === 2 ? "num" : undefined, text: t })))),
     el(
       "tbody",
       {},
@@ -195,7 +156,6 @@ async function start(event) {
   button.disabled = true;
   try {
     const job = await post("/comparisons", body);
-    remember(job.id);
     awaited = job.id;
     show(box, "ok", `Started comparison ${shortId(job.id)} (${job.request.remapping}, preset ${job.request.preset}); it is ${job.status}.`);
   } catch (err) {
@@ -218,7 +178,6 @@ export function initComparisons() {
   on("presets", () => fillPresets(byId("comparison-preset")));
   on("datasets", () => fillDatasets(byId("comparison-dataset")));
   on("remappings", fillRemappings);
-  on("routes", refresh);
   let lastStatuses = "";
   on("jobs", () => {
     const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
@@ -229,5 +188,6 @@ export function initComparisons() {
       render();
     }
   });
+  refresh();
   setInterval(refresh, REFRESH_MS);
 }

@@ -1,5 +1,5 @@
-// What several panels read: the labels, the remapping tables, the datasets, the presets and
-// the routes the service has, with a change notice per topic.
+// What several panels read: the labels, the remapping tables, the datasets and the presets,
+// with a change notice per topic.
 
 export const shared = {
   labels: [], // the 13 CARLA labels: [{id, name, color}]
@@ -7,7 +7,6 @@ export const shared = {
   datasets: [], // GET /datasets
   presets: [], // the preset names the API accepts (its OpenAPI schema)
   defaultPreset: "smoke",
-  routes: new Set(), // "GET /comparisons", ... from the OpenAPI schema
   liveJobs: new Map(), // job id -> newest slr.JobEvent/1 from the live stream
 };
 

@@ -140,7 +140,8 @@ async function showDetail(id) {
   const title = value === "increase"
     ? `steering MSE increase when a label is ${job.request.perturbation === "camouflage" ? "folded into another" : "removed"} (95% intervals; hatched: not important)`
     : "share of |steer| heat per label (95% intervals; hatched: no more heat than pixels)";
-  byId("study-bars").replaceChildren(rankedBars(result.labels, value, title));
+  const axisTitle = value === "increase" ? "MSE increase" : "share of heat";
+  byId("study-bars").replaceChildren(rankedBars(result.labels, value, title, axisTitle));
   byId("study-ranking").replaceChildren(...rankingTable(job));
   const link = byId("study-json");
   link.href = `/studies/${id}`;
