@@ -22,12 +22,12 @@ from selenium.webdriver.remote.webelement import WebElement
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
 from tests.analysis.conftest import served_api
-from tests.browser.conftest import SCREENSHOTS, Stack
-
-pytestmark = pytest.mark.browser
+from tests.browser.conftest import SCREENSHOTS, START_TIMEOUT_S, Stack
 
 STUDY_TIMEOUT_S = 420  # a smoke study trains on 2 cores beside the running pipeline
 COMPARISON_TIMEOUT_S = 900
+# a test's limit covers the session's slr up (START_TIMEOUT_S) for whichever test comes first
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(START_TIMEOUT_S + 120)]
 # every label of a table that keeps Poles apart from Fences: no shipped model reads it
 UNTRAINED = {
     "None": "None",
@@ -124,7 +124,9 @@ def save_panel(driver: WebDriver, panel: str) -> None:
     folder = Path(SCREENSHOTS)
     folder.mkdir(parents=True, exist_ok=True)
     size = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})["cssContentSize"]
-    clip = {"x": 0, "y": 0, "width": size["width"], "height": size["height"], "scale": 1}
+    # the whole window wide: a page drawn beyond the viewport has no scroll bar to leave out
+    width = driver.execute_script("return window.innerWidth")
+    clip = {"x": 0, "y": 0, "width": width, "height": size["height"], "scale": 1}
     shot = driver.execute_cdp_cmd(
         "Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True, "clip": clip}
     )
@@ -332,6 +334,7 @@ def test_a_dataset_collected_from_the_form_is_listed_done(browser: WebDriver, st
     assert severe_entries(browser, provoked=("/datasets 422",)) == []
 
 
+@pytest.mark.timeout(START_TIMEOUT_S + STUDY_TIMEOUT_S)
 def test_a_smoke_study_from_the_form_finishes_with_its_bars(browser: WebDriver, stack: Stack):
     open_page(browser, stack.url, "studies")
     wait_until(browser, lambda d: Select(by_id(d, "study-preset")).options)
@@ -367,6 +370,7 @@ def test_a_smoke_study_from_the_form_finishes_with_its_bars(browser: WebDriver, 
 
 
 @pytest.mark.skipif(not SCREENSHOTS, reason="minutes of training: only for the screenshots")
+@pytest.mark.timeout(START_TIMEOUT_S + COMPARISON_TIMEOUT_S)
 def test_a_smoke_comparison_from_the_form_shows_table_ii(browser: WebDriver, stack: Stack):
     open_page(browser, stack.url, "comparisons")
     wait_until(browser, lambda d: Select(by_id(d, "comparison-remapping")).options)

@@ -157,7 +157,7 @@ async function start(event) {
   try {
     const job = await post("/comparisons", body);
     awaited = job.id;
-    show(box, "ok", `Started comparison ${shortId(job.id)} (${job.request.remapping}, preset ${job.request.preset}); it is ${job.status}.`);
+    show(box, "ok", `Started comparison ${shortId(job.id)} (${job.request.remapping}, preset ${job.request.preset}): its progress is in the list, and its Table II opens below when it is done.`);
   } catch (err) {
     showError(box, err);
   } finally {

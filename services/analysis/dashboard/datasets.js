@@ -70,7 +70,7 @@ async function start(event) {
   button.disabled = true;
   try {
     const job = await post("/datasets", body);
-    show(box, "ok", `Collecting ${job.request.frames} frames as dataset ${job.id}; it is ${job.status}.`);
+    show(box, "ok", `Started collecting ${job.request.frames} frames as dataset ${job.id}; its progress is in the list.`);
   } catch (err) {
     showError(box, err);
   } finally {

@@ -179,7 +179,7 @@ async function start(event) {
   try {
     const job = await post("/studies", requestFromForm());
     awaited = job.id;
-    show(box, "ok", `Started study ${shortId(job.id)} (${job.kind}, preset ${job.request.preset}); it is ${job.status}.`);
+    show(box, "ok", `Started study ${shortId(job.id)} (${job.kind}, preset ${job.request.preset}): its progress is in the list, and its result opens below when it is done.`);
   } catch (err) {
     showError(box, err);
   } finally {
