@@ -31,6 +31,7 @@ from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING, Delivery
 if TYPE_CHECKING:
     from services.core.bus import Bus, Subscription
 
+STATES_KEPT = 256  # drive states queued between ticks: all of them at any sane tick rate
 JOBS_KEPT = 50  # job events a tick carries: the newest of each job
 ALIVE_EVERY_S = 2.0  # how often the services alive on the bus are asked for
 HEARTBEAT_S = 1.0  # a tick goes out this often even when nothing changed
@@ -53,6 +54,22 @@ def data_url(rgb: np.ndarray, kind: str) -> str:
     if not ok:
         raise ValueError(f"opencv could not encode a {rgb.shape} image as {kind}")
     return f"data:image/{kind};base64,{base64.b64encode(encoded.tobytes()).decode()}"
+
+
+def reconstruction(
+    latent: Latent, table: RemappingTable | None
+) -> tuple[str | None, list[dict[str, Any]]]:
+    """Perception's decoded map in its label set's palette, and that label set: the table the
+    latent names; the 13 CARLA labels for a 13-class map of a table the service does not
+    know; nothing for another size (a palette guessed would name the wrong labels)."""
+    if latent.semantic is None:
+        return None, []
+    label_set = table.target_labels if table is not None else None
+    if label_set is None or len(label_set) != latent.num_classes:
+        if latent.num_classes != len(CARLA_LABELS):
+            return None, []
+        label_set = CARLA_LABELS
+    return data_url(colourise(latent.semantic, label_set), "png"), labels_of(label_set)
 
 
 @dataclass
@@ -88,7 +105,8 @@ class LiveWatch:
         self.frames = bus.subscribe(FRAME, **live)
         self.latents = bus.subscribe(LATENT, **live)
         self.steering = bus.subscribe(STEERING, **live)
-        self.states = bus.subscribe(STATE, **live)
+        # every drive state counts towards the time in lane, whatever the tick rate
+        self.states = bus.subscribe(STATE, **{**live, "depth": STATES_KEPT})
         self.jobs = bus.subscribe(JOB)  # reliable: every status change
         self._stop = threading.Event()
         self._alive_changed = False
@@ -125,13 +143,14 @@ class LiveWatch:
             self.encoded += 2
         if (latent := self.last(self.latents)) is not None:
             newest.latent, changed = latent, True
-            newest.reconstruction, newest.reconstruction_labels = self.reconstruction(latent)
+            table = self.table_of(latent.remapping) if latent.remapping else None
+            newest.reconstruction, newest.reconstruction_labels = reconstruction(latent, table)
             self.encoded += newest.reconstruction is not None
         if (steering := self.last(self.steering)) is not None:
             newest.steering, changed = steering, True
-        if (state := self.last(self.states)) is not None:
-            newest.state, changed = state, True
-            self.count_state(state)
+        while (received := self.states.try_recv()) is not None:
+            newest.state, changed = received.message, True
+            self.count_state(received.message)
         while (received := self.jobs.try_recv()) is not None:
             event: JobEvent = received.message
             newest.jobs[event.job] = event.model_dump(mode="json", exclude={"result"})
@@ -148,19 +167,6 @@ class LiveWatch:
         newest.last_state_seq = state.seq
         newest.states_seen += 1
         newest.states_in_lane += state.in_lane
-
-    def reconstruction(self, latent: Latent) -> tuple[str | None, list[dict[str, Any]]]:
-        """The decoded map in its label set's palette: the table the latent names, the 13
-        CARLA labels for a 13-class map of an unknown table, nothing otherwise."""
-        if latent.semantic is None:
-            return None, []
-        table = self.table_of(latent.remapping) if latent.remapping else None
-        label_set = table.target_labels if table is not None else None
-        if label_set is None or len(label_set) != latent.num_classes:
-            if latent.num_classes != len(CARLA_LABELS):
-                return None, []
-            label_set = CARLA_LABELS
-        return data_url(colourise(latent.semantic, label_set), "png"), labels_of(label_set)
 
     def close(self) -> None:
         self._stop.set()
@@ -217,8 +223,13 @@ def sse(event: dict[str, Any]) -> bytes:
 
 @dataclass
 class Viewer:
+    since: int  # the newest tick when it came: every later one is sent or skipped
     sent: int = 0
-    skipped: int = 0  # ticks built while this viewer was still sending an older one
+
+    def skipped(self, tick: int) -> int:
+        """Ticks built since it came that it did not get (it was still sending an older one,
+        or is now)."""
+        return max(0, tick - self.since - self.sent)
 
 
 class LiveFeed:
@@ -255,7 +266,9 @@ class LiveFeed:
             "watching": self.watch is not None,
             "ticks": self.tick,
             "encoded": self.encoded_before + (self.watch.encoded if self.watch else 0),
-            "viewers": [vars(v).copy() for v in self.viewers.values()],
+            "viewers": [
+                {"sent": v.sent, "skipped": v.skipped(self.tick)} for v in self.viewers.values()
+            ],
         }
 
     def build(self) -> bytes | None:
@@ -302,14 +315,13 @@ class LiveFeed:
         """One viewer's events: the newest tick each time it is ready for one."""
         if self._ticked is None:
             self._ticked, self._loop = asyncio.Condition(), asyncio.get_running_loop()
-        viewer = Viewer()
+        seen = self.tick
+        viewer = Viewer(since=max(0, seen - 1))
         self.viewers[id(viewer)] = viewer
         if self._producer is None:
             self._producer = asyncio.create_task(self.produce(), name="live-feed")
-        seen = 0
         try:
-            if self.tick:  # the newest tick at once: a page shows something before the next
-                seen = self.tick
+            if seen:  # the newest tick at once: a page shows something before the next
                 viewer.sent += 1
                 yield self.event
             while True:
@@ -317,7 +329,6 @@ class LiveFeed:
                     await self._ticked.wait_for(lambda seen=seen: self.tick > seen or self.ending)
                 if self.ending:
                     return
-                viewer.skipped += self.tick - seen - 1
                 seen = self.tick
                 viewer.sent += 1
                 yield self.event
