@@ -6,6 +6,7 @@ healthy again. Every recovery is timed (printed, and kept in build/compose/timin
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import httpx
 import pytest
 import zenoh
 
+from services.analysis.routes.dashboard import PAGE_DIR
 from services.core.bus import Bus
 from services.core.labels import CARLA_LABELS
 from services.core.schemas import DriveState, Steering
@@ -85,6 +87,25 @@ def test_the_topics_doc_snippet_decodes_a_frame_from_the_stack(stack: Stack) -> 
     )
     assert done.returncode == 0, done.stderr
     assert "rgb (88, 200, 3) uint8" in done.stdout
+
+
+def test_the_image_serves_the_dashboard_its_files_and_a_live_stream(stack: Stack) -> None:
+    with stack.client() as client:
+        page = client.get("/")
+        assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+        for name in sorted(p.name for p in PAGE_DIR.iterdir()):  # what the package ships
+            assert client.get(f"/dashboard/{name}").status_code == 200, name
+        docs = client.get("/docs").text
+        assert "/docs-assets/swagger-ui-bundle.js" in docs and "cdn" not in docs.lower()
+        assert client.get("/docs-assets/swagger-ui-bundle.js").status_code == 200
+        with client.stream("GET", "/live", timeout=30) as response:
+            for line in response.iter_lines():
+                if line.startswith("data: "):
+                    event = json.loads(line[len("data: ") :])
+                    if event["camera"] is not None and event["state"] is not None:
+                        break
+        assert event["camera"].startswith("data:image/jpeg;base64,")
+        assert event["state"]["driver"] == "bus" and event["bus"] == "connected"
 
 
 def test_a_smoke_study_over_rest(stack: Stack) -> None:
