@@ -182,7 +182,6 @@ class Window:
     frames_hz: float
     latencies: list[float]  # frame -> steering
     perception: list[float]  # frame -> latent
-    control: list[float]  # latent -> steering
     unpaired: int
     takeovers: int  # ticks the expert steered because steering came late
     ticks: int  # the feed built in the window
@@ -260,7 +259,6 @@ def measure(
         frames_hz=sum(start <= t < end for t, _ in probe.frames) / seconds,
         latencies=latencies,
         perception=latencies_in(probe.frames, probe.latents, start, end)[0],
-        control=latencies_in(probe.latents, probe.steering, start, end)[0],
         unpaired=unpaired,
         takeovers=sum(max(0, b[2] - a[2]) for a, b in zip(states, states[1:], strict=False)),
         ticks=after["ticks"] - before["ticks"],
@@ -346,13 +344,10 @@ def row(condition: str, windows: list[Window]) -> list[object]:
         median(lambda w: ms(w.latencies, 50)),
         median(lambda w: ms(w.latencies, 99)),
         median(lambda w: ms(w.perception, 50)),
-        median(lambda w: ms(w.control, 50)),
         sum(w.takeovers for w in windows),
         median(lambda w: statistics.median(w.received) / w.seconds if w.received else None),
         median(lambda w: w.ticks / w.seconds),
-        f"{min(shares):.0%} ({'yes' if min(shares) >= RECEIVED_ENOUGH else 'NO'})"
-        if shares
-        else "—",
+        f"{min(shares):.0%} {'yes' if min(shares) >= RECEIVED_ENOUGH else 'NO'}" if shares else "—",
         median(lambda w: w.encoded / w.seconds),
         median(lambda w: w.encoded / (w.frames_hz * w.seconds) if w.frames_hz else None),
         "yes" if any(w.watching for w in windows) else "no",
@@ -367,24 +362,24 @@ def report(windows: list[Window], images: int, image_bytes: int) -> None:
     table(
         f"closed loop with {VIEWERS} dashboards on GET /live, or none, in {WINDOW_S:g} s windows "
         "in turn; med: the median of a condition's windows. p50, p99: frame -> steering, both "
-        "arriving at one bus subscriber; perc., ctrl: p50 frame -> latent, latent -> steering. "
+        "arriving at one bus subscriber; perc.: p50 frame -> latent (the rest is control). "
         "Late: ticks the expert steered. Ev/s: events per second per dashboard; got: the fewest "
-        "events a dashboard got, of the ticks the feed built. Img/s, img/fr: images the feed "
-        "encoded (GET /live/status) per second and per frame. Load: 1-minute load average",
+        f"events a dashboard got, of the ticks the feed built (yes: >= {RECEIVED_ENOUGH:.0%}). "
+        "Img/s, img/fr: images the feed encoded (GET /live/status) per second and per frame. "
+        "Feed: subscribed to the live keys. Load: 1-minute load average",
         [
             "condition",
             "loop Hz",
             "p50 ms",
             "p99 ms",
             "perc. ms",
-            "ctrl ms",
             "late",
             "ev/s",
-            "ticks/s",
-            f"got>={RECEIVED_ENOUGH:.0%}",
+            "tick/s",
+            "got",
             "img/s",
             "img/fr",
-            "feed on",
+            "feed",
             "load",
         ],
         rows,
