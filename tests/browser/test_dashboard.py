@@ -269,6 +269,14 @@ def test_the_editor_names_the_missing_label_then_saves_with_a_preview(
     assert "Fig. 5 preview" in box.text
     assert browser.find_elements(By.CSS_SELECTOR, '#tables-table tr[data-table="no_poles_yet"]')
     save_panel(browser, "remappings")
+    browser.find_element(By.CSS_SELECTOR, '[data-action="delete"][data-id="no_poles_yet"]').click()
+    box = shown_message(browser, "tables-message", "ok")
+    assert "Deleted table no_poles_yet" in box.text
+    deleted_row = '#tables-table tr[data-table="no_poles_yet"]'
+    wait_until(browser, lambda d: not d.find_elements(By.CSS_SELECTOR, deleted_row))
+    assert httpx.get(f"{stack.url}/remappings/no_poles_yet").status_code == 404
+    # the built-in tables offer no delete
+    assert not browser.find_elements(By.CSS_SELECTOR, '[data-action="delete"][data-id="paper"]')
     assert severe_entries(browser, provoked=("/remappings/no_poles_yet 422",)) == []
 
 
@@ -294,7 +302,9 @@ def test_without_the_token_a_change_says_so_and_with_it_succeeds(browser: WebDri
     with served_api(tmp_path, SLR_API_TOKEN=token) as api:
         open_page(browser, api.url, "remappings")
         editor_ready(browser)
-        choose(by_id(browser, "editor-start"), "paper")
+        start_from = by_id(browser, "editor-start")
+        wait_until(browser, lambda d: "paper" in option_values(start_from))
+        choose(start_from, "paper")
         by_id(browser, "editor-load").click()
         by_id(browser, "editor-name").send_keys("paper_copy")
         by_id(browser, "editor-save").click()
@@ -332,6 +342,25 @@ def test_a_dataset_collected_from_the_form_is_listed_done(browser: WebDriver, st
     assert "Town01" in cells and "40" in cells
     save_panel(browser, "datasets")
     assert severe_entries(browser, provoked=("/datasets 422",)) == []
+
+
+def test_a_study_cancelled_from_its_row_reads_cancelled(browser: WebDriver, stack: Stack):
+    open_page(browser, stack.url, "studies")
+    wait_until(browser, lambda d: option_values(by_id(d, "study-preset")))
+    choose(by_id(browser, "study-preset"), "default")  # minutes of work: time to cancel it
+    by_id(browser, "study-start").click()
+    shown_message(browser, "study-form-message", "ok")
+    cancel = wait_until(
+        browser, lambda d: d.find_elements(By.CSS_SELECTOR, '#studies-table [data-action="cancel"]')
+    )[0]
+    job_id = cancel.get_attribute("data-id")
+    cancel.click()
+    box = shown_message(browser, "studies-message", "ok")
+    assert f"Cancelled study {job_id[:8]}" in box.text
+    row = f'#studies-table tr[data-job="{job_id}"][data-status="cancelled"]'
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, row))
+    assert httpx.get(f"{stack.url}/studies/{job_id}").json()["status"] == "cancelled"
+    assert severe_entries(browser) == []
 
 
 @pytest.mark.timeout(START_TIMEOUT_S + STUDY_TIMEOUT_S)

@@ -115,21 +115,26 @@ export function errorNodes(err) {
   return nodes;
 }
 
-// Show a message in one of the page's message boxes: kind "error", "ok" or "info".
-export function show(box, kind, content) {
+// Show a message in one of the page's message boxes: kind "error", "ok" or "info". `origin`
+// names what put it there when that is a periodic read ("list"), which then clears only its
+// own message, never the word on an action the user took.
+export function show(box, kind, content, origin) {
   box.hidden = false;
   box.dataset.kind = kind;
+  if (origin) box.dataset.origin = origin;
+  else delete box.dataset.origin;
   box.replaceChildren(...(typeof content === "string" ? [document.createTextNode(content)] : content));
 }
 
-export function showError(box, err) {
-  show(box, "error", errorNodes(err));
+export function showError(box, err, origin) {
+  show(box, "error", errorNodes(err), origin);
   box.dataset.status = err instanceof ApiError ? String(err.status) : "";
 }
 
-export function clear(box) {
+// Empty the box; with `origin`, only when that is what put its message there.
+export function clear(box, origin) {
+  if (origin && box.dataset.origin !== origin) return;
   box.hidden = true;
   box.replaceChildren();
-  delete box.dataset.kind;
-  delete box.dataset.status;
+  for (const key of ["kind", "status", "origin"]) delete box.dataset[key];
 }

@@ -19,9 +19,9 @@ async function refresh() {
   const box = byId("comparisons-message");
   try {
     comparisons = await get("/comparisons");
-    clear(box);
+    clear(box, "list");
   } catch (err) {
-    showError(box, err);
+    showError(box, err, "list");
   }
   render();
 }

@@ -15,9 +15,9 @@ export async function loadDatasets() {
   const box = byId("datasets-message");
   try {
     shared.datasets = await get("/datasets");
-    clear(box);
+    clear(box, "list");
   } catch (err) {
-    showError(box, err);
+    showError(box, err, "list");
   }
   emit("datasets", shared.datasets);
 }

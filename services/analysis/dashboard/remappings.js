@@ -9,9 +9,9 @@ export async function loadRemappings() {
   const box = byId("tables-message");
   try {
     shared.remappings = await get("/remappings");
-    clear(box);
+    clear(box, "list");
   } catch (err) {
-    showError(box, err);
+    showError(box, err, "list");
   }
   emit("remappings", shared.remappings);
 }

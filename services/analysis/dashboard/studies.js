@@ -19,9 +19,9 @@ let awaited = null; // the study this page started: shown when it is done
 async function refresh() {
   try {
     studies = await get("/studies");
-    clear(byId("studies-message"));
+    clear(byId("studies-message"), "list");
   } catch (err) {
-    showError(byId("studies-message"), err);
+    showError(byId("studies-message"), err, "list");
   }
   render();
 }
