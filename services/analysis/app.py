@@ -16,6 +16,7 @@ from services.analysis.routes import (
     comparisons,
     dashboard,
     datasets,
+    docs,
     health,
     labels,
     live,
@@ -24,14 +25,13 @@ from services.analysis.routes import (
     remappings,
     studies,
 )
+from services.analysis.routes.docs import DOCS_ASSETS
 from services.analysis.security import harden
 from services.analysis.store import Store
 from services.core.settings import Settings
 
 if TYPE_CHECKING:
     from services.core.bus import Bus
-
-DOCS_ASSETS = "/docs-assets"
 
 
 def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool = False) -> FastAPI:
@@ -46,14 +46,15 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         await app.state.analysis.live.close()
         app.state.analysis.runner.shutdown()
 
-    # /docs and /redoc from Swagger UI's and ReDoc's files in a package, not a CDN: they work
-    # on a lab machine or in a container without internet
+    # /docs and /redoc (routes/docs.py) from Swagger UI's and ReDoc's files in a package, not a
+    # CDN: they work on a lab machine or in a container without internet
     app = FastAPIOffline(
         title="slr analysis",
         description="Label studies, remapping tables and comparisons for slr's pipeline.",
         version="0.1.0",
         lifespan=lifespan,
         static_url=DOCS_ASSETS,
+        redoc_url=None,
     )
     runner = JobRunner(store, settings.data_dir, None, settings.api_max_running_jobs)
     app.state.analysis = state = AnalysisState(settings, store, runner)
@@ -79,6 +80,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         comparisons,
         models,
         dashboard,
+        docs,
     ):
         app.include_router(module.router)
     dashboard.mount_assets(app)

@@ -8,8 +8,9 @@ import re
 import pytest
 from fastapi.testclient import TestClient
 
-from services.analysis.app import DOCS_ASSETS, create_app
+from services.analysis.app import create_app
 from services.analysis.routes.dashboard import ASSETS, PAGE_DIR
+from services.analysis.routes.docs import DOCS_ASSETS, REDOC_CDN_LOGO, REDOC_SCRIPT
 from services.core.settings import Settings
 
 # src="...", href="...", import ... from "...", import("..."), url(...)
@@ -61,6 +62,14 @@ def test_the_api_docs_load_their_files_from_the_service(client, page):
     named = references(html.text)
     assert named, html.text
     for reference in named:
-        assert reference.startswith((DOCS_ASSETS, "/openapi.json")), reference
+        assert reference.startswith((DOCS_ASSETS, REDOC_SCRIPT, "/openapi.json")), reference
         assert client.get(reference).status_code == 200, reference
     assert not OTHER_ORIGIN.search(html.text.replace("'//'", "")), html.text
+
+
+def test_redoc_s_bundle_draws_its_logo_from_the_service(client):
+    bundle = client.get(REDOC_SCRIPT)
+    assert bundle.status_code == 200
+    assert bundle.headers["content-type"].startswith("text/javascript")
+    assert REDOC_CDN_LOGO not in bundle.content and b"cdn.redoc.ly/redoc/" not in bundle.content
+    assert b'src:"/docs-assets/favicon.png"' in bundle.content

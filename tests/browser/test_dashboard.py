@@ -225,11 +225,6 @@ def test_swagger_ui_lists_the_endpoints_from_the_service_alone(browser: WebDrive
     assert foreign_resources(browser, stack.url) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="ReDoc 2's bundle always draws its sidebar logo from "
-    "https://cdn.redoc.ly/redoc/logo-mini.svg; the service must stop it (see the dashboard notes)",
-)
 def test_redoc_renders_from_the_service_alone(browser: WebDriver, stack: Stack):
     browser.get("about:blank")
     browser.get(f"{stack.url}/redoc")
