@@ -14,7 +14,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,7 +31,7 @@ from services.core.bus import Bus
 from services.core.schemas import decode
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
-from services.launcher import free_port, stop_process
+from services.launcher import UpProcess, free_port, stop_process
 from services.processes import PROCESSES
 
 REPO = Path(__file__).resolve().parent.parent
@@ -47,9 +46,8 @@ START_TIMEOUT_S = 120.0
 RECEIVED_ENOUGH = 0.9  # of the ticks the feed built, each dashboard received
 
 
-class Stack:
-    """`slr up` as a child process on its own router and API ports and data directory; its
-    output is read all along so it never blocks on a full pipe."""
+class Stack(UpProcess):
+    """`slr up` on its own router and API ports and data directory."""
 
     def __init__(self, data_dir: str):
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -63,41 +61,7 @@ class Stack:
             PYTHONPATH=str(REPO),
             PYTHONUNBUFFERED="1",
         )
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "up"],
-            env=env,
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self.running = threading.Event()
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.process.stdout:
-            self.lines.append(line)
-            if "Ctrl-C stops everything" in line:
-                self.running.set()
-        self.running.set()
-
-    def fail(self, why: str) -> RuntimeError:
-        return RuntimeError(f"{why}; slr up said:\n{''.join(self.lines[-40:])}")
-
-    def wait_healthy(self, client: httpx.Client, deadline: float) -> None:
-        if not self.running.wait(max(0.0, deadline - time.monotonic())):
-            raise self.fail("slr up did not start")
-        if self.process.poll() is not None:
-            raise self.fail(f"slr up exited with {self.process.returncode}")
-        while time.monotonic() < deadline:
-            try:
-                if client.get(f"{self.api}/health").status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        raise self.fail("the analysis service's /health never answered 200")
+        super().__init__(env, cwd=REPO)
 
     def service_processes(self) -> dict[str, psutil.Process]:
         """Each service's process by name, found by the module `slr up` started it as."""
@@ -288,7 +252,7 @@ def run() -> list[str]:
         stack = Stack(data_dir)
         try:
             deadline = time.monotonic() + START_TIMEOUT_S
-            stack.wait_healthy(client, deadline)
+            stack.wait_healthy(stack.api, START_TIMEOUT_S)
             settings = Settings(zenoh_connect=[stack.endpoint], instance="bench-dashboard")
             with Bus.connect(settings, "bench") as bus:
                 probe = LoopProbe(bus)
@@ -304,7 +268,7 @@ def run() -> list[str]:
                 finally:
                     probe.close()
         finally:
-            stop_process(stack.process, timeout_s=10)
+            stack.stop()
 
     report(windows, images, image_bytes)
 

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import collections
 import random
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -28,7 +26,7 @@ from services.core.schemas import (
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, LATENT, REMAP, STATE, STATUS, Delivery, Topic
 from services.health import statuses
-from services.launcher import free_port, stop_process
+from services.launcher import UpProcess, free_port
 from services.processes import PROCESSES
 from tests.conftest import REPO, bus_env
 from tests.helpers.fuzz import FUZZED_TOPICS, Fuzzer, Malformed, MalformedRequest
@@ -77,43 +75,16 @@ class StateClock:
         return self.rate(start, start + seconds)
 
 
-class Stack:
-    """`slr up` as a child process; its output is read all along so it never blocks."""
-
-    def __init__(self, endpoint: str, data_dir: str):
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "up"],
-            env=bus_env(endpoint, SLR_API_PORT=str(free_port()), SLR_DATA_DIR=data_dir),
-            cwd=REPO,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self.running = threading.Event()
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.process.stdout:
-            self.lines.append(line)
-            if "Ctrl-C stops everything" in line:
-                self.running.set()
-        self.running.set()
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines[-60:])
-
-
 @pytest.fixture
-def stack(own_data_dir) -> Iterator[tuple[Stack, Settings]]:
+def stack(own_data_dir) -> Iterator[tuple[UpProcess, Settings]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    stack = Stack(endpoint, str(own_data_dir))
+    env = bus_env(endpoint, SLR_API_PORT=str(free_port()), SLR_DATA_DIR=str(own_data_dir))
+    stack = UpProcess(env, cwd=REPO)
     try:
-        assert stack.running.wait(90) and stack.process.poll() is None, stack.output
+        stack.wait_running(90)
         yield stack, Settings(zenoh_connect=[endpoint], zenoh_listen=[endpoint], instance="fuzz")
     finally:
-        stop_process(stack.process, timeout_s=10)
+        stack.stop()
 
 
 def by_service(found: list[ServiceStatus]) -> dict[str, ServiceStatus]:

@@ -24,7 +24,7 @@ from services.core.schemas import DriveState, Frame, JobEvent, JobStatus, Latent
 from services.core.settings import Settings
 from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING
 from services.launcher import free_port, router_process
-from tests.analysis.conftest import ServedApi, analysis_process, served_api
+from tests.analysis.conftest import ServedApi, served_api
 from tests.conftest import bus_env
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]
@@ -317,45 +317,25 @@ def test_without_a_router_the_feed_says_what_it_waits_for(tmp_path):
 
 
 def test_a_stop_ends_every_open_stream(tmp_path):
-    port = free_port()
-    env = bus_env(
-        f"tcp/127.0.0.1:{free_port()}",
-        SLR_API_HOST="127.0.0.1",
-        SLR_API_PORT=str(port),
-        SLR_DATA_DIR=str(tmp_path),
-    )
-    process = analysis_process(env)
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                httpx.get(f"http://127.0.0.1:{port}/health", timeout=2)
-                break
-            except httpx.HTTPError:
-                assert time.monotonic() < deadline and process.poll() is None
-                time.sleep(0.2)
+    with served_api(tmp_path) as api:
         ended = threading.Event()
 
         def view() -> None:
-            with httpx.stream("GET", f"http://127.0.0.1:{port}/live", timeout=30) as response:
+            with httpx.stream("GET", f"{api.url}/live", timeout=30) as response:
                 for _ in response.iter_lines():
                     pass
             ended.set()
 
-        viewers = [threading.Thread(target=view, daemon=True) for _ in range(2)]
-        for viewer in viewers:
-            viewer.start()
+        for _ in range(2):
+            threading.Thread(target=view, daemon=True).start()
         time.sleep(1.5)
         started = time.monotonic()
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=10)
+        api.process.send_signal(signal.SIGINT)
+        api.process.wait(timeout=10)
         assert time.monotonic() - started < 3.0
         assert ended.wait(2)
-        log = process.stderr.read()
+        log = api.process.stderr.read()
         assert "Traceback" not in log and "CancelledError" not in log, log
-    finally:
-        if process.poll() is None:
-            process.kill()
 
 
 def test_reconstructions_are_drawn_in_their_label_sets_palette():

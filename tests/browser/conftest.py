@@ -5,21 +5,17 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
 import pytest
 from selenium import webdriver
 from selenium.webdriver.chrome.options import Options
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.remote.webdriver import WebDriver
 
-from services.launcher import free_port, stop_process
+from services.launcher import UpProcess, free_port
 from tests.conftest import REPO, bus_env
 
 START_TIMEOUT_S = 120  # slr up on 2 busy cores: five processes importing torch
@@ -31,32 +27,13 @@ SCREENSHOTS = os.environ.get("SLR_DASHBOARD_SCREENSHOTS")
 class Stack:
     url: str
     data_dir: Path
-    log: Path
-
-
-def wait_for_health(url: str, process: subprocess.Popen, log: Path) -> None:
-    """Until GET /health answers 200: the service serves and holds the bus."""
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        try:
-            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if process.poll() is not None:
-            raise AssertionError(f"slr up exited with {process.returncode}:\n{log.read_text()}")
-        if time.monotonic() > deadline:
-            waited = f"no 200 from {url}/health in {START_TIMEOUT_S} s"
-            raise AssertionError(f"{waited}:\n{log.read_text()}")
-        time.sleep(0.5)
+    up: UpProcess
 
 
 @pytest.fixture(scope="session")
 def stack(tmp_path_factory) -> Iterator[Stack]:
     """A real `slr up`: router, simulator (closed loop), perception, control, analysis."""
-    root = tmp_path_factory.mktemp("browser-stack")
-    data_dir = root / "data"
-    log = root / "slr-up.log"
+    data_dir = tmp_path_factory.mktemp("browser-stack") / "data"
     port = free_port()
     env = bus_env(
         f"tcp/127.0.0.1:{free_port()}",
@@ -64,21 +41,13 @@ def stack(tmp_path_factory) -> Iterator[Stack]:
         SLR_DATA_DIR=str(data_dir),
         SLR_SIM_STEER_TIMEOUT_S="2.0",  # a loaded machine still answers in time
     )
-    with log.open("w") as out:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "up"],
-            env=env,
-            cwd=REPO,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+    up = UpProcess(env, cwd=REPO)
     try:
         url = f"http://127.0.0.1:{port}"
-        wait_for_health(url, process, log)
-        yield Stack(url, data_dir, log)
+        up.wait_healthy(url, START_TIMEOUT_S)
+        yield Stack(url, data_dir, up)
     finally:
-        stop_process(process)
+        up.stop()
 
 
 def chromium_paths() -> tuple[str, str]:

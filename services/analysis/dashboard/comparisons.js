@@ -3,7 +3,7 @@
 
 import { clear, get, post, show, showError } from "./api.js";
 import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId } from "./dom.js";
-import { jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
 import { fillDatasets, fillPresets } from "./studies.js";
 import { on, shared } from "./shared.js";
 
@@ -178,16 +178,7 @@ export function initComparisons() {
   on("presets", () => fillPresets(byId("comparison-preset")));
   on("datasets", () => fillDatasets(byId("comparison-dataset")));
   on("remappings", fillRemappings);
-  let lastStatuses = "";
-  on("jobs", () => {
-    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
-    if (statuses !== lastStatuses) {
-      lastStatuses = statuses;
-      refresh();
-    } else {
-      render();
-    }
-  });
+  followJobs(KINDS, refresh, render);
   refresh();
   setInterval(refresh, REFRESH_MS);
 }

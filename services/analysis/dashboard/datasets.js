@@ -3,7 +3,7 @@
 
 import { clear, get, post, show, showError } from "./api.js";
 import { byId, el, integerOrRaw, replaceKeepingFocus, shortId } from "./dom.js";
-import { jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
 import { emit, on, shared } from "./shared.js";
 
 const KINDS = ["dataset"];
@@ -82,15 +82,6 @@ async function start(event) {
 export function initDatasets() {
   byId("dataset-form").addEventListener("submit", start);
   on("datasets", render);
-  let lastStatuses = "";
-  on("jobs", () => {
-    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
-    if (statuses !== lastStatuses) {
-      lastStatuses = statuses;
-      loadDatasets();
-    } else {
-      render();
-    }
-  });
+  followJobs(KINDS, loadDatasets, render);
   setInterval(loadDatasets, REFRESH_MS);
 }

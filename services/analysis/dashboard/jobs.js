@@ -2,7 +2,7 @@
 // the live stream carries, and the cells every job table shares.
 
 import { el } from "./dom.js";
-import { shared } from "./shared.js";
+import { on, shared } from "./shared.js";
 
 const ORDER = { queued: 0, running: 1, done: 2, failed: 2, cancelled: 2, interrupted: 2 };
 export const ACTIVE = new Set(["queued", "running"]);
@@ -52,4 +52,19 @@ export function progressCell(job, what) {
 // so that keyboard focus on its buttons survives the periodic refresh.
 export function jobsKey(jobs) {
   return JSON.stringify(jobs.map((j) => [j.id, j.status, j.progress, j.message]));
+}
+
+// Keeps a job table current from the live stream: when a job of `kinds` changes status, the
+// list is read again (a finished job brings its result); progress alone only redraws it.
+export function followJobs(kinds, reload, redraw) {
+  let lastStatuses = "";
+  on("jobs", () => {
+    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => kinds.includes(j.kind)).map((j) => [j.id, j.status]));
+    if (statuses !== lastStatuses) {
+      lastStatuses = statuses;
+      reload();
+    } else {
+      redraw();
+    }
+  });
 }

@@ -4,7 +4,7 @@
 import { clear, get, post, show, showError } from "./api.js";
 import { rankedBars } from "./bars.js";
 import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId, swatch } from "./dom.js";
-import { ACTIVE, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { ACTIVE, followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
 import { labelColor, on, shared } from "./shared.js";
 
 const KINDS = ["label_removal", "gradcam"];
@@ -208,17 +208,7 @@ export function initStudies() {
   byId("study-form").addEventListener("submit", start);
   on("presets", () => fillPresets(byId("study-preset")));
   on("datasets", () => fillDatasets(byId("study-dataset")));
-  let lastStatuses = "";
-  on("jobs", () => {
-    // a study that changed status: read the list again (a finished one brings its result)
-    const statuses = JSON.stringify([...shared.liveJobs.values()].filter((j) => KINDS.includes(j.kind)).map((j) => [j.id, j.status]));
-    if (statuses !== lastStatuses) {
-      lastStatuses = statuses;
-      refresh();
-    } else {
-      render();
-    }
-  });
+  followJobs(KINDS, refresh, render);
   refresh();
   setInterval(refresh, REFRESH_MS);
 }
