@@ -208,10 +208,14 @@ def test_a_viewer_sees_what_the_pipeline_published(live):
         state = event["state"]
         assert state["in_lane"] == in_lane_of(state["seq"])
         assert state["lane_departures"] == state["seq"] // 4
-        assert {"service": "analysis"} in [{"service": s["service"]} for s in event["services"]]
-    # every drive state counts, though the feed ticks at a quarter of their rate: no aliasing
-    # of the one-in-four departures into 0% or 100%
-    assert events[-1]["in_lane_pct"] == pytest.approx(75.0, abs=5.0)
+    # 3 s of drive states later (about 60): every one counts, though the feed ticks at a
+    # quarter of their rate, so the one-in-four departures do not alias into 0% or 100%
+    first = events[0]["state"]["seq"]
+    (later,) = live_events(
+        api.url, 1, until=lambda e: driving(e) and e["state"]["seq"] >= first + 3 * PUBLISH_HZ
+    )
+    assert later["in_lane_pct"] == pytest.approx(75.0, abs=5.0)
+    assert "analysis" in {s["service"] for s in later["services"]}
 
 
 def test_the_feed_keeps_to_its_rate_and_encodes_once_for_every_viewer(live):

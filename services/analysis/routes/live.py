@@ -1,4 +1,4 @@
-"""The dashboard's live stream (services/analysis/live.py, docs/dashboard.md)."""
+"""The dashboard's live stream (the feed: `live.py` in this package; docs/dashboard.md)."""
 
 from fastapi import APIRouter, Response
 from fastapi.sse import EventSourceResponse
