@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import orjson
 
-from services.core.labels import CARLA_LABELS, LabelSet, RemappingTable, colourise
+from services.core.labels import CARLA_LABELS, RemappingTable, colourise
 from services.core.schemas import DriveState, Frame, JobEvent, Latent, Steering
 from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING, Delivery
 
@@ -37,10 +37,6 @@ ALIVE_EVERY_S = 2.0  # how often the services alive on the bus are asked for
 HEARTBEAT_S = 1.0  # a tick goes out this often even when nothing changed
 IDLE_STOP_S = 5.0  # the subscriptions close this long after the last viewer left
 JPEG_QUALITY = 85
-
-
-def labels_of(label_set: LabelSet) -> list[dict[str, Any]]:
-    return [{"id": x.id, "name": x.name, "color": list(x.color)} for x in label_set]
 
 
 def data_url(rgb: np.ndarray, kind: str) -> str:
@@ -69,7 +65,7 @@ def reconstruction(
         if latent.num_classes != len(CARLA_LABELS):
             return None, []
         label_set = CARLA_LABELS
-    return data_url(colourise(latent.semantic, label_set), "png"), labels_of(label_set)
+    return data_url(colourise(latent.semantic, label_set), "png"), label_set.to_dict()["labels"]
 
 
 @dataclass
@@ -196,7 +192,7 @@ def event_of(tick: int, bus_status: str, sim: str, newest: Newest | None) -> dic
         },
         "camera": n.camera,
         "semantic": n.semantic,
-        "semantic_labels": labels_of(CARLA_LABELS),
+        "semantic_labels": CARLA_LABELS.to_dict()["labels"],
         "reconstruction": n.reconstruction,
         "reconstruction_labels": n.reconstruction_labels,
         "latent": None

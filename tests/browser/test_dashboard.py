@@ -21,6 +21,7 @@ from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.remote.webelement import WebElement
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
+from services.core.labels import PAPER
 from tests.analysis.conftest import served_api
 from tests.browser.conftest import SCREENSHOTS, START_TIMEOUT_S, Stack
 
@@ -28,22 +29,9 @@ STUDY_TIMEOUT_S = 420  # a smoke study trains on 2 cores beside the running pipe
 COMPARISON_TIMEOUT_S = 900
 # a test's limit covers the session's slr up (START_TIMEOUT_S) for whichever test comes first
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(START_TIMEOUT_S + 120)]
-# every label of a table that keeps Poles apart from Fences: no shipped model reads it
-UNTRAINED = {
-    "None": "None",
-    "Buildings": "Other",
-    "Fences": "Fences",
-    "Other": "Other",
-    "Pedestrians": "Other",
-    "Poles": "Poles",
-    "RoadLines": "RoadLines",
-    "Roads": "Roads",
-    "Sidewalks": "Sidewalks",
-    "Vegetation": "Other",
-    "Vehicles": "Vehicles",
-    "Walls": "Other",
-    "TrafficSigns": "Poles",
-}
+# the paper's table with Poles (and the signs it takes) kept apart from Fences: no shipped
+# model reads it
+UNTRAINED = {**PAPER.as_dict(), "Poles": "Poles", "TrafficSigns": "Poles"}
 
 
 def open_page(driver: WebDriver, url: str, panel: str = "live") -> None:

@@ -2,8 +2,8 @@
 // figure, and a form that starts one.
 
 import { clear, get, post, show, showError } from "./api.js";
-import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId } from "./dom.js";
-import { followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { byId, el, integerOrRaw, interval, num, pct, shortId } from "./dom.js";
+import { fillJobTable, followJobs, idCell, jobRow, jobsKey, mergeJobs } from "./jobs.js";
 import { fillDatasets, fillPresets } from "./studies.js";
 import { on, shared } from "./shared.js";
 
@@ -32,27 +32,20 @@ function render() {
   if (key !== shownKey) {
     shownKey = key;
     const rows = jobs.map((job) =>
-      el(
-        "tr",
-        { dataset: { job: job.id, status: job.status }, class: job.id === detailId ? "selected" : undefined },
-        el("td", {}, el("code", { title: job.id, text: shortId(job.id) })),
-        el("td", { text: job.request?.remapping ?? "" }),
-        el("td", { text: job.request?.preset ?? "" }),
-        statusCell(job),
-        progressCell(job, `comparison ${shortId(job.id)}`),
-        el(
-          "td",
-          {},
-          job.status === "done"
-            ? el("button", { type: "button", dataset: { action: "show", id: job.id }, "aria-label": `Show Table II of comparison ${shortId(job.id)}`, text: "Show Table II", onclick: () => showDetail(job.id) })
-            : null,
-        ),
-      ),
+      jobRow(job, "comparison", [idCell(job), el("td", { text: job.request?.remapping ?? "" }), el("td", { text: job.request?.preset ?? "" })], {
+        selected: job.id === detailId,
+        after: [
+          el(
+            "td",
+            {},
+            job.status === "done"
+              ? el("button", { type: "button", dataset: { action: "show", id: job.id }, "aria-label": `Show Table II of comparison ${shortId(job.id)}`, text: "Show Table II", onclick: () => showDetail(job.id) })
+              : null,
+          ),
+        ],
+      }),
     );
-    replaceKeepingFocus(
-      byId("comparisons-table").tBodies[0],
-      rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: "6", text: "no comparisons yet" }))],
-    );
+    fillJobTable(byId("comparisons-table"), rows, "no comparisons yet");
   }
   const awaitedJob = jobs.find((j) => j.id === awaited);
   if (awaitedJob && awaitedJob.status === "done" && comparisons.some((c) => c.id === awaited && c.result)) {

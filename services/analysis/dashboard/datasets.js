@@ -2,8 +2,8 @@
 // simulator, with its progress.
 
 import { clear, get, post, show, showError } from "./api.js";
-import { byId, el, integerOrRaw, replaceKeepingFocus, shortId } from "./dom.js";
-import { followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { byId, el, integerOrRaw } from "./dom.js";
+import { fillJobTable, followJobs, idCell, jobRow, jobsKey, mergeJobs } from "./jobs.js";
 import { emit, on, shared } from "./shared.js";
 
 const KINDS = ["dataset"];
@@ -34,22 +34,15 @@ function render() {
   if (key === shownKey) return;
   shownKey = key;
   const rows = jobs.map((job) =>
-    el(
-      "tr",
-      { dataset: { job: job.id, status: job.status } },
-      el("td", {}, el("code", { title: job.id, text: job.id })),
+    jobRow(job, "dataset", [
+      idCell(job, true),
       el("td", { text: (job.result?.towns || [job.request?.town ?? ""]).join(", ") }),
       el("td", { text: weathers(job) }),
       el("td", { class: "num", text: String(job.result?.frames ?? job.request?.frames ?? "") }),
       el("td", { class: "num", text: String(job.result?.episodes ?? "") }),
-      statusCell(job),
-      progressCell(job, `dataset ${shortId(job.id)}`),
-    ),
+    ]),
   );
-  replaceKeepingFocus(
-    byId("datasets-table").tBodies[0],
-    rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: "7", text: "no datasets yet" }))],
-  );
+  fillJobTable(byId("datasets-table"), rows, "no datasets yet");
 }
 
 async function start(event) {

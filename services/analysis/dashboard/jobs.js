@@ -1,7 +1,7 @@
 // Jobs as the page shows them: the REST list, overlaid with the newer status and progress
 // the live stream carries, and the cells every job table shares.
 
-import { el } from "./dom.js";
+import { el, replaceKeepingFocus, shortId } from "./dom.js";
 import { on, shared } from "./shared.js";
 
 const ORDER = { queued: 0, running: 1, done: 2, failed: 2, cancelled: 2, interrupted: 2 };
@@ -45,6 +45,33 @@ export function progressCell(job, what) {
     {},
     el("progress", { max: "100", value: String(percent), "aria-label": `${what} progress` }),
     ` ${percent} %`,
+  );
+}
+
+// A job's id cell: the short id, the whole one on hover (or shown whole with `whole`).
+export function idCell(job, whole = false) {
+  return el("td", {}, el("code", { title: job.id, text: whole ? job.id : shortId(job.id) }));
+}
+
+// One job's row: the `cells` of its kind, its status and progress, then `after` (its actions);
+// `selected` marks the job whose detail is open.
+export function jobRow(job, what, cells, { selected = false, after = [] } = {}) {
+  return el(
+    "tr",
+    { dataset: { job: job.id, status: job.status }, class: selected ? "selected" : undefined },
+    ...cells,
+    statusCell(job),
+    progressCell(job, `${what} ${shortId(job.id)}`),
+    ...after,
+  );
+}
+
+// A job table's rows, or one row across every column that says there are none.
+export function fillJobTable(table, rows, emptyText) {
+  const columns = String(table.tHead.rows[0].cells.length);
+  replaceKeepingFocus(
+    table.tBodies[0],
+    rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: columns, text: emptyText }))],
   );
 }
 

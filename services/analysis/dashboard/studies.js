@@ -3,8 +3,8 @@
 
 import { clear, get, post, show, showError } from "./api.js";
 import { rankedBars } from "./bars.js";
-import { byId, el, integerOrRaw, interval, num, pct, replaceKeepingFocus, shortId, swatch } from "./dom.js";
-import { ACTIVE, followJobs, jobsKey, mergeJobs, progressCell, statusCell } from "./jobs.js";
+import { byId, el, integerOrRaw, interval, num, pct, shortId, swatch } from "./dom.js";
+import { ACTIVE, fillJobTable, followJobs, idCell, jobRow, jobsKey, mergeJobs } from "./jobs.js";
 import { labelColor, on, shared } from "./shared.js";
 
 const KINDS = ["label_removal", "gradcam"];
@@ -43,21 +43,18 @@ function render() {
   if (key !== shownKey) {
     shownKey = key;
     const rows = jobs.map((job) =>
-      el(
-        "tr",
-        { dataset: { job: job.id, status: job.status }, class: job.id === detailId ? "selected" : undefined },
-        el("td", {}, el("code", { title: job.id, text: shortId(job.id) })),
-        el("td", { text: job.kind + (job.request?.perturbation === "camouflage" ? " (camouflage)" : "") }),
-        el("td", { text: job.request?.preset ?? "" }),
-        statusCell(job),
-        progressCell(job, `study ${shortId(job.id)}`),
-        actions(job),
+      jobRow(
+        job,
+        "study",
+        [
+          idCell(job),
+          el("td", { text: job.kind + (job.request?.perturbation === "camouflage" ? " (camouflage)" : "") }),
+          el("td", { text: job.request?.preset ?? "" }),
+        ],
+        { selected: job.id === detailId, after: [actions(job)] },
       ),
     );
-    replaceKeepingFocus(
-      byId("studies-table").tBodies[0],
-      rows.length ? rows : [el("tr", { class: "empty" }, el("td", { colspan: "6", text: "no studies yet" }))],
-    );
+    fillJobTable(byId("studies-table"), rows, "no studies yet");
   }
   const awaitedJob = jobs.find((j) => j.id === awaited);
   if (awaitedJob && awaitedJob.status === "done" && studies.some((s) => s.id === awaited && s.result)) {

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fastapi import APIRouter
+from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -20,5 +20,5 @@ def page() -> FileResponse:
     return FileResponse(PAGE_DIR / "index.html", media_type="text/html")
 
 
-def mount_assets(app) -> None:
+def mount_assets(app: FastAPI) -> None:
     app.mount(ASSETS, StaticFiles(directory=PAGE_DIR), name="dashboard")
