@@ -567,6 +567,24 @@ def train_command(
     perception: Annotated[
         Path | None, typer.Option(help="control: perception checkpoint (default: model store)")
     ] = None,
+    commands: Annotated[
+        bool | None,
+        typer.Option(
+            "--commands/--no-commands",
+            help="steer with a branch per CoRL2017 command (default: on for control only)",
+        ),
+    ] = None,
+    dagger: Annotated[
+        int,
+        typer.Option(
+            help="control: DAgger rounds after the first training (the pipeline drives Town01, "
+            "the expert labels what it visits)",
+            min=0,
+        ),
+    ] = 0,
+    dagger_frames: Annotated[
+        int, typer.Option(help="control: states recorded per DAgger round", min=1)
+    ] = 1500,
 ) -> None:
     """Train a model; the best weights are saved as a checkpoint with config and provenance."""
     from services.core.datasets import DatasetError
@@ -577,6 +595,8 @@ def train_command(
 
     if kind not in KINDS:
         raise fail(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}", 2)
+    if dagger and kind != "control":
+        raise fail("--dagger trains the control module: `slr train control --dagger N`", 2)
     table = BUILTIN_TABLES.get(remapping)
     if table is None:
         raise fail(f"unknown remapping {remapping!r}; known: {', '.join(BUILTIN_TABLES)}", 2)
@@ -592,6 +612,7 @@ def train_command(
             seed=seed,
             device=device,
             max_train=max_train,
+            commands=kind == "control" if commands is None else commands,
         )
         encoder = None
         if kind == "control":
@@ -608,6 +629,15 @@ def train_command(
                     description=f"training {kind} (epoch {epoch + 1}, loss {info['loss']:.4f})",
                 )
 
+            if dagger:
+                checkpoint = train_with_dagger(
+                    data, encoder, target, config, dagger, dagger_frames, seed, bar, task
+                )
+                console.print(dagger_table(checkpoint.provenance["dagger"]))
+                console.print(
+                    f"saved {target} (round {checkpoint.provenance['dagger']['kept_round']})"
+                )
+                return
             checkpoint, history = train(kind, data, target, config, table, encoder, on_progress)
     except (DatasetError, CheckpointError, ValueError) as err:
         raise fail(str(err), 2) from None
@@ -620,6 +650,57 @@ def train_command(
         console.print(f"  {key}: {value:.5g}" if isinstance(value, float) else f"  {key}: {value}")
 
 
+def train_with_dagger(data, perception, target, config, rounds, frames, seed, bar, task):
+    """`slr train control --dagger ROUNDS`: the bar counts rounds (training, driving)."""
+    from services.models.dagger import DaggerConfig, dagger
+
+    bar.update(task, total=rounds + 1, completed=0, description="DAgger round 0: training")
+
+    def on_event(kind: str, info: dict) -> None:
+        if kind == "train":
+            bar.update(task, description=f"DAgger round {info['round']}: training")
+        elif kind == "drive":
+            bar.update(
+                task, completed=info["round"], description=f"DAgger round {info['round']}: driving"
+            )
+
+    checkpoint, _ = dagger(
+        data,
+        perception,
+        target,
+        DaggerConfig(rounds=rounds, frames_per_round=frames, seed=seed),
+        config,
+        on_event=on_event,
+    )
+    bar.update(task, completed=rounds + 1)
+    return checkpoint
+
+
+def dagger_table(record: dict) -> Table:
+    """Per round: states added, frames trained on, validation MSE, how that control drove."""
+    table = Table(title=f"DAgger: kept round {record['kept_round']}")
+    for column in (
+        "round",
+        "states added",
+        "trained on",
+        "val MSE",
+        "time in lane",
+        "departures/km",
+    ):
+        table.add_column(column)
+    for r in record["rounds"]:
+        drive = r["drive"]
+        table.add_row(
+            str(r["round"]),
+            str(r["frames"]),
+            str(r["train_frames"]),
+            f"{r['val_loss']:.2e}",
+            f"{drive['time_in_lane']:.1%}",
+            f"{drive['lane_departures'] / max(drive['distance_km'], 1e-9):.1f}",
+        )
+    return table
+
+
 @app.command()
 def drive(
     km: Annotated[float, typer.Option(help="distance for each driver")] = 1.0,
@@ -628,10 +709,21 @@ def drive(
     remapping: Annotated[str, typer.Option(help="label table of the models")] = "paper",
     seed: Annotated[int, typer.Option()] = 0,
     speed: Annotated[float, typer.Option(help="m/s")] = 6.0,
+    policy: Annotated[
+        str,
+        typer.Option(
+            help="pipeline (perception and control over Zenoh) or steering-semantic (Fig. 2's "
+            "CNN on the simulator's true maps, in this process)"
+        ),
+    ] = "pipeline",
 ) -> None:
-    """Closed loop over Zenoh: the learned pipeline drives, then the expert; both measured."""
-    from services.drive import DriveSpec, drive_expert, drive_learned
+    """Closed loop: the learned pipeline over Zenoh (or the semantic CNN on true maps) drives,
+    then the expert; both measured."""
+    from services.closed_loop import SemanticPolicy
+    from services.drive import DriveSpec, drive_expert, drive_in_process, drive_learned
     from services.launcher import StartupError
+    from services.models.checkpoint import CheckpointError
+    from services.models.store import ModelStore
     from services.runtime.process import shutdown_event
     from services.simulator.weather import weather_by
 
@@ -647,23 +739,33 @@ def drive(
         )
     except ValueError as err:
         raise fail(str(err), 2) from None
+    if policy not in ("pipeline", "steering-semantic"):
+        raise fail(f"unknown policy {policy!r}; known: pipeline, steering-semantic", 2)
     stop = shutdown_event()
     log_lines: list[str] = []
     try:
-        with progress_bar(0, "learned pipeline driving") as bar:
-            task = bar.add_task("metres", total=round(km * 1000))
-            learned = drive_learned(
-                spec,
-                settings,
-                log_lines.append,
-                progress=lambda d: bar.update(task, completed=min(d * 1000, km * 1000)),
-                stop=stop,
-            )
+        if policy == "steering-semantic":
+            store = ModelStore.default(settings.data_dir, settings.shipped_models)
+            semantic = SemanticPolicy(store.load("steering-semantic", remapping))
+            learned = drive_in_process(spec, semantic)
+        else:
+            with progress_bar(0, "learned pipeline driving") as bar:
+                task = bar.add_task("metres", total=round(km * 1000))
+                learned = drive_learned(
+                    spec,
+                    settings,
+                    log_lines.append,
+                    progress=lambda d: bar.update(task, completed=min(d * 1000, km * 1000)),
+                    stop=stop,
+                )
     except StartupError as err:
         raise fail(str(err)) from None
+    except CheckpointError as err:
+        raise fail(str(err), 2) from None
     expert = drive_expert(spec)
     table = Table(title=f"{km:g} km on {town}, weather {spec.weather}, remapping {remapping}")
-    for column in ("metric", "learned (over Zenoh)", "expert"):
+    learned_column = "learned (over Zenoh)" if policy == "pipeline" else "semantic CNN (true maps)"
+    for column in ("metric", learned_column, "expert"):
         table.add_column(column)
     for key in learned:
 
@@ -676,6 +778,74 @@ def drive(
 
         table.add_row(key, show(learned[key]), show(expert.get(key)))
     console.print(table)
+
+
+DEFAULT_POLICIES = ["expert", "steering-semantic:identity", "pipeline:paper", "pipeline:identity"]
+
+
+@app.command()
+def benchmark(
+    policy: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="expert, steering-semantic:<remapping> or pipeline:<remapping> (repeatable; "
+            "default: expert, the semantic CNN on true maps, the pipeline of paper and identity)"
+        ),
+    ] = None,
+    models: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="a model folder, one per training seed (repeatable; default: the model store)"
+        ),
+    ] = None,
+    routes: Annotated[int, typer.Option(help="routes per weather", min=1)] = 25,
+    distance: Annotated[float, typer.Option(help="metres per route")] = 300.0,
+    town: Annotated[str, typer.Option(help="town (CoRL2017 tests on Town02)")] = "Town02",
+    weather: Annotated[str, typer.Option(help="weather ids or names")] = "4,14",
+    seed: Annotated[int, typer.Option(help="route seed: same seed, same routes")] = 0,
+    workers: Annotated[int, typer.Option(help="processes driving routes", min=1)] = 2,
+    out: Annotated[Path, typer.Option(help="folder for benchmark.json, .md and .png")] = Path(
+        "benchmark"
+    ),
+) -> None:
+    """CoRL2017-style benchmark: every policy drives the same seeded routes closed loop."""
+    from services.benchmark import BenchmarkSpec, run_benchmark, write_report
+    from services.models.checkpoint import CheckpointError
+    from services.models.store import SHIPPED
+    from services.simulator.town import check_town_name
+    from services.simulator.weather import weather_by
+
+    settings = load_settings()
+    try:
+        check_town_name(town)
+        weathers = tuple(weather_by(w.strip()).id for w in weather.split(",") if w.strip())
+        spec = BenchmarkSpec(routes, distance, town, weathers, seed)
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    if models:
+        missing = [str(m) for m in models if not m.is_dir()]
+        if missing:
+            raise fail(f"no such model folder: {', '.join(missing)}", 2)
+        roots = [[m] for m in models]
+    else:
+        store = [settings.data_dir / "models", *([SHIPPED] if settings.shipped_models else [])]
+        roots = [store]
+    names = policy or DEFAULT_POLICIES
+    with progress_bar(0, "benchmark") as bar:
+        task = bar.add_task("routes", total=None)
+        try:
+            result = run_benchmark(
+                spec,
+                names,
+                roots,
+                workers,
+                lambda done, total: bar.update(task, completed=done, total=total),
+            )
+        except (CheckpointError, ValueError) as err:
+            raise fail(str(err), 2) from None
+    paths = write_report(result, out)
+    console.print(paths["markdown"].read_text())
+    console.print(f"wrote {', '.join(str(p) for p in paths.values())}")
 
 
 @app.command()

@@ -7,14 +7,14 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from services.closed_loop import ExpertPolicy, Policy, RouteSpec, drive_route
 from services.core.bus import Bus
 from services.core.settings import Settings
 from services.core.topics import STATE, Delivery
 from services.launcher import StartupError, Supervisor, free_port
 from services.processes import by_name
 from services.simulator.town import load_town
-from services.simulator.weather import WEATHERS
-from services.simulator.world import DriveMetrics, World
+from services.simulator.world import DriveMetrics
 
 
 @dataclass(frozen=True)
@@ -32,14 +32,15 @@ class DriveSpec:
             raise ValueError(f"km must be in (0, 100], not {self.km}")
 
 
+def drive_in_process(spec: DriveSpec, policy: Policy) -> dict:
+    """`policy` drives the same town, seed and weather in this process (no bus)."""
+    route = RouteSpec(spec.town, spec.seed, spec.weather, spec.km * 1000, spec.speed_mps)
+    return drive_route(policy, route, town=load_town(spec.town, spec.seed)).metrics.summary()
+
+
 def drive_expert(spec: DriveSpec) -> dict:
     """The expert on the same town, seed and weather (no rendering needed)."""
-    world = World(load_town(spec.town, spec.seed), seed=spec.seed, speed_mps=spec.speed_mps)
-    world.start_episode(WEATHERS[spec.weather], noisy=False)
-    while world.metrics.distance_m < spec.km * 1000:
-        world.observe(render=False)
-        world.advance()
-    return world.metrics.summary()
+    return drive_in_process(spec, ExpertPolicy())
 
 
 def drive_learned(

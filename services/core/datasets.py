@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
-from services.core.schemas import LEGACY_PAINT, Camera, Frame
+from services.core.schemas import LANE_FOLLOW, LEGACY_PAINT, Camera, Frame
 
 FORMAT = "slr.dataset/1"
 # The column and dtype of each Frame field a row stores, keyed by the field's name (`town` is a
@@ -43,8 +43,10 @@ FRAME_COLUMNS: dict[str, tuple[str, Any]] = {
     "pose_x_m": ("pose_x", np.float32),
     "pose_y_m": ("pose_y", np.float32),
     "pose_yaw_rad": ("pose_yaw", np.float32),
+    "command": ("command", np.int8),  # absent in older files: they read as lane following
 }
 SCALARS: dict[str, Any] = dict(FRAME_COLUMNS.values())
+SCALAR_DEFAULTS = {"command": LANE_FOLLOW}
 TEXT = h5py.string_dtype("utf-8")
 CHUNK_FRAMES = 16
 CONTENT_ATTRS = ("camera", "paint", "label_set", "has_semantic")  # what frames mean
@@ -299,6 +301,8 @@ class Dataset:
         return content_id(self.file)
 
     def column(self, name: str) -> np.ndarray:
+        if name not in self.file and name in SCALAR_DEFAULTS:  # a column older files lack
+            return np.full(len(self), SCALAR_DEFAULTS[name], SCALARS[name])
         data = self.file[name][:]
         return data.astype(str) if name in ("town", "split") else data
 
@@ -332,7 +336,7 @@ class Dataset:
         if self.has_semantic:
             out["semantic"] = f["semantic"][i]
         for name in SCALARS:
-            out[name] = f[name][i]
+            out[name] = f[name][i] if name in f else SCALAR_DEFAULTS[name]
         out["town"] = f["town"][i].decode() if isinstance(f["town"][i], bytes) else f["town"][i]
         return out
 

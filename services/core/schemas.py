@@ -507,6 +507,26 @@ def check_num_classes(name: str, value: int) -> int:
     return value
 
 
+# CARLA 0.8's planner directions, the CoRL2017 high-level command: which way the route goes
+# at the next junction (REACH_GOAL, 0, reads as lane following)
+REACH_GOAL, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT, GO_STRAIGHT = 0, 2, 3, 4, 5
+COMMANDS = (LANE_FOLLOW, TURN_LEFT, TURN_RIGHT, GO_STRAIGHT)
+COMMAND_NAMES = {LANE_FOLLOW: "follow lane", TURN_LEFT: "left", TURN_RIGHT: "right"}
+COMMAND_NAMES[GO_STRAIGHT] = "straight"
+
+
+def command_branch(command: int) -> int:
+    """The branch (0..3) of a command-conditioned model that a command selects."""
+    return COMMANDS.index(command) if command in COMMANDS else 0
+
+
+def check_command(name: str, value: int) -> int:
+    if value != REACH_GOAL and value not in COMMANDS:
+        raise DecodeError("range", f"{name}={value} is not a CARLA 0.8 direction (0, 2..5)")
+    return value
+
+
+COMMAND = {"check": check_command}
 IN_STEER_RANGE = {"check": check_steer}
 FINITE = {"check": check_finite}
 NOT_NEGATIVE = {"check": check_not_negative}
@@ -539,6 +559,8 @@ class Frame:
     # data-collection episode (gained field: absent reads as 0)
     episode: int = field(default=0, metadata=COUNT)
     paint: str = ""  # road paint profile of the world (gained field: absent reads as "")
+    # the route's high-level command (gained field: absent reads as lane following)
+    command: int = field(default=LANE_FOLLOW, metadata=COMMAND)
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
         tensors = {
@@ -590,6 +612,8 @@ class Latent:
     semantic: np.ndarray | None = None  # (H, W) uint8 in the remapping's compact ids
     # passed through from the frame, for evaluation
     steer_expert: float = field(default=0.0, metadata=IN_STEER_RANGE)
+    # passed through from the frame: control's branch (gained field: absent reads as 2)
+    command: int = field(default=LANE_FOLLOW, metadata=COMMAND)
 
     def encode(self, out: bytearray | None = None) -> bytes | bytearray:
         tensors = {"latent": np.ascontiguousarray(self.latent, dtype=np.float32)}

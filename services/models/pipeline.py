@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.core.schemas import DecodeError, Frame, Latent, Steering
+from services.core.schemas import DecodeError, Frame, Latent, Steering, command_branch
 from services.models.checkpoint import Checkpoint, CheckpointError
 from services.models.store import ModelStore
 
@@ -79,6 +79,7 @@ class PerceptionRuntime(PairedRuntime):
             num_classes=model.config.num_classes,
             semantic=semantic,
             steer_expert=frame.steer_expert,
+            command=frame.command,
         )
 
 
@@ -104,7 +105,8 @@ class ControlRuntime(PairedRuntime):
             self.mismatched += 1
             return None
         self.check(latent)
-        steer = float(self.checkpoint.model(torch.tensor(latent.latent)[None])[0])
+        branch = torch.tensor([command_branch(latent.command)])
+        steer = float(self.checkpoint.model(torch.tensor(latent.latent)[None], branch)[0])
         return Steering(
             sim=latent.sim,
             seq=latent.seq,

@@ -3,7 +3,9 @@
 Layers are numbered as in the figure, so layer 7 (the third convolution, Grad-CAM's target) is
 `model.layer(7)`: conv F1 (1), relu (2), pool (3), conv F2 (4), relu (5), pool (6), conv F3 (7),
 relu (8), pool (9), fully connected F4 (10), relu (11), fully connected 1 (12). Convolutions have
-kernel 5, stride 1 and no padding; pools kernel 2, stride 2.
+kernel 5, stride 1 and no padding; pools kernel 2, stride 2. Conditioned on the CoRL2017 command
+(`commands=4`), layer 12 has one output per command and the command picks one (a branch each,
+as in conditional imitation learning).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+from services.models.control import select_branch
 
 
 @dataclass(frozen=True)
@@ -23,14 +27,17 @@ class SteeringCNNConfig:
     f4: int
     height: int = 88
     width: int = 200
+    commands: int = 0  # output branches, one per CoRL2017 command (0: one output)
 
     @classmethod
-    def rgb(cls, height: int = 88, width: int = 200) -> SteeringCNNConfig:
-        return cls(3, 3, 3, 13, 4, height, width)
+    def rgb(cls, height: int = 88, width: int = 200, commands: int = 0) -> SteeringCNNConfig:
+        return cls(3, 3, 3, 13, 4, height, width, commands)
 
     @classmethod
-    def semantic(cls, num_classes: int = 13, height: int = 88, width: int = 200):
-        return cls(num_classes, 5, 4, 14, 5, height, width)
+    def semantic(
+        cls, num_classes: int = 13, height: int = 88, width: int = 200, commands: int = 0
+    ) -> SteeringCNNConfig:
+        return cls(num_classes, 5, 4, 14, 5, height, width, commands)
 
     def feature_shape(self) -> tuple[int, int, int]:
         """(channels, H, W) after layer 9."""
@@ -51,15 +58,16 @@ class SteeringCNN(nn.Module):
             "1": nn.Conv2d(config.in_channels, config.f1, 5), "2": nn.ReLU(), "3": nn.MaxPool2d(2),
             "4": nn.Conv2d(config.f1, config.f2, 5), "5": nn.ReLU(), "6": nn.MaxPool2d(2),
             "7": nn.Conv2d(config.f2, config.f3, 5), "8": nn.ReLU(), "9": nn.MaxPool2d(2),
-            "10": nn.Linear(c * h * w, config.f4), "11": nn.ReLU(), "12": nn.Linear(config.f4, 1),
+            "10": nn.Linear(c * h * w, config.f4), "11": nn.ReLU(),
+            "12": nn.Linear(config.f4, max(1, config.commands)),
         })  # fmt: skip
 
     def layer(self, number: int) -> nn.Module:
         return self.layers[str(number)]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, C, H, W) float -> (N,) steer."""
-        return self.run(x).squeeze(1)
+    def forward(self, x: torch.Tensor, branch: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, C, H, W) float -> (N,) steer; `branch` (N,) picks each row's command branch."""
+        return select_branch(self.run(x), branch)
 
     def run(self, x: torch.Tensor, first: int = 1, last: int = 12) -> torch.Tensor:
         """Layers `first` to `last` on `x` (the output of layer `first - 1`)."""

@@ -9,7 +9,7 @@ import random
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ from torch import nn
 
 from services.core.datasets import Dataset, DatasetError
 from services.core.labels import IDENTITY, RemappingTable
+from services.core.schemas import COMMANDS, command_branch
 from services.models.checkpoint import KINDS, Checkpoint, load_checkpoint, save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
@@ -40,6 +41,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     max_train: int | None = None  # cap on training frames (smoke runs)
+    commands: bool = False  # steering conditioned on the CoRL2017 command, a branch each
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
@@ -101,6 +103,7 @@ class Split:
     rgb: np.ndarray
     semantic: np.ndarray | None
     steer: np.ndarray
+    command: np.ndarray  # (N,) CARLA 0.8 directions
 
     def __len__(self) -> int:
         return len(self.steer)
@@ -131,6 +134,7 @@ def load_split(path: str | Path, name: str, needs_semantic: bool, cap: int | Non
         if needs_semantic and not ds.has_semantic:
             raise DatasetError(f"{path} has no semantic maps (needed here)")
         steer = ds.column("steer")[rows]
+        command = ds.column("command")[rows]
         if not np.isfinite(steer).all():
             raise DatasetError(f"{path} has no steering labels for its {name!r} frames")
         bytes_needed = len(rows) * ds.camera.width * ds.camera.height * 4
@@ -149,7 +153,17 @@ def load_split(path: str | Path, name: str, needs_semantic: bool, cap: int | Non
             if ds.has_semantic
             else None
         )
-    return Split(rgb, semantic, steer.astype(np.float32))
+    return Split(rgb, semantic, steer.astype(np.float32), command)
+
+
+def concatenate(splits: Sequence[Split]) -> Split:
+    semantic = [s.semantic for s in splits]
+    return Split(
+        np.concatenate([s.rgb for s in splits]),
+        None if any(m is None for m in semantic) else np.concatenate(semantic),
+        np.concatenate([s.steer for s in splits]),
+        np.concatenate([s.command for s in splits]),
+    )
 
 
 def batches(n: int, batch_size: int, rng: np.random.Generator | None) -> Iterator[np.ndarray]:
@@ -183,6 +197,7 @@ class Context:
     width: int
     latent_dim: int  # of a perception model trained here
     encoder: PerceptionNet | None  # the trained perception model whose latents control reads
+    commands: int = 0  # steering branches, one per CoRL2017 command (0: none)
 
     @property
     def classes(self) -> int:
@@ -196,6 +211,7 @@ class Context:
         split: Split,
         latent_dim: int = 64,
         perception: Checkpoint | None = None,
+        commands: int = 0,
     ) -> Context:
         return cls(
             device=device,
@@ -205,6 +221,7 @@ class Context:
             width=split.rgb.shape[2],
             latent_dim=latent_dim,
             encoder=perception.model.to(device) if perception is not None else None,
+            commands=commands,
         )
 
 
@@ -223,7 +240,12 @@ class Examples:
     criterion: Callable[[Any, torch.Tensor], torch.Tensor]  # (model output, target) -> loss
 
     def loss(self, model: nn.Module, rows: Rows) -> torch.Tensor:
-        return self.criterion(model(self.inputs(rows)), self.targets(rows))
+        return self.criterion(self.predict(model, rows), self.targets(rows))
+
+    def predict(self, model: nn.Module, rows: Rows) -> Any:
+        """The model's output; a command-conditioned model also gets each row's branch."""
+        x = self.inputs(rows)
+        return model(*x) if isinstance(x, tuple) else model(x)
 
 
 @dataclass(frozen=True)
@@ -240,9 +262,17 @@ class Recipe:
     metrics: Callable[[nn.Module, Split, Context], dict[str, Any]] | None = None  # on validation
 
     def examples(self, context: Context, split: Split) -> Examples:
-        return Examples(
-            len(split), self.inputs(context, split), self.targets(context, split), self.criterion
-        )
+        inputs = self.inputs(context, split)
+        if context.commands:
+            inputs = with_branches(inputs, context, split)
+        return Examples(len(split), inputs, self.targets(context, split), self.criterion)
+
+
+def with_branches(inputs: ByRow, context: Context, split: Split) -> ByRow:
+    """Inputs and each row's command branch, for a command-conditioned model."""
+    branches = torch.tensor([command_branch(int(c)) for c in split.command], dtype=torch.int64)
+    branches = branches.to(context.device)
+    return lambda rows: (inputs(rows), branches[rows])
 
 
 def rgb_inputs(context: Context, split: Split) -> ByRow:
@@ -319,13 +349,15 @@ def segmentation_metrics(model: PerceptionNet, split: Split, context: Context) -
 
 RECIPES: dict[str, Recipe] = {
     "steering-rgb": Recipe(
-        model=lambda c: SteeringCNN(SteeringCNNConfig.rgb(c.height, c.width)),
+        model=lambda c: SteeringCNN(SteeringCNNConfig.rgb(c.height, c.width, c.commands)),
         inputs=rgb_inputs,
         targets=steer_targets,
         criterion=F.mse_loss,
     ),
     "steering-semantic": Recipe(
-        model=lambda c: SteeringCNN(SteeringCNNConfig.semantic(c.classes, c.height, c.width)),
+        model=lambda c: SteeringCNN(
+            SteeringCNNConfig.semantic(c.classes, c.height, c.width, c.commands)
+        ),
         inputs=semantic_inputs,
         targets=steer_targets,
         criterion=F.mse_loss,
@@ -342,7 +374,7 @@ RECIPES: dict[str, Recipe] = {
         metrics=segmentation_metrics,
     ),
     "control": Recipe(
-        model=lambda c: ControlNet(ControlConfig(c.encoder.config.latent_dim)),
+        model=lambda c: ControlNet(ControlConfig(c.encoder.config.latent_dim, commands=c.commands)),
         inputs=latent_inputs,
         targets=steer_targets,
         criterion=F.mse_loss,
@@ -452,8 +484,10 @@ def train(
     on_progress: Callable[[int, int, dict[str, float]], None] | None = None,
     latent_dim: int = 64,
     extra_provenance: dict[str, Any] | None = None,
+    more_train: Sequence[Path] = (),
 ) -> tuple[Checkpoint, History]:
-    """Train one model of `kind` on `data` and save it to `out`."""
+    """Train one model of `kind` on `data` and save it to `out`; the train splits of
+    `more_train` (DAgger's aggregated drives) join `data`'s."""
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r}; known: {', '.join(KINDS)}")
     recipe = RECIPES[kind]
@@ -468,9 +502,27 @@ def train(
     device = pick_device(config.device)
     seed_everything(config.seed)
     train_split = load_split(data, "train", recipe.semantic, config.max_train)
+    if more_train:
+        train_split = concatenate(
+            [train_split, *(load_split(p, "train", recipe.semantic) for p in more_train)]
+        )
     val_split = load_split(data, "val", recipe.semantic)
+    if config.commands:
+        if recipe.criterion is not F.mse_loss:
+            raise ValueError(f"a {kind} model does not steer: it takes no command")
+        with Dataset(data) as ds:
+            if "command" not in ds.file:
+                raise DatasetError(
+                    f"{data} has no command column (an older file): simulate it again to train "
+                    "a command-conditioned model"
+                )
     context = Context.of(
-        device, remapping, train_split, latent_dim, perception if recipe.perception else None
+        device,
+        remapping,
+        train_split,
+        latent_dim,
+        perception if recipe.perception else None,
+        len(COMMANDS) if config.commands else 0,
     )
     # the convolutions run faster on CPU with channels last (the inputs come that way)
     model = recipe.model(context).to(device, memory_format=torch.channels_last)
@@ -518,12 +570,18 @@ def squared_errors(
     if recipe.criterion is not F.mse_loss:
         raise ValueError(f"a {checkpoint.kind} model does not predict steering")
     frames = load_split(data, split, recipe.semantic)
-    context = Context.of(torch.device("cpu"), checkpoint.remapping, frames, perception=perception)
+    context = Context.of(
+        torch.device("cpu"),
+        checkpoint.remapping,
+        frames,
+        perception=perception,
+        commands=getattr(checkpoint.config, "commands", 0),
+    )
     examples = recipe.examples(context, frames)
     model = checkpoint.model.eval()
     return torch.cat(
         [
-            (model(examples.inputs(rows)) - examples.targets(rows)) ** 2
+            (examples.predict(model, rows) - examples.targets(rows)) ** 2
             for rows in batches(examples.size, EVAL_BATCH, None)
         ]
     ).numpy()

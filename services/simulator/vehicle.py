@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.schemas import GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
 from services.simulator.lanes import LaneGraph
 
 WHEELBASE_M = 2.65
@@ -125,6 +126,26 @@ class Route:
         j = min(i + 1, len(self.points) - 1)
         d = self.points[j] - self.points[max(0, j - 1)]
         return math.atan2(d[1], d[0])
+
+
+COMMAND_AHEAD_M = 15.0  # a junction this near ahead sets the command, as CARLA's planner does
+TURN_RAD = math.radians(30.0)  # a junction lane turning less than this goes straight
+
+
+def route_command(route: Route, i: int) -> int:
+    """The CoRL2017 high-level command at route point `i`: the turn of the first junction lane
+    of the route within COMMAND_AHEAD_M ahead (or the one the car is in), else lane following."""
+    seg = np.hypot(*np.diff(route.points[i:], axis=0).T)
+    reach = int(np.searchsorted(np.cumsum(seg), COMMAND_AHEAD_M)) + 2
+    for lane_id in dict.fromkeys(route.lane_of_point[i : i + reach].tolist()):
+        lane = route.graph.lanes[lane_id]
+        if lane.in_junction:
+            turn = lane.headings[-1] - lane.headings[0]
+            turn = math.atan2(math.sin(turn), math.cos(turn))  # left is positive
+            if turn > TURN_RAD:
+                return TURN_LEFT
+            return TURN_RIGHT if turn < -TURN_RAD else GO_STRAIGHT
+    return LANE_FOLLOW
 
 
 def pure_pursuit(pose: Pose, route: Route, speed_mps: float) -> float:

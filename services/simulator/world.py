@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.core.schemas import Camera, DriveState, Frame
+from services.core.schemas import LANE_FOLLOW, Camera, DriveState, Frame
 from services.simulator.ground import Material
 from services.simulator.props import CAR_COLOURS, CLOTHES, Props, box_row
 from services.simulator.render import Renderer
@@ -26,6 +26,7 @@ from services.simulator.vehicle import (
     SpikeNoiser,
     bicycle_step,
     pure_pursuit,
+    route_command,
 )
 from services.simulator.weather import WEATHERS, Weather
 
@@ -58,6 +59,23 @@ class DriveMetrics:
         self.offroad_events = state.offroad_events
         self.expert_takeovers = state.expert_takeovers
 
+    def merge(self, other: DriveMetrics) -> None:
+        """Add another drive's counts (one summary over several routes)."""
+        if other.first_departure_m is not None and self.first_departure_m is None:
+            self.first_departure_m = self.distance_m + other.first_departure_m
+        for name in (
+            "distance_m",
+            "lane_departures",
+            "offroad_events",
+            "expert_takeovers",
+            "resets",
+            "samples",
+            "in_lane_samples",
+            "abs_deviation_sum",
+            "sq_deviation_sum",
+        ):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
     def summary(self) -> dict[str, float | int | None]:
         n = max(1, self.samples)
         km = self.distance_m / 1000.0
@@ -68,12 +86,15 @@ class DriveMetrics:
             "time_in_lane": float(self.in_lane_samples / n),
             "lane_departures": self.lane_departures,
             "offroad_events": self.offroad_events,
+            "success": self.lane_departures == 0 and self.offroad_events == 0,
             "km_per_departure": km / self.lane_departures if self.lane_departures else None,
+            "km_per_offroad": km / self.offroad_events if self.offroad_events else None,
             "km_to_first_departure": (
                 self.first_departure_m / 1000.0 if self.first_departure_m is not None else None
             ),
             "expert_takeovers": self.expert_takeovers,
             "resets": self.resets,
+            "samples": self.samples,
         }
 
 
@@ -152,6 +173,7 @@ class World:
         self.route: Route | None = None
         self.movers: list[Mover] = []
         self._expert = 0.0
+        self._command = LANE_FOLLOW
         self._noise = 0.0
         self._in_lane = True
         self._on_road = True
@@ -253,6 +275,7 @@ class World:
         With render=False only the expert's steer is computed (fast expert drives)."""
         assert self.route is not None, "start_episode first"
         self._expert = pure_pursuit(self.pose, self.route, self.speed_mps)
+        self._command = route_command(self.route, self.route.cursor)
         self._noise = self.noiser.noise(self.sim_time_s, self.speed_mps) if self.noiser else 0.0
         if not render:
             return None
@@ -276,7 +299,13 @@ class World:
             camera=self.camera,
             episode=max(0, self.episode),
             paint=self.town.paint.profile,
+            command=self._command,
         )
+
+    @property
+    def command(self) -> int:
+        """The route's CoRL2017 command at the pose `observe` last saw."""
+        return self._command
 
     @property
     def noisy_expert(self) -> float:

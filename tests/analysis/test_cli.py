@@ -55,6 +55,13 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         (["study", "gradcam", "--split", "train"], "split"),
         (["reproduce", "--preset", "huge"], "unknown preset"),
         (["models", "rm", "nosuch"], "no cached model 'nosuch'"),
+        (["benchmark", "--routes", "0"], "Invalid value for '--routes'"),
+        (["benchmark", "--weather", "99"], "not one of CARLA 0.8's"),
+        (["benchmark", "--town", "Town09"], "Town09"),
+        (["benchmark", "--models", "/nowhere"], "no such model folder: /nowhere"),
+        (["benchmark", "--policy", "pilot"], "unknown policy 'pilot'"),
+        (["drive", "--policy", "pilot"], "unknown policy 'pilot'"),
+        (["train", "perception", "--dagger", "1"], "--dagger trains the control module"),
     ],
 )
 def test_bad_arguments_are_refused(args, message):

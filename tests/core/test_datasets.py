@@ -163,3 +163,18 @@ def test_slr_simulate_on_a_full_disk_exits_with_the_reason(tmp_path):
     assert run.returncode == 2, run.stderr
     assert "could not write d.h5: File too large" in " ".join(run.stderr.split())
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_file_without_commands_reads_as_lane_following_and_cannot_train_them(tmp_path):
+    from services.core.schemas import LANE_FOLLOW
+    from services.models.train import TrainConfig, train
+
+    path = tmp_path / "old.h5"
+    write(path)
+    with h5py.File(path, "a") as f:
+        del f["command"]  # as files written before the column
+    with Dataset(path) as ds:
+        assert (ds.column("command") == LANE_FOLLOW).all()
+        assert ds.row(0)["command"] == LANE_FOLLOW
+    with pytest.raises(DatasetError, match="no command column"):
+        train("steering-rgb", path, tmp_path / "m.safetensors", TrainConfig(commands=True))

@@ -38,6 +38,7 @@ SCALARS = (
     "pose_yaw_rad",
     "episode",
     "paint",
+    "command",
 )
 
 
@@ -280,7 +281,7 @@ def test_rejects_unsupported_dtypes_and_inconsistent_shapes():
     header_len = int.from_bytes(blob[:8], "little")
     header = json.loads(blob[8 : 8 + header_len])
     header["rgb"]["shape"] = [4, 4, 4]
-    text = json.dumps(header).encode()
+    text = json.dumps(header, separators=(",", ":")).encode()
     forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
     assert_rejected(forged, "garbage", "does not fit")
 
@@ -290,7 +291,7 @@ def test_rejects_negative_dimensions_whose_product_fits():
     header_len = int.from_bytes(blob[:8], "little")
     header = json.loads(blob[8 : 8 + header_len])
     header["semantic"]["shape"] = [-4, -4]  # (-4) * (-4) = 16 bytes: the size still matches
-    text = json.dumps(header).encode()
+    text = json.dumps(header, separators=(",", ":")).encode()
     forged = len(text).to_bytes(8, "little") + text + bytes(blob[8 + header_len :])
     assert_rejected(forged, "garbage", "does not fit")
 
@@ -566,3 +567,21 @@ def test_thousands_of_fuzzed_samples_are_all_decode_errors():
     for schema in (SimCommand.SCHEMA, RemapCommand.SCHEMA):
         for _ in range(200):
             fuzzer.request(schema)
+
+
+def test_the_command_is_checked_and_reads_as_lane_following_when_absent():
+    from services.core.schemas import LANE_FOLLOW, TURN_RIGHT
+
+    frame = make_frame()
+    frame.command = TURN_RIGHT
+    assert decode(frame.encode()).command == TURN_RIGHT
+    frame.command = 7
+    with pytest.raises(DecodeError, match="command=7"):
+        decode(frame.encode())
+    blob = make_frame().encode()
+    header_len = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8 : 8 + header_len])
+    del header["__metadata__"]["command"]  # a frame from before the field
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (header_len - len(text))
+    assert decode(blob[:8] + text + blob[8 + header_len :]).command == LANE_FOLLOW

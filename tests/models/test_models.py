@@ -53,3 +53,24 @@ def test_perception_has_no_skips_everything_goes_through_the_latent():
 def test_control_maps_latent_to_steer():
     model = ControlNet(ControlConfig(latent_dim=32))
     assert model(torch.zeros(5, 32)).shape == (5,)
+
+
+def test_a_command_conditioned_model_steers_by_its_command():
+    import pytest
+
+    control = ControlNet(ControlConfig(latent_dim=8, commands=4)).eval()
+    latent = torch.randn(4, 8)
+    branch = torch.tensor([0, 1, 2, 3])
+    steer = control(latent.repeat(1, 1), branch)
+    assert steer.shape == (4,)
+    same_latent = control(latent[:1].repeat(4, 1), branch)
+    assert len(set(same_latent.tolist())) == 4  # the command alone changes the steer
+    with pytest.raises(ValueError, match="conditioned on the command"):
+        control(latent)
+    cnn = SteeringCNN(SteeringCNNConfig.semantic(13, commands=4)).eval()
+    x = torch.rand(2, 13, 88, 200)
+    outputs = cnn.run(x)
+    assert outputs.shape == (2, 4)
+    picked = cnn(x, torch.tensor([3, 1]))
+    assert torch.allclose(picked, outputs[[0, 1], [3, 1]])
+    assert SteeringCNN(SteeringCNNConfig.semantic(13))(x).shape == (2,)  # Fig. 2 as it is

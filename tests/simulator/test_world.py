@@ -59,3 +59,29 @@ def test_driving_by_outside_steering_counts_departures(town02):
     summary = world.metrics.summary()
     assert summary["lane_departures"] >= 1 and summary["km_to_first_departure"] is not None
     assert summary["offroad_events"] >= 1
+
+
+def test_the_command_names_the_turn_of_the_next_junction(town02):
+    from services.core.schemas import COMMANDS, GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
+    from services.simulator.vehicle import COMMAND_AHEAD_M
+
+    world = World(town02, seed=1)
+    world.start_episode(WEATHERS[4], noisy=False)
+    seen = set()
+    for _ in range(1500):
+        world.observe(render=False)
+        route, i = world.route, world.route.cursor
+        command = world.command
+        assert command in COMMANDS
+        lane = town02.lanes.lanes[int(route.lane_of_point[i])]
+        if lane.in_junction:  # inside a junction: its own turn
+            turn = np.degrees(np.angle(np.exp(1j * (lane.headings[-1] - lane.headings[0]))))
+            expected = TURN_LEFT if turn > 30 else TURN_RIGHT if turn < -30 else GO_STRAIGHT
+            assert command == expected
+        ahead = np.hypot(*np.diff(route.points[i:], axis=0).T).cumsum()
+        near = route.lane_of_point[i : i + int(np.searchsorted(ahead, COMMAND_AHEAD_M)) + 2]
+        if not any(town02.lanes.lanes[int(k)].in_junction for k in near):
+            assert command == LANE_FOLLOW
+        seen.add(command)
+        world.advance()
+    assert LANE_FOLLOW in seen and len(seen) >= 3  # 900 m of Town02 turn at junctions

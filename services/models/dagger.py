@@ -1,0 +1,195 @@
+"""DAgger (Ross, Gordon and Bagnell 2011) for the control module: the learned pipeline drives
+the training town closed loop, every state it visits is recorded with the expert's steer for
+that state as its label, the drives are aggregated with the collector's dataset, and control
+is retrained on all of it; then again, with the new control driving.
+
+Each round's drives are an HDF5 dataset of their own (train split only) beside the
+checkpoint; validation stays the collector's. The drives of round r+1 measure round r's
+control on the training town, so the checkpoint kept is the round that drove best there (fewest
+departures per km, then most time in lane), with one last validation drive for the final round.
+Perception stays as trained: DAgger's labels are steering labels."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from services.closed_loop import PipelinePolicy, RouteSpec, drive_route
+from services.core.datasets import Dataset, DatasetWriter
+from services.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from services.models.store import ModelStore
+from services.models.train import History, TrainConfig, train
+from services.simulator.collect import CORL2017_TRAIN_TOWN
+from services.simulator.town import load_town
+from services.simulator.weather import TRAIN_WEATHERS
+from services.simulator.world import DriveMetrics
+
+SEED_STRIDE = 10_000  # route seeds of one round lie apart from the next round's
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    rounds: int
+    frames_per_round: int = 1500
+    episode_frames: int = 300
+    town: str = CORL2017_TRAIN_TOWN
+    weathers: tuple[int, ...] = TRAIN_WEATHERS
+    seed: int = 0
+    speed_mps: float = 6.0
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1 or self.frames_per_round < 1 or self.episode_frames < 1:
+            raise ValueError("rounds, frames per round and episode frames must be >= 1")
+
+    def routes(self, round_: int) -> list[RouteSpec]:
+        """The drives of one round: episodes of `episode_frames` ticks, weathers in turn."""
+        count = -(-self.frames_per_round // self.episode_frames)
+        distance = self.episode_frames * self.speed_mps * 0.1  # the world ticks at 10 Hz
+        return [
+            RouteSpec(
+                self.town,
+                self.seed * SEED_STRIDE * 100 + round_ * SEED_STRIDE + k,
+                self.weathers[k % len(self.weathers)],
+                distance,
+                self.speed_mps,
+            )
+            for k in range(count)
+        ]
+
+
+@dataclass
+class RoundRecord:
+    round: int
+    dataset: str
+    frames: int  # states recorded this round
+    train_frames: int  # the aggregate control trained on
+    val_loss: float
+    drive: dict[str, Any] = field(default_factory=dict)  # this round's control, driven next
+
+
+def drive_and_record(
+    policy: PipelinePolicy,
+    routes: list[RouteSpec],
+    out: Path | None,
+    camera,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[int, DriveMetrics]:
+    """Drive `routes` with `policy`; with `out`, every visited state goes there with the
+    expert's steer as its label. Returns the frames recorded and the summed metrics."""
+    town = load_town(routes[0].town)
+    total = DriveMetrics()
+    frames = 0
+    writer = (
+        DatasetWriter(out, camera, source="slr train --dagger", paint=town.paint.profile)
+        if out is not None
+        else None
+    )
+    try:
+        for episode, route in enumerate(routes):
+
+            def record(frame, steer, state, episode: int = episode) -> None:
+                nonlocal frames
+                if writer is not None:
+                    frame.steer_applied = state.steer_applied  # what drove: the policy
+                    writer.append_frame(frame, episode, "train")
+                frames += 1
+                if progress is not None:
+                    progress(frames)
+
+            total.merge(drive_route(policy, route, record, town=town).metrics)
+    finally:
+        if writer is not None:
+            writer.close()
+    return frames, total
+
+
+def dagger(
+    data: Path,
+    perception: Checkpoint,
+    out: Path,
+    config: DaggerConfig,
+    train_config: TrainConfig,
+    initial: Checkpoint | None = None,
+    on_event: Callable[[str, dict[str, Any]], None] | None = None,
+) -> tuple[Checkpoint, list[RoundRecord]]:
+    """`config.rounds` DAgger rounds for the control module on `perception`'s latents; the
+    aggregated drives lie in `<out>.dagger/`. `initial` is round 0's control (default: trained
+    here on `data`). Returns the kept checkpoint, saved at `out`, and every round's record."""
+    remapping = perception.remapping
+    work = out.with_name(out.stem + ".dagger")
+    if work.exists():
+        shutil.rmtree(work)
+    models = work / "models"
+    models.mkdir(parents=True)
+    shutil.copy(perception.path, models / f"perception--{remapping.name}.safetensors")
+    store = ModelStore(models)
+    emit = on_event or (lambda _kind, _info: None)
+    with Dataset(data) as ds:
+        camera = ds.camera
+
+    def fit(round_: int, aggregate: list[Path]) -> tuple[Checkpoint, History]:
+        emit("train", {"round": round_, "datasets": len(aggregate) + 1})
+        return train(
+            "control",
+            data,
+            work / f"control-round{round_}.safetensors",
+            train_config,
+            remapping,
+            perception,
+            more_train=aggregate,
+        )
+
+    if initial is None:
+        current, history = fit(0, [])
+        val_loss = history.val_loss[history.best_epoch]
+    else:
+        current, val_loss = initial, float(initial.metrics.get("val_loss", float("nan")))
+    records = [RoundRecord(0, str(data), 0, current.provenance["split_frames"]["train"], val_loss)]
+    aggregate: list[Path] = []
+    for round_ in range(1, config.rounds + 2):  # the last drive only measures
+        shutil.copy(current.path, models / f"control--{remapping.name}.safetensors")
+        policy = PipelinePolicy(store, remapping.name)
+        recording = round_ <= config.rounds
+        dataset = work / f"round{round_}.h5" if recording else None
+        emit("drive", {"round": round_, "recording": recording})
+        frames, metrics = drive_and_record(policy, config.routes(round_), dataset, camera)
+        records[-1].drive = metrics.summary()
+        emit("driven", {"round": round_ - 1, "drive": records[-1].drive})
+        if not recording:
+            break
+        aggregate.append(dataset)
+        current, history = fit(round_, aggregate)
+        records.append(
+            RoundRecord(
+                round_,
+                str(dataset),
+                frames,
+                current.provenance["split_frames"]["train"],
+                history.val_loss[history.best_epoch],
+            )
+        )
+    best = min(records, key=lambda r: (departures_per_km(r.drive), -r.drive["time_in_lane"]))
+    kept = initial if best.round == 0 and initial is not None else None
+    if kept is None:
+        kept = load_checkpoint(work / f"control-round{best.round}.safetensors")
+    dagger_record = {
+        "config": asdict(config),
+        "kept_round": best.round,
+        "rounds": [asdict(r) for r in records],
+    }
+    path = save_checkpoint(
+        out,
+        "control",
+        kept.model,
+        remapping,
+        kept.provenance | {"dagger": dagger_record},
+        kept.metrics,
+    )
+    return load_checkpoint(path), records
+
+
+def departures_per_km(drive: dict[str, Any]) -> float:
+    return drive["lane_departures"] / max(drive["distance_km"], 1e-9)
