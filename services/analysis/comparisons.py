@@ -59,7 +59,7 @@ def comparison_jobs(request: ComparisonRequest, table: RemappingTable, data: Pat
             control = TrainJob(
                 "control",
                 data,
-                TrainConfig(epochs=preset.control_epochs, seed=seed, patience=5),
+                TrainConfig(epochs=preset.control_epochs, seed=seed, patience=5, commands=True),
                 labels,
                 perception=perception,
             )

@@ -3,6 +3,10 @@ the training town closed loop, every state it visits is recorded with the expert
 that state as its label, the drives are aggregated with the collector's dataset, and control
 is retrained on all of it; then again, with the new control driving.
 
+While it records, the expert takes the wheel past 1 m from the lane centre until the car is back
+within 0.2 m (as in HG-DAgger): the states recorded are the recoveries a lane keeper needs, not
+the verge and the fields beyond it, and every one of them is labelled by the expert.
+
 Each round's drives are an HDF5 dataset of their own (train split only) beside the
 checkpoint; validation stays the collector's. The drives of round r+1 measure round r's
 control on the training town, so the checkpoint kept is the round that drove best there (fewest
@@ -17,8 +21,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.closed_loop import PipelinePolicy, RouteSpec, drive_route
+from services.closed_loop import PipelinePolicy, Policy, RouteSpec, drive_route
 from services.core.datasets import Dataset, DatasetWriter
+from services.core.schemas import Camera, DriveState, Frame
 from services.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from services.models.store import ModelStore
 from services.models.train import History, TrainConfig, train
@@ -39,10 +44,16 @@ class DaggerConfig:
     weathers: tuple[int, ...] = TRAIN_WEATHERS
     seed: int = 0
     speed_mps: float = 6.0
+    # past this lateral deviation the expert steers until the car is back within `return_m`:
+    # the states recorded stay the ones a lane keeper must recover from, not the verge
+    takeover_m: float = 1.0
+    return_m: float = 0.2
 
     def __post_init__(self) -> None:
         if self.rounds < 1 or self.frames_per_round < 1 or self.episode_frames < 1:
             raise ValueError("rounds, frames per round and episode frames must be >= 1")
+        if not 0 < self.return_m < self.takeover_m:
+            raise ValueError("return_m must be above 0 and below takeover_m")
 
     def routes(self, round_: int) -> list[RouteSpec]:
         """The drives of one round: episodes of `episode_frames` ticks, weathers in turn."""
@@ -70,15 +81,39 @@ class RoundRecord:
     drive: dict[str, Any] = field(default_factory=dict)  # this round's control, driven next
 
 
+class ExpertTakeover:
+    """`policy` drives; past `takeover_m` from the lane centre the expert steers (None) until
+    the car is back within `return_m`. Every tick is still recorded with the expert's label."""
+
+    def __init__(self, policy: Policy, takeover_m: float, return_m: float):
+        self.policy, self.takeover_m, self.return_m = policy, takeover_m, return_m
+        self.name, self.renders = policy.name, policy.renders
+        self.expert_steers = False
+        self.takeovers = 0
+
+    def steer(self, frame: Frame | None) -> float | None:
+        steer = self.policy.steer(frame)
+        return None if self.expert_steers else steer
+
+    def saw(self, state: DriveState) -> None:
+        deviation = abs(state.lateral_deviation_m)
+        if not self.expert_steers and deviation > self.takeover_m:
+            self.expert_steers = True
+            self.takeovers += 1
+        elif self.expert_steers and deviation < self.return_m:
+            self.expert_steers = False
+
+
 def drive_and_record(
-    policy: PipelinePolicy,
+    policy: Policy,
     routes: list[RouteSpec],
     out: Path | None,
-    camera,
+    camera: Camera,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[int, DriveMetrics]:
     """Drive `routes` with `policy`; with `out`, every visited state goes there with the
-    expert's steer as its label. Returns the frames recorded and the summed metrics."""
+    expert's steer as its label. Returns the frames recorded and the summed metrics (an
+    ExpertTakeover policy's takeovers counted as expert takeovers)."""
     town = load_town(routes[0].town)
     total = DriveMetrics()
     frames = 0
@@ -92,6 +127,8 @@ def drive_and_record(
 
             def record(frame, steer, state, episode: int = episode) -> None:
                 nonlocal frames
+                if isinstance(policy, ExpertTakeover):
+                    policy.saw(state)
                 if writer is not None:
                     frame.steer_applied = state.steer_applied  # what drove: the policy
                     writer.append_frame(frame, episode, "train")
@@ -103,6 +140,8 @@ def drive_and_record(
     finally:
         if writer is not None:
             writer.close()
+    if isinstance(policy, ExpertTakeover):
+        total.expert_takeovers += policy.takeovers
     return frames, total
 
 
@@ -151,8 +190,10 @@ def dagger(
     aggregate: list[Path] = []
     for round_ in range(1, config.rounds + 2):  # the last drive only measures
         shutil.copy(current.path, models / f"control--{remapping.name}.safetensors")
-        policy = PipelinePolicy(store, remapping.name)
         recording = round_ <= config.rounds
+        policy: Policy = PipelinePolicy(store, remapping.name)
+        if recording:
+            policy = ExpertTakeover(policy, config.takeover_m, config.return_m)
         dataset = work / f"round{round_}.h5" if recording else None
         emit("drive", {"round": round_, "recording": recording})
         frames, metrics = drive_and_record(policy, config.routes(round_), dataset, camera)

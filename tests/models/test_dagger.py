@@ -4,7 +4,7 @@ import pytest
 from services.closed_loop import RouteSpec, drive_route
 from services.core.datasets import Dataset
 from services.models.checkpoint import load_checkpoint
-from services.models.dagger import DaggerConfig, dagger, drive_and_record
+from services.models.dagger import DaggerConfig, ExpertTakeover, dagger, drive_and_record
 from services.models.train import TrainConfig, train
 from services.simulator.town import load_town
 
@@ -87,3 +87,18 @@ def test_dagger_round_routes_differ_by_round_and_repeat_by_seed():
     assert first[0].distance_m == pytest.approx(180.0)  # 300 ticks at 6 m/s, 10 Hz
     with pytest.raises(ValueError, match="rounds"):
         DaggerConfig(rounds=0)
+
+
+def test_the_expert_takes_the_wheel_far_from_the_centre_and_hands_it_back(tmp_path, tiny_dataset):
+    takeover = ExpertTakeover(ConstantPolicy(), takeover_m=1.0, return_m=0.2)
+    with Dataset(tiny_dataset) as ds:
+        camera = ds.camera
+    route = RouteSpec("Town02", 5, 1, 60.0)
+    frames, metrics = drive_and_record(takeover, [route], tmp_path / "t.h5", camera)
+    with Dataset(tmp_path / "t.h5") as ds:
+        applied = ds.column("steer_applied")
+    assert takeover.takeovers >= 1 and metrics.expert_takeovers == takeover.takeovers
+    assert (applied == np.float32(0.3)).any() and (applied != np.float32(0.3)).any()
+    assert metrics.offroad_events == 0 and metrics.resets == 0  # never let onto the verge
+    with pytest.raises(ValueError, match="return_m"):
+        DaggerConfig(rounds=1, takeover_m=0.5, return_m=0.5)
