@@ -15,8 +15,7 @@ class ControlConfig:
     hidden: int = 64
     layers: int = 2
     dropout: float = 0.1
-    # one output branch per CoRL2017 command, the command choosing (0: one output, no command)
-    commands: int = 0
+    commands: int = 0  # the CoRL2017 command one-hot beside the latent (0: no command)
 
 
 class ControlNet(nn.Module):
@@ -33,17 +32,13 @@ class ControlNet(nn.Module):
 
     def forward(self, latent: torch.Tensor, branch: torch.Tensor | None = None) -> torch.Tensor:
         """(N, D) -> (N,) steer; `branch` (N,) int64 is each row's command (0..commands-1)."""
-        if self.config.commands:
-            if branch is None:
-                raise ValueError("this model is conditioned on the command: give each row's")
-            latent = torch.cat([latent, F.one_hot(branch, self.config.commands).float()], 1)
-        return self.net(latent).squeeze(1)
+        return self.net(with_command(latent, branch, self.config.commands)).squeeze(1)
 
 
-def select_branch(outputs: torch.Tensor, branch: torch.Tensor | None) -> torch.Tensor:
-    """(N, B) outputs -> (N,): the branch of each row (B = 1 needs no branch)."""
-    if outputs.shape[1] == 1:
-        return outputs.squeeze(1)
+def with_command(x: torch.Tensor, branch: torch.Tensor | None, commands: int) -> torch.Tensor:
+    """(N, F) features and each row's command one-hot beside them (commands = 0: as they are)."""
+    if not commands:
+        return x
     if branch is None:
-        raise ValueError("this model is conditioned on the command: give each row's branch")
-    return outputs.gather(1, branch[:, None]).squeeze(1)
+        raise ValueError("this model is conditioned on the command: give each row's command")
+    return torch.cat([x, F.one_hot(branch, commands).to(x.dtype)], 1)

@@ -4,8 +4,7 @@ Layers are numbered as in the figure, so layer 7 (the third convolution, Grad-CA
 `model.layer(7)`: conv F1 (1), relu (2), pool (3), conv F2 (4), relu (5), pool (6), conv F3 (7),
 relu (8), pool (9), fully connected F4 (10), relu (11), fully connected 1 (12). Convolutions have
 kernel 5, stride 1 and no padding; pools kernel 2, stride 2. Conditioned on the CoRL2017 command
-(`commands=4`), layer 12 has one output per command and the command picks one (a branch each,
-as in conditional imitation learning).
+(`commands=4`), layer 10 also reads the command one-hot beside the features (as control does).
 """
 
 from __future__ import annotations
@@ -15,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from services.models.control import select_branch
+from services.models.control import with_command
 
 
 @dataclass(frozen=True)
@@ -58,21 +57,27 @@ class SteeringCNN(nn.Module):
             "1": nn.Conv2d(config.in_channels, config.f1, 5), "2": nn.ReLU(), "3": nn.MaxPool2d(2),
             "4": nn.Conv2d(config.f1, config.f2, 5), "5": nn.ReLU(), "6": nn.MaxPool2d(2),
             "7": nn.Conv2d(config.f2, config.f3, 5), "8": nn.ReLU(), "9": nn.MaxPool2d(2),
-            "10": nn.Linear(c * h * w, config.f4), "11": nn.ReLU(),
-            "12": nn.Linear(config.f4, max(1, config.commands)),
+            "10": nn.Linear(c * h * w + config.commands, config.f4), "11": nn.ReLU(),
+            "12": nn.Linear(config.f4, 1),
         })  # fmt: skip
 
     def layer(self, number: int) -> nn.Module:
         return self.layers[str(number)]
 
     def forward(self, x: torch.Tensor, branch: torch.Tensor | None = None) -> torch.Tensor:
-        """(N, C, H, W) float -> (N,) steer; `branch` (N,) picks each row's command branch."""
-        return select_branch(self.run(x), branch)
+        """(N, C, H, W) float -> (N,) steer; `branch` (N,) int64 is each row's command."""
+        return self.run(x, branch=branch).squeeze(1)
 
-    def run(self, x: torch.Tensor, first: int = 1, last: int = 12) -> torch.Tensor:
+    def run(
+        self,
+        x: torch.Tensor,
+        first: int = 1,
+        last: int = 12,
+        branch: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Layers `first` to `last` on `x` (the output of layer `first - 1`)."""
         for number in range(first, last + 1):
             if number == 10:
-                x = x.flatten(1)
+                x = with_command(x.flatten(1), branch, self.config.commands)
             x = self.layers[str(number)](x)
         return x

@@ -68,9 +68,12 @@ def test_a_command_conditioned_model_steers_by_its_command():
     with pytest.raises(ValueError, match="conditioned on the command"):
         control(latent)
     cnn = SteeringCNN(SteeringCNNConfig.semantic(13, commands=4)).eval()
-    x = torch.rand(2, 13, 88, 200)
-    outputs = cnn.run(x)
-    assert outputs.shape == (2, 4)
-    picked = cnn(x, torch.tensor([3, 1]))
-    assert torch.allclose(picked, outputs[[0, 1], [3, 1]])
-    assert SteeringCNN(SteeringCNNConfig.semantic(13))(x).shape == (2,)  # Fig. 2 as it is
+    x = torch.rand(1, 13, 88, 200).repeat(4, 1, 1, 1)
+    assert len(set(cnn(x, branch).tolist())) == 4
+    assert (
+        cnn.layer(10).in_features
+        == SteeringCNN(cnn.config.__class__.semantic(13)).layer(10).in_features + 4
+    )
+    with pytest.raises(ValueError, match="conditioned on the command"):
+        cnn(x)
+    assert SteeringCNN(SteeringCNNConfig.semantic(13))(x).shape == (4,)  # Fig. 2 as it is
