@@ -268,7 +268,7 @@ class Dataset:
                 f"{self.path} is not an slr dataset (format attribute "
                 f"{f.attrs.get('format')!r}, expected {FORMAT!r})"
             )
-        missing = [k for k in ("rgb", *SCALARS, "town") if k not in f]
+        missing = [k for k in ("rgb", *SCALARS, "town") if k not in f and k not in SCALAR_DEFAULTS]
         if missing:
             raise DatasetError(f"{self.path}: missing datasets {', '.join(missing)}")
         try:
