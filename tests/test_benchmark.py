@@ -109,3 +109,16 @@ def test_bad_policies_and_missing_models_are_refused_before_driving(tmp_path, mo
     for bad in (dict(routes=0), dict(distance_m=-1.0), dict(weathers=()), dict(weathers=(99,))):
         with pytest.raises(ValueError):
             BenchmarkSpec(**bad)
+
+
+def test_slr_benchmark_writes_its_report(tmp_path):
+    from tests.conftest import slr_in_process
+
+    out = tmp_path / "bench"
+    run = slr_in_process(
+        "benchmark", "--policy", "expert", "--routes", "1", "--distance", "30", "--out", str(out)
+    )
+    assert run.exit_code == 0, run.stderr
+    assert "| expert | 1 | 100.0% |" in run.stdout
+    for name in ("benchmark.json", "benchmark.md", "benchmark.png"):
+        assert (out / name).stat().st_size > 0
