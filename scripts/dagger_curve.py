@@ -3,6 +3,9 @@ round checkpoints `slr train control --dagger` leaves in `<out>.dagger/` (docs/r
 
     .venv/bin/python scripts/dagger_curve.py --perception P.safetensors \
         --rounds DIR/control-round*.safetensors --routes 10 --out curve
+    .venv/bin/python scripts/dagger_curve.py provenance OUT.png CONTROL.safetensors ...
+
+The second draws the Town01 drives each round's provenance records, driving nothing.
 """
 
 from __future__ import annotations
@@ -58,15 +61,20 @@ def main() -> None:
     (args.out / f"curve-{table}.json").write_text(json.dumps(rows, indent=1) + "\n")
 
 
-def figure(curves: dict[str, list[dict]], path: Path) -> None:
+def figure(
+    curves: dict[str, list[dict]],
+    path: Path,
+    shown: tuple[str, ...] = SHOWN,
+    title: str = "DAgger rounds on the Town02 benchmark (test weathers 4, 14)",
+) -> None:
     """One panel per score, a line per remapping, against the frames control trained on."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(SHOWN), figsize=(14, 3.4))
-    for ax, key in zip(axes, SHOWN, strict=True):
+    fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 3.4))
+    for ax, key in zip(axes, shown, strict=True):
         for name, rows in curves.items():
             ax.plot([r["train_frames"] for r in rows], [r[key] for r in rows], "o-", label=name)
             for r in rows:
@@ -75,20 +83,40 @@ def figure(curves: dict[str, list[dict]], path: Path) -> None:
         ax.set_xlabel("frames control trained on (round)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize="small")
-    fig.suptitle("DAgger rounds on the Town02 benchmark (test weathers 4, 14)")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
+def provenance_rows(path: Path) -> list[dict]:
+    """The rounds a DAgger-trained control's provenance records, each driven on Town01."""
+    rows = []
+    for r in load_checkpoint(path).provenance["dagger"]["rounds"]:
+        drive = r["drive"]
+        rows.append(
+            {
+                "round": r["round"],
+                "train_frames": r["train_frames"],
+                "val_mse": r["val_loss"],
+                "time_in_lane": drive["time_in_lane"],
+                "rms_lateral_m": drive["rms_lateral_m"],
+                "departures_per_km": drive["lane_departures"] / drive["distance_km"],
+            }
+        )
+    return rows
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 2 and sys.argv[1] == "figure":  # figure OUT.png curve-a.json ...
-        figure(
-            {
-                Path(p).stem.removeprefix("curve-"): json.loads(Path(p).read_text())
-                for p in sys.argv[3:]
-            },
-            Path(sys.argv[2]),
-        )
+        curves = {
+            Path(p).stem.removeprefix("curve-"): json.loads(Path(p).read_text())
+            for p in sys.argv[3:]
+        }
+        figure(curves, Path(sys.argv[2]))
+    elif len(sys.argv) > 2 and sys.argv[1] == "provenance":  # provenance OUT.png CONTROL ...
+        curves = {load_checkpoint(p).remapping.name: provenance_rows(Path(p)) for p in sys.argv[3:]}
+        title = "DAgger rounds, each driven 0.9 km on Town01 (training weathers)"
+        figure(curves, Path(sys.argv[2]), ("val_mse", *SHOWN[1:]), title)
     else:
         main()

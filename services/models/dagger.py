@@ -3,14 +3,15 @@ the training town closed loop, every state it visits is recorded with the expert
 that state as its label, the drives are aggregated with the collector's dataset, and control
 is retrained on all of it; then again, with the new control driving.
 
-While it records, the expert takes the wheel past 1 m from the lane centre until the car is back
-within 0.2 m (as in HG-DAgger): the states recorded are the recoveries a lane keeper needs, not
-the verge and the fields beyond it, and every one of them is labelled by the expert.
+While the pipeline drives, the expert takes the wheel past 1 m from the lane centre until the
+car is back within 0.2 m (as in HG-DAgger): the states recorded are the recoveries a lane keeper
+needs, not the verge and the fields beyond it, and every one of them is labelled by the expert.
 
 Each round's drives are an HDF5 dataset of their own (train split only) beside the
 checkpoint; validation stays the collector's. The drives of round r+1 measure round r's
 control on the training town, so the checkpoint kept is the round that drove best there (fewest
-departures per km, then most time in lane), with one last validation drive for the final round.
+departures per km, then most time in lane), with one last drive for the final round; every
+round's drive has the expert take over alike, so the rounds compare.
 Perception stays as trained: DAgger's labels are steering labels."""
 
 from __future__ import annotations
@@ -191,9 +192,10 @@ def dagger(
     for round_ in range(1, config.rounds + 2):  # the last drive only measures
         shutil.copy(current.path, models / f"control--{remapping.name}.safetensors")
         recording = round_ <= config.rounds
-        policy: Policy = PipelinePolicy(store, remapping.name)
-        if recording:
-            policy = ExpertTakeover(policy, config.takeover_m, config.return_m)
+        # every round's control drives alike (the expert taking over), so their drives compare
+        policy = ExpertTakeover(
+            PipelinePolicy(store, remapping.name), config.takeover_m, config.return_m
+        )
         dataset = work / f"round{round_}.h5" if recording else None
         emit("drive", {"round": round_, "recording": recording})
         frames, metrics = drive_and_record(policy, config.routes(round_), dataset, camera)
