@@ -307,13 +307,14 @@ def figure(result: BenchmarkResult, path: Path) -> None:
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(np.arange(len(names)), names)
     axes[0].invert_yaxis()
-    axes[1].legend(loc="lower right", fontsize="small")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(scopes), fontsize="small")
     spec = result.spec
     fig.suptitle(
         f"{spec.routes} routes x {spec.distance_m:g} m on {spec.town}, "
         f"weathers {', '.join(map(str, spec.weathers))}"
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
