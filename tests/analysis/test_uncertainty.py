@@ -17,6 +17,7 @@ from services.analysis.stats import (
 from services.analysis.studies import removal_study, run_study
 from services.core.datasets import DatasetError, require_split
 from services.core.labels import CARLA_LABELS, IDENTITY
+from services.core.schemas import LANE_FOLLOW
 from services.models.checkpoint import Checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import Split
@@ -94,6 +95,7 @@ def test_the_same_models_give_the_same_rankings():
         rgb=np.zeros((24, 88, 200, 3), np.uint8),
         semantic=rng.integers(0, len(CARLA_LABELS), size=(24, 88, 200)).astype(np.uint8),
         steer=rng.normal(0, 0.2, 24).astype(np.float32),
+        command=np.full(24, LANE_FOLLOW, np.int8),
     )
     models = seeded_models(2)
     first = removal_study(models, frames, None)
