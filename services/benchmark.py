@@ -98,7 +98,9 @@ def check_policies(names: Sequence[str], stores: Sequence[ModelStore]) -> None:
 
 
 def route_result(route: RouteSpec, metrics: DriveMetrics) -> dict[str, Any]:
-    return {**asdict(route), **metrics.summary()}
+    """The route, its summary, and the counts behind it (what pools over routes)."""
+    counts = {k: v.item() if isinstance(v, np.generic) else v for k, v in asdict(metrics).items()}
+    return {**asdict(route), **metrics.summary(), "counts": counts}
 
 
 def drive_chunk(name: str, roots: list[str], routes: list[RouteSpec]) -> list[dict[str, Any]]:
@@ -116,7 +118,7 @@ def pooled(results: list[dict[str, Any]]) -> dict[str, Any]:
     """The scores of a set of routes: success over routes, the rest pooled over ticks."""
     metrics = DriveMetrics()
     for r in results:
-        metrics.merge(metrics_of(r))
+        metrics.merge(DriveMetrics(**r["counts"]))
     summary = metrics.summary()
     return {
         "routes": len(results),
@@ -126,20 +128,6 @@ def pooled(results: list[dict[str, Any]]) -> dict[str, Any]:
         "lane_departures": summary["lane_departures"],
         "offroad_events": summary["offroad_events"],
     }
-
-
-def metrics_of(result: dict[str, Any]) -> DriveMetrics:
-    """A route's counts back from its summary (sums are what pool)."""
-    n = result["samples"]
-    return DriveMetrics(
-        distance_m=result["distance_km"] * 1000.0,
-        lane_departures=result["lane_departures"],
-        offroad_events=result["offroad_events"],
-        samples=n,
-        in_lane_samples=round(result["time_in_lane"] * n),
-        abs_deviation_sum=result["mean_abs_lateral_m"] * n,
-        sq_deviation_sum=result["rms_lateral_m"] ** 2 * n,
-    )
 
 
 def scores(results: list[dict[str, Any]], weathers: Sequence[int]) -> dict[str, Any]:

@@ -47,7 +47,8 @@ class SemanticPolicy:
     renders = True
 
     def __init__(self, checkpoint: Checkpoint):
-        self.checkpoint = checkpoint.model.eval() and checkpoint
+        checkpoint.model.eval()
+        self.checkpoint = checkpoint
         self.name = f"steering-semantic:{checkpoint.remapping.name}"
 
     @torch.no_grad()
