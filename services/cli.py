@@ -571,7 +571,7 @@ def train_command(
         bool | None,
         typer.Option(
             "--commands/--no-commands",
-            help="steer with a branch per CoRL2017 command (default: on for control only)",
+            help="steer with the CoRL2017 command as an input (default: on for control only)",
         ),
     ] = None,
     dagger: Annotated[

@@ -26,7 +26,7 @@ class SteeringCNNConfig:
     f4: int
     height: int = 88
     width: int = 200
-    commands: int = 0  # output branches, one per CoRL2017 command (0: one output)
+    commands: int = 0  # the CoRL2017 command one-hot beside layer 10's input (0: no command)
 
     @classmethod
     def rgb(cls, height: int = 88, width: int = 200, commands: int = 0) -> SteeringCNNConfig:

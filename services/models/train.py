@@ -41,7 +41,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     max_train: int | None = None  # cap on training frames (smoke runs)
-    commands: bool = False  # steering conditioned on the CoRL2017 command, a branch each
+    commands: bool = False  # steering conditioned on the CoRL2017 command (its one-hot)
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
