@@ -3,7 +3,7 @@ collector's frames, or DAgger rounds on top of a smaller collector set (docs/res
 
     .venv/bin/python scripts/learning_curves.py run --data BIG.h5 --perception P.safetensors \
         --sizes 2400 4800 9600 --dagger-from 2400 --rounds 3 --seeds 1 2 3 --routes 5 --out DIR
-    .venv/bin/python scripts/learning_curves.py figure OUT.png DIR/curves.json
+    .venv/bin/python scripts/learning_curves.py figure OUT.png paper=DIR/curves.json ...
     .venv/bin/python scripts/learning_curves.py provenance OUT.png CONTROL.safetensors ...
 
 `run` trains control on the first N training frames of `--data` for every size and seed, runs
@@ -32,7 +32,7 @@ from services.models.dagger import DaggerConfig, dagger  # noqa: E402
 from services.models.train import TrainConfig, train  # noqa: E402
 
 SHOWN = ("success_rate", "time_in_lane", "rms_lateral_m", "departures_per_km")
-# issue 18's goal: 90% route success, 99% in lane, 2 km per departure
+# the lane-keeping goal (docs/results.md): 90% route success, 99% in lane, 2 km per departure
 GOALS = {"success_rate": 0.9, "time_in_lane": 0.99, "departures_per_km": 0.5}
 CONTROL = {"epochs": 30, "patience": 5, "commands": True}  # as scripts/train_shipped_models.sh
 
@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> None:
         rounds = out.with_suffix(".dagger")
         for round_ in range(args.rounds + 1):
             control = load_checkpoint(rounds / f"control-round{round_}.safetensors")
+            # round 0 is the collector point of its size, when that was trained with the seed
             same = [r for r in rows if r["seed"] == seed and r["train_frames"] == args.dagger_from]
             if (
                 round_ == 0
@@ -104,7 +105,7 @@ def run(args: argparse.Namespace) -> None:
                 and same_weights(control, work / f"collector-{args.dagger_from}")
             ):
                 row = {k: v for k, v in same[0].items() if k not in ("seed", "curve", "round")}
-            else:  # round 0 is the collector point of the same size when that one was trained
+            else:
                 row = benchmark_row(
                     perception, control, work / f"bench-round{round_}", spec, args.workers
                 )
@@ -117,20 +118,47 @@ def same_weights(control: Checkpoint, other: Path) -> bool:
 
 
 def curve_points(rows: list[dict[str, Any]], curve: str) -> list[dict[str, Any]]:
-    """Mean and std over seeds of every score, a point per number of training frames."""
+    """Mean and std over seeds of every score, a point per collector size or DAgger round
+    (whose aggregates differ by a few frames between seeds)."""
+    mine = [r for r in rows if r["curve"] == curve]
+    point_of = (lambda r: r["round"]) if curve == "dagger" else (lambda r: r["train_frames"])
     points = []
-    for frames in sorted({r["train_frames"] for r in rows if r["curve"] == curve}):
-        same = [r for r in rows if r["curve"] == curve and r["train_frames"] == frames]
+    for key_value in sorted({point_of(r) for r in mine}):
+        same = [r for r in mine if point_of(r) == key_value]
         point: dict[str, Any] = {
-            "train_frames": frames,
+            "train_frames": round(float(np.mean([r["train_frames"] for r in same]))),
             "round": same[0]["round"],
             "seeds": len(same),
         }
-        for key in (*SHOWN, "val_mse"):
+        for r in same:
+            r["offroad_per_km"] = r["offroad_events"] / r["distance_km"]
+        for key in (*SHOWN, "offroad_per_km", "val_mse"):
             values = [r[key] for r in same]
             point[key], point[f"{key}_std"] = float(np.mean(values)), float(np.std(values))
         points.append(point)
     return points
+
+
+def markdown(curves: dict[str, list[dict]]) -> str:
+    """The curves as a table, mean +- std over seeds."""
+    lines = [
+        "| curve | frames control trained on | seeds | route success | time in lane "
+        "| departures per km | off-road per km | RMS lateral m | validation MSE |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, points in curves.items():
+        for p in points:
+            label = f"{name}, round {p['round']}" if "DAgger" in name else name
+            lines.append(
+                f"| {label} | {p['train_frames']:,} | {p['seeds']} "
+                f"| {p['success_rate']:.0%} ± {p['success_rate_std']:.0%} "
+                f"| {p['time_in_lane']:.1%} ± {p['time_in_lane_std']:.1%} "
+                f"| {p['departures_per_km']:.1f} ± {p['departures_per_km_std']:.1f} "
+                f"| {p['offroad_per_km']:.1f} ± {p['offroad_per_km_std']:.1f} "
+                f"| {p['rms_lateral_m']:.2f} ± {p['rms_lateral_m_std']:.2f} "
+                f"| {p['val_mse']:.2e} |"
+            )
+    return "\n".join(lines)
 
 
 def figure(
@@ -138,6 +166,7 @@ def figure(
     path: Path,
     shown: tuple[str, ...] = SHOWN,
     title: str = "Town02 benchmark (test weathers 4, 14) against the frames control trained on",
+    goals: dict[str, float] = GOALS,
 ) -> None:
     """One panel per score, a line per curve (mean with a band of one std where seeds vary),
     against the frames control trained on; DAgger points are labelled with their round."""
@@ -147,19 +176,22 @@ def figure(
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 3.4))
+    tables = list(dict.fromkeys(name.partition(":")[0] for name in curves))
     for ax, key in zip(axes, shown, strict=True):
         for name, points in curves.items():
             x = np.array([p["train_frames"] for p in points])
             y = np.array([p[key] for p in points])
-            ax.plot(x, y, "o-", label=name)
+            colour = f"C{tables.index(name.partition(':')[0])}"  # one colour per remapping
+            style = "o--" if "DAgger" in name else "o-"
+            ax.plot(x, y, style, color=colour, label=name)
             std = np.array([p.get(f"{key}_std", 0.0) for p in points])
             if std.any():
-                ax.fill_between(x, y - std, y + std, alpha=0.2)
+                ax.fill_between(x, y - std, y + std, color=colour, alpha=0.15)
             for p in points:
                 if p["round"]:
                     ax.annotate(f"r{p['round']}", (p["train_frames"], p[key]), fontsize=7)
-        if key in GOALS:
-            ax.axhline(GOALS[key], color="grey", linestyle="--", linewidth=1, label="goal")
+        if key in goals:
+            ax.axhline(goals[key], color="grey", linestyle="--", linewidth=1, label="goal")
         ax.set_title(key.replace("_", " "))
         ax.set_xlabel("frames control trained on")
         ax.grid(alpha=0.3)
@@ -201,9 +233,9 @@ def main() -> None:
     measure.add_argument("--routes", type=int, default=5, help="routes per test weather")
     measure.add_argument("--workers", type=int, default=2)
     measure.add_argument("--out", type=Path, default=Path("learning_curves"))
-    draw = modes.add_parser("figure", help="draw a run's curves.json")
+    draw = modes.add_parser("figure", help="draw runs' curves.json, one per remapping")
     draw.add_argument("png", type=Path)
-    draw.add_argument("curves", type=Path)
+    draw.add_argument("curves", nargs="+", help="TABLE=DIR/curves.json")
     record = modes.add_parser("provenance", help="draw DAgger checkpoints' Town01 drives")
     record.add_argument("png", type=Path)
     record.add_argument("checkpoints", type=Path, nargs="+")
@@ -211,16 +243,18 @@ def main() -> None:
     if args.mode == "run":
         run(args)
     elif args.mode == "figure":
-        rows = json.loads(args.curves.read_text())
-        curves = {
-            "collector frames": curve_points(rows, "collector"),
-            "DAgger rounds": curve_points(rows, "dagger"),
-        }
+        curves = {}
+        for item in args.curves:
+            table, _, path = item.rpartition("=")
+            rows = json.loads(Path(path).read_text())
+            curves[f"{table}: collector frames"] = curve_points(rows, "collector")
+            curves[f"{table}: DAgger rounds"] = curve_points(rows, "dagger")
         figure(curves, args.png)
+        print(markdown(curves))
     else:
         curves = {load_checkpoint(p).remapping.name: provenance_points(p) for p in args.checkpoints}
         title = "DAgger rounds, each driven 0.9 km on Town01 (training weathers)"
-        figure(curves, args.png, ("val_mse", *SHOWN[1:]), title)
+        figure(curves, args.png, ("val_mse", *SHOWN[1:]), title, goals={})  # goals are Town02's
 
 
 if __name__ == "__main__":
