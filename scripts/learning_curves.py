@@ -130,13 +130,17 @@ def curve_points(rows: list[dict[str, Any]], curve: str) -> list[dict[str, Any]]
             "round": same[0]["round"],
             "seeds": len(same),
         }
-        for r in same:
-            r["offroad_per_km"] = r["offroad_events"] / r["distance_km"]
         for key in (*SHOWN, "offroad_per_km", "val_mse"):
-            values = [r[key] for r in same]
+            values = [score(r, key) for r in same]
             point[key], point[f"{key}_std"] = float(np.mean(values)), float(np.std(values))
         points.append(point)
     return points
+
+
+def score(row: dict[str, Any], key: str) -> float:
+    if key == "offroad_per_km":
+        return row["offroad_events"] / row["distance_km"]
+    return row[key]
 
 
 def markdown(curves: dict[str, list[dict]]) -> str:
