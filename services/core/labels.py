@@ -6,6 +6,8 @@ Python converter and the paper (docs/design.md section 1.3).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -200,6 +202,26 @@ class RemappingTable:
     @property
     def is_identity(self) -> bool:
         return all(s == t for s, t in self.mapping)
+
+    def merged(self, source: str, into: str) -> RemappingTable:
+        """This table with target class `source` folded into target class `into`, named by
+        its mapping: the same merge reached two ways is one table (and one set of cached
+        models)."""
+        targets = self.target_labels
+        for name in (source, into):
+            if name not in targets:
+                raise RemappingError(
+                    f"{name!r} is not a class of table {self.name!r}; its classes: "
+                    f"{', '.join(targets.names)}",
+                    label=name,
+                )
+        if source == into:
+            raise RemappingError(f"cannot merge {source!r} into itself", label=source)
+        mapping = {s: (into if t == source else t) for s, t in self.mapping}
+        key = json.dumps(mapping, sort_keys=True).encode()
+        return RemappingTable.from_mapping(
+            f"merged-{hashlib.blake2b(key, digest_size=6).hexdigest()}", mapping
+        )
 
 
 IDENTITY = RemappingTable.from_mapping("identity", {n: n for n in CARLA_LABELS.names})

@@ -75,6 +75,24 @@ class TrainJob:
 
 
 @dataclass(frozen=True)
+class TrainingCost:
+    """What training a request's models costs before it starts: models to train, models the
+    cache already has, and the training time measured ahead (`services.models.train.
+    training_rate`); models that read a perception model's latents train in seconds and are
+    counted, not timed."""
+
+    models: int
+    cached: int
+    seconds: float
+
+    def describe(self) -> str:
+        return (
+            f"{self.models} models to train ({self.cached} cached), about "
+            f"{self.seconds / 60:.0f} min of training here"
+        )
+
+
+@dataclass(frozen=True)
 class ModelEntry:
     """A cached model as `GET /models` and `slr models ls` show it."""
 
@@ -177,6 +195,32 @@ class ModelCache:
                     out.setdefault(model_id, job)
                 job = job.perception
         return out
+
+    def cost(self, jobs: list[TrainJob]) -> TrainingCost:
+        """Models `jobs` need that are not cached, and about how long they take to train."""
+        missing = self.missing(jobs)
+        needed = {self.model_id(j) for job in jobs for j in (job, job.perception) if j}
+        rates: dict[tuple, float] = {}
+        seconds = sum(self.training_seconds(job, rates) for job in missing.values())
+        return TrainingCost(len(missing), len(needed) - len(missing), seconds)
+
+    def training_seconds(self, job: TrainJob, rates: dict[tuple, float] | None = None) -> float:
+        """About how long `job` trains here, cached or not: its training frames times epochs
+        at the rate a few steps of its kind run at (`rates` keeps the rates measured, by kind
+        and input); 0 for a model reading a perception model's latents."""
+        from services.models.train import split_indices, training_rate
+
+        if job.perception is not None:
+            return 0.0
+        rates = {} if rates is None else rates
+        classes = len(job.remapping.target_labels)
+        key = (job.kind, job.data, classes, job.config.commands, job.config.batch_size)
+        if key not in rates:
+            rates[key] = training_rate(job.kind, job.data, job.config, job.remapping)
+        with Dataset(job.data) as ds:
+            frames = len(split_indices(ds, "train"))
+        frames = min(frames, job.config.max_train or frames)
+        return frames * job.config.epochs / rates[key]
 
     def ensure(self, jobs: list[TrainJob], progress: Progress, workers: int = 0) -> int:
         """Train every model the jobs need that is not cached yet; returns how many trained.

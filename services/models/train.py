@@ -5,6 +5,7 @@ label set and data provenance. Device: cuda when present, else cpu."""
 from __future__ import annotations
 
 import copy
+import functools
 import random
 import subprocess
 import sys
@@ -42,10 +43,15 @@ class TrainConfig:
     device: str = "auto"
     max_train: int | None = None  # cap on training frames (smoke runs)
     commands: bool = False  # steering conditioned on the CoRL2017 command (its one-hot)
+    class_weights: tuple[float, ...] | None = None  # perception: cross-entropy weight per class
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.patience < 1:
             raise ValueError("epochs, batch size and patience must be >= 1 and lr > 0")
+        if self.class_weights is not None and not all(
+            np.isfinite(w) and w > 0 for w in self.class_weights
+        ):
+            raise ValueError(f"class weights must be finite and > 0, not {self.class_weights}")
 
 
 @dataclass
@@ -198,6 +204,7 @@ class Context:
     latent_dim: int  # of a perception model trained here
     encoder: PerceptionNet | None  # the trained perception model whose latents control reads
     commands: int = 0  # steering branches, one per CoRL2017 command (0: none)
+    class_weights: torch.Tensor | None = None  # perception's cross-entropy weight per class
 
     @property
     def classes(self) -> int:
@@ -212,6 +219,7 @@ class Context:
         latent_dim: int = 64,
         perception: Checkpoint | None = None,
         commands: int = 0,
+        class_weights: Sequence[float] | None = None,
     ) -> Context:
         return cls(
             device=device,
@@ -222,6 +230,11 @@ class Context:
             latent_dim=latent_dim,
             encoder=perception.model.to(device) if perception is not None else None,
             commands=commands,
+            class_weights=(
+                torch.tensor(class_weights, dtype=torch.float32, device=device)
+                if class_weights is not None
+                else None
+            ),
         )
 
 
@@ -265,7 +278,10 @@ class Recipe:
         inputs = self.inputs(context, split)
         if context.commands:
             inputs = with_branches(inputs, context, split)
-        return Examples(len(split), inputs, self.targets(context, split), self.criterion)
+        criterion = self.criterion
+        if context.class_weights is not None:
+            criterion = functools.partial(reconstruction_loss, weight=context.class_weights)
+        return Examples(len(split), inputs, self.targets(context, split), criterion)
 
 
 def with_branches(inputs: ByRow, context: Context, split: Split) -> ByRow:
@@ -303,11 +319,14 @@ def class_targets(context: Context, split: Split) -> ByRow:
 
 
 def reconstruction_loss(
-    output: tuple[torch.Tensor, torch.Tensor], target: torch.Tensor
+    output: tuple[torch.Tensor, torch.Tensor],
+    target: torch.Tensor,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Cross-entropy of the decoder's logits (the output is (latent, logits))."""
+    """Cross-entropy of the decoder's logits (the output is (latent, logits)), each class's
+    pixels weighted by `weight` when given."""
     _, logits = output
-    return F.cross_entropy(logits, target)
+    return F.cross_entropy(logits, target, weight=weight)
 
 
 @torch.inference_mode()
@@ -507,6 +526,14 @@ def train(
             [train_split, *(load_split(p, "train", recipe.semantic) for p in more_train)]
         )
     val_split = load_split(data, "val", recipe.semantic)
+    classes = len(remapping.target_labels)
+    if config.class_weights is not None and (
+        recipe.criterion is not reconstruction_loss or len(config.class_weights) != classes
+    ):
+        raise ValueError(
+            f"class weights are for perception, one per class ({classes} for "
+            f"{remapping.name!r}); got {len(config.class_weights)} for {kind}"
+        )
     if config.commands:
         if recipe.criterion is not F.mse_loss:
             raise ValueError(f"a {kind} model does not steer: it takes no command")
@@ -523,6 +550,7 @@ def train(
         latent_dim,
         perception if recipe.perception else None,
         len(COMMANDS) if config.commands else 0,
+        config.class_weights,
     )
     # the convolutions run faster on CPU with channels last (the inputs come that way)
     model = recipe.model(context).to(device, memory_format=torch.channels_last)
@@ -558,6 +586,36 @@ def train(
         metrics,
     )
     return load_checkpoint(path), history
+
+
+def training_rate(
+    kind: str, data: str | Path, config: TrainConfig, remapping: RemappingTable = IDENTITY
+) -> float:
+    """Training samples per second of a `kind` model here: a few steps on `data`'s first
+    frames, timed after one warm-up step. What a cost estimate is made of."""
+    recipe = RECIPES[kind]
+    if recipe.perception:
+        raise ValueError(f"a {kind} model's rate needs its perception model trained first")
+    device = pick_device(config.device)
+    split = load_split(data, "train", recipe.semantic, config.batch_size)
+    commands = len(COMMANDS) if config.commands else 0
+    context = Context.of(device, remapping, split, commands=commands)
+    model = recipe.model(context).to(device, memory_format=torch.channels_last).train()
+    examples = recipe.examples(context, split)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
+    rows = np.arange(len(split))
+
+    def step() -> None:
+        optimiser.zero_grad()
+        examples.loss(model, rows).backward()
+        optimiser.step()
+
+    step()
+    timed_steps = 3
+    started = time.perf_counter()
+    for _ in range(timed_steps):
+        step()
+    return timed_steps * len(rows) / (time.perf_counter() - started)
 
 
 @torch.inference_mode()

@@ -115,3 +115,19 @@ def test_user_table_is_validated_and_names_the_offender():
 
     with pytest.raises(RemappingError, match="table name"):
         RemappingTable.from_mapping("no spaces/here", full())
+
+
+def test_merging_a_class_folds_its_labels_and_names_the_table_by_its_mapping():
+    merged = PAPER.merged("Fences", "Other")
+    assert merged.as_dict()["Poles"] == "Other" and merged.as_dict()["Fences"] == "Other"
+    assert len(merged.target_labels) == len(PAPER.target_labels) - 1
+    # the same table reached two ways has one name (and so one set of cached models)
+    a = IDENTITY.merged("Poles", "Fences").merged("Fences", "Walls")
+    b = IDENTITY.merged("Fences", "Walls").merged("Poles", "Walls")
+    assert a.as_dict() == b.as_dict() and a.name == b.name
+    assert a.name != IDENTITY.merged("Poles", "Walls").name
+    with pytest.raises(RemappingError, match="not a class of table 'paper'") as err:
+        PAPER.merged("Poles", "Roads")  # Poles is folded into Fences there
+    assert err.value.label == "Poles"
+    with pytest.raises(RemappingError, match="into itself"):
+        PAPER.merged("Roads", "Roads")

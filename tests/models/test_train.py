@@ -135,3 +135,53 @@ def test_checkpoint_errors_are_clear(tmp_path):
     with pytest.raises(CheckpointError, match="no perception model is trained for remapping"):
         store.load("perception", "paper")
     np.testing.assert_equal(store.remappings("perception"), [])
+
+
+def test_class_weights_weight_perception_loss_and_are_checked(tiny_dataset, tmp_path):
+    weights = (1.0, 0.5, 0.5, 3.0, 1.0, 1.0, 0.5)  # one per class of the paper's table
+    weighted, _ = train(
+        "perception",
+        tiny_dataset,
+        tmp_path / "w.safetensors",
+        TrainConfig(epochs=1, batch_size=16, class_weights=weights),
+        remapping=PAPER,
+    )
+    uniform, _ = train(
+        "perception",
+        tiny_dataset,
+        tmp_path / "u.safetensors",
+        TrainConfig(epochs=1, batch_size=16),
+        remapping=PAPER,
+    )
+    assert weighted.provenance["train_config"]["class_weights"] == list(weights)
+    pairs = zip(
+        weighted.model.state_dict().values(), uniform.model.state_dict().values(), strict=True
+    )
+    changed = [not torch.equal(a, b) for a, b in pairs]
+    assert any(changed)  # the same seed and data: only the loss differs
+    with pytest.raises(ValueError, match="one per class"):
+        train(
+            "perception",
+            tiny_dataset,
+            tmp_path / "x.safetensors",
+            TrainConfig(epochs=1, class_weights=(1.0, 2.0)),
+            remapping=PAPER,
+        )
+    with pytest.raises(ValueError, match="class weights are for perception"):
+        train(
+            "steering-semantic",
+            tiny_dataset,
+            tmp_path / "x.safetensors",
+            TrainConfig(epochs=1, class_weights=weights),
+            remapping=PAPER,
+        )
+    with pytest.raises(ValueError, match="finite and > 0"):
+        TrainConfig(class_weights=(1.0, 0.0))
+
+
+def test_the_training_rate_is_measured_here(tiny_dataset):
+    from services.models.train import training_rate
+
+    assert training_rate("steering-semantic", tiny_dataset, TrainConfig(batch_size=8)) > 0
+    with pytest.raises(ValueError, match="perception model trained first"):
+        training_rate("control", tiny_dataset, TrainConfig())
