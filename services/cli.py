@@ -300,6 +300,13 @@ def progress_bar(total: int, description: str):
     )
 
 
+def preset_dataset(preset: str, seed: int, data_dir: Path) -> Path:
+    """The preset's simulated data (from the dataset cache once simulated), under a bar."""
+    from services.analysis.data import preset_data
+
+    return with_percent_bar("simulating", lambda p: preset_data(preset, seed, data_dir, p))
+
+
 def with_percent_bar(description: str, work: Callable[[Callable[[float, str], None]], T]) -> T:
     """Run `work(progress)` under a 0..100 % bar; `progress(fraction, message)` moves it."""
     with progress_bar(100, description) as bar:
@@ -880,12 +887,17 @@ STUDY_KINDS = {
     "label-removal": ("label_removal", "zero"),
     "camouflage": ("label_removal", "camouflage"),
     "gradcam": ("gradcam", "zero"),
+    "retrain": ("retrain", "zero"),
+    "retrain-camouflage": ("retrain", "camouflage"),
 }
 
 
 @app.command()
 def study(
-    kind: Annotated[str, typer.Argument(help="label-removal | camouflage | gradcam")],
+    kind: Annotated[
+        str,
+        typer.Argument(help="label-removal | camouflage | gradcam | retrain | retrain-camouflage"),
+    ],
     preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
     data: Annotated[
         Path | None, typer.Option(help="dataset (default: simulate the preset)")
@@ -900,12 +912,13 @@ def study(
     split: Annotated[str, typer.Option(help="frames measured on: test or val")] = "test",
 ) -> None:
     """Run one sensitivity study in this process (models from the cache, trained when
-    missing); prints the labels ranked with their 95% intervals."""
+    missing); prints what it will train, then the labels ranked with their 95% intervals."""
     import json
 
     from services.analysis.api import StudyRequest
-    from services.analysis.studies import run_study
+    from services.analysis.studies import run_study, study_jobs
     from services.core.datasets import require_split
+    from services.models.cache import ModelCache
 
     if kind not in STUDY_KINDS:
         raise fail(f"unknown study {kind!r}; known: {', '.join(STUDY_KINDS)}", 2)
@@ -924,16 +937,21 @@ def study(
         if data is not None:  # refused before anything trains
             require_split(data, request.split)
     settings = load_settings()
+    data = data or preset_dataset(request.preset, request.seed, settings.data_dir)
+    cost = ModelCache.default(settings.data_dir).cost(study_jobs(request, data))
+    console.print(f"{kind}: {cost.describe()}")
     result = with_percent_bar(
         kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
     )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    value, spec = ("increase", "+.3e") if request.kind == "label_removal" else ("share", ".1%")
+    value, spec = ("share", ".1%") if request.kind == "gradcam" else ("increase", "+.3e")
+    retrain = request.kind == "retrain"
     table = Table(
         title=f"{kind}, preset {preset}, seeds {result['seeds']}, {result['split']} split "
         f"({result['trained']} models trained)"
     )
-    for column in ("rank (95% range)", "label", value, "95% interval", "important"):
+    columns = ["rank (95% range)", "label", value, "95% interval", "important"]
+    for column in columns + (["folded into", "label-removal rank"] if retrain else []):
         table.add_column(column)
     for row in result["labels"]:
         lo, hi = row[f"{value}_ci"]
@@ -943,8 +961,15 @@ def study(
             f"{row[value]:{spec}}",
             f"[{lo:{spec}}, {hi:{spec}}]",
             "yes" if row["important"] else "no",
+            *([row["folded_into"], str(row["removal_rank"])] if retrain else []),
         )
     console.print(table)
+    if retrain:
+        agreement = result["rank_agreement"]
+        console.print(
+            f"Kendall's tau, retrain vs label removal ranks: {agreement['kendall_tau']:.2f}; "
+            f"disagree: {', '.join(agreement['disagree']) or 'none'} ({agreement['rule']})"
+        )
     console.print(f"figure: {out / 'figure.png'}")
 
 
@@ -961,6 +986,13 @@ def compare(
     out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
         "comparison"
     ),
+    loss_weights: Annotated[
+        str,
+        typer.Option(
+            help="importance: add the remapped perception trained with label removal's "
+            "importance as its per-class loss weights"
+        ),
+    ] = "uniform",
 ) -> None:
     """Table II in this process: all labels vs a remapping, control MSE and the closed loop."""
     import json
@@ -976,7 +1008,9 @@ def compare(
     if data is not None and not data.exists():
         raise fail(f"no dataset at {data}", 2)
     with spec_errors():
-        request = ComparisonRequest(remapping=remapping, preset=preset, seeds=seeds)
+        request = ComparisonRequest(
+            remapping=remapping, preset=preset, seeds=seeds, loss_weights=loss_weights
+        )
         if data is not None:  # Table II measures on the test split: refused before training
             require_split(data, "test")
     settings = load_settings()
@@ -986,7 +1020,7 @@ def compare(
     )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result['seeds']})")
-    for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane"):
+    for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane", "IoU"):
         table.add_column(column)
     for row in result["rows"]:
         table.add_row(
@@ -994,13 +1028,113 @@ def compare(
             *(f"{row[k] * 1e3:.2f}e-3" for k in ("train_mse", "val_mse", "test_mse")),
             f"{row['miou']:.2f}",
             f"{row['closed_loop']['time_in_lane']:.0%}",
+            " ".join(f"{k} {v:.2f}" for k, v in row["iou"].items() if v is not None),
         )
     console.print(table)
     for d in result["differences"]:
         console.print(
             f"{d['metric']}: remapped - all labels {d['difference']:+.3g}: {d['verdict']}"
         )
+    for d in result.get("differences_importance", []):
+        console.print(
+            f"{d['metric']}: importance-weighted - remapped {d['difference']:+.3g}: {d['verdict']}"
+        )
     console.print(f"figure: {out / 'figure.png'}")
+
+
+@app.command()
+def search(
+    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    data: Annotated[
+        Path | None, typer.Option(help="CoRL2017-split dataset (default: simulate the preset)")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="folder for result.json, figure.png, tables/")] = Path(
+        "search"
+    ),
+    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
+    seeds: Annotated[
+        int | None, typer.Option(help="training seeds (default: the preset's)")
+    ] = None,
+    tolerance: Annotated[
+        float, typer.Option(help="how much higher than all labels' the chosen val MSE may be")
+    ] = 0.05,
+    top_k: Annotated[int, typer.Option(help="merges trained per step")] = 3,
+    drive: Annotated[
+        bool, typer.Option(help="drive the chosen table and the paper's on Town02")
+    ] = True,
+    save: Annotated[
+        str | None,
+        typer.Option(help="save the chosen table as a remapping of this name (analysis store)"),
+    ] = None,
+) -> None:
+    """The smallest label set that still drives: greedy merges from 13 labels down to 2, each
+    scored by the retrained semantic steering CNN. Prints what it will train first; writes
+    every step's table to tables/ (ready for PUT /remappings/{name})."""
+    import json
+
+    from services.analysis.api import SearchRequest
+    from services.analysis.search import run_search, search_cost
+    from services.analysis.store import Store
+    from services.core.datasets import require_split
+    from services.core.labels import TABLE_NAME_PATTERN, RemappingTable
+    from services.models.cache import ModelCache
+
+    if data is not None and not data.exists():
+        raise fail(f"no dataset at {data}", 2)
+    if save is not None and not TABLE_NAME_PATTERN.match(save):
+        raise fail(f"--save {save!r}: a table name is 1-64 letters, digits, '_', '-' or '.'", 2)
+    with spec_errors():
+        request = SearchRequest(
+            preset=preset, seed=seed, seeds=seeds, tolerance=tolerance, top_k=top_k, drive=drive
+        )
+        if data is not None:  # refused before anything trains
+            require_split(data, "test")
+    settings = load_settings()
+    data = data or preset_dataset(request.preset, request.seed, settings.data_dir)
+    console.print(f"search: {search_cost(request, data, ModelCache.default(settings.data_dir))}")
+    result = with_percent_bar(
+        "search", lambda progress: run_search(request, data, out, progress, settings.data_dir)
+    )
+    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    (out / "tables").mkdir(exist_ok=True)
+    table = Table(
+        title=f"greedy label merges, preset {preset}, seeds {result['seeds']} "
+        f"({result['trained']} models trained)"
+    )
+    for column in ("classes", "merged", "val MSE", "test MSE (95%)", "vs all labels (95%)"):
+        table.add_column(column)
+    for step in [*result["steps"], result["paper"]]:
+        merged = " into ".join(step["merge"]) if step["merge"] else step["name"]
+        lo, hi = step["test_increase_ci"] or (0.0, 0.0)
+        mark = (
+            " (chosen)" if step in result["steps"] and step["classes"] == result["chosen"] else ""
+        )
+        table.add_row(
+            f"{step['classes']}{mark}",
+            merged,
+            f"{step['val_mse']:.3e}",
+            f"{step['test_mse']:.3e} [{step['test_mse_ci'][0]:.2e}, {step['test_mse_ci'][1]:.2e}]",
+            f"{step['test_increase']:+.2e} [{lo:+.2e}, {hi:+.2e}]",
+        )
+        if step in result["steps"]:
+            path = out / "tables" / f"{step['classes']}_classes.json"
+            path.write_text(json.dumps({"mapping": step["mapping"]}, indent=1))
+    console.print(table)
+    chosen = next(s for s in result["steps"] if s["classes"] == result["chosen"])
+    console.print(f"{result['rule']}: {', '.join(chosen['targets'])}")
+    for drive_row in result.get("closed_loop", []):
+        console.print(
+            f"closed loop, {drive_row['table']} ({drive_row['classes']} classes): "
+            f"{drive_row['time_in_lane']:.1%} in lane, {drive_row['departures_per_km']:.1f} "
+            f"departures and {drive_row['offroad_per_km']:.1f} off-road per km over "
+            f"{drive_row['distance_km']:.2f} km"
+        )
+    if save is not None:
+        store = Store(settings.data_dir / "analysis.sqlite")
+        store.put_table(RemappingTable.from_mapping(save, chosen["mapping"]))
+        store.close()
+        console.print(f"saved the chosen table as remapping {save!r}")
+    console.print(f"figure: {out / 'figure.png'}; every step's table: {out / 'tables'}")
 
 
 @app.command("reproduce")

@@ -101,7 +101,7 @@ class PipelineState(BaseModel):
     services: list[dict]
 
 
-StudyKind = Literal["label_removal", "gradcam"]
+StudyKind = Literal["label_removal", "gradcam", "retrain"]
 EvaluationSplit = Literal["test", "val"]
 
 
@@ -110,8 +110,15 @@ class StudyRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: StudyKind
-    perturbation: Literal["zero", "camouflage"] = "zero"
+    kind: StudyKind = Field(
+        description="label_removal: zero (or camouflage) a label's channel of the all-label "
+        "model; retrain: train the model again without the label; gradcam: attribution"
+    )
+    perturbation: Literal["zero", "camouflage"] = Field(
+        default="zero",
+        description="zero: a label is removed (retrain: folded into None); camouflage: it is "
+        "folded into its camouflage target",
+    )
     camouflage: dict[LabelName, LabelName] | None = Field(
         default=None, description="label -> the label it is folded into (camouflage only)"
     )
@@ -130,6 +137,45 @@ class StudyRequest(BaseModel):
     )
     split: EvaluationSplit = Field(
         default="test", description="frames measured on: test (Town02, test weathers) or val"
+    )
+
+    known_preset = field_validator("preset", mode="before")(check_preset)
+
+
+class SearchRequest(BaseModel):
+    """The smallest label set that still drives, as POST /searches takes it and `slr search`
+    builds it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    preset: PresetName = "smoke"
+    dataset: str | None = Field(
+        default=None,
+        pattern=NAME,
+        description="a stored dataset id (with a test split); without it the preset's data is "
+        "simulated in-process, deterministically",
+    )
+    seed: Count = Field(
+        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
+    )
+    seeds: TrainingSeeds | None = Field(
+        default=None, description="training seeds (default: the preset's)"
+    )
+    tolerance: float = Field(
+        default=0.05,
+        gt=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="how much higher than all labels' a table's validation MSE may be and "
+        "still be chosen (0.05: 5%)",
+    )
+    top_k: Annotated[int, Strict(), Ge(1), Le(20), BeforeValidator(integral)] = Field(
+        default=3,
+        description="merges trained per step, the most promising by label removal's ranking",
+    )
+    drive: bool = Field(
+        default=True,
+        description="drive the chosen table and the paper's closed loop on Town02",
     )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
@@ -174,6 +220,11 @@ class ComparisonRequest(BaseModel):
     dataset: str | None = Field(default=None, pattern=NAME, description="a stored dataset id")
     seed: Count = Field(
         default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
+    )
+    loss_weights: Literal["uniform", "importance"] = Field(
+        default="uniform",
+        description="importance: a third row, the remapped perception trained with a per-class "
+        "loss weight from label removal's measured importance",
     )
 
     known_preset = field_validator("preset", mode="before")(check_preset)

@@ -23,6 +23,7 @@ from services.analysis.routes import (
     models,
     pipeline,
     remappings,
+    searches,
     studies,
 )
 from services.analysis.routes.docs import DOCS_ASSETS
@@ -78,6 +79,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         datasets,
         studies,
         comparisons,
+        searches,
         models,
         dashboard,
         docs,

@@ -17,15 +17,16 @@ import numpy as np  # noqa: E402
 
 from services.analysis.api import ComparisonRequest  # noqa: E402
 from services.analysis.data import preset_data, within  # noqa: E402
-from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
+from services.analysis.presets import PRESETS, PresetName, training_seeds  # noqa: E402
 from services.analysis.stats import paired_difference  # noqa: E402
 from services.core.datasets import require_split  # noqa: E402
 from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
 from services.core.settings import Settings  # noqa: E402
 from services.drive import DriveSpec, drive_learned  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
+from services.models.checkpoint import Checkpoint  # noqa: E402
 from services.models.store import ModelStore  # noqa: E402
-from services.models.train import TrainConfig, squared_errors  # noqa: E402
+from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
 
 ROW_METRICS = ("train_mse", "val_mse", "test_mse", "pixel_accuracy", "miou")
 DRIVE_METRICS = ("time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events")
@@ -44,27 +45,73 @@ TOLERANCES: dict[str, tuple[int, float, bool]] = {
     "offroad_events": (-1, 1.0, False),
 }
 MODELS = ("all_labels", "remapped")
+IMPORTANCE = "remapped_importance"  # the remapped perception with importance-weighted loss
+
+
+def importance_weights(removal: dict[str, Any], table: RemappingTable) -> tuple[float, ...]:
+    """A cross-entropy weight per class of `table` from label removal's measured importance
+    (after Chen et al. 2017): a class's importance is the sum of its labels' MSE increases
+    (those above zero), and its weight is half uniform, half its share of that importance
+    times the class count, so the weights average 1 and no class drops out of the loss."""
+    increase = {row["label"]: max(row["increase"], 0.0) for row in removal["labels"]}
+    targets = table.target_labels.names
+    importance = np.array(
+        [sum(increase[s] for s, t in table.mapping if t == target) for target in targets]
+    )
+    k = len(targets)
+    share = importance / importance.sum() if importance.sum() > 0 else np.full(k, 1 / k)
+    return tuple(float(w) for w in 0.5 + 0.5 * k * share)
+
+
+def pipeline_job(
+    preset: PresetName,
+    seed: int,
+    labels: RemappingTable,
+    data: Path,
+    class_weights: tuple[float, ...] | None = None,
+) -> TrainJob:
+    """The control model of one pipeline, carrying the perception job whose latents it
+    reads."""
+    epochs = PRESETS[preset]
+    perception = TrainJob(
+        "perception",
+        data,
+        TrainConfig(epochs=epochs.perception_epochs, seed=seed, class_weights=class_weights),
+        labels,
+    )
+    return TrainJob(
+        "control",
+        data,
+        TrainConfig(epochs=epochs.control_epochs, seed=seed, patience=5, commands=True),
+        labels,
+        perception=perception,
+    )
 
 
 def comparison_jobs(request: ComparisonRequest, table: RemappingTable, data: Path):
-    """(seed, model name, control job) for every seed and both label sets; each control job
-    carries the perception job whose latents it reads."""
-    preset = PRESETS[request.preset]
-    out = []
-    for seed in training_seeds(request.seed, request.seeds, request.preset):
-        for name, labels in zip(MODELS, (IDENTITY, table), strict=True):
-            perception = TrainJob(
-                "perception", data, TrainConfig(epochs=preset.perception_epochs, seed=seed), labels
-            )
-            control = TrainJob(
-                "control",
-                data,
-                TrainConfig(epochs=preset.control_epochs, seed=seed, patience=5, commands=True),
-                labels,
-                perception=perception,
-            )
-            out.append((seed, name, control))
-    return out
+    """(seed, model name, control job) for every seed and both label sets."""
+    return [
+        (seed, name, pipeline_job(request.preset, seed, labels, data))
+        for seed in training_seeds(request.seed, request.seeds, request.preset)
+        for name, labels in zip(MODELS, (IDENTITY, table), strict=True)
+    ]
+
+
+def drive_pipeline(
+    perception: Checkpoint, control: Checkpoint, seed: int, km: float, drive_dir: Path
+) -> dict[str, Any]:
+    """The closed loop of one pipeline on Town02 in a test weather: its two checkpoints in a
+    model store of their own, driven over the bus."""
+    store = ModelStore(drive_dir / "models")
+    for checkpoint in (perception, control):
+        target = store.path(checkpoint.kind, checkpoint.remapping.name)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(checkpoint.path, target)
+    return drive_learned(
+        DriveSpec(km=km, seed=seed, remapping=control.remapping.name, timeout_s=10.0),
+        Settings(data_dir=drive_dir, shipped_models=False),
+        lambda line: None,
+    )
 
 
 def run_comparison(
@@ -84,10 +131,20 @@ def run_comparison(
     require_split(data, "test")
     cache = ModelCache.default(data_dir)
     jobs = comparison_jobs(request, table, data)
-    trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.1, 0.7))
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in MODELS}
+    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    weighting = None
+    if request.loss_weights == "importance":
+        weighting = measured_importance(request, table, data, cache, within(progress, 0.1, 0.25))
+        weights = tuple(weighting["weights"].values())
+        jobs += [
+            (seed, IMPORTANCE, pipeline_job(request.preset, seed, table, data, weights))
+            for seed in seeds
+        ]
+    trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.25, 0.7))
+    names = list(dict.fromkeys(name for _, name, _ in jobs))
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
     errors: dict[str, dict[str, list[np.ndarray]]] = {
-        name: {key: [] for key in MSE_SPLITS} for name in MODELS
+        name: {key: [] for key in MSE_SPLITS} for name in names
     }
     models = []
     for k, (seed, name, job) in enumerate(jobs):
@@ -96,38 +153,33 @@ def run_comparison(
         models += [perception.path.stem, control.path.stem]
         for key, split in MSE_SPLITS.items():
             errors[name][key].append(squared_errors(control, data, split, perception))
-        drive_dir = workdir / f"seed{seed}-{name}"
-        store = ModelStore(drive_dir / "models")
-        for checkpoint in (perception, control):
-            target = store.path(checkpoint.kind, job.remapping.name)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(checkpoint.path, target)
-        drive = drive_learned(
-            DriveSpec(km=preset.km, seed=seed, remapping=job.remapping.name, timeout_s=10.0),
-            Settings(data_dir=drive_dir, shipped_models=False),
-            lambda line: None,
-        )
+        drive = drive_pipeline(perception, control, seed, preset.km, workdir / f"seed{seed}-{name}")
         runs[name].append(
             {
                 **{key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS},
                 "pixel_accuracy": perception.metrics["pixel_accuracy"],
                 "miou": perception.metrics["miou"],
+                "iou": perception.metrics["iou"],
                 "closed_loop": drive,
             }
         )
     rows = [
-        summarise(name, table.name if name == "remapped" else "identity", values)
+        summarise(name, "identity" if name == "all_labels" else table.name, values)
         for name, values in runs.items()
     ]
     result = {
         "remapping": table.name,
-        "seeds": training_seeds(request.seed, request.seeds, request.preset),
+        "seeds": seeds,
         "preset": request.preset,
+        "loss_weights": request.loss_weights,
         "rows": rows,
-        "differences": differences(runs, errors),
+        "differences": differences(runs, errors, "remapped", "all_labels"),
         "models": models,
         "trained": trained,
     }
+    if weighting is not None:
+        result["importance_weighting"] = weighting
+        result["differences_importance"] = differences(runs, errors, IMPORTANCE, "remapped")
     table_figure(result, workdir / "figure.png")
     progress(1.0, "done")
     return result
@@ -150,26 +202,57 @@ def verdict(metric: str, difference: float, ci: list[float] | None, baseline: fl
     return "degraded" if degraded else "improved"
 
 
+def measured_importance(
+    request: ComparisonRequest,
+    table: RemappingTable,
+    data: Path,
+    cache: ModelCache,
+    progress,
+) -> dict[str, Any]:
+    """Label removal on the validation split with the comparison's preset and seeds (the
+    label removal study's models), and the loss weight it gives each class of `table`."""
+    from services.analysis.api import StudyRequest
+    from services.analysis.studies import removal_study, study_jobs
+
+    study = StudyRequest(
+        kind="label_removal", preset=request.preset, seed=request.seed, seeds=request.seeds
+    )
+    jobs = study_jobs(study, data)
+    cache.ensure(jobs, progress)
+    val = load_split(data, "val", needs_semantic=True)
+    removal = removal_study([cache.fetch(job) for job in jobs], val, None)
+    weights = importance_weights(removal, table)
+    return {
+        "weights": dict(zip(table.target_labels.names, weights, strict=True)),
+        "increase": {row["label"]: row["increase"] for row in removal["labels"]},
+        "rule": "label removal's MSE increase on the validation split, summed over each "
+        "class's labels (those above zero); weight = 0.5 + 0.5 x classes x the class's share",
+    }
+
+
 def differences(
-    runs: dict[str, list[dict[str, Any]]], errors: dict[str, dict[str, list[np.ndarray]]]
+    runs: dict[str, list[dict[str, Any]]],
+    errors: dict[str, dict[str, list[np.ndarray]]],
+    treated_name: str,
+    control_name: str,
 ) -> list[dict[str, Any]]:
-    """Remapped minus all labels, paired by seed (and, for the MSEs, by frame)."""
+    """`treated_name` minus `control_name`, paired by seed (and, for the MSEs, by frame)."""
     out = []
     for metric in (*MSE_SPLITS, *DRIVE_METRICS):
         if metric in MSE_SPLITS:
-            treated = np.stack(errors["remapped"][metric])
-            control = np.stack(errors["all_labels"][metric])
+            treated = np.stack(errors[treated_name][metric])
+            control = np.stack(errors[control_name][metric])
             found = paired_difference(treated, control, by_frame=True)
             baseline = float(control.mean())
         else:
-            treated = np.array([r["closed_loop"][metric] for r in runs["remapped"]])
-            control = np.array([r["closed_loop"][metric] for r in runs["all_labels"]])
+            treated = np.array([r["closed_loop"][metric] for r in runs[treated_name]])
+            control = np.array([r["closed_loop"][metric] for r in runs[control_name]])
             found = paired_difference(treated, control, by_frame=False)
             baseline = float(control.mean())
         out.append(
             {
                 "metric": metric,
-                "all_labels": baseline,
+                control_name: baseline,
                 **found,
                 "verdict": verdict(metric, found["difference"], found["ci"], baseline),
             }
@@ -183,6 +266,12 @@ def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> dict[
         numbers = [v[key] for v in values if v[key] is not None]
         row[key] = float(np.mean(numbers)) if numbers else None
         row[f"{key}_std"] = float(np.std(numbers)) if len(numbers) > 1 else None
+    row["iou"] = {
+        label: float(np.mean(found))
+        if (found := [v["iou"][label] for v in values if v["iou"][label] is not None])
+        else None
+        for label in values[0]["iou"]
+    }
     row["closed_loop"] = {
         key: float(np.mean([v["closed_loop"][key] for v in values])) for key in DRIVE_METRICS
     }
@@ -216,7 +305,7 @@ def table_figure(result: dict[str, Any], path: Path) -> None:
                 f"{row['closed_loop']['rms_lateral_m']:.2f}",
             ]
         )
-    fig, ax = plt.subplots(figsize=(7, 1.4))
+    fig, ax = plt.subplots(figsize=(7, 0.8 + 0.3 * len(cells)))
     ax.axis("off")
     ax.table(cellText=cells, colLabels=header, loc="center").scale(1, 1.4)
     ax.set_title(

@@ -15,6 +15,7 @@ from services.analysis.jobs import JobRunner, artifacts, dataset_path
 from services.analysis.store import Store
 from services.core.datasets import DatasetError, require_split
 from services.core.labels import RemappingTable
+from services.core.schemas import JobStatus
 from services.core.settings import Settings
 from services.core.topics import CHUNK
 
@@ -85,6 +86,18 @@ def job_or_404(state: AnalysisState, job_id: str, kinds: tuple[str, ...], noun: 
     if job is None or job["kind"] not in kinds:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no {noun} with id {job_id!r}")
     return job
+
+
+def cancel_job(state: AnalysisState, job_id: str, kinds: tuple[str, ...], noun: str) -> dict:
+    """Cancel a queued or running job; 404 when there is none of these kinds, 409 when it
+    has ended."""
+    job_or_404(state, job_id, kinds, noun)
+    if not state.runner.cancel(job_id):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"the {noun} is not {JobStatus.QUEUED.value} or {JobStatus.RUNNING.value}",
+        )
+    return job_or_404(state, job_id, kinds, noun)
 
 
 def stored_dataset(state: AnalysisState, dataset_id: str, split: str) -> Path:

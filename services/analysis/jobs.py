@@ -121,7 +121,12 @@ def die_with_service() -> None:
 def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:
     """One job's work, from the request as stored: the typed request, and what the service
     resolved for it (a stored dataset's path, a comparison's table as it was then)."""
-    from services.analysis.api import ComparisonRequest, DatasetCreate, StudyRequest
+    from services.analysis.api import (
+        ComparisonRequest,
+        DatasetCreate,
+        SearchRequest,
+        StudyRequest,
+    )
 
     fields = dict(request)
     data = fields.pop("dataset_path", None)
@@ -137,6 +142,10 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
         comparison = ComparisonRequest.model_validate(fields)
         table = RemappingTable.from_mapping(comparison.remapping, mapping)
         return run_comparison(comparison, table, data, workdir, report, data_dir)
+    if kind == "search":
+        from services.analysis.search import run_search
+
+        return run_search(SearchRequest.model_validate(fields), data, workdir, report, data_dir)
     from services.analysis.studies import run_study
 
     return run_study(StudyRequest.model_validate(fields), data, workdir, report, data_dir)

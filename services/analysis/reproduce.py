@@ -14,12 +14,13 @@ import matplotlib
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
-from services.analysis.api import ComparisonRequest, StudyRequest  # noqa: E402
+from services.analysis.api import ComparisonRequest, SearchRequest, StudyRequest  # noqa: E402
 from services.analysis.comparisons import comparison_jobs, run_comparison  # noqa: E402
 from services.analysis.data import preset_data  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.presets import PresetName, training_seeds  # noqa: E402
+from services.analysis.search import run_search  # noqa: E402
 from services.analysis.studies import run_study, study_jobs  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.labels import PAPER, RemappingTable  # noqa: E402
@@ -68,13 +69,17 @@ def reproduce(
     )
     removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
     gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
-    comparison = ComparisonRequest(remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds)
+    retrain = StudyRequest(kind="retrain", preset=preset, seed=seed, seeds=seeds)
+    comparison = ComparisonRequest(
+        remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds, loss_weights="importance"
+    )
     # the longest trainings first, so the pool does not end on one of them alone
     jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
-    jobs += study_jobs(removal, data) + study_jobs(removal, data_other)
+    jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
     jobs += study_jobs(gradcam, data)
     cache = ModelCache.default(data_dir)
-    trained = timed("models", 0.06, 0.85, lambda p: cache.ensure(jobs, p))
+    progress(0.06, f"models: {cache.cost(jobs).describe()}")
+    trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
     results: dict[str, Any] = {
         "preset": preset,
         "seed": seed,
@@ -82,24 +87,29 @@ def reproduce(
         "models_trained": trained,
     }
     for name, request, dataset, lo in (
-        ("label_removal", removal, data, 0.85),
-        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.87),
-        ("gradcam", gradcam, data, 0.89),
-        (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.91),
+        ("label_removal", removal, data, 0.6),
+        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.61),
+        ("gradcam", gradcam, data, 0.62),
+        (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
+        ("retrain", retrain, data, 0.64),
     ):
         results[name] = timed(
             name,
             lo,
-            lo + 0.02,
+            lo + 0.01,
             lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, data_dir),
         )
     results["paint_fidelity"] = fidelity(data_other, data, out / "paint_fidelity")
     remap_figure(data, out / "fig5_remapping.png")
     results["table2"] = timed(
         "table2",
-        0.93,
-        1.0,
+        0.65,
+        0.75,
         lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, data_dir),
+    )
+    search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
+    results["search"] = timed(
+        "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, data_dir)
     )
     timings["total"] = time.monotonic() - started
     results["timings_s"] = timings
@@ -194,7 +204,7 @@ def table2_section(t: dict[str, Any]) -> list[str]:
             std = row.get(f"{key}_std")
             return f"{row[key] * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
 
-        theirs = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[name])
+        theirs = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[name]) if name in PAPER_TABLE2 else "-"
         cl = row["closed_loop"]
         return (
             f"| {name} | {' / '.join(cell(k) for k in ('train_mse', 'val_mse', 'test_mse'))} "
@@ -208,8 +218,7 @@ def table2_section(t: dict[str, Any]) -> list[str]:
         "",
         "| model | ours | paper | mIoU | in lane | RMS lateral m | departures |",
         "|---|---|---|---|---|---|---|",
-        mse_row("all_labels"),
-        mse_row("remapped"),
+        *(mse_row(name) for name in rows),
         "",
         "![table 2](table2/figure.png)",
         "",
@@ -227,6 +236,117 @@ def table2_section(t: dict[str, Any]) -> list[str]:
             f"| {d['metric']} | {d['all_labels']:.3g} | {d['difference']:+.3g} | "
             f"{fmt_ci(d['ci'], spec='.3g')} | {d['verdict']} |"
         )
+    return lines
+
+
+def beyond_section(r: dict[str, Any]) -> list[str]:
+    """Remove and retrain beside label removal, the smallest label set, and perception
+    trained with importance-weighted loss."""
+    retrain = r["retrain"]
+    agreement = retrain["rank_agreement"]
+    lines = [
+        "## Beyond the paper",
+        "",
+        "### Remove and retrain",
+        "",
+        "Each label folded into None and the semantic steering CNN trained again on the same "
+        "seeds (Hooker et al., NeurIPS 2019): the test-MSE increase over the all-label model "
+        "is what the policy needs the label for; label removal's rank (a channel zeroed at test "
+        "time, an input the model never saw) is how sensitive the all-label model is to it. "
+        f"Kendall's tau between the two rankings: {agreement['kendall_tau']:.2f}; where they "
+        f"disagree ({agreement['rule']}): {', '.join(agreement['disagree']) or 'nowhere'}.",
+        "",
+        "| rank (95% range) | label | increase | 95% interval | important | label-removal rank |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in retrain["labels"]:
+        lo, hi = row["rank_range"]
+        lines.append(
+            f"| {row['rank']} ({lo}-{hi}) | {row['label']} | {row['increase']:+.2e} | "
+            f"{fmt_ci(row['increase_ci'])} | {'yes' if row['important'] else 'no'} | "
+            f"{row['removal_rank']} |"
+        )
+    search = r["search"]
+    lines += [
+        "",
+        "![remove and retrain against label removal](retrain/figure.png)",
+        "",
+        "### The smallest label set that still drives",
+        "",
+        f"Greedy merges from 13 classes down to 2: at each step every merge of one class into "
+        f"another is ranked by what label removal predicts for it, the {search['top_k']} most "
+        "promising are retrained, and the one with the lowest validation MSE is kept. Test MSE "
+        "with 95% intervals; the difference from all labels is paired by seed and frame. "
+        f"{search['rule']}: **{search['chosen']} classes**.",
+        "",
+        "| classes | merged | val MSE | test MSE (95%) | vs all labels (95%) |",
+        "|---|---|---|---|---|",
+    ]
+    for step in [*search["steps"], search["paper"]]:
+        merged = " into ".join(step["merge"]) if step["merge"] else f"({step['name']})"
+        chosen = (
+            " (chosen)"
+            if step is not search["paper"] and step["classes"] == search["chosen"]
+            else ""
+        )
+        lines.append(
+            f"| {step['classes']}{chosen} | {merged} | {step['val_mse']:.2e} | "
+            f"{step['test_mse']:.2e} {fmt_ci(step['test_mse_ci'])} | "
+            f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} |"
+        )
+    chosen = next(s for s in search["steps"] if s["classes"] == search["chosen"])
+    lines += [
+        "",
+        f"The chosen table's classes: {', '.join(chosen['targets'])} (every step's full table "
+        "is in results.json, `search.steps[i].mapping`, ready for `PUT /remappings/{name}`).",
+        "",
+        "![search](search/figure.png)",
+        "",
+        "Closed loop on Town02, test weather, perception and control trained on each table:",
+        "",
+        "| table | classes | in lane | departures per km | off-road per km | km |",
+        "|---|---|---|---|---|---|",
+        *(
+            f"| {d['table']} | {d['classes']} | {d['time_in_lane']:.1%} | "
+            f"{d['departures_per_km']:.1f} | {d['offroad_per_km']:.1f} | {d['distance_km']:.2f} |"
+            for d in search["closed_loop"]
+        ),
+    ]
+    table2 = r["table2"]
+    weights = table2["importance_weighting"]["weights"]
+    rows = {row["model"]: row for row in table2["rows"]}
+    classes = list(weights)
+    lines += [
+        "",
+        "### Importance-weighted perception",
+        "",
+        "The remapped perception trained again with a cross-entropy weight per class from label "
+        f"removal's importance on the validation split ({table2['importance_weighting']['rule']}); "
+        "its control MSE and closed loop are Table II's third row above. Per-class IoU:",
+        "",
+        "| model | " + " | ".join(classes) + " |",
+        "|---|" + "---|" * len(classes),
+        "| loss weight | " + " | ".join(f"{weights[c]:.2f}" for c in classes) + " |",
+        *(
+            f"| {name} | "
+            + " | ".join(
+                "-" if rows[name]["iou"].get(c) is None else f"{rows[name]['iou'][c]:.2f}"
+                for c in classes
+            )
+            + " |"
+            for name in ("remapped", "remapped_importance")
+        ),
+        "",
+        "Importance-weighted minus uniformly weighted remapped perception, paired by seed:",
+        "",
+        "| metric | uniform | difference | 95% interval | verdict |",
+        "|---|---|---|---|---|",
+        *(
+            f"| {d['metric']} | {d['remapped']:.3g} | {d['difference']:+.3g} | "
+            f"{fmt_ci(d['ci'], spec='.3g')} | {d['verdict']} |"
+            for d in table2["differences_importance"]
+        ),
+    ]
     return lines
 
 
@@ -318,6 +438,8 @@ def report(r: dict[str, Any]) -> str:
         "",
         "Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
         "are reported.",
+        "",
+        *beyond_section(r),
         "",
         "Caveats: the data is our embedded simulator, not CARLA; small presets train small "
         "models briefly, so rankings move with the seed: read the intervals.",

@@ -25,6 +25,12 @@ from services.analysis.gradcam import (  # noqa: E402
 )
 from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, removal_errors  # noqa: E402
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
+from services.analysis.retrain import (  # noqa: E402
+    fold_targets,
+    rank_figure,
+    retrain_jobs,
+    retrain_study,
+)
 from services.analysis.stats import (  # noqa: E402
     bootstrap,
     interval,
@@ -43,13 +49,24 @@ SANITY_FRAMES = 64
 
 
 def study_jobs(request: StudyRequest, data: Path) -> list[TrainJob]:
-    """The models a study needs: one steering CNN per training seed."""
+    """The models a study needs: one steering CNN per training seed; remove and retrain adds
+    one per seed for each label it folds."""
     epochs = PRESETS[request.preset].study_epochs
-    kind = "steering-semantic" if request.kind == "label_removal" else "steering-rgb"
-    return [
+    kind = "steering-rgb" if request.kind == "gradcam" else "steering-semantic"
+    baseline = [
         TrainJob(kind, data, TrainConfig(epochs=epochs, seed=seed, patience=epochs))
         for seed in training_seeds(request.seed, request.seeds, request.preset)
     ]
+    if request.kind == "retrain":
+        return retrain_jobs(baseline, fold_targets(request.perturbation, request.camouflage))
+    return baseline
+
+
+def camouflage_of(request: StudyRequest) -> dict[str, str] | None:
+    """The labels a camouflage study folds into others (None: zeroed)."""
+    if request.perturbation != "camouflage":
+        return None
+    return {**DEFAULT_CAMOUFLAGE, **(request.camouflage or {})}
 
 
 def run_study(
@@ -67,21 +84,29 @@ def run_study(
     require_split(data, request.split)
     cache = ModelCache.default(data_dir)
     jobs = study_jobs(request, data)
+    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    cost = cache.cost(jobs)
+    progress(0.1, cost.describe())
     trained = cache.ensure(jobs, within(progress, 0.1, 0.8))
     models = [cache.fetch(job) for job in jobs]
     evaluation = load_split(data, request.split, needs_semantic=True)
     progress(0.85, f"evaluating on {len(evaluation)} {request.split} frames")
-    if request.kind == "label_removal":
-        camouflage = None
-        if request.perturbation == "camouflage":
-            camouflage = {**DEFAULT_CAMOUFLAGE, **(request.camouflage or {})}
-        result = removal_study(models, evaluation, camouflage)
-        result["perturbation"] = request.perturbation
-        removal_figure(result, workdir / "figure.png")
-    else:
+    if request.kind == "gradcam":
         result = gradcam_study(models, evaluation, workdir)
+    else:
+        removal = removal_study(models[: len(seeds)], evaluation, camouflage_of(request))
+        if request.kind == "retrain":
+            folds = fold_targets(request.perturbation, request.camouflage)
+            result = retrain_study(models, len(seeds), folds, data, request.split, removal)
+            rank_figure(result, workdir / "figure.png")
+            retrain_bars(result, workdir / "bars.png")
+        else:
+            result = removal
+            removal_figure(result | {"perturbation": request.perturbation}, workdir / "figure.png")
+        result["perturbation"] = request.perturbation
     result |= {
-        "seeds": [job.config.seed for job in jobs],
+        "seeds": seeds,
+        "cost": {"models": cost.models, "cached": cost.cached, "estimated_s": cost.seconds},
         "split": request.split,
         "models": [m.path.stem for m in models],
         "trained": trained,
@@ -108,7 +133,15 @@ def removal_study(
             removal_errors(m.model, evaluation.semantic, evaluation.steer, camouflage=camouflage)
             for m in models
         ]
-    ).astype(np.float64)  # (seeds, 1 + labels, frames)
+    )
+    return increase_summary(errors, CARLA_LABELS.names)
+
+
+def increase_summary(errors: np.ndarray, names: list[str]) -> dict[str, Any]:
+    """`errors` (seeds, 1 + labels, frames): squared errors of the baseline (row 0) and with
+    each label taken away. Each label's MSE increase over the baseline, paired by seed and
+    frame, with bootstrap intervals, ranked; important where the interval lies above zero."""
+    errors = errors.astype(np.float64)
     seeds, _, frames = errors.shape
     mse_draws = bootstrap(lambda s, f: errors[s][:, :, f].mean(axis=(0, 2)), seeds, frames)
     mse = errors.mean(axis=(0, 2))
@@ -116,7 +149,7 @@ def removal_study(
     increase_draws = mse_draws[:, 1:] - mse_draws[:, :1]
     per_seed = errors[:, 1:].mean(axis=2) - errors[:, :1].mean(axis=2)
     rows = ranked_rows(
-        CARLA_LABELS.names,
+        names,
         increase,
         increase_draws,
         "increase",
@@ -131,7 +164,7 @@ def removal_study(
         "per_seed": [
             {
                 "baseline_mse": float(errors[k, 0].mean()),
-                "increase": dict(zip(CARLA_LABELS.names, map(float, per_seed[k]), strict=True)),
+                "increase": dict(zip(names, map(float, per_seed[k]), strict=True)),
             }
             for k in range(seeds)
         ],
@@ -178,6 +211,19 @@ def removal_figure(result: dict, path: Path) -> None:
         "MSE increase",
         f"steering MSE increase when a label is {verb} (baseline {result['baseline_mse']:.2e}, "
         f"{len(result['per_seed'])} seed(s), 95% intervals; hatched: not important)",
+        path,
+    )
+
+
+def retrain_bars(result: dict, path: Path) -> None:
+    """The test-MSE increase of each label's retrained model, in rank order."""
+    ranking_bars(
+        result["labels"],
+        "increase",
+        "test-MSE increase, retrained",
+        f"remove and retrain: steering MSE increase of the model trained without each label "
+        f"(baseline {result['baseline_mse']:.2e}, {len(result['per_seed'])} seed(s), 95% "
+        "intervals; hatched: not important)",
         path,
     )
 

@@ -78,3 +78,14 @@ def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
         yield ServedApi(url, process)
     finally:
         stop_process(process)
+
+
+@pytest.fixture(scope="session")
+def planted(tmp_path_factory) -> tuple[Path, Path]:
+    """Planted two-label data (tests.helpers.planted) and a data dir whose model cache the
+    studies and searches on it share."""
+    from tests.helpers.planted import planted_two_labels
+
+    root = tmp_path_factory.mktemp("planted")
+    data = planted_two_labels(root / "planted.h5", {"train": 600, "val": 150, "test": 150}, 1)
+    return data, root / "data"

@@ -118,19 +118,78 @@ def test_a_running_study_can_be_cancelled(client):
     assert client.post(f"/studies/{job['id']}/cancel").status_code == 409
 
 
-def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings):
+@pytest.mark.parametrize(
+    ("kind", "route"),
+    [("gradcam", "studies"), ("retrain", "studies"), ("search", "searches")],
+)
+def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings, kind, route):
     store = Store(settings.data_dir / "analysis.sqlite")
-    finished = store.create_job("label_removal", {"kind": "label_removal"})
+    finished = store.create_job(kind, {"kind": kind})
     store.update_job(
         finished, status="done", progress=1.0, result={"baseline_mse": 0.01, "labels": []}
     )
-    running = store.create_job("gradcam", {"kind": "gradcam"})
+    running = store.create_job(kind, {"kind": kind})
     store.update_job(running, status="running", progress=0.4)
+    queued = store.create_job(kind, {"kind": kind})
     store.close()
     with TestClient(create_app(settings)) as client:
-        assert client.get(f"/studies/{finished}").json()["result"]["baseline_mse"] == 0.01
-        job = client.get(f"/studies/{running}").json()
+        assert client.get(f"/{route}/{finished}").json()["result"]["baseline_mse"] == 0.01
+        job = client.get(f"/{route}/{running}").json()
         assert job["status"] == "interrupted" and job["progress"] == 0.4
+        assert client.get(f"/{route}/{queued}").json()["status"] == "interrupted"
+        listed = {j["id"]: j["status"] for j in client.get(f"/{route}").json()}
+        assert listed == {finished: "done", running: "interrupted", queued: "interrupted"}
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"tolerance": 0},
+        {"tolerance": 1.5},
+        {"tolerance": "5%"},
+        {"top_k": 0},
+        {"top_k": 21},
+        {"top_k": 2.5},
+        {"preset": "huge"},
+        {"seeds": 0},
+        {"dataset": "../etc"},
+        {"surprise": 1},
+    ],
+)
+def test_a_bad_search_request_is_refused_naming_the_field(client, body):
+    answer = client.post("/searches", json=body)
+    assert answer.status_code == 422, answer.text
+    assert client.get("/searches").json() == []  # nothing was started
+
+
+def test_a_search_on_a_dataset_that_is_not_there_is_404(client):
+    answer = client.post("/searches", json={"dataset": "nosuchdata"})
+    assert answer.status_code == 404 and "nosuchdata" in answer.json()["detail"]
+
+
+def test_a_search_starts_at_once_says_its_cost_and_can_be_cancelled(client):
+    job = client.post("/searches", json={"preset": "smoke", "drive": False}).json()
+    assert job["kind"] == "search" and job["status"] in ("queued", "running")
+    assert job["request"]["top_k"] == 3 and job["request"]["tolerance"] == 0.05
+    deadline = time.monotonic() + 120
+    while "steering CNNs" not in (
+        message := client.get(f"/searches/{job['id']}").json()["message"]
+    ):
+        assert time.monotonic() < deadline, message
+        time.sleep(0.5)
+    assert "up to 35 steering CNNs" in message and "min of training" in message
+    cancelled = client.post(f"/searches/{job['id']}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
+    assert client.post(f"/searches/{job['id']}/cancel").status_code == 409
+    assert client.get(f"/searches/{job['id']}/figure.png").status_code == 404
+    assert client.get(f"/studies/{job['id']}").status_code == 404  # a search is no study
+
+
+def test_a_retrain_study_starts_and_can_be_cancelled(client):
+    job = client.post("/studies", json={"kind": "retrain", "preset": "default"}).json()
+    assert job["kind"] == "retrain" and job["request"]["perturbation"] == "zero"
+    cancelled = client.post(f"/studies/{job['id']}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
 
 
 @pytest.mark.slow

@@ -153,3 +153,17 @@ def test_the_split_to_measure_on_must_exist(tmp_path):
     with pytest.raises(DatasetError, match="no 'test' split; it has train, val"):
         require_split(path, "test")
     require_split(path, "val")
+
+
+def test_importance_weights_follow_the_measured_importance_and_average_one():
+    from services.analysis.comparisons import importance_weights
+    from services.core.labels import PAPER
+
+    increase = dict.fromkeys(CARLA_LABELS.names, 0.0) | {"RoadLines": 3.0, "Poles": 1.0}
+    increase["Vegetation"] = -5.0  # below zero: no importance, not negative importance
+    removal = {"labels": [{"label": k, "increase": v} for k, v in increase.items()]}
+    weights = dict(zip(PAPER.target_labels.names, importance_weights(removal, PAPER), strict=True))
+    assert sum(weights.values()) / len(weights) == pytest.approx(1.0)
+    assert weights["RoadLines"] > weights["Fences"] > weights["Roads"] == weights["Other"] == 0.5
+    nothing = {"labels": [{"label": k, "increase": 0.0} for k in CARLA_LABELS.names]}
+    assert set(importance_weights(nothing, PAPER)) == {1.0}

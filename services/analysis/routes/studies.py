@@ -1,11 +1,10 @@
 from typing import get_args
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
 from services.analysis.api import JobId, JobPublic, StudyKind, StudyRequest, errors, png
-from services.analysis.deps import State, job_figure, job_or_404, stored_dataset
-from services.core.schemas import JobStatus
+from services.analysis.deps import State, cancel_job, job_figure, job_or_404, stored_dataset
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 KINDS = get_args(StudyKind)
@@ -37,13 +36,7 @@ def read_study(job_id: JobId, state: State) -> JobPublic:
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, responses=errors(404, 409, 422))
 def cancel_study(job_id: JobId, state: State) -> JobPublic:
-    job_or_404(state, job_id, KINDS, "study")
-    if not state.runner.cancel(job_id):
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"the study is not {JobStatus.QUEUED.value} or {JobStatus.RUNNING.value}",
-        )
-    return JobPublic(**job_or_404(state, job_id, KINDS, "study"))
+    return JobPublic(**cancel_job(state, job_id, KINDS, "study"))
 
 
 @router.get(
