@@ -1058,7 +1058,9 @@ def search(
     tolerance: Annotated[
         float, typer.Option(help="how much higher than all labels' the chosen val MSE may be")
     ] = 0.05,
-    top_k: Annotated[int, typer.Option(help="merges trained per step")] = 3,
+    top_k: Annotated[
+        int | None, typer.Option(help="merges trained per step (default: the preset's)")
+    ] = None,
     drive: Annotated[
         bool, typer.Option(help="drive the chosen table and the paper's on Town02")
     ] = True,

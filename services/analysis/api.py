@@ -169,9 +169,10 @@ class SearchRequest(BaseModel):
         description="how much higher than all labels' a table's validation MSE may be and "
         "still be chosen (0.05: 5%)",
     )
-    top_k: Annotated[int, Strict(), Ge(1), Le(20), BeforeValidator(integral)] = Field(
-        default=3,
-        description="merges trained per step, the most promising by label removal's ranking",
+    top_k: Annotated[int, Strict(), Ge(1), Le(20), BeforeValidator(integral)] | None = Field(
+        default=None,
+        description="merges trained per step, the most promising by label removal's ranking "
+        "(default: the preset's: 1, 3, 5)",
     )
     drive: bool = Field(
         default=True,

@@ -18,18 +18,40 @@ class Preset:
     control_epochs: int  # Table II's control on latents
     km: float  # Table II's closed-loop drive per model
     seeds: int  # training seeds a ranking or comparison averages over
+    search_top_k: int  # merges a label-set search retrains per step
     collect_noise: float = 0.3  # fraction of episodes with steering noise
 
 
 PRESETS: dict[str, Preset] = {
     "smoke": Preset(
-        250, 50, study_epochs=3, perception_epochs=2, control_epochs=5, km=0.03, seeds=1
+        250,
+        50,
+        study_epochs=3,
+        perception_epochs=2,
+        control_epochs=5,
+        km=0.03,
+        seeds=1,
+        search_top_k=1,
     ),
     "default": Preset(
-        3000, 150, study_epochs=10, perception_epochs=8, control_epochs=30, km=1.0, seeds=3
+        3000,
+        150,
+        study_epochs=10,
+        perception_epochs=8,
+        control_epochs=30,
+        km=1.0,
+        seeds=3,
+        search_top_k=3,
     ),
     "paper": Preset(
-        20000, 200, study_epochs=30, perception_epochs=30, control_epochs=60, km=5.0, seeds=5
+        20000,
+        200,
+        study_epochs=30,
+        perception_epochs=30,
+        control_epochs=60,
+        km=5.0,
+        seeds=5,
+        search_top_k=5,
     ),
 }
 

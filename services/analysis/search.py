@@ -120,6 +120,7 @@ def run_search(
         data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.05))
     require_split(data, "test")
     cache = ModelCache.default(data_dir)
+    top_k = search_top_k(request)
     steps_total = len(IDENTITY.target_labels) - 2
     cost = search_cost(request, data, cache)
     progress(0.05, cost)
@@ -137,7 +138,7 @@ def run_search(
         progress(lo, f"step {k + 1} of {steps_total}: ranking merges of {classes} classes")
         models = [cache.fetch(job) for job in search_jobs(request, data, table)]
         candidates = merge_candidates(models, table, val)
-        tried = candidates[: request.top_k]
+        tried = candidates[:top_k]
         tables = [table.merged(*c["merge"]) for c in tried]
         step_jobs = [search_jobs(request, data, t) for t in tables]
         trained += cache.ensure(
@@ -163,7 +164,7 @@ def run_search(
         "preset": request.preset,
         "seeds": training_seeds(request.seed, request.seeds, request.preset),
         "tolerance": request.tolerance,
-        "top_k": request.top_k,
+        "top_k": top_k,
         "steps": steps,
         "chosen": chosen["classes"],
         "paper": step_record(PAPER, None, paper),
@@ -182,16 +183,21 @@ def run_search(
     return result
 
 
+def search_top_k(request: SearchRequest) -> int:
+    return request.top_k or PRESETS[request.preset].search_top_k
+
+
 def search_cost(request: SearchRequest, data: Path, cache: ModelCache) -> str:
     """What the search trains at most, said before it starts: the models per step are known
     ahead; which of them the cache has is found as the path is."""
     seeds = len(training_seeds(request.seed, request.seeds, request.preset))
     steps = len(IDENTITY.target_labels) - 2
     each = cache.training_seconds(search_jobs(request, data, IDENTITY)[0])
-    models = seeds * (2 + steps * request.top_k)
+    top_k = search_top_k(request)
+    models = seeds * (2 + steps * top_k)
     pipelines = f", then {2 * seeds} perception and control pairs driven" if request.drive else ""
     return (
-        f"up to {models} steering CNNs ({steps} steps x {request.top_k} merges x {seeds} seeds, "
+        f"up to {models} steering CNNs ({steps} steps x {top_k} merges x {seeds} seeds, "
         f"all labels and the paper's table), at most {models * each / 60:.0f} min of training "
         f"here{pipelines}"
     )

@@ -8,7 +8,7 @@ import pytest
 
 from tests.conftest import REPO
 
-pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(1500)]
 
 
 def reproduce_smoke(out) -> None:
@@ -17,7 +17,7 @@ def reproduce_smoke(out) -> None:
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=1200,
     )
     assert run.returncode == 0, run.stderr[-2000:]
 
@@ -27,13 +27,23 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
     reproduce_smoke(out)
     results = json.loads((out / "results.json").read_text())
     assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
+    assert {"retrain", "search"} <= set(results)
     assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
     assert {r["label"] for r in results["label_removal_carla09"]["labels"]} == {
         r["label"] for r in results["label_removal"]["labels"]
     }
-    assert [r["model"] for r in results["table2"]["rows"]] == ["all_labels", "remapped"]
-    # smoke, one seed: two perception and control pairs, three steering CNNs
-    assert results["seeds"] == [0] and results["models_trained"] == 7
+    rows = results["table2"]["rows"]
+    assert [r["model"] for r in rows] == ["all_labels", "remapped", "remapped_importance"]
+    assert set(rows[2]["iou"]) == set(results["table2"]["importance_weighting"]["weights"])
+    # smoke, one seed, trained up front: two perception and control pairs, three steering
+    # CNNs, and the 12 retrained without one label each
+    assert results["seeds"] == [0] and results["models_trained"] == 7 + 12
+    assert {r["label"] for r in results["retrain"]["labels"]} == {
+        r["label"] for r in results["label_removal"]["labels"]
+    } - {"None"}
+    search = results["search"]
+    assert [s["classes"] for s in search["steps"]] == list(range(13, 1, -1))
+    assert [d["table"] for d in search["closed_loop"]][1] == "paper"
     for row in results["label_removal"]["labels"]:
         assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
     assert set(results["timings_s"]) >= {"data", "models", "label_removal", "table2", "total"}
@@ -45,6 +55,10 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         "Grad-CAM",
         "Fig. 5",
         "Table II",
+        "Beyond the paper",
+        "Remove and retrain",
+        "The smallest label set that still drives",
+        "Importance-weighted perception",
     ):
         assert section in report
     for figure in (
@@ -54,6 +68,8 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         "gradcam/figure.png",
         "fig5_remapping.png",
         "table2/figure.png",
+        "retrain/figure.png",
+        "search/figure.png",
     ):
         assert (out / figure).read_bytes()[:4] == b"\x89PNG", figure
         assert f"]({figure})" in report

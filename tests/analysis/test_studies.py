@@ -170,14 +170,17 @@ def test_a_search_on_a_dataset_that_is_not_there_is_404(client):
 def test_a_search_starts_at_once_says_its_cost_and_can_be_cancelled(client):
     job = client.post("/searches", json={"preset": "smoke", "drive": False}).json()
     assert job["kind"] == "search" and job["status"] in ("queued", "running")
-    assert job["request"]["top_k"] == 3 and job["request"]["tolerance"] == 0.05
+    assert job["request"]["top_k"] is None and job["request"]["tolerance"] == 0.05
     deadline = time.monotonic() + 120
     while "steering CNNs" not in (
         message := client.get(f"/searches/{job['id']}").json()["message"]
     ):
         assert time.monotonic() < deadline, message
         time.sleep(0.5)
-    assert "up to 35 steering CNNs" in message and "min of training" in message
+    assert (
+        "up to 13 steering CNNs (11 steps x 1 merges x 1 seeds" in message
+        and "min of training" in message
+    )
     cancelled = client.post(f"/searches/{job['id']}/cancel")
     assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled"
     assert client.post(f"/searches/{job['id']}/cancel").status_code == 409

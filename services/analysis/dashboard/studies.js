@@ -7,9 +7,20 @@ import { byId, el, integerOrRaw, interval, num, pct, shortId, swatch } from "./d
 import { ACTIVE, fillJobTable, followJobs, idCell, jobRow, jobsKey, mergeJobs } from "./jobs.js";
 import { labelColor, on, shared } from "./shared.js";
 
-const KINDS = ["label_removal", "gradcam"];
+const KINDS = ["label_removal", "gradcam", "retrain"];
 const REFRESH_MS = 4000;
-const VALUE = { label_removal: "increase", gradcam: "share" };
+const VALUE = { label_removal: "increase", gradcam: "share", retrain: "increase" };
+const HEADING = { label_removal: "label removal", gradcam: "Grad-CAM share of heat", retrain: "remove and retrain" };
+const FIGURE = {
+  label_removal: "Fig. 4: label removal bars, as drawn by the service",
+  gradcam: "Fig. 3: Grad-CAM overlays, as drawn by the service",
+  retrain: "Remove-and-retrain rank against label removal's rank, as drawn by the service",
+};
+const EXTRA = {
+  label_removal: [["mse", "MSE", num]],
+  gradcam: [["pixel_share", "share of pixels", pct], ["excess", "excess", num]],
+  retrain: [["mse", "MSE", num], ["folded_into", "folded into", String], ["removal_rank", "label-removal rank", String]],
+};
 
 let studies = [];
 let shownKey = "";
@@ -77,7 +88,7 @@ async function cancel(id) {
 function rankingTable(job) {
   const value = VALUE[job.kind];
   const rows = job.result.labels;
-  const extra = job.kind === "gradcam" ? [["pixel_share", "share of pixels", pct], ["excess", "excess", num]] : [["mse", "MSE", num]];
+  const extra = EXTRA[job.kind];
   const head = el(
     "tr",
     {},
@@ -124,18 +135,19 @@ async function showDetail(id) {
   const section = byId("study-detail");
   section.hidden = false;
   section.dataset.job = id;
-  byId("study-detail-heading").textContent = `Study ${shortId(id)}: ${job.kind === "gradcam" ? "Grad-CAM share of heat" : "label removal"}`;
+  byId("study-detail-heading").textContent = `Study ${shortId(id)}: ${HEADING[job.kind]}`;
   const words = [
     `preset ${job.request.preset}`,
-    job.request.perturbation && job.kind === "label_removal" ? `perturbation ${job.request.perturbation}` : null,
+    job.request.perturbation && job.kind !== "gradcam" ? `perturbation ${job.request.perturbation}` : null,
     `seeds ${(result.seeds || []).join(", ")}`,
     `measured on ${result.split} (${result.model?.frames?.eval ?? "?"} frames)`,
     result.baseline_mse !== undefined ? `baseline MSE ${num(result.baseline_mse)} ${interval(result.baseline_mse_ci)}` : null,
     typeof result.kendall_tau === "number" ? `Kendall \u03c4 between seeds ${num(result.kendall_tau, 2)}` : null,
   ].filter(Boolean);
   byId("study-detail-summary").textContent = `${words.join(" \u00b7 ")}. ${result.rule ?? ""}`;
+  const verb = job.request.perturbation === "camouflage" ? "folded into another" : "removed";
   const title = value === "increase"
-    ? `steering MSE increase when a label is ${job.request.perturbation === "camouflage" ? "folded into another" : "removed"} (95% intervals; hatched: not important)`
+    ? `steering MSE increase when a label is ${verb}${job.kind === "retrain" ? " and the model retrained" : ""} (95% intervals; hatched: not important)`
     : "share of |steer| heat per label (95% intervals; hatched: no more heat than pixels)";
   const axisTitle = value === "increase" ? "MSE increase" : "share of heat";
   byId("study-bars").replaceChildren(rankedBars(result.labels, value, title, axisTitle));
@@ -144,10 +156,10 @@ async function showDetail(id) {
   link.href = `/studies/${id}`;
   link.download = `study-${id}.json`;
   const figure = byId("study-figure");
-  figure.alt = job.kind === "gradcam" ? "Fig. 3: Grad-CAM overlays, as drawn by the service" : "Fig. 4: label removal bars, as drawn by the service";
+  figure.alt = FIGURE[job.kind];
   figure.src = `/studies/${id}/figure.png`;
   figure.hidden = false;
-  byId("study-figure-caption").textContent = job.kind === "gradcam" ? "Fig. 3 as the service draws it" : "Fig. 4 as the service draws it";
+  byId("study-figure-caption").textContent = { label_removal: "Fig. 4", gradcam: "Fig. 3", retrain: "Retrain rank against label removal's" }[job.kind] + " as the service draws it";
   shownKey = "";
   render();
 }
