@@ -883,6 +883,9 @@ def remap(
         raise typer.Exit(1)
 
 
+PresetOption = Annotated[str, typer.Option(help="smoke, default or paper")]
+SeedOption = Annotated[int, typer.Option(help="data seed and first training seed")]
+SeedsOption = Annotated[int | None, typer.Option(help="training seeds (default: the preset's)")]
 STUDY_KINDS = {
     "label-removal": ("label_removal", "zero"),
     "camouflage": ("label_removal", "camouflage"),
@@ -898,17 +901,15 @@ def study(
         str,
         typer.Argument(help="label-removal | camouflage | gradcam | retrain | retrain-camouflage"),
     ],
-    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    preset: PresetOption = "smoke",
     data: Annotated[
         Path | None, typer.Option(help="dataset (default: simulate the preset)")
     ] = None,
     out: Annotated[Path, typer.Option(help="folder for result.json and figure.png")] = Path(
         "study"
     ),
-    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
-    seeds: Annotated[
-        int | None, typer.Option(help="training seeds (default: the preset's)")
-    ] = None,
+    seed: SeedOption = 0,
+    seeds: SeedsOption = None,
     split: Annotated[str, typer.Option(help="frames measured on: test or val")] = "test",
 ) -> None:
     """Run one sensitivity study in this process (models from the cache, trained when
@@ -978,7 +979,7 @@ def compare(
     remapping: Annotated[
         str, typer.Option(help="label table to compare with all labels")
     ] = "paper",
-    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    preset: PresetOption = "smoke",
     seeds: Annotated[
         int | None, typer.Option(help="training seeds to average (default: the preset's)")
     ] = None,
@@ -1044,17 +1045,15 @@ def compare(
 
 @app.command()
 def search(
-    preset: Annotated[str, typer.Option(help="smoke, default or paper")] = "smoke",
+    preset: PresetOption = "smoke",
     data: Annotated[
         Path | None, typer.Option(help="CoRL2017-split dataset (default: simulate the preset)")
     ] = None,
     out: Annotated[Path, typer.Option(help="folder for result.json, figure.png, tables/")] = Path(
         "search"
     ),
-    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
-    seeds: Annotated[
-        int | None, typer.Option(help="training seeds (default: the preset's)")
-    ] = None,
+    seed: SeedOption = 0,
+    seeds: SeedsOption = None,
     tolerance: Annotated[
         float, typer.Option(help="how much higher than all labels' the chosen val MSE may be")
     ] = 0.05,
@@ -1145,7 +1144,7 @@ def reproduce_command(
     out: Annotated[Path, typer.Option(help="folder for report.md, results.json, figures")] = Path(
         "reproduction"
     ),
-    seed: Annotated[int, typer.Option(help="data seed and first training seed")] = 0,
+    seed: SeedOption = 0,
     seeds: Annotated[
         int | None, typer.Option(help="training seeds (default: the preset's)", min=1, max=10)
     ] = None,

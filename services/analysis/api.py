@@ -105,23 +105,12 @@ StudyKind = Literal["label_removal", "gradcam", "retrain"]
 EvaluationSplit = Literal["test", "val"]
 
 
-class StudyRequest(BaseModel):
-    """A sensitivity study, as POST /studies takes it and `slr study` builds it."""
+class PresetRun(BaseModel):
+    """What every study, comparison and search takes: the preset's sizes, its data (or a
+    stored dataset) and the training seeds."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: StudyKind = Field(
-        description="label_removal: zero (or camouflage) a label's channel of the all-label "
-        "model; retrain: train the model again without the label; gradcam: attribution"
-    )
-    perturbation: Literal["zero", "camouflage"] = Field(
-        default="zero",
-        description="zero: a label is removed (retrain: folded into None); camouflage: it is "
-        "folded into its camouflage target",
-    )
-    camouflage: dict[LabelName, LabelName] | None = Field(
-        default=None, description="label -> the label it is folded into (camouflage only)"
-    )
     preset: PresetName = "smoke"
     dataset: str | None = Field(
         default=None,
@@ -135,32 +124,34 @@ class StudyRequest(BaseModel):
     seeds: TrainingSeeds | None = Field(
         default=None, description="training seeds (default: the preset's)"
     )
-    split: EvaluationSplit = Field(
-        default="test", description="frames measured on: test (Town02, test weathers) or val"
-    )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
 
 
-class SearchRequest(BaseModel):
+class StudyRequest(PresetRun):
+    """A sensitivity study, as POST /studies takes it and `slr study` builds it."""
+
+    kind: StudyKind = Field(
+        description="label_removal: zero (or camouflage) a label's channel of the all-label "
+        "model; retrain: train the model again without the label; gradcam: attribution"
+    )
+    perturbation: Literal["zero", "camouflage"] = Field(
+        default="zero",
+        description="zero: a label is removed (retrain: folded into None); camouflage: it is "
+        "folded into its camouflage target",
+    )
+    camouflage: dict[LabelName, LabelName] | None = Field(
+        default=None, description="label -> the label it is folded into (camouflage only)"
+    )
+    split: EvaluationSplit = Field(
+        default="test", description="frames measured on: test (Town02, test weathers) or val"
+    )
+
+
+class SearchRequest(PresetRun):
     """The smallest label set that still drives, as POST /searches takes it and `slr search`
-    builds it."""
+    builds it (a stored dataset needs a test split)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    preset: PresetName = "smoke"
-    dataset: str | None = Field(
-        default=None,
-        pattern=NAME,
-        description="a stored dataset id (with a test split); without it the preset's data is "
-        "simulated in-process, deterministically",
-    )
-    seed: Count = Field(
-        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
-    )
-    seeds: TrainingSeeds | None = Field(
-        default=None, description="training seeds (default: the preset's)"
-    )
     tolerance: float = Field(
         default=0.05,
         gt=0,
@@ -178,8 +169,6 @@ class SearchRequest(BaseModel):
         default=True,
         description="drive the chosen table and the paper's closed loop on Town02",
     )
-
-    known_preset = field_validator("preset", mode="before")(check_preset)
 
 
 class JobPublic(BaseModel):
@@ -207,28 +196,16 @@ class ModelPublic(BaseModel):
     created: str
 
 
-class ComparisonRequest(BaseModel):
+class ComparisonRequest(PresetRun):
     """Table II for one remapping table, as POST /comparisons takes it and `slr compare`
-    builds it."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    builds it (a stored dataset needs a test split)."""
 
     remapping: str = Field(default="paper", pattern=NAME, description="a remapping table")
-    preset: PresetName = "smoke"
-    seeds: TrainingSeeds | None = Field(
-        default=None, description="training seeds to average (default: the preset's)"
-    )
-    dataset: str | None = Field(default=None, pattern=NAME, description="a stored dataset id")
-    seed: Count = Field(
-        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
-    )
     loss_weights: Literal["uniform", "importance"] = Field(
         default="uniform",
         description="importance: a third row, the remapped perception trained with a per-class "
         "loss weight from label removal's measured importance",
     )
-
-    known_preset = field_validator("preset", mode="before")(check_preset)
 
 
 class DatasetCreate(CollectSpec):

@@ -174,9 +174,10 @@ def run_search(
     }
     if request.drive:
         chosen_table = RemappingTable.from_mapping(chosen["name"], chosen["mapping"])
-        result["closed_loop"] = closed_loop(
+        result["closed_loop"], pipelines = closed_loop(
             request, data, cache, [chosen_table, PAPER], workdir, within(progress, 0.85, 1.0)
         )
+        trained += pipelines
     result["trained"] = trained
     search_figure(result, workdir / "figure.png")
     progress(1.0, "done")
@@ -210,12 +211,13 @@ def closed_loop(
     tables: list[RemappingTable],
     workdir: Path,
     progress: Progress,
-) -> list[dict[str, Any]]:
+) -> tuple[list[dict[str, Any]], int]:
     """Each table's pipeline (perception and control trained on it, every seed) driven on
-    Town02 in a test weather: time in lane, lane departures and off-road events per km."""
+    Town02 in a test weather: time in lane, lane departures and off-road events per km; and
+    how many models it trained."""
     seeds = training_seeds(request.seed, request.seeds, request.preset)
     jobs = {t.name: [pipeline_job(request.preset, s, t, data) for s in seeds] for t in tables}
-    cache.ensure([j for js in jobs.values() for j in js], within(progress, 0, 0.6))
+    trained = cache.ensure([j for js in jobs.values() for j in js], within(progress, 0, 0.6))
     km = PRESETS[request.preset].km
     out = []
     for k, table in enumerate(tables):
@@ -245,7 +247,7 @@ def closed_loop(
                 "per_seed": drives,
             }
         )
-    return out
+    return out, trained
 
 
 def search_figure(result: dict[str, Any], path: Path) -> None:

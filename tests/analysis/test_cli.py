@@ -62,6 +62,13 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         (["benchmark", "--policy", "pilot"], "unknown policy 'pilot'"),
         (["drive", "--policy", "pilot"], "unknown policy 'pilot'"),
         (["train", "perception", "--dagger", "1"], "--dagger trains the control module"),
+        (["study", "retrain", "--preset", "huge"], "unknown preset"),
+        (["search", "--preset", "huge"], "unknown preset"),
+        (["search", "--tolerance", "0"], "greater than 0"),
+        (["search", "--top-k", "0"], "greater than or equal to 1"),
+        (["search", "--data", "/nowhere.h5"], "no dataset"),
+        (["search", "--save", "no good"], "a table name is 1-64"),
+        (["compare", "--loss-weights", "heavy"], "'uniform' or 'importance'"),
     ],
 )
 def test_bad_arguments_are_refused(args, message):

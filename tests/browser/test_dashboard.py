@@ -381,6 +381,38 @@ def test_a_smoke_study_from_the_form_finishes_with_its_bars(browser: WebDriver, 
     assert severe_entries(browser) == []
 
 
+@pytest.mark.timeout(START_TIMEOUT_S + 3 * STUDY_TIMEOUT_S)
+def test_a_smoke_retrain_study_shows_each_labels_fold_and_removal_rank(
+    browser: WebDriver, stack: Stack
+):
+    open_page(browser, stack.url, "studies")
+    wait_until(browser, lambda d: Select(by_id(d, "study-preset")).options)
+    assert "retrain" in option_values(by_id(browser, "study-kind"))
+    choose(by_id(browser, "study-kind"), "retrain")
+    choose(by_id(browser, "study-perturbation"), "zero")
+    choose(by_id(browser, "study-preset"), "smoke")
+    by_id(browser, "study-start").click()
+    assert "Started study" in shown_message(browser, "study-form-message", "ok").text
+    wait_until(  # None has nothing to fold into: 12 labels
+        browser,
+        lambda d: len(d.find_elements(By.CSS_SELECTOR, "#study-bars g.bar")) == 12,
+        3 * STUDY_TIMEOUT_S,
+    )
+    assert "remove and retrain" in by_id(browser, "study-detail-heading").text
+    headers = [th.text for th in browser.find_elements(By.CSS_SELECTOR, "#study-ranking th")]
+    assert "folded into" in headers and "label-removal rank" in headers
+    job_id = by_id(browser, "study-detail").get_attribute("data-job")
+    result = httpx.get(f"{stack.url}/studies/{job_id}").json()["result"]
+    first = browser.find_element(By.CSS_SELECTOR, "#study-ranking tbody tr")
+    cells = [td.text for td in first.find_elements(By.TAG_NAME, "td")]
+    top = result["labels"][0]
+    assert top["label"] in cells[1] and cells[-2] == str(top["removal_rank"])
+    assert "None" in cells
+    figure = by_id(browser, "study-figure")
+    wait_until(browser, lambda d: image_loaded(d, figure))
+    assert severe_entries(browser) == []
+
+
 @pytest.mark.skipif(not SCREENSHOTS, reason="minutes of training: only for the screenshots")
 @pytest.mark.timeout(START_TIMEOUT_S + COMPARISON_TIMEOUT_S)
 def test_a_smoke_comparison_from_the_form_shows_table_ii(browser: WebDriver, stack: Stack):
