@@ -44,6 +44,8 @@ EXPECTED = {
     ("POST", "/studies"): 202,
     ("POST", "/comparisons"): 202,
     ("POST", "/studies/{job_id}/cancel"): 200,
+    ("POST", "/searches"): 202,
+    ("POST", "/searches/{job_id}/cancel"): 200,
 }
 
 
@@ -141,6 +143,10 @@ def test_every_state_changing_route_needs_the_token(api_of_its_own, routes):
     queued = httpx.post(f"{api.url}/studies", headers=AUTH, json=study).json()
     cancelled = send("POST", "/studies/{job_id}/cancel", f"/studies/{queued['id']}/cancel")
     assert cancelled.json()["status"] == "cancelled"
+    search = send("POST", "/searches", "/searches", {"preset": "smoke", "drive": False}).json()
+    assert search["status"] == "queued"
+    path = f"/searches/{search['id']}/cancel"
+    assert send("POST", "/searches/{job_id}/cancel", path).json()["status"] == "cancelled"
     assert answers == EXPECTED
     lower = {"Authorization": f"bearer {TOKEN}"}  # the scheme is case-insensitive
     assert httpx.put(f"{api.url}/remappings/x", headers=lower, json={}).status_code == 422

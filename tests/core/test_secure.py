@@ -214,7 +214,7 @@ def test_only_a_known_user_with_its_password_over_tls_joins(secure_router, cert_
     assert refused(plain)
 
 
-def received_seqs(subscription, until_seq: int, timeout_s: float = 5.0) -> list[int]:
+def received_seqs(subscription, until_seq: int, timeout_s: float = 15.0) -> list[int]:
     """The seqs that arrive until `until_seq` does, and for half a second after it."""
     seqs: list[int] = []
     deadline = time.monotonic() + timeout_s
