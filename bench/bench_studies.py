@@ -13,8 +13,8 @@ from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
 
 from bench.harness import table, verdict
 from services.analysis.gradcam import gradcam_targets
-from services.analysis.label_removal import label_removal, one_hot
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.analysis.label_removal import label_removal
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 from services.models.train import rgb_tensor
 
 FRAMES = 128

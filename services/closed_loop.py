@@ -18,6 +18,7 @@ import torch
 from services.core.schemas import DriveState, Frame, Latent, command_branch
 from services.models.checkpoint import Checkpoint
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
+from services.models.steering_cnn import one_hot
 from services.models.store import ModelStore
 from services.simulator.town import Town, load_town
 from services.simulator.weather import WEATHERS
@@ -55,8 +56,7 @@ class SemanticPolicy:
     def steer(self, frame: Frame | None) -> float:
         remapping = self.checkpoint.remapping
         ids = torch.from_numpy(remapping.apply(frame.semantic).astype(np.int64))
-        one_hot = torch.nn.functional.one_hot(ids, len(remapping.target_labels))
-        x = one_hot.permute(2, 0, 1)[None].float()
+        x = one_hot(ids[None], len(remapping.target_labels))
         branch = torch.tensor([command_branch(frame.command)])
         return float(np.clip(self.checkpoint.model(x, branch)[0], -1.0, 1.0))
 

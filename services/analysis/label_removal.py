@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
-from services.models.steering_cnn import SteeringCNN
+from services.models.steering_cnn import SteeringCNN, one_hot
 
 # Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
 DEFAULT_CAMOUFLAGE = {
@@ -49,11 +49,6 @@ class RemovalResult:
 
     def to_dict(self) -> dict:
         return {"baseline_mse": self.baseline_mse, "labels": [r.__dict__ for r in self.labels]}
-
-
-def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
-    """(N, H, W) int64 -> (N, K, H, W) float."""
-    return F.one_hot(ids, num_classes).permute(0, 3, 1, 2).float()
 
 
 def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:

@@ -48,6 +48,14 @@ class SteeringCNNConfig:
         return self.f3, h, w
 
 
+def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """(N, H, W) int64 class ids -> (N, K, H, W) float one-hot, channels last in memory (the
+    layout the convolutions run fastest in on CPU). Written straight as floats: an int64 one-hot
+    cast afterwards costs more than the first convolution."""
+    out = torch.zeros((*ids.shape, num_classes), device=ids.device)
+    return out.scatter_(-1, ids.unsqueeze(-1), 1.0).permute(0, 3, 1, 2)
+
+
 class SteeringCNN(nn.Module):
     def __init__(self, config: SteeringCNNConfig):
         super().__init__()

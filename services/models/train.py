@@ -26,7 +26,7 @@ from services.core.schemas import COMMANDS, command_branch
 from services.models.checkpoint import KINDS, Checkpoint, load_checkpoint, save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 
 MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
 EVAL_BATCH = 256  # no gradients kept: evaluation takes larger batches than training
@@ -185,8 +185,7 @@ def rgb_tensor(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
 
 
 def one_hot_tensor(ids: np.ndarray, num_classes: int, device: torch.device) -> torch.Tensor:
-    t = torch.from_numpy(ids.astype(np.int64)).to(device)
-    return F.one_hot(t, num_classes).permute(0, 3, 1, 2).float()
+    return one_hot(torch.from_numpy(ids.astype(np.int64)).to(device), num_classes)
 
 
 # ---------------------------------------------------------------- what each kind learns

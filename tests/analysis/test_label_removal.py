@@ -3,11 +3,11 @@ import pytest
 import torch
 from captum.attr import FeatureAblation
 
-from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal, one_hot
+from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
 from services.core.schemas import Camera
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 from services.models.train import TrainConfig, load_split, train
 
 

@@ -3,7 +3,7 @@ from torch import nn
 
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 
 
 def test_fig2_rgb_network_layers_and_shapes():
@@ -36,6 +36,14 @@ def test_fig2_semantic_network_parameters():
     assert model(torch.zeros(1, 13, 88, 200)).shape == (1,)
     remapped = SteeringCNN(SteeringCNNConfig.semantic(num_classes=7))
     assert remapped(torch.zeros(1, 7, 88, 200)).shape == (1,)
+
+
+def test_one_hot_is_the_class_map_as_channels_last_floats():
+    ids = torch.randint(0, 13, (2, 6, 9))
+    x = one_hot(ids, 13)
+    assert x.shape == (2, 13, 6, 9) and x.dtype == torch.float32
+    assert x.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(x, torch.nn.functional.one_hot(ids, 13).permute(0, 3, 1, 2).float())
 
 
 def test_perception_has_no_skips_everything_goes_through_the_latent():
