@@ -1077,13 +1077,15 @@ def search(
     from services.analysis.search import run_search, search_cost
     from services.analysis.store import Store
     from services.core.datasets import require_split
-    from services.core.labels import TABLE_NAME_PATTERN, RemappingTable
+    from services.core.labels import BUILTIN_TABLES, TABLE_NAME_PATTERN, RemappingTable
     from services.models.cache import ModelCache
 
     if data is not None and not data.exists():
         raise fail(f"no dataset at {data}", 2)
     if save is not None and not TABLE_NAME_PATTERN.match(save):
         raise fail(f"--save {save!r}: a table name is 1-64 letters, digits, '_', '-' or '.'", 2)
+    if save in BUILTIN_TABLES:  # refused now, not after hours of search
+        raise fail(f"--save {save!r}: {', '.join(BUILTIN_TABLES)} are built in and fixed", 2)
     with spec_errors():
         request = SearchRequest(
             preset=preset, seed=seed, seeds=seeds, tolerance=tolerance, top_k=top_k, drive=drive

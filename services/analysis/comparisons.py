@@ -60,7 +60,9 @@ def importance_weights(removal: dict[str, Any], table: RemappingTable) -> tuple[
     )
     k = len(targets)
     share = importance / importance.sum() if importance.sum() > 0 else np.full(k, 1 / k)
-    return tuple(float(w) for w in 0.5 + 0.5 * k * share)
+    # to three figures: the weights enter the models' cache keys, which the last bits of a
+    # measured MSE (another thread count or torch build) must not change
+    return tuple(float(f"{w:.3g}") for w in 0.5 + 0.5 * k * share)
 
 
 def pipeline_job(

@@ -90,8 +90,8 @@ def retrain_study(
             "rule": "a label disagrees where its label-removal rank lies outside its retrain "
             "rank's 95% range",
         },
-        "rule": "important: the 95% interval of the test-MSE increase of the model retrained "
-        "without the label lies above zero",
+        "rule": f"important: the 95% interval of the {split}-MSE increase of the model "
+        "retrained without the label lies above zero",
     }
     return result
 
@@ -107,7 +107,8 @@ def rank_figure(result: dict[str, Any], path: Path) -> None:
         colour = np.array(CARLA_LABELS.by_name(row["label"]).color) / 255
         lo, hi = row["rank_range"]
         x, y = row["removal_rank"], row["rank"]
-        ax.errorbar(x, y, yerr=[[y - lo], [hi - y]], fmt="none", ecolor="grey", capsize=2)
+        # the bootstrap's range need not hold the point rank: drawn as a range, not an error
+        ax.vlines(x, lo, hi, color="grey", linewidth=1.0)
         ax.scatter(x, y, s=60, color=colour, edgecolor="black", linewidth=0.6, zorder=3)
         ax.annotate(row["label"], (x, y), xytext=(5, 3), textcoords="offset points", fontsize=7)
     ax.set_xlim(0.3, n + 1.5)

@@ -216,11 +216,11 @@ def removal_figure(result: dict, path: Path) -> None:
 
 
 def retrain_bars(result: dict, path: Path) -> None:
-    """The test-MSE increase of each label's retrained model, in rank order."""
+    """The MSE increase of each label's retrained model, in rank order."""
     ranking_bars(
         result["labels"],
         "increase",
-        "test-MSE increase, retrained",
+        "MSE increase, retrained",
         f"remove and retrain: steering MSE increase of the model trained without each label "
         f"(baseline {result['baseline_mse']:.2e}, {len(result['per_seed'])} seed(s), 95% "
         "intervals; hatched: not important)",

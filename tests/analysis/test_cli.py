@@ -68,6 +68,7 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         (["search", "--top-k", "0"], "greater than or equal to 1"),
         (["search", "--data", "/nowhere.h5"], "no dataset"),
         (["search", "--save", "no good"], "a table name is 1-64"),
+        (["search", "--save", "paper"], "built in and fixed"),
         (["compare", "--loss-weights", "heavy"], "'uniform' or 'importance'"),
     ],
 )

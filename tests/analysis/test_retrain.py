@@ -7,7 +7,7 @@ import pytest
 
 from services.analysis import presets
 from services.analysis.api import StudyRequest
-from services.analysis.retrain import fold_targets
+from services.analysis.retrain import fold_targets, rank_figure
 from services.analysis.studies import run_study, study_jobs
 from services.core.labels import CARLA_LABELS
 from tests.helpers.planted import STEERING_LABELS
@@ -28,6 +28,18 @@ def test_fold_targets_leave_none_out_when_zeroing_and_follow_camouflage():
     assert set(zero.values()) == {"None"}
     camouflage = fold_targets("camouflage", {"RoadLines": "Sidewalks"})
     assert camouflage["RoadLines"] == "Sidewalks" and camouflage["None"] == "Buildings"
+
+
+def test_the_rank_figure_draws_a_rank_its_bootstrap_range_leaves_out(tmp_path):
+    # a steady label can rank first while the draws mostly rank noisier ones above it
+    rows = [
+        {"label": "Roads", "rank": 1, "rank_range": [2, 3], "removal_rank": 2},
+        {"label": "Poles", "rank": 2, "rank_range": [1, 3], "removal_rank": 1},
+        {"label": "Walls", "rank": 3, "rank_range": [1, 3], "removal_rank": 3},
+    ]
+    result = {"labels": rows, "per_seed": [{}], "rank_agreement": {"kendall_tau": -0.33}}
+    rank_figure(result, tmp_path / "figure.png")
+    assert (tmp_path / "figure.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_retrain_jobs_share_the_label_removal_models(planted):

@@ -163,7 +163,10 @@ def test_importance_weights_follow_the_measured_importance_and_average_one():
     increase["Vegetation"] = -5.0  # below zero: no importance, not negative importance
     removal = {"labels": [{"label": k, "increase": v} for k, v in increase.items()]}
     weights = dict(zip(PAPER.target_labels.names, importance_weights(removal, PAPER), strict=True))
-    assert sum(weights.values()) / len(weights) == pytest.approx(1.0)
+    assert sum(weights.values()) / len(weights) == pytest.approx(1.0, abs=1e-3)  # 3 figures
     assert weights["RoadLines"] > weights["Fences"] > weights["Roads"] == weights["Other"] == 0.5
+    # the last bits of a measured MSE leave the weights, and so the models' cache keys, alone
+    nudged = {"labels": [{"label": k, "increase": v * (1 + 1e-12)} for k, v in increase.items()]}
+    assert importance_weights(nudged, PAPER) == importance_weights(removal, PAPER)
     nothing = {"labels": [{"label": k, "increase": 0.0} for k in CARLA_LABELS.names]}
     assert set(importance_weights(nothing, PAPER)) == {1.0}
