@@ -77,9 +77,8 @@ class TrainJob:
 @dataclass(frozen=True)
 class TrainingCost:
     """What training a request's models costs before it starts: models to train, models the
-    cache already has, and the training time measured ahead (`services.models.train.
-    training_rate`); models that read a perception model's latents train in seconds and are
-    counted, not timed."""
+    cache already has, and the training time measured ahead (`services.models.rate`); models
+    that read a perception model's latents train in seconds and are counted, not timed."""
 
     models: int
     cached: int
@@ -208,7 +207,8 @@ class ModelCache:
         """About how long `job` trains here, cached or not: its training frames times epochs
         at the rate a few steps of its kind run at (`rates` keeps the rates measured, by kind
         and input); 0 for a model reading a perception model's latents."""
-        from services.models.train import split_indices, training_rate
+        from services.models.rate import training_rate
+        from services.models.train import split_indices
 
         if job.perception is not None:
             return 0.0

@@ -587,36 +587,6 @@ def train(
     return load_checkpoint(path), history
 
 
-def training_rate(
-    kind: str, data: str | Path, config: TrainConfig, remapping: RemappingTable = IDENTITY
-) -> float:
-    """Training samples per second of a `kind` model here: a few steps on `data`'s first
-    frames, timed after one warm-up step. What a cost estimate is made of."""
-    recipe = RECIPES[kind]
-    if recipe.perception:
-        raise ValueError(f"a {kind} model's rate needs its perception model trained first")
-    device = pick_device(config.device)
-    split = load_split(data, "train", recipe.semantic, config.batch_size)
-    commands = len(COMMANDS) if config.commands else 0
-    context = Context.of(device, remapping, split, commands=commands)
-    model = recipe.model(context).to(device, memory_format=torch.channels_last).train()
-    examples = recipe.examples(context, split)
-    optimiser = torch.optim.Adam(model.parameters(), lr=config.lr)
-    rows = np.arange(len(split))
-
-    def step() -> None:
-        optimiser.zero_grad()
-        examples.loss(model, rows).backward()
-        optimiser.step()
-
-    step()
-    timed_steps = 3
-    started = time.perf_counter()
-    for _ in range(timed_steps):
-        step()
-    return timed_steps * len(rows) / (time.perf_counter() - started)
-
-
 @torch.inference_mode()
 def squared_errors(
     checkpoint: Checkpoint, data: str | Path, split: str, perception: Checkpoint | None = None

@@ -177,11 +177,3 @@ def test_class_weights_weight_perception_loss_and_are_checked(tiny_dataset, tmp_
         )
     with pytest.raises(ValueError, match="finite and > 0"):
         TrainConfig(class_weights=(1.0, 0.0))
-
-
-def test_the_training_rate_is_measured_here(tiny_dataset):
-    from services.models.train import training_rate
-
-    assert training_rate("steering-semantic", tiny_dataset, TrainConfig(batch_size=8)) > 0
-    with pytest.raises(ValueError, match="perception model trained first"):
-        training_rate("control", tiny_dataset, TrainConfig())
