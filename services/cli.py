@@ -7,7 +7,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -279,7 +279,10 @@ def soak(
         raise typer.Exit(1)
 
 
-def progress_bar(total: int, description: str):
+@contextlib.contextmanager
+def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, Any]]:
+    """A bar on stderr and its task; the task's description is the bar's text, so a stage's
+    message shows as the work goes (`bar.update(task, description=...)`)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -289,15 +292,16 @@ def progress_bar(total: int, description: str):
         TimeRemainingColumn,
     )
 
-    return Progress(
-        TextColumn(description),
+    with Progress(
+        TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         console=errors,
         transient=False,
-    )
+    ) as bar:
+        yield bar, bar.add_task(description, total=total)
 
 
 def preset_dataset(preset: str, seed: int, data_dir: Path) -> Path:
@@ -309,9 +313,12 @@ def preset_dataset(preset: str, seed: int, data_dir: Path) -> Path:
 
 def with_percent_bar(description: str, work: Callable[[Callable[[float, str], None]], T]) -> T:
     """Run `work(progress)` under a 0..100 % bar; `progress(fraction, message)` moves it."""
-    with progress_bar(100, description) as bar:
-        task = bar.add_task("percent", total=100)
-        return work(lambda p, m: bar.update(task, completed=round(p * 100), description=m[:40]))
+    with progress_bar(description, 100) as (bar, task):
+        return work(
+            lambda p, m: bar.update(
+                task, completed=round(p * 100), description=f"{description}: {m}"[:60]
+            )
+        )
 
 
 @app.command()
@@ -364,8 +371,7 @@ def simulate(
             raise ValueError(f"unknown --split {split!r}; known: corl2017")
     started = time.monotonic()
     try:
-        with progress_bar(sum(s.frames for s in specs), "simulating") as bar:
-            task = bar.add_task("frames", total=sum(s.frames for s in specs))
+        with progress_bar("simulating", sum(s.frames for s in specs)) as (bar, task):
             results = write_dataset(
                 specs,
                 out,
@@ -446,9 +452,8 @@ def record_command(
     try:
         with (
             tool_bus(settings, "recorder", stop) as bus,
-            progress_bar(frames, f"recording {sim}") as bar,
+            progress_bar(f"recording {sim}", frames) as (bar, task),
         ):
-            task = bar.add_task("frames", total=frames)
             result = record(
                 bus,
                 sim,
@@ -480,8 +485,7 @@ def import_command(
         raise fail(f"unknown format {kind!r}; known: {', '.join(FORMATS)}", 2)
     try:
         target = parse_size(size) if size else None
-        with progress_bar(0, f"importing {kind}") as bar:
-            task = bar.add_task("frames", total=None)
+        with progress_bar(f"importing {kind}", None) as (bar, task):
             count = import_dataset(
                 kind, source, out, target, progress=lambda n: bar.update(task, completed=n)
             )
@@ -518,8 +522,7 @@ def fidelity(
             raise fail(f"no dataset at {path}", 2)
     try:
         common = parse_size(size) if size else None
-        with progress_bar(0, "reading labels") as bar:
-            task = bar.add_task("frames", total=None)
+        with progress_bar("reading labels", None) as (bar, task):
             result = compare_fidelity(
                 a,
                 b,
@@ -626,8 +629,7 @@ def train_command(
             encoder = (
                 load_checkpoint(perception) if perception else store.load("perception", remapping)
             )
-        with progress_bar(epochs, f"training {kind}") as bar:
-            task = bar.add_task("epochs", total=epochs)
+        with progress_bar(f"training {kind}", epochs) as (bar, task):
 
             def on_progress(epoch: int, step: int, info: dict) -> None:
                 bar.update(
@@ -756,8 +758,7 @@ def drive(
             semantic = SemanticPolicy(store.load("steering-semantic", remapping))
             learned = drive_in_process(spec, semantic)
         else:
-            with progress_bar(0, "learned pipeline driving") as bar:
-                task = bar.add_task("metres", total=round(km * 1000))
+            with progress_bar("learned pipeline driving", round(km * 1000)) as (bar, task):
                 learned = drive_learned(
                     spec,
                     settings,
@@ -838,8 +839,7 @@ def benchmark(
         store = [settings.data_dir / "models", *([SHIPPED] if settings.shipped_models else [])]
         roots = [store]
     names = policy or DEFAULT_POLICIES
-    with progress_bar(0, "benchmark") as bar:
-        task = bar.add_task("routes", total=None)
+    with progress_bar("benchmark", None) as (bar, task):
         try:
             result = run_benchmark(
                 spec,

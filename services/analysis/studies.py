@@ -4,6 +4,7 @@ held-out frames, the ranking with its bootstrap intervals, and the figures."""
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -195,7 +196,7 @@ def ranking_bars(
             bar.set_alpha(0.6)
     ax.axhline(0, color="black", linewidth=0.5)
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 110), fontsize=9)  # the figure's width, not beyond
     ax.tick_params(axis="x", rotation=45, labelsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
