@@ -942,7 +942,7 @@ def study(
     cost = ModelCache.default(settings.data_dir).cost(study_jobs(request, data))
     console.print(f"{kind}: {cost.describe()}")
     result = with_percent_bar(
-        kind, lambda progress: run_study(request, data, out, progress, settings.data_dir)
+        kind, lambda progress: run_study(request, data, out, progress, settings.data_dir, cost)
     )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     value, spec = ("share", ".1%") if request.kind == "gradcam" else ("increase", "+.3e")
@@ -1094,9 +1094,11 @@ def search(
             require_split(data, "test")
     settings = load_settings()
     data = data or preset_dataset(request.preset, request.seed, settings.data_dir)
-    console.print(f"search: {search_cost(request, data, ModelCache.default(settings.data_dir))}")
+    cost = search_cost(request, data, ModelCache.default(settings.data_dir))
+    console.print(f"search: {cost}")
     result = with_percent_bar(
-        "search", lambda progress: run_search(request, data, out, progress, settings.data_dir)
+        "search",
+        lambda progress: run_search(request, data, out, progress, settings.data_dir, cost),
     )
     (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     (out / "tables").mkdir(exist_ok=True)

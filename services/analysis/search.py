@@ -113,8 +113,11 @@ def run_search(
     workdir: Path,
     progress: Progress,
     data_dir: Path,
+    cost: str | None = None,
 ) -> dict[str, Any]:
-    """The greedy search of `request` on `data` (default: the preset's simulated data)."""
+    """The greedy search of `request` on `data` (default: the preset's simulated data);
+    `cost`: what the caller has already said it trains at most (measured here when not
+    given)."""
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
         data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.05))
@@ -122,7 +125,7 @@ def run_search(
     cache = ModelCache.default(data_dir)
     top_k = search_top_k(request)
     steps_total = len(IDENTITY.target_labels) - 2
-    cost = search_cost(request, data, cache)
+    cost = cost or search_cost(request, data, cache)
     progress(0.05, cost)
     val = load_split(data, "val", needs_semantic=True)
     table, trained = IDENTITY, 0

@@ -40,7 +40,7 @@ from services.analysis.stats import (  # noqa: E402
 )
 from services.core.datasets import require_split  # noqa: E402
 from services.core.labels import CARLA_LABELS  # noqa: E402
-from services.models.cache import ModelCache, TrainJob  # noqa: E402
+from services.models.cache import ModelCache, TrainingCost, TrainJob  # noqa: E402
 from services.models.checkpoint import Checkpoint  # noqa: E402
 from services.models.train import Split, TrainConfig, load_split, rgb_tensor  # noqa: E402
 
@@ -76,9 +76,11 @@ def run_study(
     workdir: Path,
     progress: Progress,
     data_dir: Path,
+    cost: TrainingCost | None = None,
 ) -> dict[str, Any]:
     """The study of `request` on `data` (default: the preset's simulated data); models come
-    from the cache under `data_dir` and train there when missing."""
+    from the cache under `data_dir` and train there when missing. `cost`: what the caller has
+    already said it trains (measured here when not given)."""
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
         data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
@@ -86,7 +88,7 @@ def run_study(
     cache = ModelCache.default(data_dir)
     jobs = study_jobs(request, data)
     seeds = training_seeds(request.seed, request.seeds, request.preset)
-    cost = cache.cost(jobs)
+    cost = cost or cache.cost(jobs)
     progress(0.1, cost.describe())
     trained = cache.ensure(jobs, within(progress, 0.1, 0.8))
     models = [cache.fetch(job) for job in jobs]

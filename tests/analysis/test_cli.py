@@ -41,6 +41,11 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
     assert run.returncode == 0, run.stderr
     result = json.loads((tmp_path / "s" / "result.json").read_text())
     assert result["labels"] and result["split"] == "val" and "share" in run.stdout
+    # the cost printed first is the one the study records: measured once
+    cost = result["cost"]
+    printed = f"{cost['models']} models to train ({cost['cached']} cached), about "
+    printed += f"{cost['estimated_s'] / 60:.0f} min of training here"
+    assert printed in " ".join(run.stdout.split())
     assert (tmp_path / "s" / "figure.png").exists()
 
 
