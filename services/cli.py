@@ -1144,7 +1144,7 @@ def search(
 
 @app.command("reproduce")
 def reproduce_command(
-    preset: Annotated[str, typer.Option(help="smoke (about a minute), default, paper")] = "smoke",
+    preset: Annotated[str, typer.Option(help="smoke (about 6 min), default, paper")] = "smoke",
     out: Annotated[Path, typer.Option(help="folder for report.md, results.json, figures")] = Path(
         "reproduction"
     ),

@@ -66,6 +66,7 @@ def test_control_maps_latent_to_steer():
 def test_a_command_conditioned_model_steers_by_its_command():
     import pytest
 
+    torch.manual_seed(0)  # its random start must not depend on the tests run before it
     control = ControlNet(ControlConfig(latent_dim=8, commands=4)).eval()
     latent = torch.randn(4, 8)
     branch = torch.tensor([0, 1, 2, 3])
