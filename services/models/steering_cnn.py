@@ -51,7 +51,7 @@ class SteeringCNNConfig:
 def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
     """(N, H, W) int64 class ids -> (N, K, H, W) float one-hot, channels last in memory (the
     layout the convolutions run fastest in on CPU). Written straight as floats: an int64 one-hot
-    cast afterwards costs more than the first convolution."""
+    cast afterwards moves several times the memory."""
     out = torch.zeros((*ids.shape, num_classes), device=ids.device)
     return out.scatter_(-1, ids.unsqueeze(-1), 1.0).permute(0, 3, 1, 2)
 
