@@ -74,12 +74,20 @@ class DatasetError(ValueError):
     """A dataset file that slr cannot use; the message says which file and why."""
 
 
-def source_version(*folders: Path) -> str:
-    """A hash of the Python sources in `folders`: which code made a cached file."""
+def source_version(*sources: Path) -> str:
+    """A hash of Python sources, files as named and folders by their `*.py` files: which
+    code made a cached file. Sources without one Python file between them are an error,
+    since a hash of nothing would never change with the code."""
+    files = [
+        path
+        for source in sources
+        for path in (sorted(source.glob("*.py")) if source.is_dir() else [source])
+    ]
+    if not files:
+        raise ValueError(f"no Python sources to hash in {[str(s) for s in sources]}")
     digest = hashlib.blake2b(digest_size=8)
-    for folder in folders:
-        for path in sorted(folder.glob("*.py")):
-            digest.update(path.name.encode() + path.read_bytes())
+    for path in files:
+        digest.update(path.name.encode() + path.read_bytes())
     return digest.hexdigest()
 
 

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.core.datasets import Dataset, DatasetError, DatasetWriter, TorchFrames
+from services.core.datasets import (
+    Dataset,
+    DatasetError,
+    DatasetWriter,
+    TorchFrames,
+    source_version,
+)
 from services.core.schemas import Camera
 from tests.conftest import REPO
 
@@ -178,3 +184,21 @@ def test_a_file_without_commands_reads_as_lane_following_and_cannot_train_them(t
         assert ds.row(0)["command"] == LANE_FOLLOW
     with pytest.raises(DatasetError, match="no command column"):
         train("steering-rgb", path, tmp_path / "m.safetensors", TrainConfig(commands=True))
+
+
+def test_the_source_version_follows_every_file_and_folder_it_is_given(tmp_path):
+    folder = tmp_path / "package"
+    folder.mkdir()
+    (folder / "a.py").write_text("A = 1\n")
+    single = tmp_path / "b.py"
+    single.write_text("B = 1\n")
+    before = source_version(folder, single)
+    (folder / "a.py").write_text("A = 2\n")
+    after_folder = source_version(folder, single)
+    single.write_text("B = 2\n")
+    assert len({before, after_folder, source_version(folder, single)}) == 3
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no Python sources"):
+        source_version(tmp_path / "empty")
+    with pytest.raises(FileNotFoundError):
+        source_version(tmp_path / "missing.py")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import services.models.cache
 import services.models.train
 from services.core.datasets import Dataset, DatasetWriter
 from services.core.labels import IDENTITY, PAPER
@@ -112,6 +113,22 @@ def test_a_changed_dataset_or_setting_misses(tmp_path, data):
     again = ModelCache(tmp_path / "elsewhere")  # a new instance: nothing remembered
     assert again.model_id(TrainJob("steering-semantic", data, CONFIG, IDENTITY)) == model_id
     assert [again.model_id(other) for other in others] == ids
+
+
+def test_a_change_to_the_training_code_misses(tmp_path, data, monkeypatch):
+    code = []
+    for source in services.models.cache.TRAINING_CODE:
+        copy = tmp_path / "code" / source.parent.name / source.name
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(source, copy)
+        code.append(copy)
+    monkeypatch.setattr(services.models.cache, "TRAINING_CODE", tuple(code))
+    job = TrainJob("steering-semantic", data, CONFIG)
+    before = ModelCache(tmp_path / "cache").model_id(job)
+    assert ModelCache(tmp_path / "cache").model_id(job) == before
+    train_py = next(path for path in code if path.name == "train.py")
+    train_py.write_text(train_py.read_text() + "\n# an edit\n")
+    assert ModelCache(tmp_path / "cache").model_id(job) != before
 
 
 def test_a_control_model_s_id_depends_on_its_perception_model(tmp_path, data):
