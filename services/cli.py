@@ -279,10 +279,52 @@ def soak(
         raise typer.Exit(1)
 
 
+class ProgressLines:
+    """Progress as timestamped lines on stderr, for a log rather than a terminal (a redirect,
+    nohup, a container's log), where a live bar would show nothing until the work ends: a
+    line when the stage's text changes, at least `every_s` seconds apart otherwise, and the
+    final state. It takes the calls a rich `Progress` takes here."""
+
+    def __init__(self, console: Console, every_s: float = 30.0, least_s: float = 1.0):
+        self.console, self.every_s, self.least_s = console, every_s, least_s
+        self.description, self.completed, self.total = "", 0.0, None
+        self.shown, self.shown_description = -float("inf"), None
+
+    def add_task(self, description: str, total: float | None = None) -> int:
+        self.description, self.total = description, total
+        self.show(force=True)
+        return 0
+
+    def update(
+        self,
+        task: int,
+        *,
+        completed: float | None = None,
+        total: float | None = None,
+        description: str | None = None,
+    ) -> None:
+        self.completed = self.completed if completed is None else completed
+        self.total = self.total if total is None else total
+        self.description = self.description if description is None else description
+        self.show()
+
+    def show(self, force: bool = False) -> None:
+        since = time.monotonic() - self.shown
+        changed = self.description != self.shown_description
+        if force or since >= self.every_s or (changed and since >= self.least_s):
+            done = f"{self.completed:g}" if self.total is None else f"{self.completed:g}/"
+            done += "" if self.total is None else f"{self.total:g}"
+            percent = f" {100 * self.completed / self.total:3.0f}%" if self.total else ""
+            clock = time.strftime("%H:%M:%S")
+            self.console.print(f"{clock} {self.description}{percent} ({done})", markup=False)
+            self.shown, self.shown_description = time.monotonic(), self.description
+
+
 @contextlib.contextmanager
 def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, Any]]:
     """A bar on stderr and its task; the task's description is the bar's text, so a stage's
-    message shows as the work goes (`bar.update(task, description=...)`)."""
+    message shows as the work goes (`bar.update(task, description=...)`). Without a
+    terminal the bar is timestamped lines (`ProgressLines`)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -292,6 +334,12 @@ def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, A
         TimeRemainingColumn,
     )
 
+    if not errors.is_terminal:
+        lines = ProgressLines(errors)
+        task = lines.add_task(description, total=total)
+        yield lines, task
+        lines.show(force=True)
+        return
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),

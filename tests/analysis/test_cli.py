@@ -1,11 +1,15 @@
 """`slr study` and `slr compare` as a user calls them."""
 
+import io
 import json
+import re
 import subprocess
 import sys
 
 import pytest
+from rich.console import Console
 
+from services.cli import ProgressLines
 from tests.conftest import REPO, slr_in_process
 
 
@@ -34,6 +38,8 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
         str(data),
     )
     assert made.returncode == 0, made.stderr
+    # no terminal here: the bar is timestamped lines, the last one the whole
+    assert re.search(r"^\d\d:\d\d:\d\d simulating 100% \(60/60\)$", made.stderr, re.M)
     out = str(tmp_path / "s")
     refused = slr("study", "gradcam", "--data", str(data), "--out", out)
     assert refused.returncode == 2 and "no 'test' split" in " ".join(refused.stderr.split())
@@ -80,3 +86,16 @@ def test_slr_study_gradcam_on_a_dataset(tmp_path):
 def test_bad_arguments_are_refused(args, message):
     run = slr_in_process(*args)
     assert run.exit_code == 2 and message in run.stderr
+
+
+def test_progress_lines_show_each_stage_and_not_every_step():
+    log = io.StringIO()
+    lines = ProgressLines(Console(file=log, width=200), every_s=3600, least_s=0)
+    task = lines.add_task("training", total=10)
+    for step in range(1, 6):
+        lines.update(task, completed=step)  # the same stage: no line until every_s
+    lines.update(task, completed=6, description="evaluating")
+    lines.update(task, total=None, completed=7)
+    lines.show(force=True)
+    shown = [line.split(" ", 1)[1] for line in log.getvalue().splitlines()]
+    assert shown == ["training   0% (0/10)", "evaluating  60% (6/10)", "evaluating  70% (7/10)"]
