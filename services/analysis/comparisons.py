@@ -288,7 +288,9 @@ def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> dict[
 
 
 def table_figure(result: dict[str, Any], path: Path) -> None:
-    """Table II as a picture: control MSE (1e-3) per split, perception mIoU, closed loop."""
+    """Table II as a picture: control MSE (1e-3) per split, perception mIoU, closed loop; with
+    importance weighting also each class's IoU under uniform and weighted loss, its weight
+    beneath it."""
     header = ["model", "train", "val", "test", "mIoU", "in lane", "RMS lat. m"]
     cells = []
     for row in result["rows"]:
@@ -307,14 +309,44 @@ def table_figure(result: dict[str, Any], path: Path) -> None:
                 f"{row['closed_loop']['rms_lateral_m']:.2f}",
             ]
         )
-    fig, ax = plt.subplots(figsize=(7, 0.8 + 0.3 * len(cells)))
+    weighting = result.get("importance_weighting")
+    height = 0.8 + 0.3 * len(cells)
+    fig, axes = plt.subplots(
+        2 if weighting else 1,
+        1,
+        figsize=(8, height + (3.2 if weighting else 0)),
+        height_ratios=[height, 3.2] if weighting else None,
+        squeeze=False,
+    )
+    ax = axes[0, 0]
     ax.axis("off")
-    ax.table(cellText=cells, colLabels=header, loc="center").scale(1, 1.4)
+    table = ax.table(cellText=cells, colLabels=header, loc="center")
+    table.auto_set_font_size(False)  # else it shrinks to fit the longest model name
+    table.set_fontsize(9)
+    table.auto_set_column_width(list(range(len(header))))
+    table.scale(1, 1.4)
     ax.set_title(
         f"Table II: control MSE (1e-3) with all labels vs {result['remapping']}, "
         f"{len(result['seeds'])} seed(s), preset {result['preset']}",
-        fontsize=8,
+        fontsize=9,
     )
+    if weighting:
+        class_iou_bars(axes[1, 0], result["rows"][1:], weighting["weights"])
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def class_iou_bars(ax: Any, rows: list[dict[str, Any]], weights: dict[str, float]) -> None:
+    """Each class's validation IoU, one bar per row (uniform and weighted loss)."""
+    classes = list(weights)
+    x = np.arange(len(classes))
+    width = 0.8 / len(rows)
+    for k, row in enumerate(rows):
+        iou = [np.nan if row["iou"][c] is None else row["iou"][c] for c in classes]
+        ax.bar(x + (k - (len(rows) - 1) / 2) * width, iou, width, label=row["model"])
+    ax.set_xticks(x, [f"{c}\nweighted x{weights[c]:.2f}" for c in classes], fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("IoU (validation)")
+    ax.set_title("perception per class: uniform against importance-weighted loss", fontsize=9)
+    ax.legend(fontsize=8)

@@ -170,3 +170,33 @@ def test_importance_weights_follow_the_measured_importance_and_average_one():
     assert importance_weights(nudged, PAPER) == importance_weights(removal, PAPER)
     nothing = {"labels": [{"label": k, "increase": 0.0} for k in CARLA_LABELS.names]}
     assert set(importance_weights(nothing, PAPER)) == {1.0}
+
+
+def test_the_table_two_figure_shows_each_class_s_iou_beside_its_weight(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from services.analysis.comparisons import class_iou_bars, table_figure
+
+    weights = {"None": 0.8, "RoadLines": 0.5, "Roads": 1.7}
+    rows = [
+        {
+            "model": model,
+            "iou": iou,
+            **dict.fromkeys(("train_mse", "val_mse", "test_mse", "miou"), 0.5),
+            "closed_loop": {"time_in_lane": 0.9, "rms_lateral_m": 1.0},
+        }
+        for model, iou in (
+            ("all_labels", {}),
+            ("remapped", {"None": 0.8, "RoadLines": 0.8, "Roads": 0.9}),
+            ("remapped_importance", {"None": 0.7, "RoadLines": None, "Roads": 0.95}),
+        )
+    ]
+    fig, ax = plt.subplots()
+    class_iou_bars(ax, rows[1:], weights)
+    heights = [bar.get_height() for bar in ax.patches]
+    assert heights[:3] == [0.8, 0.8, 0.9] and heights[3] == 0.7 and heights[5] == 0.95
+    assert [t.get_text() for t in ax.get_xticklabels()][1] == "RoadLines\nweighted x0.50"
+    plt.close(fig)
+    result = {"rows": rows, "remapping": "paper", "seeds": [0], "preset": "smoke"}
+    table_figure(result | {"importance_weighting": {"weights": weights}}, tmp_path / "w.png")
+    assert (tmp_path / "w.png").read_bytes()[:4] == b"\x89PNG"
