@@ -288,7 +288,7 @@ class ProgressLines:
     def __init__(self, console: Console, every_s: float = 30.0, least_s: float = 1.0):
         self.console, self.every_s, self.least_s = console, every_s, least_s
         self.description, self.completed, self.total = "", 0.0, None
-        self.shown, self.shown_description = -float("inf"), None
+        self.shown, self.shown_description, self.shown_text = -float("inf"), None, None
 
     def add_task(self, description: str, total: float | None = None) -> int:
         self.description, self.total = description, total
@@ -309,15 +309,21 @@ class ProgressLines:
         self.show()
 
     def show(self, force: bool = False) -> None:
+        """`force`: the first and the last line, left out when the line before says the same."""
+        done = f"{self.completed:g}" if self.total is None else f"{self.completed:g}/"
+        done += "" if self.total is None else f"{self.total:g}"
+        percent = f" {100 * self.completed / self.total:3.0f}%" if self.total else ""
+        text = f"{self.description}{percent} ({done})"
         since = time.monotonic() - self.shown
         changed = self.description != self.shown_description
-        if force or since >= self.every_s or (changed and since >= self.least_s):
-            done = f"{self.completed:g}" if self.total is None else f"{self.completed:g}/"
-            done += "" if self.total is None else f"{self.total:g}"
-            percent = f" {100 * self.completed / self.total:3.0f}%" if self.total else ""
-            clock = time.strftime("%H:%M:%S")
-            self.console.print(f"{clock} {self.description}{percent} ({done})", markup=False)
-            self.shown, self.shown_description = time.monotonic(), self.description
+        due = since >= self.every_s or (changed and since >= self.least_s)
+        if (force and text != self.shown_text) or (due and not force):
+            self.console.print(f"{time.strftime('%H:%M:%S')} {text}", markup=False)
+            self.shown, self.shown_description, self.shown_text = (
+                time.monotonic(),
+                self.description,
+                text,
+            )
 
 
 @contextlib.contextmanager

@@ -97,5 +97,6 @@ def test_progress_lines_show_each_stage_and_not_every_step():
     lines.update(task, completed=6, description="evaluating")
     lines.update(task, total=None, completed=7)
     lines.show(force=True)
+    lines.show(force=True)  # the last line again: work that ended at once shows one line
     shown = [line.split(" ", 1)[1] for line in log.getvalue().splitlines()]
     assert shown == ["training   0% (0/10)", "evaluating  60% (6/10)", "evaluating  70% (7/10)"]
