@@ -14,9 +14,11 @@ from services.simulator.collect import corl2017_specs, simulated_dataset
 Progress = Callable[[float, str], None]
 
 
-def within(progress: Progress, lo: float, hi: float) -> Progress:
-    """`progress` of a part of the work that spans lo..hi of the whole."""
-    return lambda p, message: progress(lo + (hi - lo) * p, message)
+def within(progress: Progress, lo: float, hi: float, stage: str = "") -> Progress:
+    """`progress` of a part of the work that spans lo..hi of the whole; its messages follow
+    `stage: ` when a stage is named."""
+    prefix = f"{stage}: " if stage else ""
+    return lambda p, message: progress(lo + (hi - lo) * p, prefix + message)
 
 
 def dataset_cache(data_dir: Path) -> Path:

@@ -46,7 +46,10 @@ def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> li
 
 
 def merge_candidates(
-    models: list[Checkpoint], table: RemappingTable, val: Split
+    models: list[Checkpoint],
+    table: RemappingTable,
+    val: Split,
+    progress: Progress = lambda p, m: None,
 ) -> list[dict[str, Any]]:
     """Every merge of one class of `table` into another, with the validation-MSE increase
     label removal predicts for it: the class's pixels folded into the other class's channel
@@ -54,7 +57,8 @@ def merge_candidates(
     labels = table.target_labels
     semantic = table.apply(val.semantic)
     candidates = []
-    for into in labels.names:
+    for k, into in enumerate(labels.names):
+        progress(k / len(labels), f"merges into {into}")
         camouflage = {source: into for source in labels.names if source != into}
         errors = np.mean(
             [removal_errors(m.model, semantic, val.steer, labels, camouflage) for m in models],
@@ -138,15 +142,17 @@ def run_search(
     for k in range(steps_total):
         lo, hi = 0.1 + 0.7 * k / steps_total, 0.1 + 0.7 * (k + 1) / steps_total
         classes = len(table.target_labels)
-        progress(lo, f"step {k + 1} of {steps_total}: ranking merges of {classes} classes")
+        ranking = f"step {k + 1} of {steps_total}: ranking merges of {classes} classes"
+        progress(lo, ranking)
         models = [cache.fetch(job) for job in search_jobs(request, data, table)]
-        candidates = merge_candidates(models, table, val)
+        ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
+        candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
         tried = candidates[:top_k]
         tables = [table.merged(*c["merge"]) for c in tried]
         step_jobs = [search_jobs(request, data, t) for t in tables]
         trained += cache.ensure(
             [j for js in step_jobs for j in js],
-            within(progress, lo, hi),
+            within(progress, ranked, hi, f"step {k + 1} of {steps_total}"),
         )
         for candidate, js in zip(tried, step_jobs, strict=True):
             candidate["val_mse"] = float(errors_of(cache, js, "val").mean())

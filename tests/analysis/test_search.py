@@ -64,3 +64,28 @@ def test_search_keeps_the_steering_labels_apart_to_the_end(planted, planted_pres
             assert put.status_code == 201, put.text
             assert put.json()["mapping"] == step["mapping"]
             assert [t["name"] for t in put.json()["targets"]] == step["targets"]
+
+
+def test_ranking_the_merges_says_which_class_it_folds_into():
+    from types import SimpleNamespace
+
+    import numpy as np
+    import torch
+
+    from services.analysis.search import merge_candidates
+    from services.core.labels import PAPER
+    from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
+
+    torch.manual_seed(0)
+    classes = PAPER.target_labels.names
+    model = SteeringCNN(SteeringCNNConfig.semantic(len(classes)))
+    rng = np.random.default_rng(0)
+    val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
+    said = []
+    candidates = merge_candidates(
+        [SimpleNamespace(model=model)], PAPER, val, lambda p, m: said.append((p, m))
+    )
+    assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
+    assert len(candidates) == len(classes) * (len(classes) - 1)
+    increases = [c["predicted_increase"] for c in candidates]
+    assert increases == sorted(increases)
