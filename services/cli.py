@@ -282,13 +282,14 @@ def soak(
 class ProgressLines:
     """Progress as timestamped lines on stderr, for a log rather than a terminal (a redirect,
     nohup, a container's log), where a live bar would show nothing until the work ends: a
-    line when the stage's text changes, at least `every_s` seconds apart otherwise, and the
-    final state. It takes the calls a rich `Progress` takes here."""
+    line when a stage's text is new, at least `every_s` seconds apart otherwise (two workers'
+    stages take turns in the text), and the final state. It takes the calls a rich `Progress`
+    takes here."""
 
     def __init__(self, console: Console, every_s: float = 30.0, least_s: float = 1.0):
         self.console, self.every_s, self.least_s = console, every_s, least_s
         self.description, self.completed, self.total = "", 0.0, None
-        self.shown, self.shown_description, self.shown_text = -float("inf"), None, None
+        self.shown, self.shown_text, self.seen = -float("inf"), None, set()
 
     def add_task(self, description: str, total: float | None = None) -> int:
         self.description, self.total = description, total
@@ -315,15 +316,12 @@ class ProgressLines:
         percent = f" {100 * self.completed / self.total:3.0f}%" if self.total else ""
         text = f"{self.description}{percent} ({done})"
         since = time.monotonic() - self.shown
-        changed = self.description != self.shown_description
-        due = since >= self.every_s or (changed and since >= self.least_s)
+        new = self.description not in self.seen
+        due = since >= self.every_s or (new and since >= self.least_s)
         if (force and text != self.shown_text) or (due and not force):
             self.console.print(f"{time.strftime('%H:%M:%S')} {text}", markup=False)
-            self.shown, self.shown_description, self.shown_text = (
-                time.monotonic(),
-                self.description,
-                text,
-            )
+            self.shown, self.shown_text = time.monotonic(), text
+            self.seen.add(self.description)
 
 
 @contextlib.contextmanager

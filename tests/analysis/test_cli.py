@@ -95,6 +95,8 @@ def test_progress_lines_show_each_stage_and_not_every_step():
     for step in range(1, 6):
         lines.update(task, completed=step)  # the same stage: no line until every_s
     lines.update(task, completed=6, description="evaluating")
+    lines.update(task, description="training")  # two workers' stages in turn: seen before
+    lines.update(task, description="evaluating")
     lines.update(task, total=None, completed=7)
     lines.show(force=True)
     lines.show(force=True)  # the last line again: work that ended at once shows one line
