@@ -311,8 +311,7 @@ class ProgressLines:
 
     def show(self, force: bool = False) -> None:
         """`force`: the first and the last line, left out when the line before says the same."""
-        done = f"{self.completed:g}" if self.total is None else f"{self.completed:g}/"
-        done += "" if self.total is None else f"{self.total:g}"
+        done = f"{self.completed:g}" + ("" if self.total is None else f"/{self.total:g}")
         percent = f" {100 * self.completed / self.total:3.0f}%" if self.total else ""
         text = f"{self.description}{percent} ({done})"
         since = time.monotonic() - self.shown
