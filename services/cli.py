@@ -318,7 +318,8 @@ class ProgressLines:
         new = self.description not in self.seen
         due = since >= self.every_s or (new and since >= self.least_s)
         if (force and text != self.shown_text) or (due and not force):
-            self.console.print(f"{time.strftime('%H:%M:%S')} {text}", markup=False)
+            line = f"{time.strftime('%H:%M:%S')} {text}"
+            self.console.print(line, markup=False, soft_wrap=True)  # whole, for grep
             self.shown, self.shown_text = time.monotonic(), text
             self.seen.add(self.description)
 
@@ -336,6 +337,7 @@ def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, A
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
+    from rich.table import Column
 
     if not errors.is_terminal:
         lines = ProgressLines(errors)
@@ -344,8 +346,9 @@ def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, A
         lines.show(force=True)
         return
     with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
+        # a long stage text folds onto a second line rather than pushing the bar out
+        TextColumn("{task.description}", table_column=Column(ratio=1, overflow="fold")),
+        BarColumn(bar_width=20),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
@@ -367,7 +370,7 @@ def with_percent_bar(description: str, work: Callable[[Callable[[float, str], No
     with progress_bar(description, 100) as (bar, task):
         return work(
             lambda p, m: bar.update(
-                task, completed=round(p * 100), description=f"{description}: {m}"[:60]
+                task, completed=round(p * 100), description=f"{description}: {m}"
             )
         )
 

@@ -102,3 +102,12 @@ def test_progress_lines_show_each_stage_and_not_every_step():
     lines.show(force=True)  # the last line again: work that ended at once shows one line
     shown = [line.split(" ", 1)[1] for line in log.getvalue().splitlines()]
     assert shown == ["training   0% (0/10)", "evaluating  60% (6/10)", "evaluating  70% (7/10)"]
+
+
+def test_a_long_stage_text_is_one_whole_line_in_a_log():
+    log = io.StringIO()
+    lines = ProgressLines(Console(file=log, width=40), least_s=0)
+    stage = "search: step 1 of 11: ranking merges of 13 classes: merges into Pedestrians"
+    lines.add_task(stage, total=100)
+    [line] = log.getvalue().splitlines()
+    assert line.endswith(f" {stage}   0% (0/100)")
