@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -16,6 +17,12 @@ from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
 from services.models.steering_cnn import SteeringCNN, one_hot
+
+if TYPE_CHECKING:
+    from services.analysis.data import Progress
+    from services.core.labels import RemappingTable
+    from services.models.checkpoint import Checkpoint
+    from services.models.train import Split
 
 # Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
 DEFAULT_CAMOUFLAGE = {
@@ -155,3 +162,30 @@ def label_removal(
     ]
     results.sort(key=lambda r: r.increase, reverse=True)
     return RemovalResult(baseline, results)
+
+
+def merge_candidates(
+    models: list[Checkpoint],
+    table: RemappingTable,
+    val: Split,
+    progress: Progress = lambda p, m: None,
+) -> list[dict[str, Any]]:
+    """Every merge of one class of `table` into another, with the validation-MSE increase
+    label removal predicts for it: the class's pixels folded into the other class's channel
+    of the current models, mean over seeds. Least increase first."""
+    labels = table.target_labels
+    semantic = table.apply(val.semantic)
+    candidates = []
+    for k, into in enumerate(labels.names):
+        progress(k / len(labels), f"merges into {into}")
+        camouflage = {source: into for source in labels.names if source != into}
+        errors = np.mean(
+            [removal_errors(m.model, semantic, val.steer, labels, camouflage) for m in models],
+            axis=0,
+        ).mean(axis=1, dtype=np.float64)  # (1 + classes,)
+        candidates += [
+            {"merge": [source, into], "predicted_increase": float(errors[1 + c] - errors[0])}
+            for c, source in enumerate(labels.names)
+            if source != into
+        ]
+    return sorted(candidates, key=lambda c: c["predicted_increase"])

@@ -295,7 +295,13 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
             f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} |"
         )
     chosen = next(s for s in search["steps"] if s["classes"] == search["chosen"])
+    ranking = sum(s.get("ranking_s", 0.0) for s in search["steps"]) / 60
+    training = sum(s.get("training_s", 0.0) for s in search["steps"]) / 60
     lines += [
+        "",
+        f"Its steps took {ranking + training:.0f} min of wall time in the runs that made them "
+        f"({ranking:.0f} min ranking merges, {training:.0f} min training and scoring them; a "
+        "resumed search counts each step once).",
         "",
         f"The chosen table's classes: {', '.join(chosen['targets'])} (every step's full table "
         "is in results.json, `search.steps[i].mapping`, ready for `PUT /remappings/{name}`).",

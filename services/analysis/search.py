@@ -5,10 +5,13 @@ Every merge is pre-ranked by what label removal predicts for it (the current mod
 class's pixels folded into the other class: camouflage), and only the `top_k` most promising
 train. Each step's table is scored on the test split with intervals; the smallest table whose
 validation MSE stays within `tolerance` of all labels is the one chosen, and it and the paper's
-Table I are also driven closed loop."""
+Table I are also driven closed loop. Each finished step is recorded in the work folder, so a
+search run again into the same folder goes on where it stopped."""
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,17 +21,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from services.analysis import label_removal  # noqa: E402
 from services.analysis.api import SearchRequest  # noqa: E402
 from services.analysis.comparisons import drive_pipeline, pipeline_job  # noqa: E402
 from services.analysis.data import Progress, preset_data, within  # noqa: E402
-from services.analysis.label_removal import removal_errors  # noqa: E402
+from services.analysis.label_removal import merge_candidates  # noqa: E402
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
 from services.analysis.stats import bootstrap, interval, paired_difference  # noqa: E402
-from services.core.datasets import require_split  # noqa: E402
+from services.core.datasets import require_split, source_version  # noqa: E402
 from services.core.labels import IDENTITY, PAPER, RemappingTable  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
-from services.models.checkpoint import Checkpoint  # noqa: E402
-from services.models.train import Split, TrainConfig, load_split, squared_errors  # noqa: E402
+from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
 
 DRIVE_METRICS = ("time_in_lane", "lane_departures", "offroad_events")
 
@@ -43,33 +46,6 @@ def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> li
         )
         for seed in training_seeds(request.seed, request.seeds, request.preset)
     ]
-
-
-def merge_candidates(
-    models: list[Checkpoint],
-    table: RemappingTable,
-    val: Split,
-    progress: Progress = lambda p, m: None,
-) -> list[dict[str, Any]]:
-    """Every merge of one class of `table` into another, with the validation-MSE increase
-    label removal predicts for it: the class's pixels folded into the other class's channel
-    of the current models, mean over seeds. Least increase first."""
-    labels = table.target_labels
-    semantic = table.apply(val.semantic)
-    candidates = []
-    for k, into in enumerate(labels.names):
-        progress(k / len(labels), f"merges into {into}")
-        camouflage = {source: into for source in labels.names if source != into}
-        errors = np.mean(
-            [removal_errors(m.model, semantic, val.steer, labels, camouflage) for m in models],
-            axis=0,
-        ).mean(axis=1, dtype=np.float64)  # (1 + classes,)
-        candidates += [
-            {"merge": [source, into], "predicted_increase": float(errors[1 + c] - errors[0])}
-            for c, source in enumerate(labels.names)
-            if source != into
-        ]
-    return sorted(candidates, key=lambda c: c["predicted_increase"])
 
 
 def errors_of(cache: ModelCache, jobs: list[TrainJob], split: str) -> np.ndarray:
@@ -132,21 +108,32 @@ def run_search(
     cost = cost or search_cost(request, data, cache)
     progress(0.05, cost)
     val = load_split(data, "val", needs_semantic=True)
-    table, trained = IDENTITY, 0
+    trained = 0
 
-    jobs = search_jobs(request, data, table)
+    jobs = search_jobs(request, data, IDENTITY)
     trained += cache.ensure(jobs, within(progress, 0.05, 0.1))
     scored, all_labels = score(cache, jobs, None)
-    scored |= {"test_increase": 0.0, "test_increase_ci": [0.0, 0.0]}
-    steps = [step_record(table, None, scored)]
-    for k in range(steps_total):
+    record = workdir / "path.json"
+    key = path_key(cache, jobs, top_k)
+    steps = recorded_steps(record, key)
+    if steps:
+        progress(0.1, f"resuming after step {len(steps) - 1} of {steps_total} from {record}")
+    else:
+        if record.exists():
+            progress(0.1, f"{record} is another search's or unreadable: starting over")
+        scored |= {"test_increase": 0.0, "test_increase_ci": [0.0, 0.0]}
+        steps = [step_record(IDENTITY, None, scored)]
+    table = RemappingTable.from_mapping(steps[-1]["name"], steps[-1]["mapping"])
+    for k in range(len(steps) - 1, steps_total):
         lo, hi = 0.1 + 0.7 * k / steps_total, 0.1 + 0.7 * (k + 1) / steps_total
         classes = len(table.target_labels)
         ranking = f"step {k + 1} of {steps_total}: ranking merges of {classes} classes"
         progress(lo, ranking)
+        started = time.monotonic()
         models = [cache.fetch(job) for job in search_jobs(request, data, table)]
         ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
         candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
+        ranked_s = time.monotonic() - started
         tried = candidates[:top_k]
         tables = [table.merged(*c["merge"]) for c in tried]
         step_jobs = [search_jobs(request, data, t) for t in tables]
@@ -161,8 +148,16 @@ def run_search(
         scored, _ = score(cache, step_jobs[best], all_labels)
         steps.append(
             step_record(table, tried[best]["merge"], scored)
-            | {"candidates": tried, "candidates_ranked": len(candidates)}
+            | {
+                "candidates": tried,
+                "candidates_ranked": len(candidates),
+                "ranking_s": ranked_s,  # wall times of the run that took the step
+                "training_s": time.monotonic() - started - ranked_s,
+            }
         )
+        partial = record.with_name(f"{record.name}.partial")
+        partial.write_text(json.dumps({"key": key, "steps": steps}, indent=1))
+        partial.replace(record)
 
     paper_jobs = search_jobs(request, data, PAPER)
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
@@ -191,6 +186,29 @@ def run_search(
     search_figure(result, workdir / "figure.png")
     progress(1.0, "done")
     return result
+
+
+def path_key(cache: ModelCache, all_label_jobs: list[TrainJob], top_k: int) -> dict[str, Any]:
+    """What the greedy path depends on: the all-label models (their ids hold the dataset, the
+    seeds, the training recipe and code), the merges trained per step, and the ranking code."""
+    return {
+        "models": [cache.model_id(job) for job in all_label_jobs],
+        "top_k": top_k,
+        "ranking_code": source_version(Path(label_removal.__file__)),
+    }
+
+
+def recorded_steps(record: Path, key: dict[str, Any]) -> list[dict[str, Any]]:
+    """The steps an earlier run of the same search recorded in `record` (none when it is
+    missing, unreadable or from another search): an interrupted search goes on from its last
+    finished step instead of ranking and scoring again."""
+    try:
+        recorded = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(recorded, dict) or recorded.get("key") != key:
+        return []
+    return list(recorded.get("steps") or [])
 
 
 def search_top_k(request: SearchRequest) -> int:

@@ -1,9 +1,11 @@
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
 from captum.attr import FeatureAblation
 
-from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal
+from services.analysis.label_removal import DEFAULT_CAMOUFLAGE, label_removal, merge_candidates
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
 from services.core.schemas import Camera
@@ -134,3 +136,19 @@ def test_a_planted_road_line_dependency_ranks_road_lines_first(tmp_path):
     ranked = [r.label for r in result.labels]
     assert ranked[0] == "RoadLines", ranked
     assert result.labels[0].increase > 5 * result.labels[1].increase, result.to_dict()
+
+
+def test_ranking_the_merges_says_which_class_it_folds_into():
+    torch.manual_seed(0)
+    classes = PAPER.target_labels.names
+    model = SteeringCNN(SteeringCNNConfig.semantic(len(classes)))
+    rng = np.random.default_rng(0)
+    val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
+    said = []
+    candidates = merge_candidates(
+        [SimpleNamespace(model=model)], PAPER, val, lambda p, m: said.append((p, m))
+    )
+    assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
+    assert len(candidates) == len(classes) * (len(classes) - 1)
+    increases = [c["predicted_increase"] for c in candidates]
+    assert increases == sorted(increases)

@@ -75,6 +75,9 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         assert f"]({figure})" in report
     assert "the paper" in report  # it says where it agrees and where not
     assert "Rule: " in report and "95% interval" in report and "no verdict" in report
-    # a second run finds every model in the cache and trains none
+    [search_time] = [line for line in report.splitlines() if line.startswith("Its steps took ")]
+    # a second run finds every model in the cache and trains none, and the search goes on from
+    # its record of finished steps: their times are the first run's
     reproduce_smoke(out)
     assert json.loads((out / "results.json").read_text())["models_trained"] == 0
+    assert search_time in (out / "report.md").read_text().splitlines()

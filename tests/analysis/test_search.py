@@ -3,11 +3,12 @@ only, so the search merges every other label away first and keeps those two apar
 any step's table is a remapping the API takes."""
 
 import dataclasses
+import json
 
 import pytest
 from fastapi.testclient import TestClient
 
-from services.analysis import presets
+from services.analysis import presets, search
 from services.analysis.api import SearchRequest
 from services.analysis.app import create_app
 from services.analysis.search import run_search
@@ -28,15 +29,36 @@ def sources_of(step: dict, target: str) -> set[str]:
     return {source for source, into in step["mapping"].items() if into == target}
 
 
-def test_search_keeps_the_steering_labels_apart_to_the_end(planted, planted_preset, tmp_path):
+class Interrupted(Exception):
+    pass
+
+
+def test_search_keeps_the_steering_labels_apart_to_the_end(
+    planted, planted_preset, tmp_path, monkeypatch
+):
     data, data_dir = planted
-    result = run_search(
-        SearchRequest(seed=1, top_k=2, drive=False),
-        data,
-        tmp_path / "search",
-        lambda p, m: None,
-        data_dir,
+    request = SearchRequest(seed=1, top_k=2, drive=False)
+
+    def stop_at_step_3(p: float, message: str) -> None:
+        if message.startswith("step 3 of"):
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        run_search(request, data, tmp_path / "search", stop_at_step_3, data_dir)
+
+    # run again into the same folder, it ranks only the steps it has not finished
+    ranked, said = [], []
+    rank = search.merge_candidates
+    monkeypatch.setattr(
+        search, "merge_candidates", lambda *a, **k: ranked.append(1) or rank(*a, **k)
     )
+    result = run_search(request, data, tmp_path / "search", lambda p, m: said.append(m), data_dir)
+    steps_total = len(CARLA_LABELS) - 2
+    assert (
+        f"resuming after step 2 of {steps_total} from {tmp_path / 'search' / 'path.json'}" in said
+    )
+    assert len(ranked) == steps_total - 2
+
     steps = result["steps"]
     assert [s["classes"] for s in steps] == list(range(len(CARLA_LABELS), 1, -1))
     for step in steps:
@@ -50,6 +72,7 @@ def test_search_keeps_the_steering_labels_apart_to_the_end(planted, planted_pres
         assert len(step["candidates"]) == 2 and step["candidates_ranked"] >= 2
         predicted = [c["predicted_increase"] for c in step["candidates"]]
         assert predicted == sorted(predicted)
+        assert step["ranking_s"] > 0 and step["training_s"] > 0
     assert result["chosen"] >= 3  # two classes lose one steering label's width
     assert result["paper"]["classes"] == len(
         RemappingTable.from_mapping("p", result["paper"]["mapping"]).target_labels
@@ -66,26 +89,16 @@ def test_search_keeps_the_steering_labels_apart_to_the_end(planted, planted_pres
             assert [t["name"] for t in put.json()["targets"]] == step["targets"]
 
 
-def test_ranking_the_merges_says_which_class_it_folds_into():
-    from types import SimpleNamespace
-
-    import numpy as np
-    import torch
-
-    from services.analysis.search import merge_candidates
-    from services.core.labels import PAPER
-    from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
-
-    torch.manual_seed(0)
-    classes = PAPER.target_labels.names
-    model = SteeringCNN(SteeringCNNConfig.semantic(len(classes)))
-    rng = np.random.default_rng(0)
-    val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
-    said = []
-    candidates = merge_candidates(
-        [SimpleNamespace(model=model)], PAPER, val, lambda p, m: said.append((p, m))
-    )
-    assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
-    assert len(candidates) == len(classes) * (len(classes) - 1)
-    increases = [c["predicted_increase"] for c in candidates]
-    assert increases == sorted(increases)
+def test_a_record_of_another_search_or_an_unreadable_one_starts_over(tmp_path):
+    record = tmp_path / "path.json"
+    key = {"models": ["a", "b"], "top_k": 2, "ranking_code": "c"}
+    steps = [{"classes": 13}, {"classes": 12}]
+    assert search.recorded_steps(record, key) == []  # none yet
+    record.write_text(json.dumps({"key": key, "steps": steps}))
+    assert search.recorded_steps(record, key) == steps
+    assert search.recorded_steps(record, key | {"top_k": 3}) == []
+    assert search.recorded_steps(record, key | {"models": ["a", "x"]}) == []
+    record.write_text('{"key": ')  # cut short
+    assert search.recorded_steps(record, key) == []
+    record.write_text("[1, 2]")
+    assert search.recorded_steps(record, key) == []
