@@ -1,6 +1,7 @@
 """The greedy label-set search on planted data: steering depends on RoadLines and Vehicles
 only, so the search merges every other label away first and keeps those two apart to the end;
-any step's table is a remapping the API takes."""
+any step's table is a remapping the API takes; a search run again into the folder of an
+interrupted one goes on after its last finished step."""
 
 import dataclasses
 import json
@@ -33,7 +34,7 @@ class Interrupted(Exception):
     pass
 
 
-def test_search_keeps_the_steering_labels_apart_to_the_end(
+def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_stopped(
     planted, planted_preset, tmp_path, monkeypatch
 ):
     data, data_dir = planted
