@@ -1128,7 +1128,7 @@ def search(
     import json
 
     from services.analysis.api import SearchRequest
-    from services.analysis.search import run_search, search_cost
+    from services.analysis.search import DEAD_MODEL, run_search, search_cost
     from services.analysis.store import Store
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES, TABLE_NAME_PATTERN, RemappingTable
@@ -1160,7 +1160,8 @@ def search(
         title=f"greedy label merges, preset {preset}, seeds {result['seeds']} "
         f"({result['trained']} models trained)"
     )
-    for column in ("classes", "merged", "val MSE", "test MSE (95%)", "vs all labels (95%)"):
+    columns = ("classes", "merged", "val MSE", "test MSE (95%)", "vs all labels (95%)", "dead")
+    for column in columns:
         table.add_column(column)
     for step in [*result["steps"], result["paper"]]:
         merged = " into ".join(step["merge"]) if step["merge"] else step["name"]
@@ -1174,11 +1175,14 @@ def search(
             f"{step['val_mse']:.3e}",
             f"{step['test_mse']:.3e} [{step['test_mse_ci'][0]:.2e}, {step['test_mse_ci'][1]:.2e}]",
             f"{step['test_increase']:+.2e} [{lo:+.2e}, {hi:+.2e}]",
+            ", ".join(f"seed {seed}" for seed in step["constant_seeds"]) or "-",
         )
         if step in result["steps"]:
             path = out / "tables" / f"{step['classes']}_classes.json"
             path.write_text(json.dumps({"mapping": step["mapping"]}, indent=1))
     console.print(table)
+    if any(step["constant_seeds"] for step in [*result["steps"], result["paper"]]):
+        console.print(f"dead: {DEAD_MODEL}")
     chosen = next(s for s in result["steps"] if s["classes"] == result["chosen"])
     console.print(f"{result['rule']}: {', '.join(chosen['targets'])}")
     for drive_row in result.get("closed_loop", []):

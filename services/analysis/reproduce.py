@@ -20,7 +20,7 @@ from services.analysis.data import preset_data  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.presets import PresetName, training_seeds  # noqa: E402
-from services.analysis.search import run_search  # noqa: E402
+from services.analysis.search import DEAD_MODEL, run_search  # noqa: E402
 from services.analysis.studies import run_study, study_jobs  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.labels import PAPER, RemappingTable  # noqa: E402
@@ -279,10 +279,11 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         "with 95% intervals; the difference from all labels is paired by seed and frame. "
         f"{search['rule']}: **{search['chosen']} classes**.",
         "",
-        "| classes | merged | val MSE | test MSE (95%) | vs all labels (95%) |",
-        "|---|---|---|---|---|",
+        "| classes | merged | val MSE | test MSE (95%) | vs all labels (95%) | dead |",
+        "|---|---|---|---|---|---|",
     ]
-    for step in [*search["steps"], search["paper"]]:
+    scored, merges = [*search["steps"], search["paper"]], search["steps"][1:]
+    for step in scored:
         merged = " into ".join(step["merge"]) if step["merge"] else f"({step['name']})"
         chosen = (
             " (chosen)"
@@ -292,14 +293,18 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {step['classes']}{chosen} | {merged} | {step['val_mse']:.2e} | "
             f"{step['test_mse']:.2e} {fmt_ci(step['test_mse_ci'])} | "
-            f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} |"
+            f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} | "
+            f"{', '.join(f'seed {seed}' for seed in step['constant_seeds']) or '-'} |"
         )
     chosen = next(s for s in search["steps"] if s["classes"] == search["chosen"])
-    ranking = sum(s.get("ranking_s", 0.0) for s in search["steps"]) / 60
-    training = sum(s.get("training_s", 0.0) for s in search["steps"]) / 60
+    timed = [s for s in merges if "ranking_s" in s]  # a record may predate step timing
+    ranking = sum(s["ranking_s"] for s in timed) / 60
+    training = sum(s["training_s"] for s in timed) / 60
     lines += [
+        *(["", f"dead: {DEAD_MODEL}."] if any(s["constant_seeds"] for s in scored) else []),
         "",
-        f"Its steps took {ranking + training:.0f} min of wall time in the runs that made them "
+        f"{'Its' if len(timed) == len(merges) else f'{len(timed)} of its {len(merges)}'} steps "
+        f"took {ranking + training:.0f} min of wall time in the runs that made them "
         f"({ranking:.0f} min ranking merges, {training:.0f} min training and scoring them; a "
         "resumed search counts each step once).",
         "",

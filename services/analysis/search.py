@@ -20,6 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from services.analysis import label_removal  # noqa: E402
 from services.analysis.api import SearchRequest  # noqa: E402
@@ -31,9 +32,15 @@ from services.analysis.stats import bootstrap, interval, paired_difference  # no
 from services.core.datasets import require_split, source_version  # noqa: E402
 from services.core.labels import IDENTITY, PAPER, RemappingTable  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
-from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
+from services.models.checkpoint import Checkpoint  # noqa: E402
+from services.models.steering_cnn import one_hot  # noqa: E402
+from services.models.train import Split, TrainConfig, load_split, squared_errors  # noqa: E402
 
 DRIVE_METRICS = ("time_in_lane", "lane_departures", "offroad_events")
+DEAD_MODEL = (
+    "a seed whose model steers the same on every validation frame (its units died in "
+    "training); it is counted in its table's MSE"
+)
 
 
 def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> list[TrainJob]:
@@ -51,6 +58,25 @@ def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> li
 def errors_of(cache: ModelCache, jobs: list[TrainJob], split: str) -> np.ndarray:
     """(seeds, frames) squared steering errors of the jobs' models on `split`."""
     return np.stack([squared_errors(cache.fetch(job), job.data, split) for job in jobs])
+
+
+@torch.inference_mode()
+def steers_constantly(checkpoint: Checkpoint, val: Split, batch_size: int = 64) -> bool:
+    """Whether a semantic steering CNN steers the same on every validation frame: a network
+    whose units all died in training (Fig. 2's layer 10 has only five), a failed training
+    rather than anything its labels did."""
+    model = checkpoint.model.eval()
+    ids = torch.from_numpy(checkpoint.remapping.apply(val.semantic).astype(np.int64))
+    classes = len(checkpoint.remapping.target_labels)
+    steer = torch.cat(
+        [model(one_hot(ids[part], classes)) for part in label_removal.batches(len(ids), batch_size)]
+    )
+    return bool(torch.all(steer == steer[0]))
+
+
+def constant_seeds(cache: ModelCache, jobs: list[TrainJob], val: Split) -> list[int]:
+    """The training seeds among `jobs` whose model steers the same on every frame of `val`."""
+    return [job.config.seed for job in jobs if steers_constantly(cache.fetch(job), val)]
 
 
 def mse_with_interval(errors: np.ndarray) -> tuple[float, list[float]]:
@@ -162,6 +188,10 @@ def run_search(
     paper_jobs = search_jobs(request, data, PAPER)
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
     paper, _ = score(cache, paper_jobs, all_labels)
+    paper = step_record(PAPER, None, paper)
+    for step in [*steps, paper]:  # a dead model is counted in the means: the reader is told
+        table = RemappingTable.from_mapping(step["name"], step["mapping"])
+        step["constant_seeds"] = constant_seeds(cache, search_jobs(request, data, table), val)
     limit = steps[0]["val_mse"] * (1 + request.tolerance)
     chosen = min((s for s in steps if s["val_mse"] <= limit), key=lambda s: s["classes"])
     result: dict[str, Any] = {
@@ -171,7 +201,7 @@ def run_search(
         "top_k": top_k,
         "steps": steps,
         "chosen": chosen["classes"],
-        "paper": step_record(PAPER, None, paper),
+        "paper": paper,
         "rule": f"chosen: the fewest classes whose validation MSE is within "
         f"{request.tolerance:.0%} of all labels' ({limit:.3e})",
         "cost": cost,
@@ -318,6 +348,17 @@ def search_figure(result: dict[str, Any], path: Path) -> None:
         label=f"chosen: {chosen['classes']} classes (within {result['tolerance']:.0%})",
         zorder=4,
     )
+    for step in [*steps, paper]:
+        if step["constant_seeds"]:
+            seeds = ", ".join(str(seed) for seed in step["constant_seeds"])
+            ax.annotate(
+                f"dead: seed {seeds}",
+                (step["classes"], step["test_mse"]),
+                xytext=(8, -12) if step is paper else (8, 6),
+                textcoords="offset points",
+                fontsize=7,
+                color="tab:red" if step is paper else "tab:blue",
+            )
     ax.set_xlim(classes.max() + 0.5, classes.min() - 0.5)
     ax.set_xticks(classes)
     ax.set_xlabel("classes")
