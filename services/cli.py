@@ -1115,7 +1115,7 @@ def search(
         int | None, typer.Option(help="merges trained per step (default: the preset's)")
     ] = None,
     drive: Annotated[
-        bool, typer.Option(help="drive the chosen table and the paper's on Town02")
+        bool, typer.Option(help="drive all labels, the chosen table and the paper's on Town02")
     ] = True,
     save: Annotated[
         str | None,

@@ -167,7 +167,7 @@ class SearchRequest(PresetRun):
     )
     drive: bool = Field(
         default=True,
-        description="drive the chosen table and the paper's closed loop on Town02",
+        description="drive all labels, the chosen table and the paper's closed loop on Town02",
     )
 
 

@@ -5,8 +5,8 @@ Every merge is pre-ranked by what label removal predicts for it (the current mod
 class's pixels folded into the other class: camouflage), and only the `top_k` most promising
 train. Each step's table is scored on the test split with intervals; the smallest table whose
 validation MSE stays within `tolerance` of all labels is the one chosen, and it and the paper's
-Table I are also driven closed loop. Each finished step is recorded in the work folder, so a
-search run again into the same folder goes on where it stopped."""
+Table I are also driven closed loop, beside all labels. Each finished step is recorded in the
+work folder, so a search run again into the same folder goes on where it stopped."""
 
 from __future__ import annotations
 
@@ -208,8 +208,10 @@ def run_search(
     }
     if request.drive:
         chosen_table = RemappingTable.from_mapping(chosen["name"], chosen["mapping"])
+        # all labels first: the reference the other two drive against
+        tables = {t.name: t for t in (IDENTITY, chosen_table, PAPER)}
         result["closed_loop"], pipelines = closed_loop(
-            request, data, cache, [chosen_table, PAPER], workdir, within(progress, 0.85, 1.0)
+            request, data, cache, list(tables.values()), workdir, within(progress, 0.85, 1.0)
         )
         trained += pipelines
     result["trained"] = trained
@@ -253,7 +255,9 @@ def search_cost(request: SearchRequest, data: Path, cache: ModelCache) -> str:
     each = cache.training_seconds(search_jobs(request, data, IDENTITY)[0])
     top_k = search_top_k(request)
     models = seeds * (2 + steps * top_k)
-    pipelines = f", then {2 * seeds} perception and control pairs driven" if request.drive else ""
+    pipelines = (
+        f", then up to {3 * seeds} perception and control pairs driven" if request.drive else ""
+    )
     return (
         f"up to {models} steering CNNs ({steps} steps x {top_k} merges x {seeds} seeds, "
         f"all labels and the paper's table), at most {models * each / 60:.0f} min of training "

@@ -43,7 +43,8 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
     } - {"None"}
     search = results["search"]
     assert [s["classes"] for s in search["steps"]] == list(range(13, 1, -1))
-    assert [d["table"] for d in search["closed_loop"]][1] == "paper"
+    driven = [d["table"] for d in search["closed_loop"]]
+    assert driven[0] == "identity" and driven[-1] == "paper" and len(driven) == len(set(driven))
     for row in results["label_removal"]["labels"]:
         assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
     assert set(results["timings_s"]) >= {"data", "models", "label_removal", "table2", "total"}
