@@ -971,6 +971,7 @@ def study(
     import json
 
     from services.analysis.api import StudyRequest
+    from services.analysis.dead import DEAD_MODEL, dead_line
     from services.analysis.studies import run_study, study_jobs
     from services.core.datasets import require_split
     from services.models.cache import ModelCache
@@ -1006,7 +1007,7 @@ def study(
         f"({result['trained']} models trained)"
     )
     columns = ["rank (95% range)", "label", value, "95% interval", "important"]
-    for column in columns + (["folded into", "label-removal rank"] if retrain else []):
+    for column in columns + (["folded into", "label-removal rank", "dead"] if retrain else []):
         table.add_column(column)
     for row in result["labels"]:
         lo, hi = row[f"{value}_ci"]
@@ -1016,9 +1017,21 @@ def study(
             f"{row[value]:{spec}}",
             f"[{lo:{spec}}, {hi:{spec}}]",
             "yes" if row["important"] else "no",
-            *([row["folded_into"], str(row["removal_rank"])] if retrain else []),
+            *(
+                [
+                    row["folded_into"],
+                    str(row["removal_rank"]),
+                    ", ".join(f"seed {seed}" for seed in row["dead_seeds"]) or "-",
+                ]
+                if retrain
+                else []
+            ),
         )
     console.print(table)
+    if line := dead_line(result["dead_seeds"]):
+        console.print(line)
+    if retrain and any(row["dead_seeds"] for row in result["labels"]):
+        console.print(f"dead: {DEAD_MODEL}")
     if retrain:
         agreement = result["rank_agreement"]
         console.print(
@@ -1128,7 +1141,8 @@ def search(
     import json
 
     from services.analysis.api import SearchRequest
-    from services.analysis.search import DEAD_MODEL, run_search, search_cost
+    from services.analysis.dead import DEAD_MODEL
+    from services.analysis.search import run_search, search_cost
     from services.analysis.store import Store
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES, TABLE_NAME_PATTERN, RemappingTable
@@ -1175,13 +1189,13 @@ def search(
             f"{step['val_mse']:.3e}",
             f"{step['test_mse']:.3e} [{step['test_mse_ci'][0]:.2e}, {step['test_mse_ci'][1]:.2e}]",
             f"{step['test_increase']:+.2e} [{lo:+.2e}, {hi:+.2e}]",
-            ", ".join(f"seed {seed}" for seed in step["constant_seeds"]) or "-",
+            ", ".join(f"seed {seed}" for seed in step["dead_seeds"]) or "-",
         )
         if step in result["steps"]:
             path = out / "tables" / f"{step['classes']}_classes.json"
             path.write_text(json.dumps({"mapping": step["mapping"]}, indent=1))
     console.print(table)
-    if any(step["constant_seeds"] for step in [*result["steps"], result["paper"]]):
+    if any(step["dead_seeds"] for step in [*result["steps"], result["paper"]]):
         console.print(f"dead: {DEAD_MODEL}")
     chosen = next(s for s in result["steps"] if s["classes"] == result["chosen"])
     console.print(f"{result['rule']}: {', '.join(chosen['targets'])}")

@@ -17,10 +17,11 @@ import numpy as np  # noqa: E402
 from services.analysis.api import ComparisonRequest, SearchRequest, StudyRequest  # noqa: E402
 from services.analysis.comparisons import comparison_jobs, run_comparison  # noqa: E402
 from services.analysis.data import preset_data  # noqa: E402
+from services.analysis.dead import DEAD_MODEL, dead_line  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.presets import PresetName, training_seeds  # noqa: E402
-from services.analysis.search import DEAD_MODEL, run_search  # noqa: E402
+from services.analysis.search import run_search  # noqa: E402
 from services.analysis.studies import run_study, study_jobs  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.labels import PAPER, RemappingTable  # noqa: E402
@@ -124,6 +125,15 @@ AGREEMENT_RULE = (
     "a paper label agrees where it counts as important here (its 95% interval of the MSE "
     "increase lies above zero) and its 95% rank range reaches the top four"
 )
+
+
+def paragraph(line: str | None) -> list[str]:
+    """A line and the blank line after it, or nothing."""
+    return [line, ""] if line else []
+
+
+def seeds_named(seeds: list[int]) -> str:
+    return ", ".join(f"seed {seed}" for seed in seeds) or "-"
 
 
 def fmt_ci(ci: list[float] | None, scale: float = 1.0, spec: str = ".2e") -> str:
@@ -256,16 +266,19 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         f"Kendall's tau between the two rankings: {agreement['kendall_tau']:.2f}; where they "
         f"disagree ({agreement['rule']}): {', '.join(agreement['disagree']) or 'nowhere'}.",
         "",
-        "| rank (95% range) | label | increase | 95% interval | important | label-removal rank |",
-        "|---|---|---|---|---|---|",
+        "| rank (95% range) | label | increase | 95% interval | important | label-removal rank "
+        "| dead |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in retrain["labels"]:
         lo, hi = row["rank_range"]
         lines.append(
             f"| {row['rank']} ({lo}-{hi}) | {row['label']} | {row['increase']:+.2e} | "
             f"{fmt_ci(row['increase_ci'])} | {'yes' if row['important'] else 'no'} | "
-            f"{row['removal_rank']} |"
+            f"{row['removal_rank']} | {seeds_named(row['dead_seeds'])} |"
         )
+    if any(row["dead_seeds"] for row in retrain["labels"]):
+        lines += ["", f"dead: {DEAD_MODEL}."]
     search = r["search"]
     lines += [
         "",
@@ -294,14 +307,14 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
             f"| {step['classes']}{chosen} | {merged} | {step['val_mse']:.2e} | "
             f"{step['test_mse']:.2e} {fmt_ci(step['test_mse_ci'])} | "
             f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} | "
-            f"{', '.join(f'seed {seed}' for seed in step['constant_seeds']) or '-'} |"
+            f"{seeds_named(step['dead_seeds'])} |"
         )
     chosen = next(s for s in search["steps"] if s["classes"] == search["chosen"])
     timed = [s for s in merges if "ranking_s" in s]  # a record may predate step timing
     ranking = sum(s["ranking_s"] for s in timed) / 60
     training = sum(s["training_s"] for s in timed) / 60
     lines += [
-        *(["", f"dead: {DEAD_MODEL}."] if any(s["constant_seeds"] for s in scored) else []),
+        *(["", f"dead: {DEAD_MODEL}."] if any(s["dead_seeds"] for s in scored) else []),
         "",
         f"{'Its' if len(timed) == len(merges) else f'{len(timed)} of its {len(merges)}'} steps "
         f"took {ranking + training:.0f} min of wall time in the runs that made them "
@@ -392,6 +405,7 @@ def report(r: dict[str, Any]) -> str:
         "",
         "![label removal](label_removal/figure.png)",
         "",
+        *paragraph(dead_line(removal["dead_seeds"])),
         f"The paper finds {', '.join(PAPER_TOP)} most important. Rule: {AGREEMENT_RULE}.",
         "",
         *agreement,
@@ -404,6 +418,7 @@ def report(r: dict[str, Any]) -> str:
         "",
         f"![label removal, {OTHER_PAINT} paint](label_removal_{OTHER_PAINT}/figure.png)",
         "",
+        *paragraph(dead_line(r[f"label_removal_{OTHER_PAINT}"]["dead_seeds"])),
         "## Camouflage",
         "",
         "Folding each label into its nearest look-alike instead of zeroing it:",
@@ -423,6 +438,7 @@ def report(r: dict[str, Any]) -> str:
         "",
         "![grad-cam shares](gradcam/bars.png)",
         "",
+        *paragraph(dead_line(gradcam["dead_seeds"])),
         f"Empty maps (no heat left after Grad-CAM's ReLU), over {empty['frames']} frame-model "
         f"pairs: |steer| {empty['magnitude']}, heat pushing right {empty['right']}, heat "
         f"pushing left {empty['left']}. Sanity check against the same network with randomised "

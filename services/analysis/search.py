@@ -20,27 +20,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 from services.analysis import label_removal  # noqa: E402
 from services.analysis.api import SearchRequest  # noqa: E402
 from services.analysis.comparisons import drive_pipeline, pipeline_job  # noqa: E402
 from services.analysis.data import Progress, preset_data, within  # noqa: E402
+from services.analysis.dead import dead_seeds  # noqa: E402
 from services.analysis.label_removal import merge_candidates  # noqa: E402
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
 from services.analysis.stats import bootstrap, interval, paired_difference  # noqa: E402
 from services.core.datasets import require_split, source_version  # noqa: E402
 from services.core.labels import IDENTITY, PAPER, RemappingTable  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
-from services.models.checkpoint import Checkpoint  # noqa: E402
-from services.models.steering_cnn import one_hot  # noqa: E402
-from services.models.train import Split, TrainConfig, load_split, squared_errors  # noqa: E402
+from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
 
 DRIVE_METRICS = ("time_in_lane", "lane_departures", "offroad_events")
-DEAD_MODEL = (
-    "a seed whose model steers the same on every validation frame (its units died in "
-    "training); it is counted in its table's MSE"
-)
 
 
 def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> list[TrainJob]:
@@ -58,25 +52,6 @@ def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> li
 def errors_of(cache: ModelCache, jobs: list[TrainJob], split: str) -> np.ndarray:
     """(seeds, frames) squared steering errors of the jobs' models on `split`."""
     return np.stack([squared_errors(cache.fetch(job), job.data, split) for job in jobs])
-
-
-@torch.inference_mode()
-def steers_constantly(checkpoint: Checkpoint, val: Split, batch_size: int = 64) -> bool:
-    """Whether a semantic steering CNN steers the same on every validation frame: a network
-    whose units all died in training (Fig. 2's layer 10 has only five), a failed training
-    rather than anything its labels did."""
-    model = checkpoint.model.eval()
-    ids = torch.from_numpy(checkpoint.remapping.apply(val.semantic).astype(np.int64))
-    classes = len(checkpoint.remapping.target_labels)
-    steer = torch.cat(
-        [model(one_hot(ids[part], classes)) for part in label_removal.batches(len(ids), batch_size)]
-    )
-    return bool(torch.all(steer == steer[0]))
-
-
-def constant_seeds(cache: ModelCache, jobs: list[TrainJob], val: Split) -> list[int]:
-    """The training seeds among `jobs` whose model steers the same on every frame of `val`."""
-    return [job.config.seed for job in jobs if steers_constantly(cache.fetch(job), val)]
 
 
 def mse_with_interval(errors: np.ndarray) -> tuple[float, list[float]]:
@@ -189,14 +164,16 @@ def run_search(
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
     paper, _ = score(cache, paper_jobs, all_labels)
     paper = step_record(PAPER, None, paper)
+    seeds = training_seeds(request.seed, request.seeds, request.preset)
     for step in [*steps, paper]:  # a dead model is counted in the means: the reader is told
         table = RemappingTable.from_mapping(step["name"], step["mapping"])
-        step["constant_seeds"] = constant_seeds(cache, search_jobs(request, data, table), val)
+        models = [cache.fetch(job) for job in search_jobs(request, data, table)]
+        step["dead_seeds"] = dead_seeds(models, seeds, val)
     limit = steps[0]["val_mse"] * (1 + request.tolerance)
     chosen = min((s for s in steps if s["val_mse"] <= limit), key=lambda s: s["classes"])
     result: dict[str, Any] = {
         "preset": request.preset,
-        "seeds": training_seeds(request.seed, request.seeds, request.preset),
+        "seeds": seeds,
         "tolerance": request.tolerance,
         "top_k": top_k,
         "steps": steps,
@@ -353,8 +330,8 @@ def search_figure(result: dict[str, Any], path: Path) -> None:
         zorder=4,
     )
     for step in [*steps, paper]:
-        if step["constant_seeds"]:
-            seeds = ", ".join(str(seed) for seed in step["constant_seeds"])
+        if step["dead_seeds"]:
+            seeds = ", ".join(str(seed) for seed in step["dead_seeds"])
             ax.annotate(
                 f"dead: seed {seeds}",
                 (step["classes"], step["test_mse"]),

@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 
 from services.analysis.api import StudyRequest  # noqa: E402
 from services.analysis.data import preset_data, within  # noqa: E402
+from services.analysis.dead import dead_seeds  # noqa: E402
 from services.analysis.fig3 import fig3, pick_frames, sanity_check  # noqa: E402
 from services.analysis.gradcam import (  # noqa: E402
     empty_maps,
@@ -93,6 +94,7 @@ def run_study(
     trained = cache.ensure(jobs, within(progress, 0.1, 0.8))
     models = [cache.fetch(job) for job in jobs]
     evaluation = load_split(data, request.split, needs_semantic=True)
+    val = load_split(data, "val", needs_semantic=True)  # where a dead model is told
     progress(0.85, f"evaluating on {len(evaluation)} {request.split} frames")
     if request.kind == "gradcam":
         result = gradcam_study(models, evaluation, workdir)
@@ -101,6 +103,9 @@ def run_study(
         if request.kind == "retrain":
             folds = fold_targets(request.perturbation, request.camouflage)
             result = retrain_study(models, len(seeds), folds, data, request.split, removal)
+            by_label = dict(zip(folds, models_by_table(models[len(seeds) :], seeds), strict=True))
+            for row in result["labels"]:
+                row["dead_seeds"] = dead_seeds(by_label[row["label"]], seeds, val)
             rank_figure(result, workdir / "figure.png")
             retrain_bars(result, workdir / "bars.png")
         else:
@@ -109,6 +114,7 @@ def run_study(
         result["perturbation"] = request.perturbation
     result |= {
         "seeds": seeds,
+        "dead_seeds": dead_seeds(models[: len(seeds)], seeds, val),
         "cost": {"models": cost.models, "cached": cost.cached, "estimated_s": cost.seconds},
         "split": request.split,
         "models": [m.path.stem for m in models],
@@ -124,6 +130,12 @@ def run_study(
     }
     progress(1.0, "done")
     return result
+
+
+def models_by_table(models: list[Checkpoint], seeds: list[int]) -> list[list[Checkpoint]]:
+    """`models` listed table by table, seed by seed within each, as the tables' groups."""
+    n = len(seeds)
+    return [models[k : k + n] for k in range(0, len(models), n)]
 
 
 def removal_study(

@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from services.analysis.dead import dead_line
 from tests.conftest import REPO
 
 pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(1500)]
@@ -75,6 +76,11 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
         assert (out / figure).read_bytes()[:4] == b"\x89PNG", figure
         assert f"]({figure})" in report
     assert "the paper" in report  # it says where it agrees and where not
+    for name in ("label_removal", "label_removal_carla09", "gradcam"):
+        assert set(results[name]["dead_seeds"]) <= {0}
+        line = dead_line(results[name]["dead_seeds"])
+        assert line is None or line in report  # a dead model is named where its study is
+    assert "| label-removal rank | dead |" in report
     assert "Rule: " in report and "95% interval" in report and "no verdict" in report
     [search_time] = [line for line in report.splitlines() if line.startswith("Its steps took ")]
     # a second run finds every model in the cache and trains none, and the search goes on from

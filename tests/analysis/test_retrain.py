@@ -68,6 +68,8 @@ def test_retrain_ranks_the_two_steering_labels_first(planted, planted_preset, tm
     for row in result["labels"]:
         assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
         assert row["folded_into"] == "None" and 1 <= row["removal_rank"] <= len(ranked)
+        assert set(row["dead_seeds"]) <= set(result["seeds"])
+    assert result["dead_seeds"] == []  # the all-label models learnt to steer by the bands
     assert sorted(r["removal_rank"] for r in result["labels"]) == list(range(1, len(ranked) + 1))
     assert -1 <= result["rank_agreement"]["kendall_tau"] <= 1
     # the cost is said before the first model trains, as the 0.1 mark's message

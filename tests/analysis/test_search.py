@@ -6,20 +6,15 @@ interrupted one goes on after its last finished step."""
 import dataclasses
 import json
 
-import numpy as np
 import pytest
-import torch
 from fastapi.testclient import TestClient
 
 from services.analysis import presets, search
 from services.analysis.api import SearchRequest
 from services.analysis.app import create_app
 from services.analysis.search import run_search
-from services.core.labels import CARLA_LABELS, IDENTITY, RemappingTable
+from services.core.labels import CARLA_LABELS, RemappingTable
 from services.core.settings import Settings
-from services.models.checkpoint import Checkpoint
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
-from services.models.train import Split
 from tests.helpers.planted import STEERING_LABELS
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
@@ -74,7 +69,7 @@ def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_
             for label in STEERING_LABELS:
                 assert sources_of(step, label) == {label}, (step["classes"], step["mapping"])
         assert step["test_mse_ci"][0] <= step["test_mse"] <= step["test_mse_ci"][1]
-        assert set(step["constant_seeds"]) <= set(result["seeds"])
+        assert set(step["dead_seeds"]) <= set(result["seeds"])
     for step in steps[1:]:
         assert len(step["candidates"]) == 2 and step["candidates_ranked"] >= 2
         predicted = [c["predicted_increase"] for c in step["candidates"]]
@@ -109,20 +104,3 @@ def test_a_record_of_another_search_or_an_unreadable_one_starts_over(tmp_path):
     assert search.recorded_steps(record, key) == []
     record.write_text("[1, 2]")
     assert search.recorded_steps(record, key) == []
-
-
-def test_a_model_whose_units_all_died_is_told_from_one_that_steers():
-    torch.manual_seed(0)
-    model = SteeringCNN(SteeringCNNConfig.semantic(len(CARLA_LABELS)))
-    frames = 16
-    val = Split(
-        rgb=np.zeros((frames, 88, 200, 3), np.uint8),
-        semantic=np.random.default_rng(0).integers(0, len(CARLA_LABELS), (frames, 88, 200)),
-        steer=np.zeros(frames, np.float32),
-        command=np.zeros(frames, np.int64),
-    )
-    checkpoint = Checkpoint("steering-semantic", model, model.config, IDENTITY)
-    assert not search.steers_constantly(checkpoint, val)
-    with torch.no_grad():  # every unit of layer 10 off for any input: only layer 12's bias
-        model.layer(10).bias.fill_(-1e3)
-    assert search.steers_constantly(checkpoint, val)

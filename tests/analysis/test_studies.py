@@ -43,6 +43,7 @@ def test_label_removal_study_end_to_end(client, perturbation):
     result = job["result"]
     assert result["baseline_mse"] >= 0 and result["perturbation"] == perturbation
     assert result["seeds"] == [0] and result["split"] == "test" and len(result["models"]) == 1
+    assert set(result["dead_seeds"]) <= {0}
     increases = [r["increase"] for r in result["labels"]]
     assert increases == sorted(increases, reverse=True)
     assert [r["rank"] for r in result["labels"]] == list(range(1, len(CARLA_LABELS) + 1))
@@ -176,7 +177,7 @@ def test_a_search_starts_at_once_says_its_cost_and_can_be_cancelled(client):
         message := client.get(f"/searches/{job['id']}").json()["message"]
     ):
         assert time.monotonic() < deadline, message
-        time.sleep(0.5)
+        time.sleep(0.05)  # the cost is the message only until the first step starts
     assert (
         "up to 13 steering CNNs (11 steps x 1 merges x 1 seeds" in message
         and "min of training" in message
