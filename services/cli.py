@@ -971,7 +971,7 @@ def study(
     import json
 
     from services.analysis.api import StudyRequest
-    from services.analysis.dead import DEAD_MODEL, dead_line
+    from services.analysis.dead import DEAD_MODEL, dead_line, seeds_named
     from services.analysis.studies import run_study, study_jobs
     from services.core.datasets import require_split
     from services.models.cache import ModelCache
@@ -1021,7 +1021,7 @@ def study(
                 [
                     row["folded_into"],
                     str(row["removal_rank"]),
-                    ", ".join(f"seed {seed}" for seed in row["dead_seeds"]) or "-",
+                    seeds_named(row["dead_seeds"]),
                 ]
                 if retrain
                 else []
@@ -1141,7 +1141,7 @@ def search(
     import json
 
     from services.analysis.api import SearchRequest
-    from services.analysis.dead import DEAD_MODEL
+    from services.analysis.dead import DEAD_MODEL, seeds_named
     from services.analysis.search import run_search, search_cost
     from services.analysis.store import Store
     from services.core.datasets import require_split
@@ -1189,7 +1189,7 @@ def search(
             f"{step['val_mse']:.3e}",
             f"{step['test_mse']:.3e} [{step['test_mse_ci'][0]:.2e}, {step['test_mse_ci'][1]:.2e}]",
             f"{step['test_increase']:+.2e} [{lo:+.2e}, {hi:+.2e}]",
-            ", ".join(f"seed {seed}" for seed in step["dead_seeds"]) or "-",
+            seeds_named(step["dead_seeds"]),
         )
         if step in result["steps"]:
             path = out / "tables" / f"{step['classes']}_classes.json"

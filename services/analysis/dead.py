@@ -52,9 +52,11 @@ def dead_seeds(models: list[Checkpoint], seeds: list[int], frames: Split) -> lis
     return [seed for model, seed in zip(models, seeds, strict=True) if is_dead(model, frames)]
 
 
+def seeds_named(seeds: list[int]) -> str:
+    """`seed 1, seed 2` for a table's cell, `-` for none."""
+    return ", ".join(f"seed {seed}" for seed in seeds) or "-"
+
+
 def dead_line(seeds: list[int]) -> str | None:
     """A report's sentence naming the dead seeds, or None when there are none."""
-    if not seeds:
-        return None
-    named = ", ".join(f"seed {seed}" for seed in seeds)
-    return f"Dead models: {named} ({DEAD_MODEL})."
+    return f"Dead models: {seeds_named(seeds)} ({DEAD_MODEL})." if seeds else None

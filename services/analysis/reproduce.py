@@ -17,7 +17,7 @@ import numpy as np  # noqa: E402
 from services.analysis.api import ComparisonRequest, SearchRequest, StudyRequest  # noqa: E402
 from services.analysis.comparisons import comparison_jobs, run_comparison  # noqa: E402
 from services.analysis.data import preset_data  # noqa: E402
-from services.analysis.dead import DEAD_MODEL, dead_line  # noqa: E402
+from services.analysis.dead import DEAD_MODEL, dead_line, seeds_named  # noqa: E402
 from services.analysis.fidelity import fidelity  # noqa: E402
 from services.analysis.figures import remapping_figure  # noqa: E402
 from services.analysis.presets import PresetName, training_seeds  # noqa: E402
@@ -130,10 +130,6 @@ AGREEMENT_RULE = (
 def paragraph(line: str | None) -> list[str]:
     """A line and the blank line after it, or nothing."""
     return [line, ""] if line else []
-
-
-def seeds_named(seeds: list[int]) -> str:
-    return ", ".join(f"seed {seed}" for seed in seeds) or "-"
 
 
 def fmt_ci(ci: list[float] | None, scale: float = 1.0, spec: str = ".2e") -> str:

@@ -25,7 +25,7 @@ from services.analysis import label_removal  # noqa: E402
 from services.analysis.api import SearchRequest  # noqa: E402
 from services.analysis.comparisons import drive_pipeline, pipeline_job  # noqa: E402
 from services.analysis.data import Progress, preset_data, within  # noqa: E402
-from services.analysis.dead import dead_seeds  # noqa: E402
+from services.analysis.dead import dead_seeds, seeds_named  # noqa: E402
 from services.analysis.label_removal import merge_candidates  # noqa: E402
 from services.analysis.presets import PRESETS, training_seeds  # noqa: E402
 from services.analysis.stats import bootstrap, interval, paired_difference  # noqa: E402
@@ -331,9 +331,8 @@ def search_figure(result: dict[str, Any], path: Path) -> None:
     )
     for step in [*steps, paper]:
         if step["dead_seeds"]:
-            seeds = ", ".join(str(seed) for seed in step["dead_seeds"])
             ax.annotate(
-                f"dead: seed {seeds}",
+                f"dead: {seeds_named(step['dead_seeds'])}",
                 (step["classes"], step["test_mse"]),
                 xytext=(8, -12) if step is paper else (8, 6),
                 textcoords="offset points",
