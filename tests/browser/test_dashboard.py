@@ -400,13 +400,14 @@ def test_a_smoke_retrain_study_shows_each_labels_fold_and_removal_rank(
     )
     assert "remove and retrain" in by_id(browser, "study-detail-heading").text
     headers = [th.text for th in browser.find_elements(By.CSS_SELECTOR, "#study-ranking th")]
-    assert "folded into" in headers and "label-removal rank" in headers
+    assert "folded into" in headers and "label-removal rank" in headers and "dead" in headers
     job_id = by_id(browser, "study-detail").get_attribute("data-job")
     result = httpx.get(f"{stack.url}/studies/{job_id}").json()["result"]
     first = browser.find_element(By.CSS_SELECTOR, "#study-ranking tbody tr")
     cells = [td.text for td in first.find_elements(By.TAG_NAME, "td")]
     top = result["labels"][0]
-    assert top["label"] in cells[1] and cells[-2] == str(top["removal_rank"])
+    assert top["label"] in cells[1] and cells[-3] == str(top["removal_rank"])
+    assert cells[-2] == (", ".join(f"seed {s}" for s in top["dead_seeds"]) or "\u2013")
     assert "None" in cells
     figure = by_id(browser, "study-figure")
     wait_until(browser, lambda d: image_loaded(d, figure))

@@ -19,8 +19,18 @@ const FIGURE = {
 const EXTRA = {
   label_removal: [["mse", "MSE", num]],
   gradcam: [["pixel_share", "share of pixels", pct], ["excess", "excess", num]],
-  retrain: [["mse", "MSE", num], ["folded_into", "folded into", String], ["removal_rank", "label-removal rank", String]],
+  retrain: [
+    ["mse", "MSE", num],
+    ["folded_into", "folded into", String],
+    ["removal_rank", "label-removal rank", String],
+    ["dead_seeds", "dead", seedsNamed],
+  ],
 };
+
+// the seeds whose model steers about the same on every frame (the result's dead_seeds)
+function seedsNamed(seeds) {
+  return Array.isArray(seeds) && seeds.length ? seeds.map((seed) => `seed ${seed}`).join(", ") : "\u2013";
+}
 
 let studies = [];
 let shownKey = "";
@@ -143,6 +153,7 @@ async function showDetail(id) {
     `measured on ${result.split} (${result.model?.frames?.eval ?? "?"} frames)`,
     result.baseline_mse !== undefined ? `baseline MSE ${num(result.baseline_mse)} ${interval(result.baseline_mse_ci)}` : null,
     typeof result.kendall_tau === "number" ? `Kendall \u03c4 between seeds ${num(result.kendall_tau, 2)}` : null,
+    result.dead_seeds?.length ? `dead models (steer about constant, counted in the means): ${seedsNamed(result.dead_seeds)}` : null,
   ].filter(Boolean);
   byId("study-detail-summary").textContent = `${words.join(" \u00b7 ")}. ${result.rule ?? ""}`;
   const verb = job.request.perturbation === "camouflage" ? "folded into another" : "removed";
