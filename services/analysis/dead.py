@@ -11,7 +11,7 @@ import torch
 from services.models.checkpoint import Checkpoint
 from services.models.train import EVAL_BATCH, RECIPES, Context, Split, batches
 
-# a healthy model's steer varies about as much as the labels do (half of it and more here)
+# a healthy model's steer varies about as much as the labels do, a dead one's hardly at all
 DEAD_SPREAD = 0.01
 DEAD_MODEL = (
     "a seed whose model's steer varies over the validation frames by less than "
