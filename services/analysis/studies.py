@@ -94,7 +94,8 @@ def run_study(
     trained = cache.ensure(jobs, within(progress, 0.1, 0.8))
     models = [cache.fetch(job) for job in jobs]
     evaluation = load_split(data, request.split, needs_semantic=True)
-    val = load_split(data, "val", needs_semantic=True)  # where a dead model is told
+    # where a dead model is told
+    val = evaluation if request.split == "val" else load_split(data, "val", needs_semantic=True)
     progress(0.85, f"evaluating on {len(evaluation)} {request.split} frames")
     if request.kind == "gradcam":
         result = gradcam_study(models, evaluation, workdir)
@@ -103,7 +104,8 @@ def run_study(
         if request.kind == "retrain":
             folds = fold_targets(request.perturbation, request.camouflage)
             result = retrain_study(models, len(seeds), folds, data, request.split, removal)
-            by_label = dict(zip(folds, models_by_table(models[len(seeds) :], seeds), strict=True))
+            n = len(seeds)  # models: all labels', then each folded label's, as retrain_jobs
+            by_label = {label: models[n * (k + 1) : n * (k + 2)] for k, label in enumerate(folds)}
             for row in result["labels"]:
                 row["dead_seeds"] = dead_seeds(by_label[row["label"]], seeds, val)
             rank_figure(result, workdir / "figure.png")
@@ -130,12 +132,6 @@ def run_study(
     }
     progress(1.0, "done")
     return result
-
-
-def models_by_table(models: list[Checkpoint], seeds: list[int]) -> list[list[Checkpoint]]:
-    """`models` listed table by table, seed by seed within each, as the tables' groups."""
-    n = len(seeds)
-    return [models[k : k + n] for k in range(0, len(models), n)]
 
 
 def removal_study(
