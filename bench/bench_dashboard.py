@@ -31,8 +31,8 @@ from services.core.bus import Bus
 from services.core.schemas import decode
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
-from services.launcher import UpProcess, free_port, stop_process
-from services.processes import PROCESSES
+from services.stack.launcher import UpProcess, free_port, stop_process
+from services.stack.processes import PROCESSES
 
 REPO = Path(__file__).resolve().parent.parent
 SIM = "sim0"  # the simulator `slr up` runs

@@ -25,13 +25,13 @@ from services.core.labels import PAPER
 from services.core.schemas import Frame
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STEERING, Delivery
-from services.launcher import free_port, router_process, stop_process
 from services.models.checkpoint import save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore
+from services.stack.launcher import free_port, router_process, stop_process
 
 FRAMES = 300
 BATCH = 32

@@ -12,10 +12,10 @@ import torch
 from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
 
 from bench.harness import table, verdict
-from services.analysis.gradcam import gradcam_targets
-from services.analysis.label_removal import label_removal
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 from services.models.train import rgb_tensor
+from services.studies.gradcam import gradcam_targets
+from services.studies.label_removal import label_removal
 
 FRAMES = 128
 # medians of pairs timed in alternation: a short call is at the mercy of the shared machine

@@ -10,10 +10,10 @@ import time
 from pathlib import Path
 
 from bench.harness import table, verdict
-from services.analysis.reproduce import reproduce
 from services.models.cache import ModelCache, TrainJob
 from services.models.train import TrainConfig
 from services.simulator.collect import corl2017_specs, write_dataset
+from services.studies.reproduce import reproduce
 
 FRAMES = 400  # Town01 frames of the benchmark's data (a quarter more on Town02)
 KINDS = ("steering-rgb", "steering-semantic", "perception", "control")

@@ -22,14 +22,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.benchmark import BenchmarkSpec  # noqa: E402
-from services.closed_loop import (  # noqa: E402
+from services.core.schemas import LANE_FOLLOW  # noqa: E402
+from services.driving.benchmark import BenchmarkSpec  # noqa: E402
+from services.driving.closed_loop import (  # noqa: E402
     ExpertPolicy,
     PipelinePolicy,
     SemanticPolicy,
     drive_route,  # noqa: E402
 )
-from services.core.schemas import LANE_FOLLOW  # noqa: E402
 from services.models.store import ModelStore  # noqa: E402
 from services.simulator.town import load_town  # noqa: E402
 

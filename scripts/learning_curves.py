@@ -26,9 +26,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.benchmark import BenchmarkSpec, run_benchmark  # noqa: E402
+from services.driving.benchmark import BenchmarkSpec, run_benchmark  # noqa: E402
+from services.driving.dagger import DaggerConfig, dagger  # noqa: E402
 from services.models.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
-from services.models.dagger import DaggerConfig, dagger  # noqa: E402
 from services.models.train import TrainConfig, train  # noqa: E402
 
 SHOWN = ("success_rate", "time_in_lane", "rms_lateral_m", "departures_per_km")

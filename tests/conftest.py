@@ -7,13 +7,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from fastapi.testclient import TestClient
 
+from services.analysis.app import create_app
 from services.core.datasets import DatasetWriter
 from services.core.schemas import CollectSpec
 from services.core.secure import CertSet, write_cert_set
 from services.core.settings import Settings
-from services.launcher import free_port, router_process
 from services.simulator.collect import collect, corl2017_split
+from services.stack.launcher import free_port, router_process
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -105,3 +107,25 @@ def tiny_dataset(tmp_path_factory):
     with DatasetWriter(path, spec.render_camera, seed=3, paint=spec.paint) as writer:
         collect(spec, lambda f, e: writer.append_frame(f, e, corl2017_split("Town01", e)))
     return path
+
+
+@pytest.fixture
+def settings(tmp_path):
+    return Settings(data_dir=tmp_path)
+
+
+@pytest.fixture
+def client(settings):
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def planted(tmp_path_factory) -> tuple[Path, Path]:
+    """Planted two-label data (tests.helpers.planted) and a data dir whose model cache the
+    studies and searches on it share."""
+    from tests.helpers.planted import planted_two_labels
+
+    root = tmp_path_factory.mktemp("planted")
+    data = planted_two_labels(root / "planted.h5", {"train": 600, "val": 150, "test": 150}, 1)
+    return data, root / "data"

@@ -2,38 +2,27 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
-from annotated_types import Ge, Le
 from fastapi import Path
 from pydantic import (
     BaseModel,
-    BeforeValidator,
     ConfigDict,
     Field,
-    Strict,
     WithJsonSchema,
-    field_validator,
 )
 
-from services.analysis.presets import PresetName, check_preset
 from services.analysis.store import JOB_ID_PATTERN
-from services.core.labels import CARLA_LABELS, PAPER, TABLE_NAME_PATTERN
-from services.core.schemas import CollectSpec, Count, JobStatus, integral
+from services.core.labels import CARLA_LABELS, PAPER
+from services.core.schemas import CollectSpec, Count, JobStatus
 from services.core.topics import CHUNK
 from services.models.ids import MODEL_ID_PATTERN
+from services.studies.requests import NAME
 
 # What names a stored thing: checked against these before it reaches the store or a file path
-NAME = TABLE_NAME_PATTERN.pattern  # a remapping table, or a dataset file's stem
 TableName = Annotated[str, Path(pattern=NAME, description="a remapping table's name")]
 JobId = Annotated[str, Path(pattern=JOB_ID_PATTERN.pattern, description="a job's id")]
 ModelId = Annotated[str, Path(pattern=MODEL_ID_PATTERN.pattern, description="a cached model's id")]
-# the largest seed a request may give: the seeds derived from it (the test town's data, one
-# per training seed) stay within what numpy and torch take
-REQUEST_SEED_MAX = 2**31 - 1
-# bounds ahead of the validator that reads 5.0 as 5, so that the schema carries them
-TrainingSeeds = Annotated[int, Strict(), Ge(1), Le(10), BeforeValidator(integral)]
-LabelName = Literal[tuple(CARLA_LABELS.names)]
 
 
 class LabelPublic(BaseModel):
@@ -101,76 +90,6 @@ class PipelineState(BaseModel):
     services: list[dict]
 
 
-StudyKind = Literal["label_removal", "gradcam", "retrain"]
-EvaluationSplit = Literal["test", "val"]
-
-
-class PresetRun(BaseModel):
-    """What every study, comparison and search takes: the preset's sizes, its data (or a
-    stored dataset) and the training seeds."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    preset: PresetName = "smoke"
-    dataset: str | None = Field(
-        default=None,
-        pattern=NAME,
-        description="a stored dataset id; without it "
-        "the preset's data is simulated in-process, deterministically",
-    )
-    seed: Count = Field(
-        default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
-    )
-    seeds: TrainingSeeds | None = Field(
-        default=None, description="training seeds (default: the preset's)"
-    )
-
-    known_preset = field_validator("preset", mode="before")(check_preset)
-
-
-class StudyRequest(PresetRun):
-    """A sensitivity study, as POST /studies takes it and `slr study` builds it."""
-
-    kind: StudyKind = Field(
-        description="label_removal: zero (or camouflage) a label's channel of the all-label "
-        "model; retrain: train the model again without the label; gradcam: attribution"
-    )
-    perturbation: Literal["zero", "camouflage"] = Field(
-        default="zero",
-        description="zero: a label is removed (retrain: folded into None); camouflage: it is "
-        "folded into its camouflage target",
-    )
-    camouflage: dict[LabelName, LabelName] | None = Field(
-        default=None, description="label -> the label it is folded into (camouflage only)"
-    )
-    split: EvaluationSplit = Field(
-        default="test", description="frames measured on: test (Town02, test weathers) or val"
-    )
-
-
-class SearchRequest(PresetRun):
-    """The smallest label set that still drives, as POST /searches takes it and `slr search`
-    builds it (a stored dataset needs a test split)."""
-
-    tolerance: float = Field(
-        default=0.05,
-        gt=0,
-        lt=1,
-        allow_inf_nan=False,
-        description="how much higher than all labels' a table's validation MSE may be and "
-        "still be chosen (0.05: 5%)",
-    )
-    top_k: Annotated[int, Strict(), Ge(1), Le(20), BeforeValidator(integral)] | None = Field(
-        default=None,
-        description="merges trained per step, the most promising by label removal's ranking "
-        "(default: the preset's: 1, 3, 5)",
-    )
-    drive: bool = Field(
-        default=True,
-        description="drive all labels, the chosen table and the paper's closed loop on Town02",
-    )
-
-
 class JobPublic(BaseModel):
     id: str
     kind: str
@@ -194,18 +113,6 @@ class ModelPublic(BaseModel):
     seed: int | None
     metrics: dict
     created: str
-
-
-class ComparisonRequest(PresetRun):
-    """Table II for one remapping table, as POST /comparisons takes it and `slr compare`
-    builds it (a stored dataset needs a test split)."""
-
-    remapping: str = Field(default="paper", pattern=NAME, description="a remapping table")
-    loss_weights: Literal["uniform", "importance"] = Field(
-        default="uniform",
-        description="importance: a third row, the remapped perception trained with a per-class "
-        "loss weight from label removal's measured importance",
-    )
 
 
 class DatasetCreate(CollectSpec):

@@ -50,7 +50,7 @@ class AnalysisState:
     def remapping_samples(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Fig. 5's sample frames, rendered on first use and kept for the service's life."""
         if not self.samples:
-            from services.analysis.figures import remapping_samples
+            from services.studies.figures import remapping_samples
 
             self.samples = remapping_samples()
         return self.samples

@@ -121,12 +121,8 @@ def die_with_service() -> None:
 def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:
     """One job's work, from the request as stored: the typed request, and what the service
     resolved for it (a stored dataset's path, a comparison's table as it was then)."""
-    from services.analysis.api import (
-        ComparisonRequest,
-        DatasetCreate,
-        SearchRequest,
-        StudyRequest,
-    )
+    from services.analysis.api import DatasetCreate
+    from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest
 
     fields = dict(request)
     data = fields.pop("dataset_path", None)
@@ -135,18 +131,18 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
     if kind == "dataset":
         return record_dataset(job_id, DatasetCreate.model_validate(fields), data_dir, bus, report)
     if kind == "comparison":
-        from services.analysis.comparisons import run_comparison
         from services.core.labels import RemappingTable
+        from services.studies.comparisons import run_comparison
 
         mapping = fields.pop("mapping")
         comparison = ComparisonRequest.model_validate(fields)
         table = RemappingTable.from_mapping(comparison.remapping, mapping)
         return run_comparison(comparison, table, data, workdir, report, data_dir)
     if kind == "search":
-        from services.analysis.search import run_search
+        from services.studies.search import run_search
 
         return run_search(SearchRequest.model_validate(fields), data, workdir, report, data_dir)
-    from services.analysis.studies import run_study
+    from services.studies.studies import run_study
 
     return run_study(StudyRequest.model_validate(fields), data, workdir, report, data_dir)
 

@@ -12,6 +12,7 @@ import uvicorn
 from services.analysis.app import create_app
 from services.analysis.deps import AnalysisState
 from services.analysis.live import LiveFeed
+from services.analysis.probe import api_answers
 from services.analysis.security import check_bind
 from services.runtime.service import Service, run_service
 
@@ -37,7 +38,7 @@ def join_bus(service: Service, state: AnalysisState) -> None:
     """Connect (logging what it waits for), then go on the bus as up and hand the session to
     the routes and to the jobs started from then on."""
     bus = service.connect()
-    service.ready()
+    service.ready(probe=lambda: api_answers(service.settings, 2.0))
     state.connected(bus)
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from services.core.topics import TOPICS, Topic
-from services.processes import PROCESSES
+from services.stack.processes import PROCESSES
 
 VIEWER = "viewer"  # outside tools: subscribe, liveliness, status queries; never put
 OPERATOR = "analysis"  # the one user that may query the services' queryables

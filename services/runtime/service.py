@@ -7,22 +7,24 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from services.core.bus import Bus, connect_waiting
 from services.core.settings import Settings
-from services.health import HealthBeacon, start_beacon
+from services.runtime.health import HealthBeacon, HealthReport, start_beacon
 from services.runtime.process import configure_logging, shutdown_event
 from services.runtime.status import start_status
 
 
-def announce(bus: Bus, service: str) -> HealthBeacon | None:
+def announce(
+    bus: Bus, service: str, probe: Callable[[], HealthReport] | None = None
+) -> HealthBeacon | None:
     """Answer `service`'s status queries, declare its liveliness token (so whoever sees the
     token can ask for the status) and, when SLR_HEALTH_FILE asks for one, start its health
     beacon; all close with the bus (the beacon first, while the token still stands)."""
     start_status(bus, service)
     bus.declare_alive(service)
-    beacon = start_beacon(bus, service)
+    beacon = start_beacon(bus, service, probe)
     if beacon is not None:
         bus.own(beacon)
     return beacon
@@ -63,10 +65,10 @@ class Service:
             raise RuntimeError(f"{self.name} is not connected yet: call connect() first")
         return self._bus
 
-    def ready(self) -> None:
+    def ready(self, probe: Callable[[], HealthReport] | None = None) -> None:
         """Go on the bus as up: the liveliness token (declared after the subscriptions, so whoever
-        waits for the token finds them in place) and the health beacon."""
-        self.beacon = announce(self.bus, self.name)
+        waits for the token finds them in place) and the health beacon, with `probe` if given."""
+        self.beacon = announce(self.bus, self.name, probe)
 
     def close(self) -> None:
         if self._bus is not None:

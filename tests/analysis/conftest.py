@@ -8,24 +8,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
-import pytest
-from fastapi.testclient import TestClient
 
-from services.analysis.app import create_app
-from services.core.settings import Settings
-from services.launcher import free_port, stop_process
+from services.stack.launcher import free_port, stop_process
 from tests.conftest import REPO
-
-
-@pytest.fixture
-def settings(tmp_path):
-    return Settings(data_dir=tmp_path)
-
-
-@pytest.fixture
-def client(settings):
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 @dataclass
@@ -78,14 +63,3 @@ def served_api(data_dir: Path, **env: str) -> Iterator[ServedApi]:
         yield ServedApi(url, process)
     finally:
         stop_process(process)
-
-
-@pytest.fixture(scope="session")
-def planted(tmp_path_factory) -> tuple[Path, Path]:
-    """Planted two-label data (tests.helpers.planted) and a data dir whose model cache the
-    studies and searches on it share."""
-    from tests.helpers.planted import planted_two_labels
-
-    root = tmp_path_factory.mktemp("planted")
-    data = planted_two_labels(root / "planted.h5", {"train": 600, "val": 150, "test": 150}, 1)
-    return data, root / "data"

@@ -23,7 +23,7 @@ from services.analysis.app import create_app
 from services.analysis.security import STATE_CHANGING, InsecureBindError, check_bind
 from services.core.labels import PAPER
 from services.core.settings import Settings
-from services.launcher import free_port, stop_process
+from services.stack.launcher import free_port, stop_process
 from tests.analysis.conftest import ServedApi, analysis_process, served_api
 from tests.conftest import bus_env
 

@@ -12,7 +12,7 @@ from services.analysis.app import create_app
 from services.core.bus import Bus
 from services.core.settings import Settings
 from services.core.topics import JOB, Delivery
-from services.launcher import stop_process
+from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
 

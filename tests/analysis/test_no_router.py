@@ -6,7 +6,7 @@ import time
 import httpx
 import pytest
 
-from services.launcher import free_port, router_process
+from services.stack.launcher import free_port, router_process
 from tests.analysis.conftest import analysis_process
 from tests.conftest import bus_env
 

@@ -15,7 +15,7 @@ from selenium.webdriver.chrome.options import Options
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.remote.webdriver import WebDriver
 
-from services.launcher import UpProcess, free_port
+from services.stack.launcher import UpProcess, free_port
 from tests.conftest import REPO, bus_env
 
 START_TIMEOUT_S = 120  # slr up on 2 busy cores: five processes importing torch

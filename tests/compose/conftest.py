@@ -23,8 +23,8 @@ import pytest
 
 from services.analysis.security import bearer_headers
 from services.core.settings import Settings
-from services.launcher import free_port
-from services.processes import PROCESSES
+from services.stack.launcher import free_port
+from services.stack.processes import PROCESSES
 
 REPO = Path(__file__).resolve().parents[2]
 STATE = REPO / "build" / "compose"

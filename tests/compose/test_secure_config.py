@@ -14,7 +14,7 @@ import yaml
 from services.core.bus import zenoh_config
 from services.core.secure import SERVICE_USERS, CertSet, write_cert_set
 from services.core.settings import Settings
-from services.processes import PROCESSES
+from services.stack.processes import PROCESSES
 from tests.compose.conftest import REPO
 
 pytestmark = pytest.mark.compose

@@ -12,7 +12,7 @@ import pytest
 from services.core.bus import QUERY_QUEUE, Bus, SequenceGapError, zenoh_config
 from services.core.schemas import DecodeError, Frame, SimCommand, SimReply, Steering
 from services.core.topics import COMMAND, FRAME, STEERING, Delivery
-from services.launcher import stop_process
+from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env
 from tests.helpers.publish_frames import pattern
 

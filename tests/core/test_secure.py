@@ -31,7 +31,7 @@ from services.core.secure import (
 )
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, TOPICS, Delivery, Topic
-from services.launcher import stop_process
+from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env, secure_settings, slr_in_process
 
 SIM = "sec"

@@ -13,11 +13,11 @@ from services.core.labels import IDENTITY, PAPER
 from services.core.schemas import Frame, Latent, RemapCommand, RemapReply, Steering
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, REMAP, STEERING
-from services.drive import DriveSpec, drive_learned
-from services.launcher import stop_process
+from services.driving.drive import DriveSpec, drive_learned
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
 from services.models.store import ModelStore
 from services.models.train import TrainConfig, train
+from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow, pytest.mark.timeout(600)]

@@ -6,7 +6,7 @@ import pytest
 
 from services.core.schemas import DecodeError, Frame, Latent
 from services.core.settings import Settings
-from services.drive import DriveSpec, drive_learned
+from services.driving.drive import DriveSpec, drive_learned
 from services.models.checkpoint import load_checkpoint
 from services.models.pipeline import ControlRuntime, PerceptionRuntime, trained_pairs
 from services.models.store import SHIPPED, ModelStore

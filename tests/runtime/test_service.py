@@ -8,7 +8,7 @@ import pytest
 from services.core import bus as bus_module
 from services.core.bus import connect_waiting
 from services.core.settings import Settings
-from services.launcher import free_port, router_process
+from services.stack.launcher import free_port, router_process
 from tests.conftest import bus_env
 
 

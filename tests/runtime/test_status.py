@@ -14,8 +14,8 @@ from services.core.bus import Bus
 from services.core.schemas import ServiceStatus, Steering, decode
 from services.core.settings import Settings
 from services.core.topics import STATUS, STEERING, Delivery
-from services.health import describe_status, statuses
 from services.runtime.service import announce
+from services.stack.health import describe_status, statuses
 from tests.conftest import REPO, bus_env
 
 pytestmark = pytest.mark.bus

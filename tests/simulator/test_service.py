@@ -21,8 +21,8 @@ from services.core.schemas import (
     decode,
 )
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
-from services.launcher import stop_process
 from services.simulator.record import RecordError, record
+from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]

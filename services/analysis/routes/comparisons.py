@@ -1,8 +1,9 @@
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import ComparisonRequest, JobId, JobPublic, errors, png
+from services.analysis.api import JobId, JobPublic, errors, png
 from services.analysis.deps import State, job_figure, job_or_404, stored_dataset, table_or_404
+from services.studies.requests import ComparisonRequest
 
 router = APIRouter(prefix="/comparisons", tags=["comparisons"])
 KINDS = ("comparison",)

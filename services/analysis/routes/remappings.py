@@ -46,7 +46,7 @@ def read_remapping(name: TableName, state: State) -> RemappingPublic:
 )
 def remapping_picture(name: TableName, state: State) -> Response:
     """Fig. 5: RGB, the 13-label map and this table's remapped map for sample frames."""
-    from services.analysis.figures import remapping_figure
+    from services.studies.figures import remapping_figure
 
     table = table_or_404(state, name)
     return Response(remapping_figure(state.remapping_samples(), table), media_type="image/png")

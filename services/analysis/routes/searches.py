@@ -1,8 +1,9 @@
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobId, JobPublic, SearchRequest, errors, png
+from services.analysis.api import JobId, JobPublic, errors, png
 from services.analysis.deps import State, cancel_job, job_figure, job_or_404, stored_dataset
+from services.studies.requests import SearchRequest
 
 router = APIRouter(prefix="/searches", tags=["searches"])
 KINDS = ("search",)

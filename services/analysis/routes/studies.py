@@ -3,8 +3,9 @@ from typing import get_args
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobId, JobPublic, StudyKind, StudyRequest, errors, png
+from services.analysis.api import JobId, JobPublic, errors, png
 from services.analysis.deps import State, cancel_job, job_figure, job_or_404, stored_dataset
+from services.studies.requests import StudyKind, StudyRequest
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 KINDS = get_args(StudyKind)

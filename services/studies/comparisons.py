@@ -1,0 +1,352 @@
+"""Table II: for a remapping, perception trained with all 13 labels and with the remapped set
+on the same data and seeds, control trained on each one's latents; train/val/test MSE of control,
+perception quality and the closed loop, mean and std over seeds, and the paired difference
+remapped minus all labels with its 95% interval and a verdict per metric."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from services.core.datasets import require_split  # noqa: E402
+from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
+from services.core.settings import Settings  # noqa: E402
+from services.driving.drive import DriveSpec, drive_learned  # noqa: E402
+from services.models.cache import ModelCache, TrainJob  # noqa: E402
+from services.models.checkpoint import Checkpoint  # noqa: E402
+from services.models.store import ModelStore  # noqa: E402
+from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
+from services.studies.data import preset_data, within  # noqa: E402
+from services.studies.presets import PRESETS, PresetName, training_seeds  # noqa: E402
+from services.studies.requests import ComparisonRequest  # noqa: E402
+from services.studies.stats import paired_difference  # noqa: E402
+
+ROW_METRICS = ("train_mse", "val_mse", "test_mse", "pixel_accuracy", "miou")
+DRIVE_METRICS = ("time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events")
+MSE_SPLITS = {"train_mse": "train", "val_mse": "val", "test_mse": "test"}
+# How much worse the remapped model may be and still count as not degraded, per metric:
+# (direction in which a metric is better, tolerance, whether the tolerance is relative to the
+# all-labels value). A verdict of "no measurable degradation" needs the 95% interval of the
+# paired difference to include zero and its worse end to lie within the tolerance.
+TOLERANCES: dict[str, tuple[int, float, bool]] = {
+    "train_mse": (-1, 0.10, True),
+    "val_mse": (-1, 0.10, True),
+    "test_mse": (-1, 0.10, True),
+    "time_in_lane": (+1, 0.05, False),
+    "rms_lateral_m": (-1, 0.10, False),
+    "lane_departures": (-1, 1.0, False),
+    "offroad_events": (-1, 1.0, False),
+}
+MODELS = ("all_labels", "remapped")
+IMPORTANCE = "remapped_importance"  # the remapped perception with importance-weighted loss
+
+
+def importance_weights(removal: dict[str, Any], table: RemappingTable) -> tuple[float, ...]:
+    """A cross-entropy weight per class of `table` from label removal's measured importance
+    (after Chen et al. 2017): a class's importance is the sum of its labels' MSE increases
+    (those above zero), and its weight is half uniform, half its share of that importance
+    times the class count, so the weights average 1 and no class drops out of the loss."""
+    increase = {row["label"]: max(row["increase"], 0.0) for row in removal["labels"]}
+    targets = table.target_labels.names
+    importance = np.array(
+        [sum(increase[s] for s, t in table.mapping if t == target) for target in targets]
+    )
+    k = len(targets)
+    share = importance / importance.sum() if importance.sum() > 0 else np.full(k, 1 / k)
+    # to three figures: the weights enter the models' cache keys, which the last bits of a
+    # measured MSE (another thread count or torch build) must not change
+    return tuple(float(f"{w:.3g}") for w in 0.5 + 0.5 * k * share)
+
+
+def pipeline_job(
+    preset: PresetName,
+    seed: int,
+    labels: RemappingTable,
+    data: Path,
+    class_weights: tuple[float, ...] | None = None,
+) -> TrainJob:
+    """The control model of one pipeline, carrying the perception job whose latents it
+    reads."""
+    epochs = PRESETS[preset]
+    perception = TrainJob(
+        "perception",
+        data,
+        TrainConfig(epochs=epochs.perception_epochs, seed=seed, class_weights=class_weights),
+        labels,
+    )
+    return TrainJob(
+        "control",
+        data,
+        TrainConfig(epochs=epochs.control_epochs, seed=seed, patience=5, commands=True),
+        labels,
+        perception=perception,
+    )
+
+
+def comparison_jobs(request: ComparisonRequest, table: RemappingTable, data: Path):
+    """(seed, model name, control job) for every seed and both label sets."""
+    return [
+        (seed, name, pipeline_job(request.preset, seed, labels, data))
+        for seed in training_seeds(request.seed, request.seeds, request.preset)
+        for name, labels in zip(MODELS, (IDENTITY, table), strict=True)
+    ]
+
+
+def drive_pipeline(
+    perception: Checkpoint, control: Checkpoint, seed: int, km: float, drive_dir: Path
+) -> dict[str, Any]:
+    """The closed loop of one pipeline on Town02 in a test weather: its two checkpoints in a
+    model store of their own, driven over the bus."""
+    store = ModelStore(drive_dir / "models")
+    for checkpoint in (perception, control):
+        target = store.path(checkpoint.kind, checkpoint.remapping.name)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(checkpoint.path, target)
+    return drive_learned(
+        DriveSpec(km=km, seed=seed, remapping=control.remapping.name, timeout_s=10.0),
+        Settings(data_dir=drive_dir, shipped_models=False),
+        lambda line: None,
+    )
+
+
+def run_comparison(
+    request: ComparisonRequest,
+    table: RemappingTable,
+    data: Path | None,
+    workdir: Path,
+    progress,
+    data_dir: Path,
+) -> dict[str, Any]:
+    """Table II for `table` on `data` (default: the preset's simulated CoRL2017 split); models
+    come from the cache under `data_dir` and train there when missing."""
+    preset = PRESETS[request.preset]
+    workdir.mkdir(parents=True, exist_ok=True)
+    if data is None:
+        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
+    require_split(data, "test")
+    cache = ModelCache.default(data_dir)
+    jobs = comparison_jobs(request, table, data)
+    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    weighting = None
+    if request.loss_weights == "importance":
+        weighting = measured_importance(request, table, data, cache, within(progress, 0.1, 0.25))
+        weights = tuple(weighting["weights"].values())
+        jobs += [
+            (seed, IMPORTANCE, pipeline_job(request.preset, seed, table, data, weights))
+            for seed in seeds
+        ]
+    trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.25, 0.7))
+    names = list(dict.fromkeys(name for _, name, _ in jobs))
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
+    errors: dict[str, dict[str, list[np.ndarray]]] = {
+        name: {key: [] for key in MSE_SPLITS} for name in names
+    }
+    models = []
+    for k, (seed, name, job) in enumerate(jobs):
+        progress(0.7 + 0.3 * k / len(jobs), f"seed {seed}: {name} closed loop")
+        perception, control = cache.fetch(job.perception), cache.fetch(job)
+        models += [perception.path.stem, control.path.stem]
+        for key, split in MSE_SPLITS.items():
+            errors[name][key].append(squared_errors(control, data, split, perception))
+        drive = drive_pipeline(perception, control, seed, preset.km, workdir / f"seed{seed}-{name}")
+        runs[name].append(
+            {
+                **{key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS},
+                "pixel_accuracy": perception.metrics["pixel_accuracy"],
+                "miou": perception.metrics["miou"],
+                "iou": perception.metrics["iou"],
+                "closed_loop": drive,
+            }
+        )
+    rows = [
+        summarise(name, "identity" if name == "all_labels" else table.name, values)
+        for name, values in runs.items()
+    ]
+    result = {
+        "remapping": table.name,
+        "seeds": seeds,
+        "preset": request.preset,
+        "loss_weights": request.loss_weights,
+        "rows": rows,
+        "differences": differences(runs, errors, "remapped", "all_labels"),
+        "models": models,
+        "trained": trained,
+    }
+    if weighting is not None:
+        result["importance_weighting"] = weighting
+        result["differences_importance"] = differences(runs, errors, IMPORTANCE, "remapped")
+    table_figure(result, workdir / "figure.png")
+    progress(1.0, "done")
+    return result
+
+
+def verdict(metric: str, difference: float, ci: list[float] | None, baseline: float) -> str:
+    """One line, by the rule of TOLERANCES."""
+    better, tolerance, relative = TOLERANCES[metric]
+    if relative:
+        tolerance *= abs(baseline)
+    if ci is None:
+        return "one seed: no interval, no verdict"
+    lo, hi = ci
+    worse_end = hi if better < 0 else -lo  # how much worse, at the interval's worse end
+    if lo <= 0 <= hi:
+        if worse_end <= tolerance:
+            return f"no measurable degradation (within {tolerance:.3g})"
+        return f"inconclusive: the interval reaches {worse_end:.3g} worse, beyond {tolerance:.3g}"
+    degraded = (lo > 0) == (better < 0)
+    return "degraded" if degraded else "improved"
+
+
+def measured_importance(
+    request: ComparisonRequest,
+    table: RemappingTable,
+    data: Path,
+    cache: ModelCache,
+    progress,
+) -> dict[str, Any]:
+    """Label removal on the validation split with the comparison's preset and seeds (the
+    label removal study's models), and the loss weight it gives each class of `table`."""
+    from services.studies.requests import StudyRequest
+    from services.studies.studies import removal_study, study_jobs
+
+    study = StudyRequest(
+        kind="label_removal", preset=request.preset, seed=request.seed, seeds=request.seeds
+    )
+    jobs = study_jobs(study, data)
+    cache.ensure(jobs, progress)
+    val = load_split(data, "val", needs_semantic=True)
+    removal = removal_study([cache.fetch(job) for job in jobs], val, None)
+    weights = importance_weights(removal, table)
+    return {
+        "weights": dict(zip(table.target_labels.names, weights, strict=True)),
+        "increase": {row["label"]: row["increase"] for row in removal["labels"]},
+        "rule": "label removal's MSE increase on the validation split, summed over each "
+        "class's labels (those above zero); weight = 0.5 + 0.5 x classes x the class's share",
+    }
+
+
+def differences(
+    runs: dict[str, list[dict[str, Any]]],
+    errors: dict[str, dict[str, list[np.ndarray]]],
+    treated_name: str,
+    control_name: str,
+) -> list[dict[str, Any]]:
+    """`treated_name` minus `control_name`, paired by seed (and, for the MSEs, by frame)."""
+    out = []
+    for metric in (*MSE_SPLITS, *DRIVE_METRICS):
+        if metric in MSE_SPLITS:
+            treated = np.stack(errors[treated_name][metric])
+            control = np.stack(errors[control_name][metric])
+            found = paired_difference(treated, control, by_frame=True)
+            baseline = float(control.mean())
+        else:
+            treated = np.array([r["closed_loop"][metric] for r in runs[treated_name]])
+            control = np.array([r["closed_loop"][metric] for r in runs[control_name]])
+            found = paired_difference(treated, control, by_frame=False)
+            baseline = float(control.mean())
+        out.append(
+            {
+                "metric": metric,
+                control_name: baseline,
+                **found,
+                "verdict": verdict(metric, found["difference"], found["ci"], baseline),
+            }
+        )
+    return out
+
+
+def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> dict[str, Any]:
+    row: dict[str, Any] = {"model": model, "remapping": remapping}
+    for key in ROW_METRICS:
+        numbers = [v[key] for v in values if v[key] is not None]
+        row[key] = float(np.mean(numbers)) if numbers else None
+        row[f"{key}_std"] = float(np.std(numbers)) if len(numbers) > 1 else None
+    row["iou"] = {
+        label: float(np.mean(found))
+        if (found := [v["iou"][label] for v in values if v["iou"][label] is not None])
+        else None
+        for label in values[0]["iou"]
+    }
+    row["closed_loop"] = {
+        key: float(np.mean([v["closed_loop"][key] for v in values])) for key in DRIVE_METRICS
+    }
+    row["closed_loop_std"] = {
+        key: float(np.std([v["closed_loop"][key] for v in values])) if len(values) > 1 else None
+        for key in DRIVE_METRICS
+    }
+    row["closed_loop"]["distance_km"] = float(
+        np.sum([v["closed_loop"]["distance_km"] for v in values])
+    )
+    return row
+
+
+def table_figure(result: dict[str, Any], path: Path) -> None:
+    """Table II as a picture: control MSE (1e-3) per split, perception mIoU, closed loop; with
+    importance weighting also each class's IoU under uniform and weighted loss, its weight
+    beneath it."""
+    header = ["model", "train", "val", "test", "mIoU", "in lane", "RMS lat. m"]
+    cells = []
+    for row in result["rows"]:
+
+        def mse(key: str, row: dict = row) -> str:
+            return "-" if row[key] is None else f"{row[key] * 1e3:.2f}"
+
+        cells.append(
+            [
+                row["model"],
+                mse("train_mse"),
+                mse("val_mse"),
+                mse("test_mse"),
+                f"{row['miou']:.2f}",
+                f"{row['closed_loop']['time_in_lane']:.0%}",
+                f"{row['closed_loop']['rms_lateral_m']:.2f}",
+            ]
+        )
+    weighting = result.get("importance_weighting")
+    height = 0.8 + 0.3 * len(cells)
+    fig, axes = plt.subplots(
+        2 if weighting else 1,
+        1,
+        figsize=(8, height + (3.2 if weighting else 0)),
+        height_ratios=[height, 3.2] if weighting else None,
+        squeeze=False,
+    )
+    ax = axes[0, 0]
+    ax.axis("off")
+    table = ax.table(cellText=cells, colLabels=header, loc="center")
+    table.auto_set_font_size(False)  # else it shrinks to fit the longest model name
+    table.set_fontsize(9)
+    table.auto_set_column_width(list(range(len(header))))
+    table.scale(1, 1.4)
+    ax.set_title(
+        f"Table II: control MSE (1e-3) with all labels vs {result['remapping']}, "
+        f"{len(result['seeds'])} seed(s), preset {result['preset']}",
+        fontsize=9,
+    )
+    if weighting:
+        class_iou_bars(axes[1, 0], result["rows"][1:], weighting["weights"])
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def class_iou_bars(ax: Any, rows: list[dict[str, Any]], weights: dict[str, float]) -> None:
+    """Each class's validation IoU, one bar per row (uniform and weighted loss)."""
+    classes = list(weights)
+    x = np.arange(len(classes))
+    width = 0.8 / len(rows)
+    for k, row in enumerate(rows):
+        iou = [np.nan if row["iou"][c] is None else row["iou"][c] for c in classes]
+        ax.bar(x + (k - (len(rows) - 1) / 2) * width, iou, width, label=row["model"])
+    ax.set_xticks(x, [f"{c}\nweighted x{weights[c]:.2f}" for c in classes], fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("IoU (validation)")
+    ax.set_title("perception per class: uniform against importance-weighted loss", fontsize=9)
+    ax.legend(fontsize=8)

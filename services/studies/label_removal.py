@@ -1,0 +1,191 @@
+"""Label removal (the paper's Fig. 4) and camouflage (its Discussion) on the semantic steering
+CNN: per label, how much the steering MSE rises when that label's channel is zeroed, or when its
+pixels are folded into another label's channel. Batched over labels: one forward pass per batch
+of frames covers every perturbation, and on the Fig. 2 network the first convolution runs once
+for all of them (`perturbed_outputs`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.core.labels import CARLA_LABELS, LabelSet
+from services.models.steering_cnn import SteeringCNN, one_hot
+
+if TYPE_CHECKING:
+    from services.core.labels import RemappingTable
+    from services.models.checkpoint import Checkpoint
+    from services.models.train import Split
+    from services.studies.data import Progress
+
+# Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
+DEFAULT_CAMOUFLAGE = {
+    "RoadLines": "Roads",
+    "Poles": "Fences",
+    "TrafficSigns": "Poles",
+    "Sidewalks": "Roads",
+    "Walls": "Buildings",
+    "Fences": "Walls",
+    "Vegetation": "None",
+    "Buildings": "None",
+    "Vehicles": "Roads",
+    "Pedestrians": "Sidewalks",
+    "Other": "None",
+    "Roads": "Sidewalks",
+    "None": "Buildings",
+}
+
+
+@dataclass(frozen=True)
+class LabelResult:
+    label: str
+    mse: float
+    increase: float
+
+
+@dataclass(frozen=True)
+class RemovalResult:
+    baseline_mse: float
+    labels: list[LabelResult]  # sorted by increase, descending
+
+    def to_dict(self) -> dict:
+        return {"baseline_mse": self.baseline_mse, "labels": [r.__dict__ for r in self.labels]}
+
+
+def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
+    """Zero `channel`; with `into`, move its pixels into that channel (camouflage)."""
+    out = x.clone()
+    if into is not None:
+        out[:, into] = torch.clamp(out[:, into] + out[:, channel], max=1.0)
+    out[:, channel] = 0.0
+    return out
+
+
+def perturbation_kernels(conv: nn.Conv2d, into: list[int | None]) -> torch.Tensor:
+    """(k * out, 1, kh, kw): for each label c, the kernel its pixels meet in place of their own
+    once `perturb(x, c, into[c])` has moved them (nothing, when zeroed)."""
+    weight = conv.weight  # (out, k, kh, kw)
+    return torch.stack(
+        [
+            weight[:, into[c]] - weight[:, c] if into[c] is not None else -weight[:, c]
+            for c in range(weight.shape[1])
+        ]
+    ).flatten(0, 1)[:, None]
+
+
+def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
+    """What `model` gives for `x` and for each `perturb(x, c, into[c])`, stacked: ((k + 1) * n,),
+    with `kernels` from `perturbation_kernels`.
+
+    The first convolution is linear and one-hot channels are disjoint (so camouflage's clamp
+    never binds): a perturbation changes its output by one kernel applied to one channel, and
+    all k changes come from one grouped convolution the size of the layer itself, instead of
+    k more passes through the costliest layer."""
+    conv = model.layer(1)
+    k = x.shape[1]
+    base = conv(x)  # (n, out, h, w)
+    changes = F.conv2d(x, kernels, None, conv.stride, conv.padding, conv.dilation, groups=k)
+    n, channels, h, w = base.shape
+    stacked = torch.empty((k + 1, n, channels, h, w), dtype=base.dtype, device=base.device)
+    stacked[0] = base
+    torch.add(base[None], changes.view(n, k, channels, h, w).transpose(0, 1), out=stacked[1:])
+    return model.run(stacked.flatten(0, 1), first=2).squeeze(1)
+
+
+def batches(n: int, size: int) -> Iterator[slice]:
+    for start in range(0, n, size):
+        yield slice(start, min(n, start + size))
+
+
+def camouflage_targets(labels: LabelSet, camouflage: dict[str, str] | None) -> list[int | None]:
+    """For each label id, the id its pixels fold into (None: zeroed)."""
+    into: list[int | None] = [None] * len(labels)
+    for name, target in (camouflage or {}).items():
+        if name in labels and target in labels and target != name:
+            into[labels.by_name(name).id] = labels.by_name(target).id
+    return into
+
+
+@torch.inference_mode()
+def removal_errors(
+    model: nn.Module,
+    semantic: np.ndarray,  # (N, H, W) label ids in `labels`
+    steer: np.ndarray,  # (N,)
+    labels: LabelSet = CARLA_LABELS,
+    camouflage: dict[str, str] | None = None,
+    batch_size: int = 64,
+) -> np.ndarray:
+    """(K + 1, N) squared steering errors frame by frame: row 0 unperturbed, row 1 + c with
+    label c zeroed (or folded into `camouflage[label]`)."""
+    model.eval()
+    k = len(labels)
+    into = camouflage_targets(labels, camouflage)
+    target = torch.from_numpy(np.asarray(steer, dtype=np.float32))
+    ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
+    fig2 = isinstance(model, SteeringCNN)
+    kernels = perturbation_kernels(model.layer(1), into) if fig2 else None
+    errors = []
+    for part in batches(len(ids), batch_size):
+        x = one_hot(ids[part], k)
+        t = target[part]
+        n = len(t)
+        # every perturbation of this batch in one forward pass: (k + 1) * n inputs
+        if fig2:
+            out = perturbed_outputs(model, x, kernels).view(k + 1, n)
+        else:
+            out = model(torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])).view(k + 1, n)
+        errors.append((out - t[None]) ** 2)
+    return torch.cat(errors, dim=1).numpy()
+
+
+def label_removal(
+    model: nn.Module,
+    semantic: np.ndarray,
+    steer: np.ndarray,
+    labels: LabelSet = CARLA_LABELS,
+    camouflage: dict[str, str] | None = None,
+    batch_size: int = 64,
+) -> RemovalResult:
+    """One model's MSE increase per label over the data, largest first."""
+    errors = removal_errors(model, semantic, steer, labels, camouflage, batch_size)
+    mse = errors.mean(axis=1, dtype=np.float64)
+    baseline = float(mse[0])
+    results = [
+        LabelResult(labels[c].name, float(mse[1 + c]), float(mse[1 + c]) - baseline)
+        for c in range(len(labels))
+    ]
+    results.sort(key=lambda r: r.increase, reverse=True)
+    return RemovalResult(baseline, results)
+
+
+def merge_candidates(
+    models: list[Checkpoint],
+    table: RemappingTable,
+    val: Split,
+    progress: Progress = lambda p, m: None,
+) -> list[dict[str, Any]]:
+    """Every merge of one class of `table` into another, with the validation-MSE increase
+    label removal predicts for it: the class's pixels folded into the other class's channel
+    of the current models, mean over seeds. Least increase first."""
+    labels = table.target_labels
+    semantic = table.apply(val.semantic)
+    candidates = []
+    for k, into in enumerate(labels.names):
+        progress(k / len(labels), f"merges into {into}")
+        camouflage = {source: into for source in labels.names if source != into}
+        errors = np.mean(
+            [removal_errors(m.model, semantic, val.steer, labels, camouflage) for m in models],
+            axis=0,
+        ).mean(axis=1, dtype=np.float64)  # (1 + classes,)
+        candidates += [
+            {"merge": [source, into], "predicted_increase": float(errors[1 + c] - errors[0])}
+            for c, source in enumerate(labels.names)
+            if source != into
+        ]
+    return sorted(candidates, key=lambda c: c["predicted_increase"])

@@ -1,0 +1,327 @@
+"""Running a study end to end: data (simulated from the preset, or a stored dataset), the
+models (one per training seed, from the model cache), the perturbation or attribution on the
+held-out frames, the ranking with its bootstrap intervals, and the figures."""
+
+from __future__ import annotations
+
+import textwrap
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from services.core.datasets import require_split  # noqa: E402
+from services.core.labels import CARLA_LABELS  # noqa: E402
+from services.models.cache import ModelCache, TrainingCost, TrainJob  # noqa: E402
+from services.models.checkpoint import Checkpoint  # noqa: E402
+from services.models.train import Split, TrainConfig, load_split, rgb_tensor  # noqa: E402
+from services.studies.data import preset_data, within  # noqa: E402
+from services.studies.dead import dead_seeds  # noqa: E402
+from services.studies.fig3 import fig3, pick_frames, sanity_check  # noqa: E402
+from services.studies.gradcam import (  # noqa: E402
+    empty_maps,
+    gradcam_targets,
+    label_heat_mass,
+    signed_parts,
+)
+from services.studies.label_removal import DEFAULT_CAMOUFLAGE, removal_errors  # noqa: E402
+from services.studies.presets import PRESETS, training_seeds  # noqa: E402
+from services.studies.requests import StudyRequest  # noqa: E402
+from services.studies.retrain import (  # noqa: E402
+    fold_targets,
+    rank_figure,
+    retrain_jobs,
+    retrain_study,
+)
+from services.studies.stats import (  # noqa: E402
+    bootstrap,
+    interval,
+    mean_kendall_tau,
+    ranked_rows,
+)
+
+Progress = Callable[[float, str], None]
+GRADCAM_BATCH = 32
+SANITY_FRAMES = 64
+
+
+def study_jobs(request: StudyRequest, data: Path) -> list[TrainJob]:
+    """The models a study needs: one steering CNN per training seed; remove and retrain adds
+    one per seed for each label it folds."""
+    epochs = PRESETS[request.preset].study_epochs
+    kind = "steering-rgb" if request.kind == "gradcam" else "steering-semantic"
+    baseline = [
+        TrainJob(kind, data, TrainConfig(epochs=epochs, seed=seed, patience=epochs))
+        for seed in training_seeds(request.seed, request.seeds, request.preset)
+    ]
+    if request.kind == "retrain":
+        return retrain_jobs(baseline, fold_targets(request.perturbation, request.camouflage))
+    return baseline
+
+
+def camouflage_of(request: StudyRequest) -> dict[str, str] | None:
+    """The labels a camouflage study folds into others (None: zeroed)."""
+    if request.perturbation != "camouflage":
+        return None
+    return {**DEFAULT_CAMOUFLAGE, **(request.camouflage or {})}
+
+
+def run_study(
+    request: StudyRequest,
+    data: Path | None,
+    workdir: Path,
+    progress: Progress,
+    data_dir: Path,
+    cost: TrainingCost | None = None,
+) -> dict[str, Any]:
+    """The study of `request` on `data` (default: the preset's simulated data); models come
+    from the cache under `data_dir` and train there when missing. `cost`: what the caller has
+    already said it trains (measured here when not given)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    if data is None:
+        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
+    require_split(data, request.split)
+    cache = ModelCache.default(data_dir)
+    jobs = study_jobs(request, data)
+    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    cost = cost or cache.cost(jobs)
+    progress(0.1, cost.describe())
+    trained = cache.ensure(jobs, within(progress, 0.1, 0.8))
+    models = [cache.fetch(job) for job in jobs]
+    evaluation = load_split(data, request.split, needs_semantic=True)
+    # where a dead model is told
+    val = evaluation if request.split == "val" else load_split(data, "val", needs_semantic=True)
+    progress(0.85, f"evaluating on {len(evaluation)} {request.split} frames")
+    if request.kind == "gradcam":
+        result = gradcam_study(models, evaluation, workdir)
+    else:
+        removal = removal_study(models[: len(seeds)], evaluation, camouflage_of(request))
+        if request.kind == "retrain":
+            folds = fold_targets(request.perturbation, request.camouflage)
+            result = retrain_study(models, len(seeds), folds, data, request.split, removal)
+            n = len(seeds)  # models: all labels', then each folded label's, as retrain_jobs
+            by_label = {label: models[n * (k + 1) : n * (k + 2)] for k, label in enumerate(folds)}
+            for row in result["labels"]:
+                row["dead_seeds"] = dead_seeds(by_label[row["label"]], seeds, val)
+            rank_figure(result, workdir / "figure.png")
+            retrain_bars(result, workdir / "bars.png")
+        else:
+            result = removal
+            removal_figure(result | {"perturbation": request.perturbation}, workdir / "figure.png")
+        result["perturbation"] = request.perturbation
+    result |= {
+        "seeds": seeds,
+        "dead_seeds": dead_seeds(models[: len(seeds)], seeds, val),
+        "cost": {"models": cost.models, "cached": cost.cached, "estimated_s": cost.seconds},
+        "split": request.split,
+        "models": [m.path.stem for m in models],
+        "trained": trained,
+        "model": {
+            "kind": jobs[0].kind,
+            "val_loss": [m.metrics["val_loss"] for m in models],
+            "frames": {
+                "train": models[0].provenance["split_frames"]["train"],
+                "eval": len(evaluation),
+            },
+        },
+    }
+    progress(1.0, "done")
+    return result
+
+
+def removal_study(
+    models: list[Checkpoint], evaluation: Split, camouflage: dict[str, str] | None
+) -> dict[str, Any]:
+    """Each label's MSE increase when removed (or camouflaged), over seeds and frames, with
+    bootstrap intervals; important where the interval lies above zero."""
+    errors = np.stack(
+        [
+            removal_errors(m.model, evaluation.semantic, evaluation.steer, camouflage=camouflage)
+            for m in models
+        ]
+    )
+    return increase_summary(errors, CARLA_LABELS.names)
+
+
+def increase_summary(errors: np.ndarray, names: list[str]) -> dict[str, Any]:
+    """`errors` (seeds, 1 + labels, frames): squared errors of the baseline (row 0) and with
+    each label taken away. Each label's MSE increase over the baseline, paired by seed and
+    frame, with bootstrap intervals, ranked; important where the interval lies above zero."""
+    errors = errors.astype(np.float64)
+    seeds, _, frames = errors.shape
+    mse_draws = bootstrap(lambda s, f: errors[s][:, :, f].mean(axis=(0, 2)), seeds, frames)
+    mse = errors.mean(axis=(0, 2))
+    increase = mse[1:] - mse[0]
+    increase_draws = mse_draws[:, 1:] - mse_draws[:, :1]
+    per_seed = errors[:, 1:].mean(axis=2) - errors[:, :1].mean(axis=2)
+    rows = ranked_rows(
+        names,
+        increase,
+        increase_draws,
+        "increase",
+        important=interval(increase_draws)[0] > 0,
+        extra={"mse": mse[1:]},
+    )
+    return {
+        "baseline_mse": float(mse[0]),
+        "baseline_mse_ci": [float(v) for v in interval(mse_draws[:, 0])],
+        "labels": rows,
+        "kendall_tau": mean_kendall_tau(per_seed),
+        "per_seed": [
+            {
+                "baseline_mse": float(errors[k, 0].mean()),
+                "increase": dict(zip(names, map(float, per_seed[k]), strict=True)),
+            }
+            for k in range(seeds)
+        ],
+        "rule": "important: the 95% interval of the MSE increase lies above zero",
+    }
+
+
+def ranking_bars(
+    rows: list[dict[str, Any]], value: str, ylabel: str, title: str, path: Path
+) -> None:
+    """Bars per label in rank order, with their 95% intervals as error bars; important labels
+    drawn solid, the others hatched."""
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    values = np.array([r[value] for r in rows])
+    ci = np.array([r[f"{value}_ci"] for r in rows]).T
+    bars = ax.bar(
+        [r["label"] for r in rows],
+        values,
+        yerr=np.abs(ci - values),
+        capsize=3,
+        color=[np.array(CARLA_LABELS.by_name(r["label"]).color) / 255 for r in rows],
+        edgecolor="black",
+        linewidth=0.5,
+    )
+    for bar, row in zip(bars, rows, strict=True):
+        if not row["important"]:
+            bar.set_hatch("//")
+            bar.set_alpha(0.6)
+    ax.axhline(0, color="black", linewidth=0.5)
+    ax.set_ylabel(ylabel)
+    ax.set_title(textwrap.fill(title, 110), fontsize=9)  # the figure's width, not beyond
+    ax.tick_params(axis="x", rotation=45, labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def removal_figure(result: dict, path: Path) -> None:
+    """Fig. 4: the MSE increase per removed label in rank order, with 95% intervals."""
+    verb = "folded into another label" if result["perturbation"] == "camouflage" else "removed"
+    ranking_bars(
+        result["labels"],
+        "increase",
+        "MSE increase",
+        f"steering MSE increase when a label is {verb} (baseline {result['baseline_mse']:.2e}, "
+        f"{len(result['per_seed'])} seed(s), 95% intervals; hatched: not important)",
+        path,
+    )
+
+
+def retrain_bars(result: dict, path: Path) -> None:
+    """The MSE increase of each label's retrained model, in rank order."""
+    ranking_bars(
+        result["labels"],
+        "increase",
+        "MSE increase, retrained",
+        f"remove and retrain: steering MSE increase of the model trained without each label "
+        f"(baseline {result['baseline_mse']:.2e}, {len(result['per_seed'])} seed(s), 95% "
+        "intervals; hatched: not important)",
+        path,
+    )
+
+
+def gradcam_study(models: list[Checkpoint], evaluation: Split, workdir: Path) -> dict[str, Any]:
+    """Grad-CAM at layer 7 for the |steer| target: each label's share of the heat over seeds
+    and frames with bootstrap intervals, ranked by share; important where the label's share of
+    heat exceeds its share of pixels (interval above zero). Fig. 3 from the first seed's model:
+    the heat that pushes the steer right and left on frames across the steering range."""
+    rgb = rgb_tensor(evaluation.rgb, "cpu")
+    k = len(CARLA_LABELS)
+    pixels = label_heat_mass(np.ones(evaluation.semantic.shape, np.float32), evaluation.semantic, k)
+    masses, empty = [], {"magnitude": 0, "right": 0, "left": 0}
+    for checkpoint in models:
+        model, layer = checkpoint.model, checkpoint.model.layer(7)
+        magnitude, right_left = [], {"right": 0, "left": 0}
+        for start in range(0, len(rgb), GRADCAM_BATCH):
+            batch = rgb[start : start + GRADCAM_BATCH]
+            magnitude.append(gradcam_targets(model, layer, batch)["magnitude"].numpy())
+            for side, heat in signed_parts(model, layer, batch).items():
+                right_left[side] += empty_maps(heat.numpy())
+        heat = np.concatenate(magnitude)
+        empty["magnitude"] += empty_maps(heat)
+        for side, count in right_left.items():
+            empty[side] += count
+        masses.append(label_heat_mass(heat, evaluation.semantic, k))
+    mass = np.stack(masses).astype(np.float64)  # (seeds, frames, labels)
+    seeds, frames, _ = mass.shape
+
+    def shares(s: np.ndarray, f: np.ndarray) -> np.ndarray:
+        heat = mass[s][:, f].sum(axis=(0, 1))
+        area = pixels[f].sum(axis=0)
+        share = heat / max(heat.sum(), 1e-30)
+        return np.concatenate([share, share - area / area.sum()])
+
+    everything = shares(np.arange(seeds), np.arange(frames))
+    draws = bootstrap(shares, seeds, frames)
+    present = pixels.sum(axis=0) > 0  # a label with no pixels has no heat to share
+    names = [n for n, keep in zip(CARLA_LABELS.names, present, strict=True) if keep]
+    excess_ci = interval(draws[:, k:][:, present])
+    rows = ranked_rows(
+        names,
+        everything[:k][present],
+        draws[:, :k][:, present],
+        "share",
+        important=excess_ci[0] > 0,
+        extra={
+            "pixel_share": (pixels.sum(axis=0) / pixels.sum())[present],
+            "excess": everything[k:][present],
+        },
+    )
+    excess_by_label = dict(zip(names, excess_ci.T.tolist(), strict=True))
+    for row in rows:
+        row["excess_ci"] = excess_by_label[row["label"]]
+    per_seed = mass.sum(axis=1)[:, present]
+    first, layer = models[0].model, models[0].model.layer(7)
+    picks = pick_frames(evaluation.steer, evaluation.semantic)
+    chosen = [i for i, _ in picks]
+    parts = {side: h.numpy() for side, h in signed_parts(first, layer, rgb[chosen]).items()}
+    empty["frames"] = seeds * frames
+    fig3(
+        evaluation.rgb[chosen],
+        evaluation.semantic[chosen],
+        evaluation.steer[chosen],
+        parts,
+        [(j, why) for j, (_, why) in enumerate(picks)],
+        workdir / "figure.png",
+        empty,
+    )
+    result = {
+        "target": "|steer|",
+        "labels": rows,
+        "kendall_tau": mean_kendall_tau(per_seed),
+        "empty_maps": empty,
+        "sanity_check": sanity_check(first, layer, rgb[:SANITY_FRAMES]),
+        "panels": [
+            {"frame": int(i), "why": why, "steer": float(evaluation.steer[i])} for i, why in picks
+        ],
+        "rule": "ranked by share of heat; important: the 95% interval of (share of heat - share "
+        "of pixels) lies above zero",
+    }
+    ranking_bars(
+        rows,
+        "share",
+        "share of |steer| heat",
+        f"Grad-CAM (layer 7): share of heat per label, {seeds} seed(s), 95% intervals; "
+        "hatched: no more heat than pixels",
+        workdir / "bars.png",
+    )
+    return result

@@ -1,0 +1,90 @@
+"""`slr reproduce --preset smoke`, end to end, as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.studies.dead import dead_line
+from tests.conftest import REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(1500)]
+
+
+def reproduce_smoke(out) -> None:
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
+    out = tmp_path / "repro"
+    reproduce_smoke(out)
+    results = json.loads((out / "results.json").read_text())
+    assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
+    assert {"retrain", "search"} <= set(results)
+    assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
+    assert {r["label"] for r in results["label_removal_carla09"]["labels"]} == {
+        r["label"] for r in results["label_removal"]["labels"]
+    }
+    rows = results["table2"]["rows"]
+    assert [r["model"] for r in rows] == ["all_labels", "remapped", "remapped_importance"]
+    assert set(rows[2]["iou"]) == set(results["table2"]["importance_weighting"]["weights"])
+    # smoke, one seed, trained up front: two perception and control pairs, three steering
+    # CNNs, and the 12 retrained without one label each
+    assert results["seeds"] == [0] and results["models_trained"] == 7 + 12
+    assert {r["label"] for r in results["retrain"]["labels"]} == {
+        r["label"] for r in results["label_removal"]["labels"]
+    } - {"None"}
+    search = results["search"]
+    assert [s["classes"] for s in search["steps"]] == list(range(13, 1, -1))
+    driven = [d["table"] for d in search["closed_loop"]]
+    assert driven[0] == "identity" and driven[-1] == "paper" and len(driven) == len(set(driven))
+    for row in results["label_removal"]["labels"]:
+        assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
+    assert set(results["timings_s"]) >= {"data", "models", "label_removal", "table2", "total"}
+    report = (out / "report.md").read_text()
+    for section in (
+        "Label removal (Fig. 4)",
+        "Label removal under carla09 paint",
+        "Camouflage",
+        "Grad-CAM",
+        "Fig. 5",
+        "Table II",
+        "Beyond the paper",
+        "Remove and retrain",
+        "The smallest label set that still drives",
+        "Importance-weighted perception",
+    ):
+        assert section in report
+    for figure in (
+        "label_removal/figure.png",
+        "label_removal_carla09/figure.png",
+        "camouflage/figure.png",
+        "gradcam/figure.png",
+        "fig5_remapping.png",
+        "table2/figure.png",
+        "retrain/figure.png",
+        "search/figure.png",
+    ):
+        assert (out / figure).read_bytes()[:4] == b"\x89PNG", figure
+        assert f"]({figure})" in report
+    assert "the paper" in report  # it says where it agrees and where not
+    for name in ("label_removal", "label_removal_carla09", "gradcam"):
+        assert set(results[name]["dead_seeds"]) <= {0}
+        line = dead_line(results[name]["dead_seeds"])
+        assert line is None or line in report  # a dead model is named where its study is
+    assert "| label-removal rank | dead |" in report
+    assert "Rule: " in report and "95% interval" in report and "no verdict" in report
+    [search_time] = [line for line in report.splitlines() if line.startswith("Its steps took ")]
+    # a second run finds every model in the cache and trains none, and the search goes on from
+    # its record of finished steps: their times are the first run's
+    reproduce_smoke(out)
+    assert json.loads((out / "results.json").read_text())["models_trained"] == 0
+    assert search_time in (out / "report.md").read_text().splitlines()
