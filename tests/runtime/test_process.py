@@ -1,6 +1,7 @@
 """Process plumbing: the allocator policy every service starts with."""
 
 import os
+import platform
 import subprocess
 import sys
 
@@ -15,7 +16,7 @@ import resource, sys, torch
 from services.runtime.process import keep_freed_memory
 from services.models.perception import PerceptionConfig, PerceptionNet
 if sys.argv[1] == "tuned" and not keep_freed_memory():
-    sys.exit("glibc's malloc is not here, or its tunables are set")
+    sys.exit("keep_freed_memory() left malloc alone")
 torch.set_num_threads(1)
 model, x = PerceptionNet(PerceptionConfig(7)).eval(), torch.rand(1, 3, 88, 200)
 with torch.no_grad():
@@ -33,12 +34,15 @@ def faults_per_forward(mode: str) -> float:
     out = subprocess.run(
         [sys.executable, "-c", FORWARDS, mode], cwd=REPO, capture_output=True, text=True, env=env
     )
-    if "glibc's malloc is not here" in out.stderr:
-        pytest.skip("keep_freed_memory applies to glibc only")
+    # with glibc and no tunables set it must tune malloc: a False there fails here
     assert out.returncode == 0, out.stderr
     return float(out.stdout)
 
 
+@pytest.mark.skipif(
+    sys.platform != "linux" or platform.libc_ver()[0] != "glibc",
+    reason="keep_freed_memory applies to glibc only",
+)
 def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again():
     default, tuned = faults_per_forward("default"), faults_per_forward("tuned")
     assert default > 200  # the kernel hands the activations back page by page, every pass
