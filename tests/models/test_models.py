@@ -52,10 +52,18 @@ def test_perception_has_no_skips_everything_goes_through_the_latent():
     latent, logits = model(rgb)
     assert latent.shape == (2, 32) and logits.shape == (2, 7, 88, 200)
     assert torch.allclose(logits, model.decode(model.encode(rgb)))
-    # two different images with the same latent decode identically
+    # two different images given the same latent decode identically: the forward pass of
+    # `other`, its latent replaced by rgb's, gives rgb's logits (a skip would carry other's)
     other = torch.rand(2, 3, 88, 200)
-    assert torch.allclose(model.decode(latent), model.decode(model.encode(rgb)))
     assert not torch.allclose(model.encode(other), latent)
+    same_latent = model.to_latent.register_forward_hook(lambda module, args, out: latent)
+    try:
+        replaced_latent, other_logits = model(other)
+    finally:
+        same_latent.remove()
+    assert torch.equal(replaced_latent, latent)
+    assert torch.allclose(other_logits, logits)
+    assert not torch.allclose(model(other)[1], logits)
 
 
 def test_control_maps_latent_to_steer():
