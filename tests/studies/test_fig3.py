@@ -1,11 +1,14 @@
+import copy
+
 import numpy as np
 import pytest
 import torch
 
+import services.studies.fig3 as fig3_module
 from services.core.labels import CARLA_LABELS
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.studies.fig3 import fig3, pick_frames, sanity_check, vehicles_ahead
-from services.studies.gradcam import empty_maps, gradcam_targets, rank_correlation, signed_parts
+from services.studies.gradcam import empty_maps, signed_parts
 
 ROADS = CARLA_LABELS.by_name("Roads").id
 VEHICLES = CARLA_LABELS.by_name("Vehicles").id
@@ -55,7 +58,7 @@ def model_and_frames(seed: int, frames: int = 4):
     return model, torch.rand(frames, 3, 88, 200)
 
 
-def test_sanity_check_reports_a_correlation_and_a_verdict():
+def test_sanity_check_reports_a_correlation_and_a_verdict(monkeypatch):
     model, x = model_and_frames(seed=2)  # a seed whose |steer| maps all have heat
     before = {k: v.clone() for k, v in model.state_dict().items()}
     result = sanity_check(model, model.layer(7), x, seed=0)
@@ -66,9 +69,11 @@ def test_sanity_check_reports_a_correlation_and_a_verdict():
     assert -1.0 <= result["spearman_before_relu"] <= 1.0
     assert "Spearman" in result["rule"] and "randomised" in result["rule"]
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
-    # the same network compared with itself correlates perfectly, and would fail the check
-    heat = gradcam_targets(model, model.layer(7), x)["magnitude"].numpy()
-    assert rank_correlation(heat, heat) == pytest.approx(1.0)
+    # a "randomised" copy that kept the trained weights correlates perfectly: the check fails
+    monkeypatch.setattr(fig3_module, "randomised_copy", lambda net, seed: copy.deepcopy(net))
+    unrandomised = sanity_check(model, model.layer(7), x, seed=0)
+    assert unrandomised["spearman"] == pytest.approx(1.0) and unrandomised["frames"] == 4
+    assert unrandomised["passes"] is False
 
 
 def test_sanity_check_fails_when_the_trained_maps_are_empty():
