@@ -65,13 +65,6 @@ def check_bind(settings: Settings) -> None:
     )
 
 
-def bearer_headers(settings: Settings) -> dict[str, str]:
-    """The headers a client of this API sends: the token, when one is set."""
-    if settings.api_token is None:
-        return {}
-    return {"Authorization": f"Bearer {settings.api_token.get_secret_value()}"}
-
-
 class BearerAuth:
     """401 for a state-changing request without `Authorization: Bearer <token>`; the token is
     compared in constant time. Reads (GET, HEAD) and CORS preflights (OPTIONS) stay open."""

@@ -12,9 +12,9 @@ import uvicorn
 from services.analysis.app import create_app
 from services.analysis.deps import AnalysisState
 from services.analysis.live import LiveFeed
-from services.analysis.probe import api_answers
 from services.analysis.security import check_bind
 from services.runtime.service import Service, run_service
+from services.stack.health import api_answers
 
 SERVICE = "analysis"
 # what still runs this long after a stop is cancelled, rather than waited for

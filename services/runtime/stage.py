@@ -12,47 +12,58 @@ import torch
 import zenoh
 
 from services.core.bus import Bus, Publisher
+from services.core.labels import RemappingTable
 from services.core.schemas import DecodeError, RemapCommand, RemapReply
 from services.core.settings import Settings
 from services.core.topics import REMAP, Topic
-from services.models.checkpoint import Checkpoint, CheckpointError
-from services.models.store import ModelStore
 from services.runtime.process import keep_freed_memory
 from services.runtime.service import Service, run_service
 
 
+class Model(Protocol):
+    """What the loop reports of the model it runs: its id and the remapping it reads."""
+
+    id: str
+    remapping: RemappingTable
+
+
 class Runtime(Protocol):
-    checkpoint: Checkpoint
+    checkpoint: Model
 
     def check(self, message: Any) -> None: ...  # DecodeError for what the model cannot take
 
     def process(self, message: Any) -> Any | None: ...
 
-    def switch(self, remapping: str) -> Checkpoint: ...
+    def switch(self, remapping: str) -> Model: ...
 
 
 def serve(
     name: str,
-    make_runtime: Callable[[ModelStore, Settings], Runtime],
+    make_runtime: Callable[[Settings], Runtime],
     source: Topic,
     target: Topic,
+    unavailable: tuple[type[Exception], ...],
 ) -> None:
     """A stage service's main: the runtime (exit with the reason when its models are missing,
-    before waiting for a router), the session, the loop."""
+    before waiting for a router), the session, the loop. `unavailable`: what building the
+    runtime or switching its model raises when a model cannot be had."""
     with run_service(name) as service:
         keep_freed_memory()
-        settings = service.settings
         try:
-            runtime = make_runtime(
-                ModelStore.default(settings.data_dir, settings.shipped_models), settings
-            )
-        except CheckpointError as err:
+            runtime = make_runtime(service.settings)
+        except unavailable as err:
             sys.exit(f"{name} cannot start: {err}")
         service.connect()
-        run_stage(service, runtime, source, target)
+        run_stage(service, runtime, source, target, unavailable)
 
 
-def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) -> int:
+def run_stage(
+    service: Service,
+    runtime: Runtime,
+    source: Topic,
+    target: Topic,
+    unavailable: tuple[type[Exception], ...],
+) -> int:
     """Loop until the service's stop event; returns the number of messages published."""
     bus, name, log = service.bus, service.name, service.log
     torch.set_num_threads(bus.settings.torch_threads)
@@ -73,7 +84,7 @@ def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) 
     while not service.stop.is_set():
         query = remaps.try_recv()
         if query is not None:
-            answer_switch(bus, query, remap_key, name, runtime, log)
+            answer_switch(bus, query, remap_key, name, runtime, unavailable, log)
         received = inputs.recv(timeout=0.05)
         if received is None:
             continue
@@ -93,12 +104,18 @@ def run_stage(service: Service, runtime: Runtime, source: Topic, target: Topic) 
 
 
 def answer_switch(
-    bus: Bus, query: zenoh.Query, key: str, service: str, runtime: Runtime, log: logging.Logger
+    bus: Bus,
+    query: zenoh.Query,
+    key: str,
+    service: str,
+    runtime: Runtime,
+    unavailable: tuple[type[Exception], ...],
+    log: logging.Logger,
 ) -> None:
     try:
         command = bus.request_of(query, RemapCommand.SCHEMA)
         checkpoint = runtime.switch(command.name)
-    except (DecodeError, CheckpointError) as err:
+    except (DecodeError, *unavailable) as err:
         Bus.reply(
             query,
             key,

@@ -1,3 +1,4 @@
 """Runs and watches slr's processes: the process table, the launcher behind `slr up`, the tap,
-the soak and the outside half of health (`slr health`). May import analysis (its health probe),
-the layers below it and core; nothing below imports it."""
+the soak and the outside half of health (`slr health`). May import the shells' layers below it
+(models, simulator, runtime) and core, never a shell itself; driving, studies, analysis and the
+CLI import it."""

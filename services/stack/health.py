@@ -13,8 +13,11 @@ counted as malformed, per kind, and each subscription's queue and drops.
 
 from __future__ import annotations
 
+import json
 import socket
 import time
+import urllib.error
+import urllib.request
 
 from services.core.bus import Bus
 from services.core.schemas import ServiceStatus
@@ -31,6 +34,28 @@ def instance_is_ours(settings: Settings, instance: str) -> bool:
     if "instance" in settings.model_fields_set:
         return instance == settings.instance
     return instance.rsplit("-", 1)[0] == settings.instance.rsplit("-", 1)[0]
+
+
+def bearer_headers(settings: Settings) -> dict[str, str]:
+    """The headers a client of this API sends: the token, when one is set."""
+    if settings.api_token is None:
+        return {}
+    return {"Authorization": f"Bearer {settings.api_token.get_secret_value()}"}
+
+
+def api_answers(settings: Settings, timeout_s: float) -> HealthReport:
+    host = "127.0.0.1" if settings.api_host in ("0.0.0.0", "::", "") else settings.api_host
+    url = f"http://{host}:{settings.api_port}/health"
+    # slr sends the token with every call to the API it has one for, reads (open) included
+    request = urllib.request.Request(url, headers=bearer_headers(settings))
+    try:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
+            body = json.loads(response.read())
+    except (urllib.error.URLError, OSError, json.JSONDecodeError) as err:
+        return HealthReport(False, f"{url} does not answer: {err}")
+    if body.get("status") != "ok":
+        return HealthReport(False, f"{url} says {body.get('status')!r}: {body}")
+    return HealthReport(True, f"{url} ok")
 
 
 def check(settings: Settings, service: str, timeout_s: float = 3.0) -> HealthReport:
@@ -59,8 +84,6 @@ def check(settings: Settings, service: str, timeout_s: float = 3.0) -> HealthRep
             False, f"no {service} token from {socket.gethostname()} on the bus (seen: {seen})"
         )
     if service == "analysis":
-        from services.analysis.probe import api_answers  # imported here: it brings FastAPI
-
         api = api_answers(settings, timeout_s)
         if not api.healthy:
             return api

@@ -22,6 +22,7 @@ from services.models.cache import TrainJob  # noqa: E402
 from services.models.checkpoint import Checkpoint  # noqa: E402
 from services.models.train import squared_errors  # noqa: E402
 from services.studies.label_removal import DEFAULT_CAMOUFLAGE  # noqa: E402
+from services.studies.stats import increase_summary  # noqa: E402
 
 
 def fold_targets(perturbation: str, camouflage: dict[str, str] | None) -> dict[str, str]:
@@ -61,8 +62,6 @@ def retrain_study(
     `retrain_jobs` lists them. Each label's MSE increase on `split` over the all-label model,
     paired by seed and frame, ranked with intervals; beside it, the label's rank under label
     removal (`removal`, a removal study of the all-label models)."""
-    from services.studies.studies import increase_summary
-
     errors = np.stack([squared_errors(m, data, split) for m in models])  # (models, frames)
     errors = errors.reshape(1 + len(folds), seeds, -1).transpose(1, 0, 2)
     result = increase_summary(errors, list(folds))

@@ -107,3 +107,38 @@ def paired_difference(
         return {"difference": estimate, "ci": None}
     lo, hi = interval(draws)
     return {"difference": estimate, "ci": [float(lo), float(hi)]}
+
+
+def increase_summary(errors: np.ndarray, names: list[str]) -> dict[str, Any]:
+    """`errors` (seeds, 1 + labels, frames): squared errors of the baseline (row 0) and with
+    each label taken away. Each label's MSE increase over the baseline, paired by seed and
+    frame, with bootstrap intervals, ranked; important where the interval lies above zero."""
+    errors = errors.astype(np.float64)
+    seeds, _, frames = errors.shape
+    mse_draws = bootstrap(lambda s, f: errors[s][:, :, f].mean(axis=(0, 2)), seeds, frames)
+    mse = errors.mean(axis=(0, 2))
+    increase = mse[1:] - mse[0]
+    increase_draws = mse_draws[:, 1:] - mse_draws[:, :1]
+    per_seed = errors[:, 1:].mean(axis=2) - errors[:, :1].mean(axis=2)
+    rows = ranked_rows(
+        names,
+        increase,
+        increase_draws,
+        "increase",
+        important=interval(increase_draws)[0] > 0,
+        extra={"mse": mse[1:]},
+    )
+    return {
+        "baseline_mse": float(mse[0]),
+        "baseline_mse_ci": [float(v) for v in interval(mse_draws[:, 0])],
+        "labels": rows,
+        "kendall_tau": mean_kendall_tau(per_seed),
+        "per_seed": [
+            {
+                "baseline_mse": float(errors[k, 0].mean()),
+                "increase": dict(zip(names, map(float, per_seed[k]), strict=True)),
+            }
+            for k in range(seeds)
+        ],
+        "rule": "important: the 95% interval of the MSE increase lies above zero",
+    }

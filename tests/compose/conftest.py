@@ -21,8 +21,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from services.analysis.security import bearer_headers
 from services.core.settings import Settings
+from services.stack.health import bearer_headers
 from services.stack.launcher import free_port
 from services.stack.processes import PROCESSES
 
