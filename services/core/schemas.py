@@ -774,6 +774,51 @@ Count = Annotated[int, Strict(), BeforeValidator(integral)]
 Real = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 WeatherId = Annotated[int, Strict(), Ge(0), Le(14), BeforeValidator(integral)]  # CARLA 0.8's
 TOWN_PATTERN = r"^(Town01|Town02|procedural:[0-9]{1,18})$"  # the towns the simulator builds
+# CARLA's road networks the simulator ships (services/simulator/towns/); procedural:<seed> besides
+CARLA_TOWNS = ("Town01", "Town02")
+# CARLA 0.8's WeatherId order: a spec names a weather by its index here or by its name
+WEATHER_NAMES = (
+    "Default",
+    "ClearNoon",
+    "CloudyNoon",
+    "WetNoon",
+    "WetCloudyNoon",
+    "MidRainyNoon",
+    "HardRainNoon",
+    "SoftRainNoon",
+    "ClearSunset",
+    "CloudySunset",
+    "WetSunset",
+    "WetCloudySunset",
+    "MidRainSunset",
+    "HardRainSunset",
+    "SoftRainSunset",
+)
+
+
+def check_town_name(name: str) -> str:
+    """The name if it is a town the simulator builds; ValueError naming the choices otherwise."""
+    if name in CARLA_TOWNS:
+        return name
+    kind, sep, seed = name.partition(":")
+    if kind == "procedural" and sep and seed.isdigit():
+        return name
+    raise ValueError(
+        f"unknown town {name!r}: expected {', '.join(CARLA_TOWNS)} or procedural:<seed>"
+    )
+
+
+def weather_id(ref: int | str) -> int:
+    """The CARLA 0.8 weather id of `ref`: an id (`3`, `"3"`) or a name (`WetNoon`, any case)."""
+    if isinstance(ref, int) or str(ref).isdigit():
+        key = int(ref)
+        if not 0 <= key < len(WEATHER_NAMES):
+            raise ValueError(f"weather id {key} is not one of CARLA 0.8's 0..14")
+        return key
+    for key, name in enumerate(WEATHER_NAMES):
+        if name.lower() == str(ref).lower():
+            return key
+    raise ValueError(f"unknown weather {ref!r}; known: {', '.join(WEATHER_NAMES)}")
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -786,9 +831,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def parse_weathers(text: str) -> tuple[int, ...]:
     """'1,3,WetNoon' -> (1, 3, 3)."""
-    from services.simulator.weather import weather_by  # the simulator's table of CARLA weathers
-
-    return tuple(weather_by(part.strip()).id for part in text.split(",") if part.strip())
+    return tuple(weather_id(part.strip()) for part in text.split(",") if part.strip())
 
 
 class CollectSpec(BaseModel):
@@ -840,8 +883,6 @@ class CollectSpec(BaseModel):
         patterns of the fields refuse the rest)."""
         if isinstance(value, str):
             if info.field_name == "town":
-                from services.simulator.town import check_town_name  # the towns it builds
-
                 check_town_name(value)
             elif info.field_name == "paint":
                 check_paint(value)

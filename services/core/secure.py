@@ -23,12 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.topics import TOPICS, Topic
-from services.stack.processes import PROCESSES
+from services.core.topics import SERVICES, TOPICS, Topic
 
 VIEWER = "viewer"  # outside tools: subscribe, liveliness, status queries; never put
 OPERATOR = "analysis"  # the one user that may query the services' queryables
-SERVICE_USERS: tuple[str, ...] = tuple(p.name for p in PROCESSES if p.name != "router")
+SERVICE_USERS: tuple[str, ...] = SERVICES
 USERS: tuple[str, ...] = (*SERVICE_USERS, VIEWER)
 EVERY_SERVICE = ("every service", "each service")  # a registry publisher that means all of them
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "router")  # `router`: its name in docker-compose.yml

@@ -64,6 +64,10 @@ class Topic:
 
 
 CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
+# the services that hold a bus session, in start order after the router (the process table,
+# services/stack/processes.py, runs these): the registry names them, and each is a user of the
+# secure router
+SERVICES: tuple[str, ...] = ("simulator", "perception", "control", "analysis")
 
 FRAME = Topic(
     "frame",
@@ -156,11 +160,3 @@ STATUS = Topic(
 TOPICS: dict[str, Topic] = {
     t.name: t for t in (FRAME, STATE, LATENT, STEERING, JOB, ALIVE, COMMAND, REMAP, STATUS)
 }
-
-
-def topic_for_key(namespace: str, key: str) -> Topic | None:
-    """The registered topic a concrete key belongs to."""
-    for topic in TOPICS.values():
-        if topic.match(namespace, key) is not None:
-            return topic
-    return None

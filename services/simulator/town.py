@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.core.schemas import DEFAULT_PAINT
+from services.core.schemas import CARLA_TOWNS, DEFAULT_PAINT, check_town_name
 from services.simulator.ground import GROUND_LABEL, PAINT_FLAG, RES_M, Material, rasterise
 from services.simulator.lanes import LaneGraph
 from services.simulator.opendrive import OpenDrive, read_opendrive
@@ -21,7 +21,6 @@ from services.simulator.procedural import procedural_network
 from services.simulator.props import Dresser, Props
 
 TOWNS_DIR = Path(__file__).resolve().parent / "towns"
-CARLA_TOWNS = ("Town01", "Town02")
 
 
 @dataclass
@@ -60,18 +59,6 @@ class Town:
             self.material,
             [Material.ASPHALT, Material.GUTTER, Material.PAINT_YELLOW, Material.PAINT_WHITE],
         )
-
-
-def check_town_name(name: str) -> str:
-    """The name if it is a town we can build; ValueError naming the choices otherwise."""
-    if name in CARLA_TOWNS:
-        return name
-    kind, sep, seed = name.partition(":")
-    if kind == "procedural" and sep and seed.isdigit():
-        return name
-    raise ValueError(
-        f"unknown town {name!r}: expected {', '.join(CARLA_TOWNS)} or procedural:<seed>"
-    )
 
 
 def town_path(name: str) -> Path:

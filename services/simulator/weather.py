@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.core.schemas import WEATHER_NAMES, weather_id
+
 
 @dataclass(frozen=True)
 class Weather:
@@ -92,23 +94,6 @@ def _preset(id_: int, name: str) -> Weather:
     return Weather(id_, name, elevation, cloud[key], wet, rain, fog)
 
 
-WEATHER_NAMES = (
-    "Default",
-    "ClearNoon",
-    "CloudyNoon",
-    "WetNoon",
-    "WetCloudyNoon",
-    "MidRainyNoon",
-    "HardRainNoon",
-    "SoftRainNoon",
-    "ClearSunset",
-    "CloudySunset",
-    "WetSunset",
-    "WetCloudySunset",
-    "MidRainSunset",
-    "HardRainSunset",
-    "SoftRainSunset",
-)
 WEATHERS: dict[int, Weather] = {i: _preset(i, n) for i, n in enumerate(WEATHER_NAMES)}
 TRAIN_WEATHERS = (1, 3, 6, 8)  # CoRL2017
 TEST_WEATHERS = (4, 14)
@@ -116,12 +101,4 @@ TEST_WEATHERS = (4, 14)
 
 def weather_by(ref: int | str) -> Weather:
     """A preset by id (`3`) or name (`WetNoon`)."""
-    if isinstance(ref, int) or str(ref).isdigit():
-        key = int(ref)
-        if key not in WEATHERS:
-            raise ValueError(f"weather id {key} is not one of CARLA 0.8's 0..14")
-        return WEATHERS[key]
-    for weather in WEATHERS.values():
-        if weather.name.lower() == str(ref).lower():
-            return weather
-    raise ValueError(f"unknown weather {ref!r}; known: {', '.join(WEATHER_NAMES)}")
+    return WEATHERS[weather_id(ref)]

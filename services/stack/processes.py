@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from services.core.topics import SERVICES
+
 
 @dataclass(frozen=True)
 class ProcessSpec:
@@ -19,6 +21,11 @@ PROCESSES: tuple[ProcessSpec, ...] = (
     ProcessSpec("control", "services.control", "latents -> steering (closes the loop)"),
     ProcessSpec("analysis", "services.analysis", "REST API: labels, remapping tables, health"),
 )
+
+if tuple(p.name for p in PROCESSES if p.name != "router") != SERVICES:
+    raise RuntimeError(  # every service but the router is a bus user of the secure profile
+        "the process table's services are not services.core.topics.SERVICES, in the same order"
+    )
 
 
 def by_name(names: list[str] | None) -> list[ProcessSpec]:
