@@ -31,8 +31,9 @@ from services.core.bus import Bus
 from services.core.schemas import decode
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
-from services.stack.launcher import UpProcess, free_port, stop_process
+from services.stack.launcher import free_port, stop_process
 from services.stack.processes import PROCESSES
+from tests.helpers.processes import UpProcess
 
 REPO = Path(__file__).resolve().parent.parent
 SIM = "sim0"  # the simulator `slr up` runs

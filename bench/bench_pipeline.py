@@ -31,7 +31,8 @@ from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore
-from services.stack.launcher import free_port, router_process, stop_process
+from services.stack.launcher import free_port, stop_process
+from tests.helpers.processes import router_process
 
 FRAMES = 300
 BATCH = 32

@@ -22,7 +22,8 @@ from services.core.bus import Bus
 from services.core.schemas import Camera, Frame
 from services.core.settings import Settings
 from services.core.topics import FRAME, Delivery
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
+from tests.helpers.processes import router_process
 
 SIZES = {"200x88": (88, 200, 6000), "800x600": (600, 800, 400)}  # (H, W, messages per round)
 # raw: one prebuilt payload put again and again (transport alone, the baseline);

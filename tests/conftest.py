@@ -15,7 +15,8 @@ from services.core.schemas import CollectSpec
 from services.core.secure import CertSet, write_cert_set
 from services.core.settings import Settings
 from services.simulator.collect import collect, corl2017_split
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
+from tests.helpers.processes import router_process
 
 REPO = Path(__file__).resolve().parents[1]
 

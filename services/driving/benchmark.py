@@ -36,7 +36,6 @@ from services.simulator.world import DriveMetrics
 
 ROUTE_SEED_STRIDE = 1000  # the routes of benchmark seed s are s * 1000 + k
 CHUNK_ROUTES = 5  # routes a worker drives per task (the town loads once per task)
-EVENTS = {"km_per_departure": "lane_departures", "km_per_offroad": "offroad_events"}
 SCORES = ("success_rate", "km_per_departure", "km_per_offroad", "time_in_lane", "rms_lateral_m")
 
 

@@ -24,8 +24,6 @@ from services.simulator.town import Town, load_town
 from services.simulator.weather import WEATHERS
 from services.simulator.world import World
 
-POLICIES = ("expert", "steering-semantic", "pipeline")
-
 
 class Policy(Protocol):
     name: str

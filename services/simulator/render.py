@@ -33,15 +33,6 @@ NEAR_M = 0.15
 MAX_GROUND_M = 400.0
 PROP_RANGE_M = 90.0
 TILE = 256  # texture tile, in raster cells (25.6 m)
-GROUND_MATERIALS = (
-    Material.GRASS,
-    Material.ASPHALT,
-    Material.GUTTER,
-    Material.PAINT_YELLOW,
-    Material.PAINT_WHITE,
-    Material.SIDEWALK,
-    Material.CURB,
-)
 PAINT_MATERIALS = np.array([Material.PAINT_YELLOW, Material.PAINT_WHITE], np.int64)  # by colour
 ROAD_MATERIALS = np.array(
     [
@@ -50,10 +41,8 @@ ROAD_MATERIALS = np.array(
     ]
 )
 
-# Box corners (footprint order, bottom then top) and the four sides and the top as quads.
+# Box corners in footprint order.
 FOOTPRINT = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=np.float64)
-SIDES = np.array([[0, 1, 5, 4], [1, 2, 6, 5], [2, 3, 7, 6], [3, 0, 4, 7]])
-TOP = np.array([4, 5, 6, 7])
 
 
 def value_noise(rng: np.random.Generator, size: int, scales=(4, 16, 64), weights=(0.5, 0.3, 0.2)):

@@ -8,7 +8,6 @@ child that dies stops the rest, and the launcher says which one and why.
 from __future__ import annotations
 
 import collections
-import contextlib
 import os
 import signal
 import socket
@@ -16,8 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from services.core.bus import Bus
@@ -244,90 +242,7 @@ def stop_process(process: subprocess.Popen, timeout_s: float = STOP_GRACE_S) -> 
             process.wait()
 
 
-@contextlib.contextmanager
-def router_process(endpoint: str, env: dict[str, str] | None = None) -> Iterator[str]:
-    """A standalone router (`python -m services.router`) on `endpoint`, for tests and benches."""
-    host, port = tcp_endpoint([endpoint]) or (None, None)
-    if host is None:
-        raise StartupError(f"{endpoint!r} is not a tcp endpoint")
-    child_env = dict(env or os.environ)
-    child_env.update(SLR_ZENOH_LISTEN=endpoint, PYTHONUNBUFFERED="1")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "services.router"],
-        env=child_env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        wait_for_port(host, port, process=process)
-        yield endpoint
-    finally:
-        stop_process(process)
-
-
 def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-RUNNING_LINE = "Ctrl-C stops everything"  # what `slr up` prints once every process is up
-
-
-class UpProcess:
-    """`slr up` as a child process, for the tests and benchmarks that drive a whole stack: its
-    output is read all along (so it never blocks on a full pipe) and kept for their messages."""
-
-    def __init__(self, env: dict[str, str], cwd: str | os.PathLike[str] | None = None):
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "up"],
-            env=env,
-            cwd=cwd,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        self.lines: list[str] = []
-        self.running = threading.Event()
-        threading.Thread(target=self._pump, name="slr-up-output", daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.process.stdout:
-            self.lines.append(line)
-            if RUNNING_LINE in line:
-                self.running.set()
-        self.running.set()  # it exited: nobody waits for a line that never comes
-
-    @property
-    def output(self) -> str:
-        return "".join(self.lines[-60:])
-
-    def failed(self, why: str) -> StartupError:
-        return StartupError(f"{why}; slr up said:\n{self.output}")
-
-    def wait_running(self, timeout_s: float) -> None:
-        """Until every process is up; StartupError (with its output) when it is not in time."""
-        if not self.running.wait(timeout_s):
-            raise self.failed(f"slr up did not start in {timeout_s:.0f} s")
-        if self.process.poll() is not None:
-            raise self.failed(f"slr up exited with {self.process.returncode}")
-
-    def wait_healthy(self, api_url: str, timeout_s: float) -> None:
-        """Until the analysis service's /health answers 200: it serves and holds the bus."""
-        deadline = time.monotonic() + timeout_s
-        self.wait_running(timeout_s)
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise self.failed(f"slr up exited with {self.process.returncode}")
-            # not serving yet (URLError), or 503 while it waits (HTTPError): both OSErrors
-            with (
-                contextlib.suppress(OSError),
-                urllib.request.urlopen(f"{api_url}/health", timeout=2) as answer,
-            ):
-                if answer.status == 200:
-                    return
-            time.sleep(0.5)
-        raise self.failed(f"no 200 from {api_url}/health in {timeout_s:.0f} s")
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        stop_process(self.process, timeout_s=timeout_s)

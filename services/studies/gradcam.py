@@ -8,7 +8,6 @@ correlation between two stacks of maps."""
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -16,7 +15,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.core.labels import CARLA_LABELS, LabelSet
 from services.models.steering_cnn import SteeringCNN
 
 Target = Literal["signed", "magnitude"]
@@ -152,33 +150,6 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
         denominator = np.sqrt((rx * rx).sum() * (ry * ry).sum())
         correlations.append(float((rx * ry).sum() / denominator) if denominator > 0 else 0.0)
     return float(np.mean(correlations))
-
-
-@dataclass(frozen=True)
-class LabelHeat:
-    label: str
-    mean_heat: float
-    share: float
-    pixels: int
-
-
-def heat_per_label(
-    heat: np.ndarray, semantic: np.ndarray, labels: LabelSet = CARLA_LABELS
-) -> list[LabelHeat]:
-    """Each label's share of all heat and the mean heat on its pixels, ranked by share: ranked
-    by mean heat, a label on a few hot pixels (Fences, 1% of the heat) would come first."""
-    heat = np.asarray(heat, dtype=np.float64)
-    total = heat.sum()
-    out = []
-    for label in labels:
-        mask = semantic == label.id
-        count = int(mask.sum())
-        if count == 0:
-            continue
-        mass = float(heat[mask].sum())
-        out.append(LabelHeat(label.name, mass / count, mass / total if total > 0 else 0.0, count))
-    out.sort(key=lambda r: r.share, reverse=True)
-    return out
 
 
 def label_heat_mass(heat: np.ndarray, semantic: np.ndarray, num_labels: int) -> np.ndarray:

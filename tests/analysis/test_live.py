@@ -23,9 +23,10 @@ from services.core.labels import CARLA_LABELS, PAPER, colourise
 from services.core.schemas import DriveState, Frame, JobEvent, JobStatus, Latent, Steering
 from services.core.settings import Settings
 from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
 from tests.analysis.conftest import ServedApi, served_api
 from tests.conftest import bus_env
+from tests.helpers.processes import router_process
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]
 

@@ -6,9 +6,10 @@ import time
 import httpx
 import pytest
 
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
 from tests.analysis.conftest import analysis_process
 from tests.conftest import bus_env
+from tests.helpers.processes import router_process
 
 
 def get_when_up(url: str, timeout_s: float = 60) -> httpx.Response:

@@ -15,8 +15,9 @@ from selenium.webdriver.chrome.options import Options
 from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.remote.webdriver import WebDriver
 
-from services.stack.launcher import UpProcess, free_port
+from services.stack.launcher import free_port
 from tests.conftest import REPO, bus_env
+from tests.helpers.processes import UpProcess
 
 START_TIMEOUT_S = 120  # slr up on 2 busy cores: five processes importing torch
 # where the panels' screenshots go when asked for (docs/img); unset: none are taken

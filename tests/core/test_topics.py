@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from services.core.schemas import CODECS
-from services.core.topics import ALIVE, FRAME, STEERING, TOPICS, Delivery, topic_for_key
+from services.core.topics import ALIVE, FRAME, STATE, STEERING, TOPICS, Delivery
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -39,8 +39,8 @@ def test_key_building_and_matching():
     assert FRAME.wildcard("lab") == "lab/sim/*/frame"
     assert STEERING.match("slr", "slr/control/a-1/steering") == {"sim": "a-1"}
     assert ALIVE.match("slr", "slr/alive/router/h-1") == {"service": "router", "instance": "h-1"}
-    assert topic_for_key("slr", "slr/sim/x/state").name == "state"
-    assert topic_for_key("slr", "other/sim/x/state") is None
+    assert STATE.match("slr", "slr/sim/x/state") == {"sim": "x"}
+    assert STATE.match("slr", "other/sim/x/state") is None
     with pytest.raises(ValueError, match="needs sim"):
         FRAME.key("slr")
     with pytest.raises(ValueError, match="key chunk"):

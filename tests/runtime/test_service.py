@@ -8,8 +8,9 @@ import pytest
 from services.core import bus as bus_module
 from services.core.bus import connect_waiting
 from services.core.settings import Settings
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
 from tests.conftest import bus_env
+from tests.helpers.processes import router_process
 
 
 def test_a_client_says_what_it_waits_for_until_the_router_answers(monkeypatch):

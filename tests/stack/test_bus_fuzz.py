@@ -26,10 +26,11 @@ from services.core.schemas import (
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, LATENT, REMAP, STATE, STATUS, Delivery, Topic
 from services.stack.health import statuses
-from services.stack.launcher import UpProcess, free_port
+from services.stack.launcher import free_port
 from services.stack.processes import PROCESSES
 from tests.conftest import REPO, bus_env
 from tests.helpers.fuzz import FUZZED_TOPICS, Fuzzer, Malformed, MalformedRequest
+from tests.helpers.processes import UpProcess
 
 pytestmark = [pytest.mark.bus, pytest.mark.slow]
 

@@ -14,8 +14,9 @@ from services.core.settings import Settings
 from services.runtime.health import HealthBeacon, HealthReport
 from services.runtime.service import announce
 from services.stack.health import check, instance_is_ours
-from services.stack.launcher import free_port, router_process
+from services.stack.launcher import free_port
 from tests.conftest import bus_env
+from tests.helpers.processes import router_process
 
 
 @pytest.mark.bus

@@ -3,12 +3,10 @@ import pytest
 import torch
 from captum.attr import LayerAttribution, LayerGradCam
 
-from services.core.labels import CARLA_LABELS
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.studies.gradcam import (
     empty_maps,
     gradcam,
-    heat_per_label,
     label_heat_mass,
     randomised_copy,
     rank_correlation,
@@ -44,31 +42,6 @@ def test_any_model_through_a_forward_hook():
     )
 
 
-def test_heat_per_label_is_mean_heat_and_share():
-    semantic = np.zeros((4, 4), np.uint8)
-    semantic[:, 2:] = 7  # right half is road
-    heat = np.zeros((4, 4))
-    heat[:, 3] = 1.0  # all heat on road pixels
-    ranked = heat_per_label(heat, semantic)
-    assert ranked[0].label == "Roads" and ranked[0].share == pytest.approx(1.0)
-    assert ranked[0].mean_heat == pytest.approx(0.5) and ranked[0].pixels == 8
-    assert ranked[1].label == "None" and ranked[1].mean_heat == 0.0
-    assert {r.label for r in ranked} <= set(CARLA_LABELS.names)
-
-
-def test_heat_per_label_ranks_by_share_not_by_mean_heat():
-    semantic = np.full((10, 10), CARLA_LABELS.by_name("Roads").id, np.uint8)
-    semantic[0, 0] = CARLA_LABELS.by_name("Fences").id  # one hot pixel of a rare label
-    heat = np.full((10, 10), 0.1)
-    heat[0, 0] = 1.0
-    ranked = heat_per_label(heat, semantic)
-    assert [r.label for r in ranked] == ["Roads", "Fences"]
-    roads, fences = ranked
-    assert fences.mean_heat > roads.mean_heat  # the old ranking would have put Fences first
-    assert fences.share == pytest.approx(1.0 / 10.9) and fences.pixels == 1
-    assert roads.share + fences.share == pytest.approx(1.0)
-
-
 def test_signed_parts_equal_captum_for_y_and_minus_y():
     torch.manual_seed(0)
     model = SteeringCNN(SteeringCNNConfig.rgb()).eval()
@@ -94,10 +67,9 @@ def test_label_heat_mass_equals_a_loop_and_gives_the_shares():
     )
     assert mass.shape == (3, 13)
     assert np.allclose(mass, expected)
-    shares = {r.label: r.share for r in heat_per_label(heat, semantic)}
-    for label in CARLA_LABELS:
-        if label.name in shares:
-            assert mass[:, label.id].sum() / mass.sum() == pytest.approx(shares[label.name])
+    for label in range(13):  # a label's share of the frames' heat, from the mass
+        share = heat[semantic == label].sum() / heat.sum()
+        assert mass[:, label].sum() / mass.sum() == pytest.approx(share)
     with pytest.raises(ValueError):
         label_heat_mass(heat, semantic, 5)  # ids up to 12 do not fit 5 labels
 
