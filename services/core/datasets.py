@@ -26,6 +26,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from services.core.files import partial_path
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
 from services.core.schemas import LANE_FOLLOW, LEGACY_PAINT, Camera, Frame
 
@@ -131,7 +132,7 @@ class DatasetWriter:
         self.path = Path(path)
         if self.path.is_dir():
             raise DatasetError(f"{self.path} is a directory")
-        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.partial = partial_path(self.path)
         self.keep_partial = keep_partial
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.camera = camera

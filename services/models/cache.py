@@ -24,6 +24,7 @@ import safetensors
 import torch
 
 from services.core.datasets import Dataset, source_version
+from services.core.files import atomic_write
 from services.core.labels import IDENTITY, RemappingTable
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 from services.models.ids import MODEL_ID_PATTERN, model_id_of
@@ -131,9 +132,8 @@ class ModelCache:
             found = ds.content_id
         known[where] = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "id": found}
         self.root.mkdir(parents=True, exist_ok=True)
-        partial = self.index.with_name(f"{self.index.name}.{os.getpid()}.partial")
-        partial.write_text(json.dumps(known, indent=1))
-        partial.replace(self.index)
+        with atomic_write(self.index) as partial:
+            partial.write_text(json.dumps(known, indent=1))
         return found
 
     def model_id(self, job: TrainJob) -> str:

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from services.core.datasets import versions
+from services.core.files import atomic_write
 from services.core.labels import BUILTIN_TABLES, RemappingTable
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
@@ -72,9 +73,8 @@ def save_checkpoint(
         "versions": json.dumps(versions() | {"torch": torch.__version__}),
     }
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    partial = path.with_name(path.name + ".partial")
-    safetensors.torch.save_file(state, str(partial), metadata=metadata)
-    partial.replace(path)
+    with atomic_write(path) as partial:
+        safetensors.torch.save_file(state, str(partial), metadata=metadata)
     return path
 
 

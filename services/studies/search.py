@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from services.core.datasets import require_split, source_version  # noqa: E402
+from services.core.files import atomic_write  # noqa: E402
 from services.core.labels import IDENTITY, PAPER, RemappingTable  # noqa: E402
 from services.models.cache import ModelCache, TrainJob  # noqa: E402
 from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
@@ -156,9 +157,8 @@ def run_search(
                 "training_s": time.monotonic() - started - ranked_s,
             }
         )
-        partial = record.with_name(f"{record.name}.partial")
-        partial.write_text(json.dumps({"key": key, "steps": steps}, indent=1))
-        partial.replace(record)
+        with atomic_write(record) as partial:
+            partial.write_text(json.dumps({"key": key, "steps": steps}, indent=1))
 
     paper_jobs = search_jobs(request, data, PAPER)
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
