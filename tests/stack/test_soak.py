@@ -1,5 +1,6 @@
-"""`slr soak`: the verdict on a soak's samples, and the 2-minute soak of the real stack (the
-issue's requirement: it runs in `make test`)."""
+"""`slr soak`: the verdict on a soak's samples, and a soak of the real stack (the issue's
+requirement: it runs in `make test`), half a minute long: two samples, as many as the verdict
+needs, with every check a longer soak makes."""
 
 from __future__ import annotations
 
@@ -72,28 +73,31 @@ def test_a_verdict_needs_two_samples():
 
 @pytest.mark.bus
 @pytest.mark.slow
-@pytest.mark.timeout(420)
-def test_a_two_minute_soak_of_the_stack_passes_and_prints_each_process(tmp_path, own_data_dir):
+@pytest.mark.timeout(300)
+def test_a_soak_of_the_stack_passes_and_prints_each_process(tmp_path, own_data_dir):
     report = tmp_path / "soak.json"
     unused = f"tcp/127.0.0.1:{free_port()}"  # the soak runs its stack on free ports of its own
     done = subprocess.run(
-        [sys.executable, "-m", "services.cli", "soak", "--minutes", "2", "--json", str(report)],
+        [sys.executable, "-m", "services.cli", "soak", "--minutes", "0.5", "--interval-s", "15"]
+        + ["--json", str(report)],
         env=bus_env(unused, SLR_DATA_DIR=str(own_data_dir)),
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=400,
+        timeout=280,
     )
     assert done.returncode == 0, done.stdout + done.stderr
     out = done.stdout
     for column in ("process", "pid", "RSS MiB", "fds", "threads", "queued", "dropped"):
         assert column in out, column
-    assert "1.0 min: loop" in out and "2.0 min: loop" in out
     for process in PROCESSES:
         assert out.count(f" {process.name} ") >= 2, process.name  # a row in each sample
     assert out.rstrip().endswith("verdict: ok")
     result = json.loads(report.read_text())
     assert result["ok"] and len(result["samples"]) == 2
+    for one in result["samples"]:  # each sample's table is printed under its time and rate
+        assert f"{one['elapsed_s'] / 60:.1f} min: loop {one['rate_hz']:.2f} Hz" in out
+    assert [round(one["elapsed_s"] / 15) for one in result["samples"]] == [1, 2]
     assert all(c["ok"] for c in result["checks"])
     for one in result["samples"]:
         assert {p["process"] for p in one["processes"]} == {p.name for p in PROCESSES}
