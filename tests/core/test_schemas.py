@@ -556,8 +556,9 @@ def test_a_tensor_table_entry_of_another_type_is_malformed(entry):
 
 
 def test_thousands_of_fuzzed_samples_are_all_decode_errors():
-    # every strategy of the bus fuzz's generator, on every live key: a decoder bug would raise
-    # something other than DecodeError here (the generator decodes each sample it makes)
+    # every strategy of the bus fuzz's generator, on every live key: the generator decodes each
+    # candidate and raises when a malformed request decodes, or when decoding raises something
+    # other than DecodeError
     fuzzer = Fuzzer(seed=7)
     made = collections.Counter(
         (sample.topic.name, sample.strategy) for sample in fuzzer.samples(3000)

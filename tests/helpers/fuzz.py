@@ -4,8 +4,8 @@ malformed requests for the queryables.
 
 Each sample carries the DecodeError kind a subscriber of its topic counts it as, found by
 decoding it the way `Subscription.recv` does; a candidate that decodes is never handed out, so
-every sample is malformed and counts can be compared exactly. Any other exception from decoding
-is a bug of the decoder and is raised.
+every sample is malformed and counts can be compared exactly; a malformed request that decodes,
+and any exception other than DecodeError, is a bug of the decoder and is raised.
 """
 
 from __future__ import annotations
@@ -166,24 +166,21 @@ class Fuzzer:
     def request(self, schema: str) -> MalformedRequest:
         """A malformed request for a queryable that reads `schema`."""
         valid = REQUESTS[schema].encode()
-        for _ in range(1000):
-            payload = self.rng.choice(
-                [
-                    lambda: None,
-                    lambda: self.numbers.integers(0, 256, 64, dtype=np.uint8).tobytes(),
-                    lambda: valid[: self.rng.randrange(len(valid))],
-                    lambda: b"[" * 20_000,
-                    lambda: self.payloads[STEERING.name],
-                    lambda: valid.replace(b"/1", b"/7"),
-                    lambda: json.dumps(
-                        {"schema": schema, **self.rng.choice(ODD_REQUESTS)}
-                    ).encode(),
-                ]
-            )()
-            kind = request_kind(schema, payload)
-            if kind is not None:
-                return MalformedRequest(schema, payload, kind)
-        raise RuntimeError(f"no malformed {schema} request in 1000 tries")
+        payload = self.rng.choice(
+            [
+                lambda: None,
+                lambda: self.numbers.integers(0, 256, 64, dtype=np.uint8).tobytes(),
+                lambda: valid[: self.rng.randrange(len(valid))],
+                lambda: b"[" * 20_000,
+                lambda: self.payloads[STEERING.name],
+                lambda: valid.replace(b"/1", b"/7"),
+                lambda: json.dumps({"schema": schema, **self.rng.choice(ODD_REQUESTS)}).encode(),
+            ]
+        )()
+        kind = request_kind(schema, payload)
+        if kind is None:  # every candidate above is malformed
+            raise AssertionError(f"a malformed {schema} request decoded: {payload[:200]!r}")
+        return MalformedRequest(schema, payload, kind)
 
     def unusable(self, topic: Topic) -> Malformed:
         """A valid message the live pipeline's models cannot take (a frame of another size, a
