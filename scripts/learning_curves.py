@@ -26,10 +26,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.driving.benchmark import BenchmarkSpec, run_benchmark  # noqa: E402
-from services.driving.dagger import DaggerConfig, dagger  # noqa: E402
-from services.models.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
-from services.models.train import TrainConfig, train  # noqa: E402
+from services.driving.benchmark import BenchmarkSpec, run_benchmark
+from services.driving.dagger import DaggerConfig, dagger
+from services.models.checkpoint import Checkpoint, load_checkpoint
+from services.models.train import TrainConfig, train
 
 SHOWN = ("success_rate", "time_in_lane", "rms_lateral_m", "departures_per_km")
 # the lane-keeping goal (docs/results.md): 90% route success, 99% in lane, 2 km per departure
@@ -174,12 +174,10 @@ def figure(
 ) -> None:
     """One panel per score, a line per curve (mean with a band of one std where seeds vary),
     against the frames control trained on; DAgger points are labelled with their round."""
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 3.4))
+    fig = Figure(figsize=(3.6 * len(shown), 3.4))
+    axes = fig.subplots(1, len(shown))
     tables = list(dict.fromkeys(name.partition(":")[0] for name in curves))
     for ax, key in zip(axes, shown, strict=True):
         for name, points in curves.items():
@@ -203,7 +201,6 @@ def figure(
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def provenance_points(path: Path) -> list[dict]:

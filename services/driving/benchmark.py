@@ -263,14 +263,13 @@ def markdown(result: BenchmarkResult) -> str:
 
 def figure(result: BenchmarkResult, path: Path) -> None:
     """Success rate and time in lane per policy and weather, std over seeds as whiskers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import PercentFormatter
 
     names = list(result.policies)
     scopes = [("overall", None), *((f"weather {w}", str(w)) for w in result.spec.weathers)]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 0.6 * len(names) + 2.2), sharey=True)
+    fig = Figure(figsize=(11, 0.6 * len(names) + 2.2))
+    axes = fig.subplots(1, 2, sharey=True)
     height = 0.8 / len(scopes)
     for ax, key, title in zip(
         axes, ("success_rate", "time_in_lane"), ("route success", "time in lane"), strict=True
@@ -290,7 +289,7 @@ def figure(result: BenchmarkResult, path: Path) -> None:
             )
         ax.set_xlim(0, 1.0)
         ax.set_title(title)
-        ax.xaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+        ax.xaxis.set_major_formatter(PercentFormatter(1.0))
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(np.arange(len(names)), names)
     axes[0].invert_yaxis()
@@ -304,7 +303,6 @@ def figure(result: BenchmarkResult, path: Path) -> None:
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def write_report(result: BenchmarkResult, out: Path) -> dict[str, Path]:

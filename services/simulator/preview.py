@@ -4,16 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.core.labels import CARLA_LABELS, colourise  # noqa: E402
-from services.simulator.collect import Snapshot  # noqa: E402
-from services.simulator.render import Renderer  # noqa: E402
-from services.simulator.weather import WEATHERS  # noqa: E402
+from services.core.labels import CARLA_LABELS, colourise
+from services.simulator.collect import Snapshot
+from services.simulator.render import Renderer
+from services.simulator.weather import WEATHERS
 
 PREVIEW_WEATHERS = (1, 3, 6, 8, 14)
 
@@ -46,12 +44,8 @@ def write_preview(
         raise ValueError("no frames to preview")
     n_rows, n_cols = len(images), len(weathers) + 1
     h, w = images[0][0].shape[:2]
-    fig, axes = plt.subplots(
-        n_rows,
-        n_cols,
-        figsize=(2.6 * n_cols * w / 200 * 0.9 + 1, 2.6 * n_rows * h / 200 * 0.9 + 1.2),
-        squeeze=False,
-    )
+    fig = Figure(figsize=(2.6 * n_cols * w / 200 * 0.9 + 1, 2.6 * n_rows * h / 200 * 0.9 + 1.2))
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
     for r in range(n_rows):
         for c in range(n_cols):
             ax = axes[r][c]
@@ -65,7 +59,7 @@ def write_preview(
                 )
     present = sorted(set(np.unique(np.concatenate([m.ravel() for m in maps]))))
     handles = [
-        plt.Rectangle((0, 0), 1, 1, color=np.array(CARLA_LABELS[i].color) / 255) for i in present
+        Rectangle((0, 0), 1, 1, color=np.array(CARLA_LABELS[i].color) / 255) for i in present
     ]
     fig.legend(
         handles,
@@ -81,5 +75,4 @@ def write_preview(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
-    plt.close(fig)
     return path

@@ -5,13 +5,10 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.core.labels import RemappingTable, colourise  # noqa: E402
+from services.core.labels import RemappingTable, colourise
 
 
 def remapping_samples(
@@ -39,7 +36,8 @@ def remapping_figure(
 ) -> bytes:
     """Fig. 5: RGB, the 13-label map and the table's remapped map for sample frames; the PNG
     bytes (also written to `path` when given)."""
-    fig, axes = plt.subplots(len(samples), 3, figsize=(9, 1.6 * len(samples)), squeeze=False)
+    fig = Figure(figsize=(9, 1.6 * len(samples)))
+    axes = fig.subplots(len(samples), 3, squeeze=False)
     for r, (rgb, semantic) in enumerate(samples):
         images = (rgb, colourise(semantic), colourise(table.apply(semantic), table.target_labels))
         for c, image in enumerate(images):
@@ -52,7 +50,6 @@ def remapping_figure(
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=120)
-    plt.close(fig)
     png = buffer.getvalue()
     if path is not None:
         Path(path).write_bytes(png)
