@@ -31,11 +31,14 @@ class DriveSpec:
         if not 0.0 < self.km <= 100.0:
             raise ValueError(f"km must be in (0, 100], not {self.km}")
 
+    def route(self) -> RouteSpec:
+        """The route this drive follows, as the benchmark and DAgger give theirs."""
+        return RouteSpec(self.town, self.seed, self.weather, self.km * 1000, self.speed_mps)
+
 
 def drive_in_process(spec: DriveSpec, policy: Policy) -> dict:
     """`policy` drives the same town, seed and weather in this process (no bus)."""
-    route = RouteSpec(spec.town, spec.seed, spec.weather, spec.km * 1000, spec.speed_mps)
-    return drive_route(policy, route, town=load_town(spec.town, spec.seed)).metrics.summary()
+    return drive_route(policy, spec.route(), town=load_town(spec.town, spec.seed)).metrics.summary()
 
 
 def drive_expert(spec: DriveSpec) -> dict:
