@@ -28,7 +28,7 @@ import zenoh
 from bench.harness import table, verdict
 from services.analysis.live import IDLE_STOP_S
 from services.core.bus import Bus
-from services.core.schemas import decode
+from services.core.messages import decode
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
 from services.stack.launcher import free_port, stop_process

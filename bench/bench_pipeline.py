@@ -22,7 +22,7 @@ import torch
 from bench.harness import table, verdict
 from services.core.bus import Bus, open_session
 from services.core.labels import PAPER
-from services.core.schemas import Frame
+from services.core.messages import Frame
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, STEERING, Delivery
 from services.models.checkpoint import save_checkpoint

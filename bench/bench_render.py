@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from bench.harness import table, verdict
-from services.core.schemas import Camera
+from services.core.camera import Camera
 from services.simulator.town import load_town
 from services.simulator.weather import WEATHERS
 from services.simulator.world import World

@@ -19,7 +19,8 @@ import numpy as np
 
 from bench.harness import table, time_per_call, verdict
 from services.core.bus import Bus
-from services.core.schemas import Camera, Frame
+from services.core.camera import Camera
+from services.core.messages import Frame
 from services.core.settings import Settings
 from services.core.topics import FRAME, Delivery
 from services.stack.launcher import free_port

@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.core.schemas import LANE_FOLLOW  # noqa: E402
+from services.core.camera import LANE_FOLLOW  # noqa: E402
 from services.driving.benchmark import BenchmarkSpec  # noqa: E402
 from services.driving.closed_loop import (  # noqa: E402
     ExpertPolicy,

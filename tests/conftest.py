@@ -10,8 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from services.analysis.app import create_app
+from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter
-from services.core.schemas import CollectSpec
 from services.core.secure import CertSet, write_cert_set
 from services.core.settings import Settings
 from services.simulator.collect import collect, corl2017_split

@@ -13,8 +13,9 @@ from pydantic import (
 )
 
 from services.analysis.store import JOB_ID_PATTERN
+from services.core.collect_spec import CollectSpec, Count
 from services.core.labels import CARLA_LABELS, PAPER
-from services.core.schemas import CollectSpec, Count, JobStatus
+from services.core.messages import JobStatus
 from services.core.topics import CHUNK
 from services.models.ids import MODEL_ID_PATTERN
 from services.studies.requests import NAME

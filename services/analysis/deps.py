@@ -15,7 +15,7 @@ from services.analysis.jobs import JobRunner, artifacts, dataset_path
 from services.analysis.store import Store
 from services.core.datasets import DatasetError, require_split
 from services.core.labels import RemappingTable
-from services.core.schemas import JobStatus
+from services.core.messages import JobStatus
 from services.core.settings import Settings
 from services.core.topics import CHUNK
 

@@ -19,8 +19,9 @@ from pydantic import BaseModel
 
 from services.analysis.store import Store
 from services.core.bus import Publisher
+from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
-from services.core.schemas import CollectSpec, JobStatus
+from services.core.messages import JobStatus
 
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
@@ -34,7 +35,7 @@ def work(
     job_id: str, kind: str, request: dict, db_path: str, data_dir: str, settings: dict | None
 ) -> None:
     """The worker process's body."""
-    from services.core.schemas import JobEvent
+    from services.core.messages import JobEvent
     from services.runtime.process import keep_freed_memory
 
     keep_freed_memory()  # training and evaluation reuse their buffers instead of faulting

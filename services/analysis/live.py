@@ -25,7 +25,7 @@ import numpy as np
 import orjson
 
 from services.core.labels import CARLA_LABELS, RemappingTable, colourise
-from services.core.schemas import DriveState, Frame, JobEvent, Latent, Steering
+from services.core.messages import DriveState, Frame, JobEvent, Latent, Steering
 from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING, Delivery
 
 if TYPE_CHECKING:

@@ -11,7 +11,7 @@ import uuid
 from pathlib import Path
 
 from services.core.labels import BUILTIN_TABLES, RemappingTable
-from services.core.schemas import JobStatus
+from services.core.messages import JobStatus
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS remappings (

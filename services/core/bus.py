@@ -23,16 +23,10 @@ from typing import Any, NamedTuple
 
 import zenoh
 
-from services.core.schemas import (
-    ARRAY_MESSAGES,
-    CODECS,
-    DecodeError,
-    SubscriptionStatus,
-    codec_for,
-    decode,
-)
+from services.core.messages import ARRAY_MESSAGES, CODECS, SubscriptionStatus, codec_for, decode
 from services.core.settings import Settings
 from services.core.topics import ALIVE, Delivery, Topic
+from services.core.wire import DecodeError
 
 log = logging.getLogger(__name__)
 RELIABLE_QUEUE_BYTES = 256 * 2**20  # a reliable subscription holds this much, then pushes back

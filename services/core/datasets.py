@@ -26,9 +26,10 @@ from typing import Any
 import h5py
 import numpy as np
 
+from services.core.camera import LANE_FOLLOW, LEGACY_PAINT, Camera
 from services.core.files import partial_path
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
-from services.core.schemas import LANE_FOLLOW, LEGACY_PAINT, Camera, Frame
+from services.core.messages import Frame
 
 FORMAT = "slr.dataset/1"
 # The column and dtype of each Frame field a row stores, keyed by the field's name (`town` is a

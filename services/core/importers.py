@@ -25,9 +25,9 @@ import cv2
 import h5py
 import numpy as np
 
+from services.core.camera import Camera
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
-from services.core.schemas import Camera
 
 FORMATS = ("cil", "collector", "lyft")
 REAL_CARLA_PAINT = "carla08"  # all three were recorded in CARLA 0.8, whose paint they show

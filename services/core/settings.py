@@ -12,7 +12,7 @@ from urllib.parse import urlsplit
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from services.core.schemas import CAMERA_KINDS, DEFAULT_PAINT, PAINT_PROFILES
+from services.core.camera import CAMERA_KINDS, DEFAULT_PAINT, PAINT_PROFILES
 from services.core.topics import CHUNK
 
 Endpoints = Annotated[list[str], NoDecode]

@@ -15,7 +15,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from services.core.schemas import DriveState, Frame, Latent, command_branch
+from services.core.camera import command_branch
+from services.core.messages import DriveState, Frame, Latent
 from services.models.checkpoint import Checkpoint
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
 from services.models.steering_cnn import one_hot

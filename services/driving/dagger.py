@@ -22,8 +22,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from services.core.camera import Camera
 from services.core.datasets import Dataset, DatasetWriter
-from services.core.schemas import Camera, DriveState, Frame
+from services.core.messages import DriveState, Frame
 from services.driving.closed_loop import PipelinePolicy, Policy, RouteSpec, drive_route
 from services.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from services.models.store import ModelStore

@@ -9,7 +9,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.core.schemas import DecodeError, Frame, Latent, Steering, command_branch
+from services.core.camera import command_branch
+from services.core.messages import Frame, Latent, Steering
+from services.core.wire import DecodeError
 from services.models.checkpoint import Checkpoint, CheckpointError
 from services.models.store import ModelStore
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.core.camera import COMMANDS
 from services.core.labels import IDENTITY, RemappingTable
-from services.core.schemas import COMMANDS
 from services.models.train import RECIPES, Context, TrainConfig, load_split, pick_device
 
 

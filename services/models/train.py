@@ -20,9 +20,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.core.camera import COMMANDS, command_branch
 from services.core.datasets import Dataset, DatasetError
 from services.core.labels import IDENTITY, RemappingTable
-from services.core.schemas import COMMANDS, command_branch
 from services.models.checkpoint import KINDS, Checkpoint, load_checkpoint, save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet

@@ -13,9 +13,10 @@ import zenoh
 
 from services.core.bus import Bus, Publisher
 from services.core.labels import RemappingTable
-from services.core.schemas import DecodeError, RemapCommand, RemapReply
+from services.core.messages import RemapCommand, RemapReply
 from services.core.settings import Settings
 from services.core.topics import REMAP, Topic
+from services.core.wire import DecodeError
 from services.runtime.process import keep_freed_memory
 from services.runtime.service import Service, run_service
 

@@ -17,7 +17,7 @@ import time
 import psutil
 
 from services.core.bus import Bus
-from services.core.schemas import ServiceStatus
+from services.core.messages import ServiceStatus
 from services.core.topics import STATUS
 
 log = logging.getLogger(__name__)

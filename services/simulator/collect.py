@@ -12,8 +12,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter, source_version
-from services.core.schemas import CollectSpec, Frame
+from services.core.messages import Frame
 from services.simulator.props import Props
 from services.simulator.town import load_town
 from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS, WEATHERS

@@ -7,7 +7,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from services.core.schemas import CollectSpec, DriveState, Frame
+from services.core.collect_spec import CollectSpec
+from services.core.messages import DriveState, Frame
 from services.simulator.collect import collect
 from services.simulator.town import load_town
 from services.simulator.weather import WEATHERS

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.core.schemas import check_paint
+from services.core.camera import check_paint
 from services.simulator.lanes import sample_s, section_range
 from services.simulator.opendrive import OpenDrive, Road, RoadMark
 

@@ -11,8 +11,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.core.bus import Bus
+from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter
-from services.core.schemas import CollectSpec, Frame, SimCommand, SimReply
+from services.core.messages import Frame, SimCommand, SimReply
 from services.core.topics import COMMAND, FRAME, Delivery
 
 

@@ -22,7 +22,7 @@ from functools import cached_property, lru_cache
 import cv2
 import numpy as np
 
-from services.core.schemas import Camera
+from services.core.camera import Camera
 from services.simulator.ground import RES_M, Material
 from services.simulator.kernels import build_faces, composite, empty_images, fill_polygons
 from services.simulator.props import Props

@@ -8,17 +8,12 @@ from dataclasses import asdict
 import zenoh
 
 from services.core.bus import Bus
-from services.core.schemas import (
-    Camera,
-    CollectSpec,
-    DecodeError,
-    SimCommand,
-    SimReply,
-    parse_size,
-    parse_weathers,
-)
+from services.core.camera import Camera
+from services.core.collect_spec import CollectSpec, parse_size, parse_weathers
+from services.core.messages import SimCommand, SimReply
 from services.core.settings import Settings
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
+from services.core.wire import DecodeError
 from services.runtime.service import Service, run_service
 from services.simulator.loop import LiveLoop, Pacer, run_collection
 from services.simulator.town import load_town

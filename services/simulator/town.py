@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.core.schemas import CARLA_TOWNS, DEFAULT_PAINT, check_town_name
+from services.core.camera import DEFAULT_PAINT
+from services.core.collect_spec import CARLA_TOWNS, check_town_name
 from services.simulator.ground import GROUND_LABEL, PAINT_FLAG, RES_M, Material, rasterise
 from services.simulator.lanes import LaneGraph
 from services.simulator.opendrive import OpenDrive, read_opendrive

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.core.schemas import GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
+from services.core.camera import GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
 from services.simulator.lanes import LaneGraph
 
 WHEELBASE_M = 2.65

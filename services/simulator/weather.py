@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.core.schemas import WEATHER_NAMES, weather_id
+from services.core.collect_spec import WEATHER_NAMES, weather_id
 
 
 @dataclass(frozen=True)

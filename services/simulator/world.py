@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.core.schemas import LANE_FOLLOW, Camera, DriveState, Frame
+from services.core.camera import LANE_FOLLOW, Camera
+from services.core.messages import DriveState, Frame
 from services.simulator.ground import Material
 from services.simulator.props import CAR_COLOURS, CLOTHES, Props, box_row
 from services.simulator.render import Renderer

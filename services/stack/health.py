@@ -20,7 +20,7 @@ import urllib.error
 import urllib.request
 
 from services.core.bus import Bus
-from services.core.schemas import ServiceStatus
+from services.core.messages import ServiceStatus
 from services.core.settings import Settings
 from services.core.topics import STATUS
 from services.runtime.health import HealthReport

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 import psutil
 
 from services.core.bus import Bus
-from services.core.schemas import ServiceStatus
+from services.core.messages import ServiceStatus
 from services.core.settings import Settings
 from services.core.topics import STATE, STATUS, Delivery
 from services.stack.launcher import StartupError, Supervisor, free_port

@@ -8,7 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from services.core.schemas import DecodeError, JsonMessage, decode
+from services.core.messages import decode
+from services.core.wire import DecodeError, JsonMessage
 
 
 def summarise_array(array: np.ndarray) -> str:

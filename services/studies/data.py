@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from services.core.schemas import DEFAULT_PAINT
+from services.core.camera import DEFAULT_PAINT
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
 

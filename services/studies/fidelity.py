@@ -27,10 +27,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from services.core.camera import Camera  # noqa: E402
 from services.core.datasets import Dataset  # noqa: E402
 from services.core.importers import hood_pixels  # noqa: E402
 from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS  # noqa: E402
-from services.core.schemas import Camera  # noqa: E402
 
 BANDS = 8
 CHUNK_FRAMES = 256

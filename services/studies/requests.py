@@ -8,8 +8,8 @@ from typing import Annotated, Literal
 from annotated_types import Ge, Le
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, field_validator
 
+from services.core.collect_spec import Count, integral
 from services.core.labels import CARLA_LABELS, TABLE_NAME_PATTERN
-from services.core.schemas import Count, integral
 from services.studies.presets import PresetName, check_preset
 
 NAME = TABLE_NAME_PATTERN.pattern  # a remapping table, or a dataset file's stem

@@ -20,7 +20,7 @@ import pytest
 from services.analysis.live import LiveFeed, data_url, reconstruction
 from services.core.bus import Bus
 from services.core.labels import CARLA_LABELS, PAPER, colourise
-from services.core.schemas import DriveState, Frame, JobEvent, JobStatus, Latent, Steering
+from services.core.messages import DriveState, Frame, JobEvent, JobStatus, Latent, Steering
 from services.core.settings import Settings
 from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING
 from services.stack.launcher import free_port

@@ -11,7 +11,7 @@ import httpx
 import pytest
 
 from services.analysis.store import BUSY_TIMEOUT_S, Store
-from services.core.schemas import JobStatus
+from services.core.messages import JobStatus
 from tests.analysis.conftest import served_api
 
 

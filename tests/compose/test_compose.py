@@ -20,7 +20,7 @@ import zenoh
 from services.analysis.routes.dashboard import PAGE_DIR
 from services.core.bus import Bus
 from services.core.labels import CARLA_LABELS
-from services.core.schemas import DriveState, Steering
+from services.core.messages import DriveState, Steering
 from services.core.topics import STATE, STEERING
 from tests.compose.conftest import SERVICES, Stack
 from tests.docs.test_topics_doc import snippet

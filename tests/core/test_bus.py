@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from services.core.bus import QUERY_QUEUE, Bus, SequenceGapError, zenoh_config
-from services.core.schemas import DecodeError, Frame, SimCommand, SimReply, Steering
+from services.core.messages import Frame, SimCommand, SimReply, Steering
 from services.core.topics import COMMAND, FRAME, STEERING, Delivery
+from services.core.wire import DecodeError
 from services.stack.launcher import stop_process
 from tests.conftest import REPO, bus_env
 from tests.helpers.publish_frames import pattern

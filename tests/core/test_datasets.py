@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.core.camera import Camera
 from services.core.datasets import (
     Dataset,
     DatasetError,
@@ -14,7 +15,6 @@ from services.core.datasets import (
     TorchFrames,
     source_version,
 )
-from services.core.schemas import Camera
 from tests.conftest import REPO
 
 
@@ -172,7 +172,7 @@ def test_slr_simulate_on_a_full_disk_exits_with_the_reason(tmp_path):
 
 
 def test_a_file_without_commands_reads_as_lane_following_and_cannot_train_them(tmp_path):
-    from services.core.schemas import LANE_FOLLOW
+    from services.core.camera import LANE_FOLLOW
     from services.models.train import TrainConfig, train
 
     path = tmp_path / "old.h5"

@@ -5,10 +5,9 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from services.core.schemas import (
+from services.core.camera import Camera
+from services.core.messages import (
     CODECS,
-    Camera,
-    DecodeError,
     DriveState,
     Frame,
     JobEvent,
@@ -18,9 +17,8 @@ from services.core.schemas import (
     SimCommand,
     Steering,
     decode,
-    read_safetensors_header,
-    schema_of_encoding,
 )
+from services.core.wire import DecodeError, read_safetensors_header, schema_of_encoding
 from tests.helpers.fuzz import FUZZED_TOPICS, STRATEGIES, Fuzzer
 
 # Frame's scalar metadata fields as the wire names them (the camera travels beside them)
@@ -571,7 +569,7 @@ def test_thousands_of_fuzzed_samples_are_all_decode_errors():
 
 
 def test_the_command_is_checked_and_reads_as_lane_following_when_absent():
-    from services.core.schemas import LANE_FOLLOW, TURN_RIGHT
+    from services.core.camera import LANE_FOLLOW, TURN_RIGHT
 
     frame = make_frame()
     frame.command = TURN_RIGHT

@@ -16,7 +16,7 @@ from cryptography import x509
 from pydantic import SecretStr, ValidationError
 
 from services.core.bus import Bus, zenoh_config
-from services.core.schemas import DriveState, Frame, SimCommand, SimReply, Steering
+from services.core.messages import DriveState, Frame, SimCommand, SimReply, Steering
 from services.core.secure import (
     SERVICE_USERS,
     USERS,

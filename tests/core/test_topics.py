@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from services.core.schemas import CODECS
+from services.core.messages import CODECS
 from services.core.topics import ALIVE, FRAME, STATE, STEERING, TOPICS, Delivery
 
 REPO = Path(__file__).resolve().parents[2]

@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from services.core.bus import Bus
-from services.core.schemas import (
+from services.core.camera import Camera
+from services.core.collect_spec import CollectSpec
+from services.core.messages import (
     ARRAY_MESSAGES,
     MESSAGE_TYPES,
-    Camera,
-    CollectSpec,
     Frame,
     Latent,
     Steering,

@@ -18,9 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from services.core.schemas import (
+from services.core.messages import (
     CODECS,
-    DecodeError,
     DriveState,
     Frame,
     Latent,
@@ -28,11 +27,14 @@ from services.core.schemas import (
     SimCommand,
     Steering,
     decode,
+)
+from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
+from services.core.wire import (
+    DecodeError,
     pack_safetensors,
     read_safetensors_header,
     write_metadata,
 )
-from services.core.topics import FRAME, LATENT, STATE, STEERING, Topic
 
 FUZZED_TOPICS: tuple[Topic, ...] = (FRAME, LATENT, STEERING, STATE)
 STRATEGIES = ("random", "truncated", "mutated", "wrong_schema", "out_of_range")  # `samples`

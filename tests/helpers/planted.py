@@ -4,9 +4,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.core.camera import Camera
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS
-from services.core.schemas import Camera
 
 STEERING_LABELS = ("RoadLines", "Vehicles")
 HEIGHT, WIDTH, MAX_BAND = 40, 96, 24

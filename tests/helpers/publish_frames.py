@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from services.core.bus import Bus
-from services.core.schemas import Frame
+from services.core.messages import Frame
 from services.core.settings import Settings
 from services.core.topics import FRAME, Delivery
 

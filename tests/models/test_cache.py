@@ -12,9 +12,9 @@ import torch
 
 import services.models.cache
 import services.models.train
+from services.core.camera import Camera
 from services.core.datasets import Dataset, DatasetWriter
 from services.core.labels import IDENTITY, PAPER
-from services.core.schemas import Camera
 from services.models.cache import ModelCache, TrainJob
 from services.models.checkpoint import CheckpointError, load_checkpoint
 from services.models.train import TrainConfig

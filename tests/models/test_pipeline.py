@@ -10,7 +10,7 @@ import pytest
 
 from services.core.bus import Bus
 from services.core.labels import IDENTITY, PAPER
-from services.core.schemas import Frame, Latent, RemapCommand, RemapReply, Steering
+from services.core.messages import Frame, Latent, RemapCommand, RemapReply, Steering
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, REMAP, STEERING
 from services.driving.drive import DriveSpec, drive_learned

@@ -4,8 +4,9 @@ and drive the closed loop."""
 import numpy as np
 import pytest
 
-from services.core.schemas import DecodeError, Frame, Latent
+from services.core.messages import Frame, Latent
 from services.core.settings import Settings
+from services.core.wire import DecodeError
 from services.driving.drive import DriveSpec, drive_learned
 from services.models.checkpoint import load_checkpoint
 from services.models.pipeline import ControlRuntime, PerceptionRuntime, trained_pairs

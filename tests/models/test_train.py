@@ -6,8 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from services.core.camera import Camera
 from services.core.labels import PAPER
-from services.core.schemas import Camera
 from services.models.checkpoint import KINDS, CheckpointError, load_checkpoint, save_checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from services.core.bus import Bus
-from services.core.schemas import ServiceStatus, Steering, decode
+from services.core.messages import ServiceStatus, Steering, decode
 from services.core.settings import Settings
 from services.core.topics import STATUS, STEERING, Delivery
 from services.runtime.service import announce

@@ -4,8 +4,8 @@ import sys
 import numpy as np
 import pytest
 
+from services.core.collect_spec import CollectSpec, parse_size, parse_weathers
 from services.core.datasets import Dataset
-from services.core.schemas import CollectSpec, parse_size, parse_weathers
 from tests.conftest import REPO, slr_in_process
 
 

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
+from services.core.camera import PAINT_PROFILES, Camera
 from services.core.labels import CARLA_LABELS
-from services.core.schemas import PAINT_PROFILES, Camera
 from services.simulator import kernels, paint
 from services.simulator.ground import PAINT_FLAG, Material
 from services.simulator.opendrive import read_opendrive

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
+from services.core.camera import Camera
 from services.core.labels import CARLA_LABELS
-from services.core.schemas import Camera
 from services.simulator.ground import Material
 from services.simulator.props import Props, box_row
 from services.simulator.render import CameraRays, Renderer

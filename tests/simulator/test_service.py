@@ -9,17 +9,9 @@ import numpy as np
 import pytest
 
 from services.core.bus import Bus
+from services.core.collect_spec import CollectSpec
 from services.core.datasets import Dataset
-from services.core.schemas import (
-    CODECS,
-    CollectSpec,
-    DriveState,
-    Frame,
-    SimCommand,
-    SimReply,
-    Steering,
-    decode,
-)
+from services.core.messages import CODECS, DriveState, Frame, SimCommand, SimReply, Steering, decode
 from services.core.topics import COMMAND, FRAME, STATE, STEERING, Delivery
 from services.simulator.record import RecordError, record
 from services.stack.launcher import stop_process

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.core.schemas import Camera
+from services.core.camera import Camera
 from services.simulator.render import Renderer
 from services.simulator.weather import WEATHER_NAMES, WEATHERS, weather_by
 from tests.simulator.test_render import pose_on_straight

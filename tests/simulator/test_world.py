@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.core.schemas import Frame
+from services.core.messages import Frame
 from services.simulator.weather import WEATHERS
 from services.simulator.world import World
 
@@ -62,7 +62,7 @@ def test_driving_by_outside_steering_counts_departures(town02):
 
 
 def test_the_command_names_the_turn_of_the_next_junction(town02):
-    from services.core.schemas import COMMANDS, GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
+    from services.core.camera import COMMANDS, GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
     from services.simulator.vehicle import COMMAND_AHEAD_M
 
     world = World(town02, seed=1)

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from services.core.bus import Bus
-from services.core.schemas import (
+from services.core.messages import (
     RemapCommand,
     RemapReply,
     ServiceStatus,

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from services.core.bus import Bus
-from services.core.schemas import DriveState
+from services.core.messages import DriveState
 from services.core.secure import VIEWER, CertSet
 from services.core.settings import Settings
 from services.core.topics import STATE, Delivery

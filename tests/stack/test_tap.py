@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.core.bus import Bus
-from services.core.schemas import Frame, Steering
+from services.core.messages import Frame, Steering
 from services.core.topics import FRAME, STEERING
 from services.stack.tap import describe, summarise
 from tests.conftest import REPO, bus_env

@@ -5,8 +5,9 @@ import sys
 import numpy as np
 import pytest
 
+from services.core.camera import Camera
+from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter
-from services.core.schemas import Camera, CollectSpec
 from services.simulator.collect import collect
 from services.studies.fidelity import FidelityError, common_frame, fidelity, js_divergence
 from tests.conftest import REPO, slr_in_process

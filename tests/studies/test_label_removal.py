@@ -5,9 +5,9 @@ import pytest
 import torch
 from captum.attr import FeatureAblation
 
+from services.core.camera import Camera
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
-from services.core.schemas import Camera
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 from services.models.train import TrainConfig, load_split, train
 from services.studies.label_removal import DEFAULT_CAMOUFLAGE, label_removal, merge_candidates

@@ -233,8 +233,8 @@ def test_comparison_requests_are_checked(client):
 
 def test_a_stored_dataset_without_the_split_measured_on_is_refused(client, settings):
     from services.analysis.jobs import dataset_path
+    from services.core.collect_spec import CollectSpec
     from services.core.datasets import DatasetWriter
-    from services.core.schemas import CollectSpec
     from services.simulator.collect import collect
 
     path = dataset_path(settings.data_dir, "town01only")

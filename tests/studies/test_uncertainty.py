@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
+from services.core.camera import LANE_FOLLOW
 from services.core.datasets import DatasetError, require_split
 from services.core.labels import CARLA_LABELS, IDENTITY
-from services.core.schemas import LANE_FOLLOW
 from services.models.checkpoint import Checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import Split
@@ -142,8 +142,8 @@ def test_a_changed_seed_list_reuses_the_seeds_already_trained(corl_data, tmp_pat
 
 
 def test_the_split_to_measure_on_must_exist(tmp_path):
+    from services.core.collect_spec import CollectSpec
     from services.core.datasets import DatasetWriter
-    from services.core.schemas import CollectSpec
     from services.simulator.collect import collect
 
     path = tmp_path / "no-test.h5"

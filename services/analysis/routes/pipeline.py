@@ -2,7 +2,7 @@ from fastapi import APIRouter, HTTPException, status
 
 from services.analysis.api import PipelineConflict, PipelineRemap, PipelineState, errors
 from services.analysis.deps import State, require_bus, table_or_404
-from services.core.schemas import RemapCommand, RemapReply
+from services.core.messages import RemapCommand, RemapReply
 from services.core.topics import REMAP
 
 router = APIRouter(prefix="/pipeline", tags=["pipeline"])
