@@ -9,7 +9,7 @@ import sys
 import pytest
 from rich.console import Console
 
-from services.cli import ProgressLines
+from services.cli.progress import ProgressLines
 from tests.conftest import REPO, slr_in_process
 
 

@@ -1,0 +1,142 @@
+"""Commands that drive models closed loop: drive (the pipeline over Zenoh) and benchmark."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli import render
+from services.cli.common import console, fail, load_settings
+from services.cli.progress import progress_bar
+
+
+def drive(
+    km: Annotated[float, typer.Option(help="distance for each driver")] = 1.0,
+    town: Annotated[str, typer.Option(help="town (CoRL2017 tests on Town02)")] = "Town02",
+    weather: Annotated[str, typer.Option(help="weather id or name")] = "4",
+    remapping: Annotated[str, typer.Option(help="label table of the models")] = "paper",
+    seed: Annotated[int, typer.Option()] = 0,
+    speed: Annotated[float, typer.Option(help="m/s")] = 6.0,
+    policy: Annotated[
+        str,
+        typer.Option(
+            help="pipeline (perception and control over Zenoh) or steering-semantic (Fig. 2's "
+            "CNN on the simulator's true maps, in this process)"
+        ),
+    ] = "pipeline",
+) -> None:
+    """Closed loop: the learned pipeline over Zenoh (or the semantic CNN on true maps) drives,
+    then the expert; both measured."""
+    from services.driving.closed_loop import SemanticPolicy
+    from services.driving.drive import DriveSpec, drive_expert, drive_in_process, drive_learned
+    from services.models.checkpoint import CheckpointError
+    from services.models.store import ModelStore
+    from services.runtime.process import shutdown_event
+    from services.simulator.weather import weather_by
+    from services.stack.launcher import StartupError
+
+    settings = load_settings()
+    try:
+        spec = DriveSpec(
+            km=km,
+            town=town,
+            weather=weather_by(weather).id,
+            seed=seed,
+            speed_mps=speed,
+            remapping=remapping,
+        )
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    if policy not in ("pipeline", "steering-semantic"):
+        raise fail(f"unknown policy {policy!r}; known: pipeline, steering-semantic", 2)
+    stop = shutdown_event()
+    log_lines: list[str] = []
+    try:
+        if policy == "steering-semantic":
+            store = ModelStore.default(settings.data_dir, settings.shipped_models)
+            semantic = SemanticPolicy(store.load("steering-semantic", remapping))
+            learned = drive_in_process(spec, semantic)
+        else:
+            with progress_bar("learned pipeline driving", round(km * 1000)) as (bar, task):
+                learned = drive_learned(
+                    spec,
+                    settings,
+                    log_lines.append,
+                    progress=lambda d: bar.update(task, completed=min(d * 1000, km * 1000)),
+                    stop=stop,
+                )
+    except StartupError as err:
+        raise fail(str(err)) from None
+    except CheckpointError as err:
+        raise fail(str(err), 2) from None
+    expert = drive_expert(spec)
+    learned_column = "learned (over Zenoh)" if policy == "pipeline" else "semantic CNN (true maps)"
+    console.print(render.drive(spec, learned_column, learned, expert))
+
+
+DEFAULT_POLICIES = ["expert", "steering-semantic:identity", "pipeline:paper", "pipeline:identity"]
+
+
+def benchmark(
+    policy: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="expert, steering-semantic:<remapping> or pipeline:<remapping> (repeatable; "
+            "default: expert, the semantic CNN on true maps, the pipeline of paper and identity)"
+        ),
+    ] = None,
+    models: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="a model folder, one per training seed (repeatable; default: the model store)"
+        ),
+    ] = None,
+    routes: Annotated[int, typer.Option(help="routes per weather", min=1)] = 25,
+    distance: Annotated[float, typer.Option(help="metres per route")] = 300.0,
+    town: Annotated[str, typer.Option(help="town (CoRL2017 tests on Town02)")] = "Town02",
+    weather: Annotated[str, typer.Option(help="weather ids or names")] = "4,14",
+    seed: Annotated[int, typer.Option(help="route seed: same seed, same routes")] = 0,
+    workers: Annotated[int, typer.Option(help="processes driving routes", min=1)] = 2,
+    out: Annotated[Path, typer.Option(help="folder for benchmark.json, .md and .png")] = Path(
+        "benchmark"
+    ),
+) -> None:
+    """CoRL2017-style benchmark: every policy drives the same seeded routes closed loop."""
+    from services.driving.benchmark import BenchmarkSpec, run_benchmark, write_report
+    from services.models.checkpoint import CheckpointError
+    from services.models.store import SHIPPED
+    from services.simulator.town import check_town_name
+    from services.simulator.weather import weather_by
+
+    settings = load_settings()
+    try:
+        check_town_name(town)
+        weathers = tuple(weather_by(w.strip()).id for w in weather.split(",") if w.strip())
+        spec = BenchmarkSpec(routes, distance, town, weathers, seed)
+    except ValueError as err:
+        raise fail(str(err), 2) from None
+    if models:
+        missing = [str(m) for m in models if not m.is_dir()]
+        if missing:
+            raise fail(f"no such model folder: {', '.join(missing)}", 2)
+        roots = [[m] for m in models]
+    else:
+        store = [settings.data_dir / "models", *([SHIPPED] if settings.shipped_models else [])]
+        roots = [store]
+    names = policy or DEFAULT_POLICIES
+    with progress_bar("benchmark", None) as (bar, task):
+        try:
+            result = run_benchmark(
+                spec,
+                names,
+                roots,
+                workers,
+                lambda done, total: bar.update(task, completed=done, total=total),
+            )
+        except (CheckpointError, ValueError) as err:
+            raise fail(str(err), 2) from None
+    paths = write_report(result, out)
+    console.print(paths["markdown"].read_text())
+    console.print(f"wrote {', '.join(str(p) for p in paths.values())}")
