@@ -3,11 +3,12 @@
 `write_cert_set(DIR)` (`slr certs DIR`) makes a CA and the router's certificate, one password per
 user, the router's `user:password` dictionary, per-user password files and env files (secrets
 mode 0600, the certificates 0644). `access_control(namespace)` is the router's Zenoh
-`access_control` config, built from the topic registry: each user may put only the streams the
-registry names it the publisher of, declare only its own queryables and liveliness token, and
-only `analysis` (the operator's user) may query a service's queryables; everyone may subscribe,
-and `viewer`, the user for outside tools, may do nothing else but ask who is alive and query
-what every service answers (a queryable on each service's own `{service}` key).
+`access_control` config, built from the typed fields of the topic registry: each user may put
+only the streams it is a publisher of, declare only its own liveliness token and the queryables
+it serves, and query only the queryables that name it a querier (`analysis`, the operator's
+user, the services' own; everyone what every service answers, a queryable on each service's own
+`{service}` key); everyone may subscribe, and `viewer`, the user for outside tools, may do
+nothing else but ask who is alive and query what every service answers.
 """
 
 from __future__ import annotations
@@ -23,13 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.topics import SERVICES, TOPICS, Topic
+from services.core.topics import OPERATOR, SERVICES, TOPICS, USERS, VIEWER, Topic  # noqa: F401
 
-VIEWER = "viewer"  # outside tools: subscribe, liveliness, status queries; never put
-OPERATOR = "analysis"  # the one user that may query the services' queryables
 SERVICE_USERS: tuple[str, ...] = SERVICES
-USERS: tuple[str, ...] = (*SERVICE_USERS, VIEWER)
-EVERY_SERVICE = ("every service", "each service")  # a registry publisher that means all of them
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "router")  # `router`: its name in docker-compose.yml
 DEFAULT_ENDPOINT_HOST = "localhost"
 DEFAULT_PORT = 7447
@@ -59,23 +56,12 @@ class CertSetError(ValueError):
 
 
 def publishers(topic: Topic) -> tuple[str, ...]:
-    """The users a registry entry names as its publisher: `simulator`, `perception and control
-    (queryables; ...)`, `every service`."""
-    head = topic.publisher.split("(", 1)[0].strip()
-    if head in EVERY_SERVICE:
-        return SERVICE_USERS
-    names = tuple(n for n in re.split(r"\s*,\s*|\s+and\s+", head) if n)
-    unknown = [n for n in names if n not in SERVICE_USERS]
-    if unknown or not names:
-        raise ValueError(
-            f"topic {topic.name!r}: publisher {topic.publisher!r} names {unknown or 'nobody'}, "
-            f"not services of slr ({', '.join(SERVICE_USERS)} or 'every service')"
-        )
-    return names
+    """The users that put `topic`'s samples, hold its tokens or serve its queryable."""
+    return topic.servers or topic.publishers
 
 
 def is_queryable(topic: Topic) -> bool:
-    return "queryable" in topic.publisher
+    return topic.is_queryable
 
 
 def is_liveliness(topic: Topic) -> bool:
@@ -83,7 +69,12 @@ def is_liveliness(topic: Topic) -> bool:
 
 
 def is_every_service(topic: Topic) -> bool:
-    return topic.publisher.split("(", 1)[0].strip() in EVERY_SERVICE
+    return set(publishers(topic)) == set(SERVICE_USERS)
+
+
+def is_everyones(topic: Topic) -> bool:
+    """A queryable that every user may query, `viewer` too."""
+    return set(topic.queriers) == set(USERS)
 
 
 def own_key(topic: Topic, namespace: str, user: str) -> str:
@@ -100,7 +91,8 @@ def scope(topic: Topic, namespace: str) -> str:
 
 
 def access_control(namespace: str, topics: Iterable[Topic] | None = None) -> dict[str, Any]:
-    """The router's `access_control` config (default deny) for `namespace`."""
+    """The router's `access_control` config (default deny) for `namespace`, from the typed
+    fields of `topics` (the registry by default)."""
     topics = list(TOPICS.values() if topics is None else topics)
     rules: list[dict[str, Any]] = []
 
@@ -134,7 +126,7 @@ def access_control(namespace: str, topics: Iterable[Topic] | None = None) -> dic
             "everyone:query-every-service",
             "ingress",
             ["query"],
-            [scope(t, namespace) for t in queryables if is_every_service(t)],
+            [scope(t, namespace) for t in queryables if is_everyones(t)],
         ),
         *rule("everyone:delivered", "egress", list(DELIVERED), [everything]),
     ]
@@ -151,10 +143,9 @@ def access_control(namespace: str, topics: Iterable[Topic] | None = None) -> dic
                 f"{user}:queryables", "ingress", ["declare_queryable", "reply"], mine(queryables)
             ),
         ]
-        if user == OPERATOR:
-            own += rule(
-                f"{user}:query", "ingress", ["query"], [scope(t, namespace) for t in queryables]
-            )
+        asks = [t for t in queryables if user in t.queriers]
+        if any(not is_everyones(t) for t in asks):  # more than everyone may
+            own += rule(f"{user}:query", "ingress", ["query"], [scope(t, namespace) for t in asks])
         if own:
             policies.append({"id": user, "subjects": [user], "rules": own})
     return {

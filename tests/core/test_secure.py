@@ -4,6 +4,7 @@ settings that turn it on, and a real TLS router with users and access control on
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import subprocess
 import sys
 import time
@@ -27,6 +28,7 @@ from services.core.secure import (
     is_every_service,
     own_key,
     publishers,
+    scope,
     write_cert_set,
 )
 from services.core.settings import Settings
@@ -100,7 +102,7 @@ def rule_keys(config: dict, rule_id: str) -> list[str]:
 
 def test_each_stream_may_be_put_only_by_the_publisher_the_registry_names():
     config = access_control("slr")
-    streams = [t for t in TOPICS.values() if t.schema and "queryable" not in t.publisher]
+    streams = [t for t in TOPICS.values() if t.schema and not t.is_queryable]
     assert streams
     for topic in streams:
         for user in SERVICE_USERS:
@@ -117,9 +119,11 @@ def test_a_new_every_service_queryable_maps_to_each_users_own_chunk():
         "status",
         "status/{service}/{instance}",
         "slr.SimReply/1",
-        "every service (queryable; replies its status)",
         rate_hz=None,
         delivery=Delivery.RELIABLE,
+        servers=SERVICE_USERS,
+        queriers=USERS,
+        reply="slr.SimReply/1",
     )
     config = access_control("lab", [*TOPICS.values(), status])
     for user in SERVICE_USERS:
@@ -129,11 +133,30 @@ def test_a_new_every_service_queryable_maps_to_each_users_own_chunk():
 
 
 def test_a_publisher_that_is_no_service_is_refused():
-    stray = Topic("x", "x/{sim}", "slr.Steering/1", "radar", rate_hz=None, delivery=Delivery.LATEST)
     with pytest.raises(ValueError, match="radar"):
-        publishers(stray)
+        Topic(
+            "x",
+            "x/{sim}",
+            "slr.Steering/1",
+            rate_hz=None,
+            delivery=Delivery.LATEST,
+            publishers=("radar",),
+        )
     for topic in TOPICS.values():  # the registry itself names only services
         assert set(publishers(topic)) <= set(SERVICE_USERS)
+
+
+def test_the_rules_follow_the_registrys_fields():
+    moved = {
+        **TOPICS,
+        STEERING.name: dataclasses.replace(STEERING, publishers=("perception",)),
+        COMMAND.name: dataclasses.replace(COMMAND, queriers=("analysis", "control")),
+    }
+    config = access_control("slr", moved.values())
+    assert STEERING.wildcard("slr") in rule_keys(config, "perception:put")
+    assert rule_keys(config, "control:put") == []  # control publishes nothing else
+    assert scope(COMMAND, "slr") in rule_keys(config, "control:query")
+    assert rule_keys(access_control("slr"), "control:query") == []  # the registry's: analysis
 
 
 # --- settings ------------------------------------------------------------------------------------

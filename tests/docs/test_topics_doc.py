@@ -68,6 +68,15 @@ def test_every_registered_key_has_a_row_with_its_schema_and_rate() -> None:
         assert topic.delivery.value in row or "—" in row
 
 
+def test_every_row_names_who_publishes_and_what_a_queryable_replies() -> None:
+    for topic in TOPICS.values():
+        row = row_of(topic.pattern)
+        publisher = row.split("|")[5].strip()  # | key | schema | format | rate | publisher |
+        assert publisher == topic.publisher, f"{topic.name}: {publisher!r} in {row}"
+        if topic.reply:
+            assert f"→ `{topic.reply}`" in row, f"{topic.name}: reply missing in {row}"
+
+
 def test_every_field_of_every_message_is_named() -> None:
     text = DOC.read_text()
     fields = {
