@@ -36,7 +36,7 @@ def spec_errors() -> Iterator[None]:
     """Bad input in building a spec leaves the command with exit code 2 and one clear line."""
     from pydantic import ValidationError
 
-    from services.core.schemas import validation_message
+    from services.core.collect_spec import validation_message
 
     try:
         yield

@@ -40,8 +40,8 @@ def simulate(
     ] = None,
 ) -> None:
     """Drive episodes in the embedded simulator and write them to an HDF5 dataset."""
+    from services.core.collect_spec import CollectSpec
     from services.core.datasets import DatasetError
-    from services.core.schemas import CollectSpec
     from services.simulator.collect import corl2017_specs, write_dataset
 
     common = dict(
@@ -133,7 +133,7 @@ def record_command(
         )
     spec = None
     if collect:
-        from services.core.schemas import CollectSpec
+        from services.core.collect_spec import CollectSpec
 
         with spec_errors():
             spec = CollectSpec(frames=frames, **chosen)
@@ -166,8 +166,8 @@ def import_command(
     size: Annotated[str | None, typer.Option(help="resize to WIDTHxHEIGHT, e.g. 200x88")] = None,
 ) -> None:
     """Convert real CARLA data (CoRL2017 HDF5, data-collector episodes, Lyft) to a dataset."""
+    from services.core.collect_spec import parse_size
     from services.core.importers import FORMATS, ImportFailed, import_dataset
-    from services.core.schemas import parse_size
 
     if kind not in FORMATS:
         raise fail(f"unknown format {kind!r}; known: {', '.join(FORMATS)}", 2)

@@ -194,18 +194,17 @@ def remap(
     name: Annotated[str, typer.Argument(help="remapping table the live pipeline switches to")],
 ) -> None:
     """Switch the running perception and control to the models trained for a table."""
-    from services.core.schemas import RemapCommand, RemapReply
+    from services.core.messages import RemapCommand, RemapReply
     from services.core.topics import REMAP
 
     settings = load_settings()
     with tool_bus(settings, "remap") as bus:
         replies = bus.ask(REMAP, RemapCommand(name=name), RemapReply.SCHEMA, timeout_s=10)
     if not replies:
-        from services.core.secure import OPERATOR
-
         login = settings.zenoh_user
-        refused = login is not None and login != OPERATOR
-        why = f"; on the secure bus only {OPERATOR!r} may ask, not {login!r}" if refused else ""
+        refused = login is not None and login not in REMAP.queriers
+        askers = " or ".join(map(repr, REMAP.queriers))
+        why = f"; on the secure bus only {askers} may ask, not {login!r}" if refused else ""
         raise fail(f"no perception or control service answered (is `slr up` running?){why}")
     for reply in replies:
         state = "switched to" if reply.ok else "kept"

@@ -249,8 +249,8 @@ def fidelity(
     ] = False,
 ) -> None:
     """Compare the label statistics of two datasets of any size and source."""
+    from services.core.collect_spec import parse_size
     from services.core.datasets import DatasetError
-    from services.core.schemas import parse_size
     from services.studies.fidelity import FidelityError
     from services.studies.fidelity import fidelity as compare_fidelity
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from services.core.topics import OPERATOR, SERVICES, TOPICS, USERS, VIEWER, Topic  # noqa: F401
+from services.core.topics import SERVICES, TOPICS, USERS, VIEWER, Topic
 
 SERVICE_USERS: tuple[str, ...] = SERVICES
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "router")  # `router`: its name in docker-compose.yml
