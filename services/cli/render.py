@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from services.models.cache import ModelEntry
     from services.stack.launcher import Supervisor
     from services.stack.soak import Check, SoakSample
+    from services.studies.results import ComparisonResult, SearchResult, StudyResult
 
 
 def running_stack(supervisor: Supervisor, settings: Settings, start_s: float) -> Table:
@@ -139,117 +140,125 @@ def drive(
     return table
 
 
-def study(name: str, study_kind: str, preset: str, result: dict[str, Any]) -> list[RenderableType]:
+def study(name: str, preset: str, result: StudyResult) -> list[RenderableType]:
     """`slr study NAME`: the labels ranked with their 95% intervals (a retrain also with the
     label each folds into, its label-removal rank and its dead seeds), the dead models, and a
     retrain's agreement with label removal."""
     from services.studies.dead import DEAD_MODEL, dead_line, seeds_named
+    from services.studies.results import GradcamResult, RankedLabel, RetrainResult
 
-    value, spec = ("share", ".1%") if study_kind == "gradcam" else ("increase", "+.3e")
-    retrain = study_kind == "retrain"
+    retrain = isinstance(result, RetrainResult)
+    value, spec = ("share", ".1%") if isinstance(result, GradcamResult) else ("increase", "+.3e")
     table = Table(
-        title=f"{name}, preset {preset}, seeds {result['seeds']}, {result['split']} split "
-        f"({result['trained']} models trained)"
+        title=f"{name}, preset {preset}, seeds {result.seeds}, {result.split} split "
+        f"({result.trained} models trained)"
     )
     columns = ["rank (95% range)", "label", value, "95% interval", "important"]
     for column in columns + (["folded into", "label-removal rank", "dead"] if retrain else []):
         table.add_column(column)
-    for row in result["labels"]:
-        lo, hi = row[f"{value}_ci"]
+    # per row: the label's place, its estimate and interval, and a retrain's three columns
+    cells: list[tuple[RankedLabel, float, tuple[float, float], list[str]]]
+    if isinstance(result, GradcamResult):
+        cells = [(row, row.share, row.share_ci, []) for row in result.labels]
+    elif isinstance(result, RetrainResult):
+        cells = [
+            (
+                row,
+                row.increase,
+                row.increase_ci,
+                [row.folded_into, str(row.removal_rank), seeds_named(row.dead_seeds)],
+            )
+            for row in result.labels
+        ]
+    else:
+        cells = [(row, row.increase, row.increase_ci, []) for row in result.labels]
+    for row, estimate, (lo, hi), retrained in cells:
         table.add_row(
-            f"{row['rank']} ({row['rank_range'][0]}-{row['rank_range'][1]})",
-            row["label"],
-            f"{row[value]:{spec}}",
+            f"{row.rank} ({row.rank_range[0]}-{row.rank_range[1]})",
+            row.label,
+            f"{estimate:{spec}}",
             f"[{lo:{spec}}, {hi:{spec}}]",
-            "yes" if row["important"] else "no",
-            *(
-                [
-                    row["folded_into"],
-                    str(row["removal_rank"]),
-                    seeds_named(row["dead_seeds"]),
-                ]
-                if retrain
-                else []
-            ),
+            "yes" if row.important else "no",
+            *retrained,
         )
     shown: list[RenderableType] = [table]
-    if line := dead_line(result["dead_seeds"]):
+    if line := dead_line(result.dead_seeds):
         shown.append(line)
-    if retrain and any(row["dead_seeds"] for row in result["labels"]):
-        shown.append(f"dead: {DEAD_MODEL}")
-    if retrain:
-        agreement = result["rank_agreement"]
+    if isinstance(result, RetrainResult):
+        if any(row.dead_seeds for row in result.labels):
+            shown.append(f"dead: {DEAD_MODEL}")
+        agreement = result.rank_agreement
         shown.append(
-            f"Kendall's tau, retrain vs label removal ranks: {agreement['kendall_tau']:.2f}; "
-            f"disagree: {', '.join(agreement['disagree']) or 'none'} ({agreement['rule']})"
+            f"Kendall's tau, retrain vs label removal ranks: {agreement.kendall_tau:.2f}; "
+            f"disagree: {', '.join(agreement.disagree) or 'none'} ({agreement.rule})"
         )
     return shown
 
 
-def comparison(remapping: str, preset: str, result: dict[str, Any]) -> list[RenderableType]:
+def comparison(remapping: str, preset: str, result: ComparisonResult) -> list[RenderableType]:
     """`slr compare`: Table II (each model's MSEs, mIoU, time in lane and IoU per class) and
     each difference's verdict."""
-    table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result['seeds']})")
+    table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result.seeds})")
     for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane", "IoU"):
         table.add_column(column)
-    for row in result["rows"]:
+    for row in result.rows:
         table.add_row(
-            row["model"],
-            *(f"{row[k] * 1e3:.2f}e-3" for k in ("train_mse", "val_mse", "test_mse")),
-            f"{row['miou']:.2f}",
-            f"{row['closed_loop']['time_in_lane']:.0%}",
-            " ".join(f"{k} {v:.2f}" for k, v in row["iou"].items() if v is not None),
+            row.model,
+            *(
+                "-" if mse is None else f"{mse * 1e3:.2f}e-3"
+                for mse in (row.train_mse, row.val_mse, row.test_mse)
+            ),
+            f"{row.miou:.2f}",
+            f"{row.closed_loop.time_in_lane:.0%}",
+            " ".join(f"{k} {v:.2f}" for k, v in row.iou.items() if v is not None),
         )
     return [
         table,
         *(
-            f"{d['metric']}: remapped - all labels {d['difference']:+.3g}: {d['verdict']}"
-            for d in result["differences"]
+            f"{d.metric}: remapped - all labels {d.difference:+.3g}: {d.verdict}"
+            for d in result.differences
         ),
         *(
-            f"{d['metric']}: importance-weighted - remapped {d['difference']:+.3g}: {d['verdict']}"
-            for d in result.get("differences_importance", [])
+            f"{d.metric}: importance-weighted - remapped {d.difference:+.3g}: {d.verdict}"
+            for d in result.differences_importance or []
         ),
     ]
 
 
-def search(preset: str, result: dict[str, Any]) -> list[RenderableType]:
+def search(preset: str, result: SearchResult) -> list[RenderableType]:
     """`slr search`: every merge step and the paper's table with their MSEs against all labels
     and dead seeds, the chosen step's labels, and the closed loop of each table driven."""
     from services.studies.dead import DEAD_MODEL, seeds_named
 
     table = Table(
-        title=f"greedy label merges, preset {preset}, seeds {result['seeds']} "
-        f"({result['trained']} models trained)"
+        title=f"greedy label merges, preset {preset}, seeds {result.seeds} "
+        f"({result.trained} models trained)"
     )
     columns = ("classes", "merged", "val MSE", "test MSE (95%)", "vs all labels (95%)", "dead")
     for column in columns:
         table.add_column(column)
-    for step in [*result["steps"], result["paper"]]:
-        merged = " into ".join(step["merge"]) if step["merge"] else step["name"]
-        lo, hi = step["test_increase_ci"] or (0.0, 0.0)
-        mark = (
-            " (chosen)" if step in result["steps"] and step["classes"] == result["chosen"] else ""
-        )
+    for step in [*result.steps, result.paper]:
+        merged = " into ".join(step.merge) if step.merge else step.name
+        lo, hi = step.test_increase_ci
+        mark = " (chosen)" if step is not result.paper and step.classes == result.chosen else ""
         table.add_row(
-            f"{step['classes']}{mark}",
+            f"{step.classes}{mark}",
             merged,
-            f"{step['val_mse']:.3e}",
-            f"{step['test_mse']:.3e} [{step['test_mse_ci'][0]:.2e}, {step['test_mse_ci'][1]:.2e}]",
-            f"{step['test_increase']:+.2e} [{lo:+.2e}, {hi:+.2e}]",
-            seeds_named(step["dead_seeds"]),
+            f"{step.val_mse:.3e}",
+            f"{step.test_mse:.3e} [{step.test_mse_ci[0]:.2e}, {step.test_mse_ci[1]:.2e}]",
+            f"{step.test_increase:+.2e} [{lo:+.2e}, {hi:+.2e}]",
+            seeds_named(step.dead_seeds),
         )
     shown: list[RenderableType] = [table]
-    if any(step["dead_seeds"] for step in [*result["steps"], result["paper"]]):
+    if any(step.dead_seeds for step in [*result.steps, result.paper]):
         shown.append(f"dead: {DEAD_MODEL}")
-    chosen = next(s for s in result["steps"] if s["classes"] == result["chosen"])
-    shown.append(f"{result['rule']}: {', '.join(chosen['targets'])}")
-    for drive_row in result.get("closed_loop", []):
+    shown.append(f"{result.rule}: {', '.join(result.chosen_step().targets)}")
+    for drive_row in result.closed_loop or []:
         shown.append(
-            f"closed loop, {drive_row['table']} ({drive_row['classes']} classes): "
-            f"{drive_row['time_in_lane']:.1%} in lane, {drive_row['departures_per_km']:.1f} "
-            f"departures and {drive_row['offroad_per_km']:.1f} off-road per km over "
-            f"{drive_row['distance_km']:.2f} km"
+            f"closed loop, {drive_row.table} ({drive_row.classes} classes): "
+            f"{drive_row.time_in_lane:.1%} in lane, {drive_row.departures_per_km:.1f} "
+            f"departures and {drive_row.offroad_per_km:.1f} off-road per km over "
+            f"{drive_row.distance_km:.2f} km"
         )
     return shown
 

@@ -49,7 +49,6 @@ def study(
 ) -> None:
     """Run one sensitivity study in this process (models from the cache, trained when
     missing); prints what it will train, then the labels ranked with their 95% intervals."""
-    import json
 
     from services.core.datasets import require_split
     from services.models.cache import ModelCache
@@ -79,8 +78,8 @@ def study(
     result = with_percent_bar(
         kind, lambda progress: run_study(request, data, out, progress, settings.data_dir, cost)
     )
-    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
-    print_all(render.study(kind, request.kind, preset, result))
+    (out / "result.json").write_text(result.model_dump_json(indent=2))
+    print_all(render.study(kind, preset, result))
     console.print(f"figure: {out / 'figure.png'}")
 
 
@@ -105,7 +104,6 @@ def compare(
     ] = "uniform",
 ) -> None:
     """Table II in this process: all labels vs a remapping, control MSE and the closed loop."""
-    import json
 
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES
@@ -128,7 +126,7 @@ def compare(
         "Table II",
         lambda progress: run_comparison(request, table_, data, out, progress, settings.data_dir),
     )
-    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    (out / "result.json").write_text(result.model_dump_json(indent=2))
     print_all(render.comparison(remapping, preset, result))
     console.print(f"figure: {out / 'figure.png'}")
 
@@ -189,16 +187,16 @@ def search(
         "search",
         lambda progress: run_search(request, data, out, progress, settings.data_dir, cost),
     )
-    (out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    (out / "result.json").write_text(result.model_dump_json(indent=2))
     (out / "tables").mkdir(exist_ok=True)
-    for step in result["steps"]:
-        path = out / "tables" / f"{step['classes']}_classes.json"
-        path.write_text(json.dumps({"mapping": step["mapping"]}, indent=1))
+    for step in result.steps:
+        path = out / "tables" / f"{step.classes}_classes.json"
+        path.write_text(json.dumps({"mapping": step.mapping}, indent=1))
     print_all(render.search(preset, result))
-    chosen = next(s for s in result["steps"] if s["classes"] == result["chosen"])
+    chosen = result.chosen_step()
     if save is not None:
         store = Store(settings.data_dir / "analysis.sqlite")
-        store.put_table(RemappingTable.from_mapping(save, chosen["mapping"]))
+        store.put_table(RemappingTable.from_mapping(save, chosen.mapping))
         store.close()
         console.print(f"saved the chosen table as remapping {save!r}")
     console.print(f"figure: {out / 'figure.png'}; every step's table: {out / 'tables'}")

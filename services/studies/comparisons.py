@@ -9,24 +9,30 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.core.datasets import require_split  # noqa: E402
-from services.core.labels import IDENTITY, RemappingTable  # noqa: E402
-from services.core.settings import Settings  # noqa: E402
-from services.driving.drive import DriveSpec, drive_learned  # noqa: E402
-from services.models.cache import ModelCache, TrainJob  # noqa: E402
-from services.models.checkpoint import Checkpoint  # noqa: E402
-from services.models.store import ModelStore  # noqa: E402
-from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
-from services.studies.data import preset_data, within  # noqa: E402
-from services.studies.presets import PRESETS, PresetName, training_seeds  # noqa: E402
-from services.studies.requests import ComparisonRequest  # noqa: E402
-from services.studies.stats import paired_difference  # noqa: E402
+from services.core.datasets import require_split
+from services.core.labels import IDENTITY, RemappingTable
+from services.core.settings import Settings
+from services.driving.drive import DriveSpec, drive_learned
+from services.models.cache import ModelCache, TrainJob
+from services.models.checkpoint import Checkpoint
+from services.models.store import ModelStore
+from services.models.train import TrainConfig, load_split, squared_errors
+from services.studies.data import preset_data, within
+from services.studies.presets import PRESETS, PresetName, training_seeds
+from services.studies.requests import ComparisonRequest
+from services.studies.results import (
+    ClosedLoopMeans,
+    ClosedLoopSpread,
+    ComparisonResult,
+    ComparisonRow,
+    DifferenceFromAllLabels,
+    DifferenceFromUniform,
+    ImportanceWeighting,
+)
+from services.studies.stats import paired_difference
 
 ROW_METRICS = ("train_mse", "val_mse", "test_mse", "pixel_accuracy", "miou")
 DRIVE_METRICS = ("time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events")
@@ -48,12 +54,13 @@ MODELS = ("all_labels", "remapped")
 IMPORTANCE = "remapped_importance"  # the remapped perception with importance-weighted loss
 
 
-def importance_weights(removal: dict[str, Any], table: RemappingTable) -> tuple[float, ...]:
+def importance_weights(increases: dict[str, float], table: RemappingTable) -> tuple[float, ...]:
     """A cross-entropy weight per class of `table` from label removal's measured importance
-    (after Chen et al. 2017): a class's importance is the sum of its labels' MSE increases
-    (those above zero), and its weight is half uniform, half its share of that importance
-    times the class count, so the weights average 1 and no class drops out of the loss."""
-    increase = {row["label"]: max(row["increase"], 0.0) for row in removal["labels"]}
+    (`increases`: each label's MSE increase, after Chen et al. 2017): a class's importance is
+    the sum of its labels' increases (those above zero), and its weight is half uniform, half
+    its share of that importance times the class count, so the weights average 1 and no class
+    drops out of the loss."""
+    increase = {label: max(value, 0.0) for label, value in increases.items()}
     targets = table.target_labels.names
     importance = np.array(
         [sum(increase[s] for s, t in table.mapping if t == target) for target in targets]
@@ -123,7 +130,7 @@ def run_comparison(
     workdir: Path,
     progress,
     data_dir: Path,
-) -> dict[str, Any]:
+) -> ComparisonResult:
     """Table II for `table` on `data` (default: the preset's simulated CoRL2017 split); models
     come from the cache under `data_dir` and train there when missing."""
     preset = PRESETS[request.preset]
@@ -137,7 +144,7 @@ def run_comparison(
     weighting = None
     if request.loss_weights == "importance":
         weighting = measured_importance(request, table, data, cache, within(progress, 0.1, 0.25))
-        weights = tuple(weighting["weights"].values())
+        weights = tuple(weighting.weights.values())
         jobs += [
             (seed, IMPORTANCE, pipeline_job(request.preset, seed, table, data, weights))
             for seed in seeds
@@ -169,25 +176,31 @@ def run_comparison(
         summarise(name, "identity" if name == "all_labels" else table.name, values)
         for name, values in runs.items()
     ]
-    result = {
-        "remapping": table.name,
-        "seeds": seeds,
-        "preset": request.preset,
-        "loss_weights": request.loss_weights,
-        "rows": rows,
-        "differences": differences(runs, errors, "remapped", "all_labels"),
-        "models": models,
-        "trained": trained,
-    }
+    result = ComparisonResult(
+        remapping=table.name,
+        seeds=seeds,
+        preset=request.preset,
+        loss_weights=request.loss_weights,
+        rows=rows,
+        differences=[
+            DifferenceFromAllLabels(metric=metric, all_labels=baseline, **found)
+            for metric, baseline, found in differences(runs, errors, "remapped", "all_labels")
+        ],
+        models=models,
+        trained=trained,
+    )
     if weighting is not None:
-        result["importance_weighting"] = weighting
-        result["differences_importance"] = differences(runs, errors, IMPORTANCE, "remapped")
+        result.importance_weighting = weighting
+        result.differences_importance = [
+            DifferenceFromUniform(metric=metric, remapped=baseline, **found)
+            for metric, baseline, found in differences(runs, errors, IMPORTANCE, "remapped")
+        ]
     table_figure(result, workdir / "figure.png")
     progress(1.0, "done")
     return result
 
 
-def verdict(metric: str, difference: float, ci: list[float] | None, baseline: float) -> str:
+def verdict(metric: str, difference: float, ci: tuple[float, float] | None, baseline: float) -> str:
     """One line, by the rule of TOLERANCES."""
     better, tolerance, relative = TOLERANCES[metric]
     if relative:
@@ -210,7 +223,7 @@ def measured_importance(
     data: Path,
     cache: ModelCache,
     progress,
-) -> dict[str, Any]:
+) -> ImportanceWeighting:
     """Label removal on the validation split with the comparison's preset and seeds (the
     label removal study's models), and the loss weight it gives each class of `table`."""
     from services.studies.requests import StudyRequest
@@ -223,13 +236,14 @@ def measured_importance(
     cache.ensure(jobs, progress)
     val = load_split(data, "val", needs_semantic=True)
     removal = removal_study([cache.fetch(job) for job in jobs], val, None)
-    weights = importance_weights(removal, table)
-    return {
-        "weights": dict(zip(table.target_labels.names, weights, strict=True)),
-        "increase": {row["label"]: row["increase"] for row in removal["labels"]},
-        "rule": "label removal's MSE increase on the validation split, summed over each "
+    increase = {row.label: row.increase for row in removal.labels}
+    weights = importance_weights(increase, table)
+    return ImportanceWeighting(
+        weights=dict(zip(table.target_labels.names, weights, strict=True)),
+        increase=increase,
+        rule="label removal's MSE increase on the validation split, summed over each "
         "class's labels (those above zero); weight = 0.5 + 0.5 x classes x the class's share",
-    }
+    )
 
 
 def differences(
@@ -237,8 +251,10 @@ def differences(
     errors: dict[str, dict[str, list[np.ndarray]]],
     treated_name: str,
     control_name: str,
-) -> list[dict[str, Any]]:
-    """`treated_name` minus `control_name`, paired by seed (and, for the MSEs, by frame)."""
+) -> list[tuple[str, float, dict[str, Any]]]:
+    """`treated_name` minus `control_name`, paired by seed (and, for the MSEs, by frame): per
+    metric, its name, the control's mean and the difference's fields (`difference`, `ci`,
+    `verdict`)."""
     out = []
     for metric in (*MSE_SPLITS, *DRIVE_METRICS):
         if metric in MSE_SPLITS:
@@ -251,18 +267,14 @@ def differences(
             control = np.array([r["closed_loop"][metric] for r in runs[control_name]])
             found = paired_difference(treated, control, by_frame=False)
             baseline = float(control.mean())
-        out.append(
-            {
-                "metric": metric,
-                control_name: baseline,
-                **found,
-                "verdict": verdict(metric, found["difference"], found["ci"], baseline),
-            }
-        )
+        verdict_ = verdict(metric, found.difference, found.ci, baseline)
+        out.append((metric, baseline, dict(found) | {"verdict": verdict_}))
     return out
 
 
-def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> dict[str, Any]:
+def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> ComparisonRow:
+    """One row of Table II from each seed's measurements (`values`: per seed, the MSEs, the
+    perception metrics and the closed loop's summary)."""
     row: dict[str, Any] = {"model": model, "remapping": remapping}
     for key in ROW_METRICS:
         numbers = [v[key] for v in values if v[key] is not None]
@@ -274,49 +286,46 @@ def summarise(model: str, remapping: str, values: list[dict[str, Any]]) -> dict[
         else None
         for label in values[0]["iou"]
     }
-    row["closed_loop"] = {
-        key: float(np.mean([v["closed_loop"][key] for v in values])) for key in DRIVE_METRICS
-    }
-    row["closed_loop_std"] = {
-        key: float(np.std([v["closed_loop"][key] for v in values])) if len(values) > 1 else None
-        for key in DRIVE_METRICS
-    }
-    row["closed_loop"]["distance_km"] = float(
-        np.sum([v["closed_loop"]["distance_km"] for v in values])
+    means = {key: float(np.mean([v["closed_loop"][key] for v in values])) for key in DRIVE_METRICS}
+    row["closed_loop"] = ClosedLoopMeans(
+        **means, distance_km=float(np.sum([v["closed_loop"]["distance_km"] for v in values]))
     )
-    return row
+    row["closed_loop_std"] = ClosedLoopSpread(
+        **{
+            key: float(np.std([v["closed_loop"][key] for v in values])) if len(values) > 1 else None
+            for key in DRIVE_METRICS
+        }
+    )
+    return ComparisonRow(**row)
 
 
-def table_figure(result: dict[str, Any], path: Path) -> None:
+def table_figure(result: ComparisonResult, path: Path) -> None:
     """Table II as a picture: control MSE (1e-3) per split, perception mIoU, closed loop; with
     importance weighting also each class's IoU under uniform and weighted loss, its weight
     beneath it."""
     header = ["model", "train", "val", "test", "mIoU", "in lane", "RMS lat. m"]
     cells = []
-    for row in result["rows"]:
+    for row in result.rows:
 
-        def mse(key: str, row: dict = row) -> str:
-            return "-" if row[key] is None else f"{row[key] * 1e3:.2f}"
+        def mse(value: float | None) -> str:
+            return "-" if value is None else f"{value * 1e3:.2f}"
 
         cells.append(
             [
-                row["model"],
-                mse("train_mse"),
-                mse("val_mse"),
-                mse("test_mse"),
-                f"{row['miou']:.2f}",
-                f"{row['closed_loop']['time_in_lane']:.0%}",
-                f"{row['closed_loop']['rms_lateral_m']:.2f}",
+                row.model,
+                mse(row.train_mse),
+                mse(row.val_mse),
+                mse(row.test_mse),
+                f"{row.miou:.2f}",
+                f"{row.closed_loop.time_in_lane:.0%}",
+                f"{row.closed_loop.rms_lateral_m:.2f}",
             ]
         )
-    weighting = result.get("importance_weighting")
+    weighting = result.importance_weighting
     height = 0.8 + 0.3 * len(cells)
-    fig, axes = plt.subplots(
-        2 if weighting else 1,
-        1,
-        figsize=(8, height + (3.2 if weighting else 0)),
-        height_ratios=[height, 3.2] if weighting else None,
-        squeeze=False,
+    fig = Figure(figsize=(8, height + (3.2 if weighting else 0)))
+    axes = fig.subplots(
+        2 if weighting else 1, 1, height_ratios=[height, 3.2] if weighting else None, squeeze=False
     )
     ax = axes[0, 0]
     ax.axis("off")
@@ -326,25 +335,24 @@ def table_figure(result: dict[str, Any], path: Path) -> None:
     table.auto_set_column_width(list(range(len(header))))
     table.scale(1, 1.4)
     ax.set_title(
-        f"Table II: control MSE (1e-3) with all labels vs {result['remapping']}, "
-        f"{len(result['seeds'])} seed(s), preset {result['preset']}",
+        f"Table II: control MSE (1e-3) with all labels vs {result.remapping}, "
+        f"{len(result.seeds)} seed(s), preset {result.preset}",
         fontsize=9,
     )
     if weighting:
-        class_iou_bars(axes[1, 0], result["rows"][1:], weighting["weights"])
+        class_iou_bars(axes[1, 0], result.rows[1:], weighting.weights)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
-    plt.close(fig)
 
 
-def class_iou_bars(ax: Any, rows: list[dict[str, Any]], weights: dict[str, float]) -> None:
+def class_iou_bars(ax: Any, rows: list[ComparisonRow], weights: dict[str, float]) -> None:
     """Each class's validation IoU, one bar per row (uniform and weighted loss)."""
     classes = list(weights)
     x = np.arange(len(classes))
     width = 0.8 / len(rows)
     for k, row in enumerate(rows):
-        iou = [np.nan if row["iou"][c] is None else row["iou"][c] for c in classes]
-        ax.bar(x + (k - (len(rows) - 1) / 2) * width, iou, width, label=row["model"])
+        iou = [np.nan if row.iou[c] is None else row.iou[c] for c in classes]
+        ax.bar(x + (k - (len(rows) - 1) / 2) * width, iou, width, label=row.model)
     ax.set_xticks(x, [f"{c}\nweighted x{weights[c]:.2f}" for c in classes], fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("IoU (validation)")

@@ -5,23 +5,20 @@ maps depend on the trained weights (Adebayo et al. 2018, "Sanity checks for sali
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
-import matplotlib
+import numpy as np
+import torch
+from matplotlib.figure import Figure
+from torch import nn
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
-
-from services.core.labels import CARLA_LABELS, LabelSet, colourise  # noqa: E402
-from services.studies.gradcam import (  # noqa: E402
+from services.core.labels import CARLA_LABELS, LabelSet, colourise
+from services.studies.gradcam import (
     empty_maps,
     gradcam_targets,
     randomised_copy,
     rank_correlation,
 )
+from services.studies.results import EmptyMaps, SanityCheck
 
 # Above this the randomised network's maps still rank pixels like the trained one's: the maps
 # would then show the architecture or the input, not what training learnt.
@@ -76,7 +73,7 @@ def pick_frames(
 
 def sanity_check(
     model: nn.Module, layer: nn.Module, rgb_tensor_batch: torch.Tensor, seed: int = 0
-) -> dict[str, Any]:
+) -> SanityCheck:
     """Mean Spearman rank correlation between the |steer| heat of `model` and of a copy with
     randomised weights, on one batch (the caller keeps it modest, at most 64 frames).
 
@@ -96,22 +93,22 @@ def sanity_check(
     has_heat = trained.reshape(len(trained), -1).max(axis=1) > 0
     frames = int(has_heat.sum())
     spearman = rank_correlation(trained[has_heat], random[has_heat]) if frames else 0.0
-    return {
-        "spearman": spearman,
-        "passes": frames > 0 and spearman < SANITY_MAX_SPEARMAN,
-        "rule": (
+    return SanityCheck(
+        spearman=spearman,
+        passes=frames > 0 and spearman < SANITY_MAX_SPEARMAN,
+        rule=(
             "passes when the mean Spearman rank correlation between the |steer| Grad-CAM maps of "
             f"the trained network and of the same network with randomised weights (seed {seed}) "
             f"is below {SANITY_MAX_SPEARMAN} (Adebayo et al. 2018), over the frames whose "
             "trained map has heat; fails when none has"
         ),
-        "frames": frames,
-        "empty_trained": empty_maps(trained),
-        "empty_randomised": empty_maps(random),
-        "spearman_before_relu": rank_correlation(
+        frames=frames,
+        empty_trained=empty_maps(trained),
+        empty_randomised=empty_maps(random),
+        spearman_before_relu=rank_correlation(
             magnitude(model, layer, relu=False), magnitude(randomised, randomised_layer, relu=False)
         ),
-    }
+    )
 
 
 def _overlay(ax, rgb: np.ndarray, heat: np.ndarray, vmax: float, title: str) -> None:
@@ -127,14 +124,15 @@ def fig3(
     parts: dict[str, np.ndarray],
     picks: list[tuple[int, str]],
     path: Path,
-    empty: dict[str, int] | None = None,
+    empty: EmptyMaps | None = None,
 ) -> None:
     """One row per picked frame: RGB + heat pushing right, RGB + heat pushing left, semantic map.
     Both heat panels of a row share one colour scale, so their strengths compare. `empty` (maps
     with no heat per target, and the "frames" they were counted over) goes into the suptitle."""
     if not picks:
         raise ValueError("no frames to show")
-    fig, axes = plt.subplots(len(picks), 3, figsize=(9, 1.9 * len(picks)), squeeze=False)
+    fig = Figure(figsize=(9, 1.9 * len(picks)))
+    axes = fig.subplots(len(picks), 3, squeeze=False)
     for row, (i, why) in enumerate(picks):
         right, left = parts["right"][i], parts["left"][i]
         peak = float(max(right.max(), left.max()))
@@ -153,9 +151,8 @@ def fig3(
             ax.set_yticks([])
     title = "Grad-CAM at layer 7; colour scale shared within a row"
     if empty:
-        counts = ", ".join(f"{t} {n}" for t, n in empty.items() if t != "frames")
-        title += f"\nempty maps (no heat left after the ReLU) of {empty['frames']} maps: {counts}"
+        counts = f"magnitude {empty.magnitude}, right {empty.right}, left {empty.left}"
+        title += f"\nempty maps (no heat left after the ReLU) of {empty.frames} maps: {counts}"
     fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

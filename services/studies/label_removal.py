@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -17,6 +17,7 @@ from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
 from services.models.steering_cnn import SteeringCNN, one_hot
+from services.studies.results import MergeCandidate
 
 if TYPE_CHECKING:
     from services.core.labels import RemappingTable
@@ -169,7 +170,7 @@ def merge_candidates(
     table: RemappingTable,
     val: Split,
     progress: Progress = lambda p, m: None,
-) -> list[dict[str, Any]]:
+) -> list[MergeCandidate]:
     """Every merge of one class of `table` into another, with the validation-MSE increase
     label removal predicts for it: the class's pixels folded into the other class's channel
     of the current models, mean over seeds. Least increase first."""
@@ -184,8 +185,10 @@ def merge_candidates(
             axis=0,
         ).mean(axis=1, dtype=np.float64)  # (1 + classes,)
         candidates += [
-            {"merge": [source, into], "predicted_increase": float(errors[1 + c] - errors[0])}
+            MergeCandidate(
+                merge=(source, into), predicted_increase=float(errors[1 + c] - errors[0])
+            )
             for c, source in enumerate(labels.names)
             if source != into
         ]
-    return sorted(candidates, key=lambda c: c["predicted_increase"])
+    return sorted(candidates, key=lambda c: c.predicted_increase)

@@ -4,32 +4,61 @@ report.md (every figure and table, and where we agree with the paper or not) and
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-matplotlib.use("Agg")
-import numpy as np  # noqa: E402
-
-from services.core.datasets import Dataset  # noqa: E402
-from services.core.labels import PAPER, RemappingTable  # noqa: E402
-from services.models.cache import ModelCache  # noqa: E402
-from services.studies.comparisons import comparison_jobs, run_comparison  # noqa: E402
-from services.studies.data import preset_data  # noqa: E402
-from services.studies.dead import DEAD_MODEL, dead_line, seeds_named  # noqa: E402
-from services.studies.fidelity import fidelity  # noqa: E402
-from services.studies.figures import remapping_figure  # noqa: E402
-from services.studies.presets import PresetName, training_seeds  # noqa: E402
-from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest  # noqa: E402
-from services.studies.search import run_search  # noqa: E402
-from services.studies.studies import run_study, study_jobs  # noqa: E402
+from services.core.datasets import Dataset
+from services.core.labels import PAPER, RemappingTable
+from services.models.cache import ModelCache
+from services.studies.comparisons import comparison_jobs, run_comparison
+from services.studies.data import preset_data
+from services.studies.dead import DEAD_MODEL, dead_line, seeds_named
+from services.studies.fidelity import fidelity
+from services.studies.figures import remapping_figure
+from services.studies.presets import PresetName, training_seeds
+from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest
+from services.studies.results import (
+    ComparisonResult,
+    GradcamResult,
+    LabelRemovalResult,
+    RankedLabel,
+    RemovalRow,
+    RetrainResult,
+    SearchResult,
+    StudyResult,
+)
+from services.studies.search import run_search
+from services.studies.studies import run_study, study_jobs
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
 OTHER_PAINT = "carla09"  # the paint label removal is repeated under, beside the default
+
+
+class Reproduction(BaseModel):
+    """results.json: every study of `slr reproduce`, Table II, the search, the paint fidelity
+    report and the data they ran on."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True)
+
+    preset: PresetName
+    seed: int
+    seeds: list[int]
+    models_trained: int
+    label_removal: LabelRemovalResult
+    camouflage: LabelRemovalResult
+    gradcam: GradcamResult
+    label_removal_other_paint: LabelRemovalResult = Field(alias=f"label_removal_{OTHER_PAINT}")
+    retrain: RetrainResult
+    paint_fidelity: dict[str, Any]  # services.studies.fidelity's report
+    table2: ComparisonResult
+    search: SearchResult
+    timings_s: dict[str, float]
+    data: dict[str, Any]  # the dataset's info
 
 
 def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples: int = 3) -> None:
@@ -47,7 +76,7 @@ def reproduce(
     seed: int = 0,
     seeds: int | None = None,
     progress=lambda p, m: None,
-) -> dict:
+) -> Reproduction:
     """Every study and Table II over the preset's seeds. All models train first, in one pool
     of worker processes (the cores stay busy across studies); each study then takes its
     models from the cache."""
@@ -81,12 +110,7 @@ def reproduce(
     cache = ModelCache.default(data_dir)
     progress(0.06, f"models: {cache.cost(jobs).describe()}")
     trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
-    results: dict[str, Any] = {
-        "preset": preset,
-        "seed": seed,
-        "seeds": training_seeds(seed, seeds, preset),
-        "models_trained": trained,
-    }
+    studies: dict[str, StudyResult] = {}
     for name, request, dataset, lo in (
         ("label_removal", removal, data, 0.6),
         ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.61),
@@ -94,29 +118,44 @@ def reproduce(
         (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
         ("retrain", retrain, data, 0.64),
     ):
-        results[name] = timed(
+        studies[name] = timed(
             name,
             lo,
             lo + 0.01,
             lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, data_dir),
         )
-    results["paint_fidelity"] = fidelity(data_other, data, out / "paint_fidelity")
+    paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
     remap_figure(data, out / "fig5_remapping.png")
-    results["table2"] = timed(
+    table2 = timed(
         "table2",
         0.65,
         0.75,
         lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, data_dir),
     )
     search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
-    results["search"] = timed(
+    searched = timed(
         "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, data_dir)
     )
     timings["total"] = time.monotonic() - started
-    results["timings_s"] = timings
     with Dataset(data) as ds:
-        results["data"] = ds.info()
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=str))
+        info = ds.info()
+    results = Reproduction(
+        preset=preset,
+        seed=seed,
+        seeds=training_seeds(seed, seeds, preset),
+        models_trained=trained,
+        label_removal=studies["label_removal"],
+        camouflage=studies["camouflage"],
+        gradcam=studies["gradcam"],
+        label_removal_other_paint=studies[f"label_removal_{OTHER_PAINT}"],
+        retrain=studies["retrain"],
+        paint_fidelity=paint_fidelity,
+        table2=table2,
+        search=searched,
+        timings_s=timings,
+        data=info,
+    )
+    (out / "results.json").write_text(results.model_dump_json(indent=2))
     (out / "report.md").write_text(report(results))
     return results
 
@@ -132,27 +171,39 @@ def paragraph(line: str | None) -> list[str]:
     return [line, ""] if line else []
 
 
-def fmt_ci(ci: list[float] | None, scale: float = 1.0, spec: str = ".2e") -> str:
+def fmt_ci(ci: tuple[float, float] | None, scale: float = 1.0, spec: str = ".2e") -> str:
     return "-" if ci is None else f"[{ci[0] * scale:{spec}}, {ci[1] * scale:{spec}}]"
 
 
-def ranking_table(rows: list[dict[str, Any]], value: str, spec: str) -> list[str]:
+def ranking_table(
+    rows: list[RankedLabel],
+    value: str,
+    values: list[float],
+    intervals: list[tuple[float, float]],
+    spec: str,
+) -> list[str]:
+    """The ranking as a table: `values` (named `value`) and their `intervals`, row by row."""
     lines = [
         f"| rank (95% range) | label | {value} | 95% interval | important |",
         "|---|---|---|---|---|",
     ]
-    for row in rows:
-        lo, hi = row["rank_range"]
+    for row, estimate, ci in zip(rows, values, intervals, strict=True):
+        lo, hi = row.rank_range
         lines.append(
-            f"| {row['rank']} ({lo}-{hi}) | {row['label']} | {row[value]:{spec}} | "
-            f"{fmt_ci(row[f'{value}_ci'], spec=spec)} | {'yes' if row['important'] else 'no'} |"
+            f"| {row.rank} ({lo}-{hi}) | {row.label} | {estimate:{spec}} | "
+            f"{fmt_ci(ci, spec=spec)} | {'yes' if row.important else 'no'} |"
         )
     return lines
 
 
-def paper_agreement(removal: dict[str, Any]) -> tuple[list[str], str]:
+def increase_table(rows: list[RemovalRow]) -> list[str]:
+    increases, intervals = [r.increase for r in rows], [r.increase_ci for r in rows]
+    return ranking_table(list(rows), "increase", increases, intervals, ".2e")
+
+
+def paper_agreement(removal: LabelRemovalResult) -> tuple[list[str], str]:
     """Each of the paper's top four, label by label, and the verdict by AGREEMENT_RULE."""
-    by_label = {row["label"]: row for row in removal["labels"]}
+    by_label = {row.label: row for row in removal.labels}
     lines = [
         "| paper's rank | label | our rank (95% range) | increase, 95% interval | agrees |",
         "|---|---|---|---|---|",
@@ -160,11 +211,11 @@ def paper_agreement(removal: dict[str, Any]) -> tuple[list[str], str]:
     agreeing = []
     for k, label in enumerate(PAPER_TOP, 1):
         row = by_label[label]
-        agrees = row["important"] and row["rank_range"][0] <= len(PAPER_TOP)
+        agrees = row.important and row.rank_range[0] <= len(PAPER_TOP)
         agreeing += [label] if agrees else []
-        lo, hi = row["rank_range"]
+        lo, hi = row.rank_range
         lines.append(
-            f"| {k} | {label} | {row['rank']} ({lo}-{hi}) | {fmt_ci(row['increase_ci'])} | "
+            f"| {k} | {label} | {row.rank} ({lo}-{hi}) | {fmt_ci(row.increase_ci)} | "
             f"{'yes' if agrees else 'no'} |"
         )
     if len(agreeing) == len(PAPER_TOP):
@@ -177,49 +228,57 @@ def paper_agreement(removal: dict[str, Any]) -> tuple[list[str], str]:
     return lines, verdict
 
 
-def paint_section(r: dict[str, Any]) -> str:
+def paint_section(r: Reproduction) -> str:
     """Label removal's ranking under the default paint beside the same run under the other."""
-    other = {x["label"]: x for x in r[f"label_removal_{OTHER_PAINT}"]["labels"]}
-    paint = r["paint_fidelity"]["datasets"]
+    other = {x.label: x for x in r.label_removal_other_paint.labels}
+    paint = r.paint_fidelity["datasets"]
     lines = [
         f"The same recipe and seeds with CARLA 0.9.5+'s paint (one broken centre line): "
         f"RoadLines are {paint[0]['share']['RoadLines']:.2%} of pixels there against "
-        f"{paint[1]['share']['RoadLines']:.2%} under {r['data']['paint']} "
+        f"{paint[1]['share']['RoadLines']:.2%} under {r.data['paint']} "
         f"([fidelity](paint_fidelity/fidelity.md)).",
         "",
-        f"| label | rank, {r['data']['paint']} | increase | rank, {OTHER_PAINT} | increase |",
+        f"| label | rank, {r.data['paint']} | increase | rank, {OTHER_PAINT} | increase |",
         "|---|---|---|---|---|",
     ]
-    for row in r["label_removal"]["labels"]:
-        there = other[row["label"]]
+    for row in r.label_removal.labels:
+        there = other[row.label]
         lines.append(
-            f"| {row['label']} | {row['rank']} ({row['rank_range'][0]}-{row['rank_range'][1]}) "
-            f"| {row['increase']:+.2e} | {there['rank']} "
-            f"({there['rank_range'][0]}-{there['rank_range'][1]}) | {there['increase']:+.2e} |"
+            f"| {row.label} | {row.rank} ({row.rank_range[0]}-{row.rank_range[1]}) "
+            f"| {row.increase:+.2e} | {there.rank} "
+            f"({there.rank_range[0]}-{there.rank_range[1]}) | {there.increase:+.2e} |"
         )
     return "\n".join(lines)
 
 
-def table2_section(t: dict[str, Any]) -> list[str]:
-    rows = {row["model"]: row for row in t["rows"]}
+def table2_section(t: ComparisonResult) -> list[str]:
+    rows = {row.model: row for row in t.rows}
 
     def mse_row(name: str) -> str:
         row = rows[name]
 
-        def cell(key: str) -> str:
-            std = row.get(f"{key}_std")
-            return f"{row[key] * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
+        def cell(value: float | None, std: float | None) -> str:
+            if value is None:
+                return "-"
+            return f"{value * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
 
+        mse = " / ".join(
+            cell(value, std)
+            for value, std in (
+                (row.train_mse, row.train_mse_std),
+                (row.val_mse, row.val_mse_std),
+                (row.test_mse, row.test_mse_std),
+            )
+        )
         theirs = " / ".join(f"{v:.2f}" for v in PAPER_TABLE2[name]) if name in PAPER_TABLE2 else "-"
-        cl = row["closed_loop"]
+        cl = row.closed_loop
         return (
-            f"| {name} | {' / '.join(cell(k) for k in ('train_mse', 'val_mse', 'test_mse'))} "
-            f"| {theirs} | {row['miou']:.2f} | {cl['time_in_lane']:.0%} | "
-            f"{cl['rms_lateral_m']:.2f} | {cl['lane_departures']:.1f} |"
+            f"| {name} | {mse} | {theirs} | {row.miou:.2f} | {cl.time_in_lane:.0%} | "
+            f"{cl.rms_lateral_m:.2f} | {cl.lane_departures:.1f} |"
         )
 
     lines = [
-        f"Control MSE in 1e-3 (train / val / test, mean ± std over {len(t['seeds'])} seeds), "
+        f"Control MSE in 1e-3 (train / val / test, mean ± std over {len(t.seeds)} seeds), "
         "ours beside the paper's; perception mIoU; closed loop on Town02 (test weather).",
         "",
         "| model | ours | paper | mIoU | in lane | RMS lateral m | departures |",
@@ -237,19 +296,19 @@ def table2_section(t: dict[str, Any]) -> list[str]:
         "| metric | all labels | difference | 95% interval | verdict |",
         "|---|---|---|---|---|",
     ]
-    for d in t["differences"]:
+    for d in t.differences:
         lines.append(
-            f"| {d['metric']} | {d['all_labels']:.3g} | {d['difference']:+.3g} | "
-            f"{fmt_ci(d['ci'], spec='.3g')} | {d['verdict']} |"
+            f"| {d.metric} | {d.all_labels:.3g} | {d.difference:+.3g} | "
+            f"{fmt_ci(d.ci, spec='.3g')} | {d.verdict} |"
         )
     return lines
 
 
-def beyond_section(r: dict[str, Any]) -> list[str]:
+def beyond_section(r: Reproduction) -> list[str]:
     """Remove and retrain beside label removal, the smallest label set, and perception
     trained with importance-weighted loss."""
-    retrain = r["retrain"]
-    agreement = retrain["rank_agreement"]
+    retrain = r.retrain
+    agreement = retrain.rank_agreement
     lines = [
         "## Beyond the paper",
         "",
@@ -259,23 +318,23 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         "seeds (Hooker et al., NeurIPS 2019): the test-MSE increase over the all-label model "
         "is what the policy needs the label for; label removal's rank (a channel zeroed at test "
         "time, an input the model never saw) is how sensitive the all-label model is to it. "
-        f"Kendall's tau between the two rankings: {agreement['kendall_tau']:.2f}; where they "
-        f"disagree ({agreement['rule']}): {', '.join(agreement['disagree']) or 'nowhere'}.",
+        f"Kendall's tau between the two rankings: {agreement.kendall_tau:.2f}; where they "
+        f"disagree ({agreement.rule}): {', '.join(agreement.disagree) or 'nowhere'}.",
         "",
         "| rank (95% range) | label | increase | 95% interval | important | label-removal rank "
         "| dead |",
         "|---|---|---|---|---|---|---|",
     ]
-    for row in retrain["labels"]:
-        lo, hi = row["rank_range"]
+    for row in retrain.labels:
+        lo, hi = row.rank_range
         lines.append(
-            f"| {row['rank']} ({lo}-{hi}) | {row['label']} | {row['increase']:+.2e} | "
-            f"{fmt_ci(row['increase_ci'])} | {'yes' if row['important'] else 'no'} | "
-            f"{row['removal_rank']} | {seeds_named(row['dead_seeds'])} |"
+            f"| {row.rank} ({lo}-{hi}) | {row.label} | {row.increase:+.2e} | "
+            f"{fmt_ci(row.increase_ci)} | {'yes' if row.important else 'no'} | "
+            f"{row.removal_rank} | {seeds_named(row.dead_seeds)} |"
         )
-    if any(row["dead_seeds"] for row in retrain["labels"]):
+    if any(row.dead_seeds for row in retrain.labels):
         lines += ["", f"dead: {DEAD_MODEL}."]
-    search = r["search"]
+    search = r.search
     lines += [
         "",
         "![remove and retrain against label removal](retrain/figure.png)",
@@ -283,41 +342,37 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         "### The smallest label set that still drives",
         "",
         f"Greedy merges from 13 classes down to 2: at each step every merge of one class into "
-        f"another is ranked by what label removal predicts for it, the {search['top_k']} most "
+        f"another is ranked by what label removal predicts for it, the {search.top_k} most "
         "promising are retrained, and the one with the lowest validation MSE is kept. Test MSE "
         "with 95% intervals; the difference from all labels is paired by seed and frame. "
-        f"{search['rule']}: **{search['chosen']} classes**.",
+        f"{search.rule}: **{search.chosen} classes**.",
         "",
         "| classes | merged | val MSE | test MSE (95%) | vs all labels (95%) | dead |",
         "|---|---|---|---|---|---|",
     ]
-    scored, merges = [*search["steps"], search["paper"]], search["steps"][1:]
+    scored, merges = [*search.steps, search.paper], search.steps[1:]
     for step in scored:
-        merged = " into ".join(step["merge"]) if step["merge"] else f"({step['name']})"
-        chosen = (
-            " (chosen)"
-            if step is not search["paper"] and step["classes"] == search["chosen"]
-            else ""
-        )
+        merged = " into ".join(step.merge) if step.merge else f"({step.name})"
+        chosen = " (chosen)" if step is not search.paper and step.classes == search.chosen else ""
         lines.append(
-            f"| {step['classes']}{chosen} | {merged} | {step['val_mse']:.2e} | "
-            f"{step['test_mse']:.2e} {fmt_ci(step['test_mse_ci'])} | "
-            f"{step['test_increase']:+.2e} {fmt_ci(step['test_increase_ci'])} | "
-            f"{seeds_named(step['dead_seeds'])} |"
+            f"| {step.classes}{chosen} | {merged} | {step.val_mse:.2e} | "
+            f"{step.test_mse:.2e} {fmt_ci(step.test_mse_ci)} | "
+            f"{step.test_increase:+.2e} {fmt_ci(step.test_increase_ci)} | "
+            f"{seeds_named(step.dead_seeds)} |"
         )
-    chosen = next(s for s in search["steps"] if s["classes"] == search["chosen"])
-    timed = [s for s in merges if "ranking_s" in s]  # a record may predate step timing
-    ranking = sum(s["ranking_s"] for s in timed) / 60
-    training = sum(s["training_s"] for s in timed) / 60
+    chosen = search.chosen_step()
+    timed = [s for s in merges if s.ranking_s is not None]  # a record may predate step timing
+    ranking = sum(s.ranking_s or 0.0 for s in timed) / 60
+    training = sum(s.training_s or 0.0 for s in timed) / 60
     lines += [
-        *(["", f"dead: {DEAD_MODEL}."] if any(s["dead_seeds"] for s in scored) else []),
+        *(["", f"dead: {DEAD_MODEL}."] if any(s.dead_seeds for s in scored) else []),
         "",
         f"{'Its' if len(timed) == len(merges) else f'{len(timed)} of its {len(merges)}'} steps "
         f"took {ranking + training:.0f} min of wall time in the runs that made them "
         f"({ranking:.0f} min ranking merges, {training:.0f} min training and scoring them; a "
         "resumed search counts each step once).",
         "",
-        f"The chosen table's classes: {', '.join(chosen['targets'])} (every step's full table "
+        f"The chosen table's classes: {', '.join(chosen.targets)} (every step's full table "
         "is in results.json, `search.steps[i].mapping`, ready for `PUT /remappings/{name}`).",
         "",
         "![search](search/figure.png)",
@@ -327,21 +382,23 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         "| table | classes | in lane | departures per km | off-road per km | km |",
         "|---|---|---|---|---|---|",
         *(
-            f"| {d['table']} | {d['classes']} | {d['time_in_lane']:.1%} | "
-            f"{d['departures_per_km']:.1f} | {d['offroad_per_km']:.1f} | {d['distance_km']:.2f} |"
-            for d in search["closed_loop"]
+            f"| {d.table} | {d.classes} | {d.time_in_lane:.1%} | "
+            f"{d.departures_per_km:.1f} | {d.offroad_per_km:.1f} | {d.distance_km:.2f} |"
+            for d in search.closed_loop or []
         ),
     ]
-    table2 = r["table2"]
-    weights = table2["importance_weighting"]["weights"]
-    rows = {row["model"]: row for row in table2["rows"]}
+    table2 = r.table2
+    if table2.importance_weighting is None or table2.differences_importance is None:
+        raise ValueError("the reproduction's Table II was run without importance weighting")
+    weights = table2.importance_weighting.weights
+    rows = {row.model: row for row in table2.rows}
     classes = list(weights)
     lines += [
         "",
         "### Importance-weighted perception",
         "",
         "The remapped perception trained again with a cross-entropy weight per class from label "
-        f"removal's importance on the validation split ({table2['importance_weighting']['rule']}); "
+        f"removal's importance on the validation split ({table2.importance_weighting.rule}); "
         "its control MSE and closed loop are Table II's third row above. Per-class IoU:",
         "",
         "| model | " + " | ".join(classes) + " |",
@@ -350,8 +407,7 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         *(
             f"| {name} | "
             + " | ".join(
-                "-" if rows[name]["iou"].get(c) is None else f"{rows[name]['iou'][c]:.2f}"
-                for c in classes
+                "-" if (iou := rows[name].iou.get(c)) is None else f"{iou:.2f}" for c in classes
             )
             + " |"
             for name in ("remapped", "remapped_importance")
@@ -362,30 +418,30 @@ def beyond_section(r: dict[str, Any]) -> list[str]:
         "| metric | uniform | difference | 95% interval | verdict |",
         "|---|---|---|---|---|",
         *(
-            f"| {d['metric']} | {d['remapped']:.3g} | {d['difference']:+.3g} | "
-            f"{fmt_ci(d['ci'], spec='.3g')} | {d['verdict']} |"
-            for d in table2["differences_importance"]
+            f"| {d.metric} | {d.remapped:.3g} | {d.difference:+.3g} | "
+            f"{fmt_ci(d.ci, spec='.3g')} | {d.verdict} |"
+            for d in table2.differences_importance
         ),
     ]
     return lines
 
 
-def report(r: dict[str, Any]) -> str:
-    removal = r["label_removal"]
+def report(r: Reproduction) -> str:
+    removal = r.label_removal
     agreement, verdict = paper_agreement(removal)
-    splits = r["data"].get("splits", {})
-    gradcam = r["gradcam"]
-    empty = gradcam["empty_maps"]
-    sanity = gradcam["sanity_check"]
-    tau = removal["kendall_tau"]
+    splits = r.data.get("splits", {})
+    gradcam = r.gradcam
+    empty = gradcam.empty_maps
+    sanity = gradcam.sanity_check
+    tau = removal.kendall_tau
     lines = [
-        f"# slr reproduce — preset `{r['preset']}`, seeds {', '.join(map(str, r['seeds']))}",
+        f"# slr reproduce — preset `{r.preset}`, seeds {', '.join(map(str, r.seeds))}",
         "",
-        f"Data: {r['data']['frames']} frames of the embedded simulator, CoRL2017 splits "
+        f"Data: {r.data['frames']} frames of the embedded simulator, CoRL2017 splits "
         f"({', '.join(f'{k} {v}' for k, v in splits.items())}); Town01 trains, Town02 tests. "
-        f"Studies measure on the {removal['split']} split. {r['models_trained']} models trained. "
-        f"Took {r['timings_s']['total']:.0f} s "
-        f"({', '.join(f'{k} {v:.0f} s' for k, v in r['timings_s'].items() if k != 'total')}).",
+        f"Studies measure on the {removal.split} split. {r.models_trained} models trained. "
+        f"Took {r.timings_s['total']:.0f} s "
+        f"({', '.join(f'{k} {v:.0f} s' for k, v in r.timings_s.items() if k != 'total')}).",
         "",
         "Every ranking is the mean over the training seeds, with a 95% interval from a "
         "bootstrap over evaluation frames and seeds (1,000 resamples) and each label's 95% "
@@ -393,15 +449,15 @@ def report(r: dict[str, Any]) -> str:
         "",
         "## Label removal (Fig. 4)",
         "",
-        f"Baseline steering MSE {removal['baseline_mse']:.2e} "
-        f"{fmt_ci(removal['baseline_mse_ci'])}. Kendall's tau between the seeds' rankings: "
+        f"Baseline steering MSE {removal.baseline_mse:.2e} "
+        f"{fmt_ci(removal.baseline_mse_ci)}. Kendall's tau between the seeds' rankings: "
         + (f"{tau:.2f}." if tau is not None else "one seed."),
         "",
-        *ranking_table(removal["labels"], "increase", ".2e"),
+        *increase_table(removal.labels),
         "",
         "![label removal](label_removal/figure.png)",
         "",
-        *paragraph(dead_line(removal["dead_seeds"])),
+        *paragraph(dead_line(removal.dead_seeds)),
         f"The paper finds {', '.join(PAPER_TOP)} most important. Rule: {AGREEMENT_RULE}.",
         "",
         *agreement,
@@ -414,12 +470,12 @@ def report(r: dict[str, Any]) -> str:
         "",
         f"![label removal, {OTHER_PAINT} paint](label_removal_{OTHER_PAINT}/figure.png)",
         "",
-        *paragraph(dead_line(r[f"label_removal_{OTHER_PAINT}"]["dead_seeds"])),
+        *paragraph(dead_line(r.label_removal_other_paint.dead_seeds)),
         "## Camouflage",
         "",
         "Folding each label into its nearest look-alike instead of zeroing it:",
         "",
-        *ranking_table(r["camouflage"]["labels"], "increase", ".2e"),
+        *increase_table(r.camouflage.labels),
         "",
         "![camouflage](camouflage/figure.png)",
         "",
@@ -430,23 +486,29 @@ def report(r: dict[str, Any]) -> str:
         "road). Important: the label's share of heat exceeds its share of pixels (95% interval "
         "of the difference above zero).",
         "",
-        *ranking_table(gradcam["labels"], "share", ".1%"),
+        *ranking_table(
+            list(gradcam.labels),
+            "share",
+            [row.share for row in gradcam.labels],
+            [row.share_ci for row in gradcam.labels],
+            ".1%",
+        ),
         "",
         "![grad-cam shares](gradcam/bars.png)",
         "",
-        *paragraph(dead_line(gradcam["dead_seeds"])),
-        f"Empty maps (no heat left after Grad-CAM's ReLU), over {empty['frames']} frame-model "
-        f"pairs: |steer| {empty['magnitude']}, heat pushing right {empty['right']}, heat "
-        f"pushing left {empty['left']}. Sanity check against the same network with randomised "
-        f"weights: mean Spearman rank correlation {sanity['spearman']:.2f} over "
-        f"{sanity['frames']} frames, {'passes' if sanity['passes'] else 'FAILS'} "
-        f"({sanity['rule']}); before the ReLU the correlation is "
-        f"{sanity['spearman_before_relu']:.2f}, and {sanity['empty_randomised']} of the "
+        *paragraph(dead_line(gradcam.dead_seeds)),
+        f"Empty maps (no heat left after Grad-CAM's ReLU), over {empty.frames} frame-model "
+        f"pairs: |steer| {empty.magnitude}, heat pushing right {empty.right}, heat "
+        f"pushing left {empty.left}. Sanity check against the same network with randomised "
+        f"weights: mean Spearman rank correlation {sanity.spearman:.2f} over "
+        f"{sanity.frames} frames, {'passes' if sanity.passes else 'FAILS'} "
+        f"({sanity.rule}); before the ReLU the correlation is "
+        f"{sanity.spearman_before_relu:.2f}, and {sanity.empty_randomised} of the "
         "randomised network's maps are empty.",
         "",
         "The figure shows, per frame, the heat that pushes the steer right (the signed target's "
         "positive part) and left (its negative part): "
-        + ", ".join(f"{p['why']} (steer {p['steer']:+.2f})" for p in gradcam["panels"])
+        + ", ".join(f"{p.why} (steer {p.steer:+.2f})" for p in gradcam.panels)
         + ".",
         "",
         "![grad-cam](gradcam/figure.png)",
@@ -457,7 +519,7 @@ def report(r: dict[str, Any]) -> str:
         "",
         "## Table II",
         "",
-        *table2_section(r["table2"]),
+        *table2_section(r.table2),
         "",
         "Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
         "are reported.",

@@ -8,21 +8,26 @@ side by side."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Literal
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from scipy.stats import kendalltau
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy.stats import kendalltau  # noqa: E402
-
-from services.core.labels import CARLA_LABELS, IDENTITY, RemappingTable  # noqa: E402
-from services.models.cache import TrainJob  # noqa: E402
-from services.models.checkpoint import Checkpoint  # noqa: E402
-from services.models.train import squared_errors  # noqa: E402
-from services.studies.label_removal import DEFAULT_CAMOUFLAGE  # noqa: E402
-from services.studies.stats import increase_summary  # noqa: E402
+from services.core.labels import CARLA_LABELS, IDENTITY, RemappingTable
+from services.models.cache import TrainJob
+from services.models.checkpoint import Checkpoint
+from services.models.train import squared_errors
+from services.studies.label_removal import DEFAULT_CAMOUFLAGE
+from services.studies.results import (
+    IncreaseSummary,
+    RankAgreement,
+    RemovalRanking,
+    RetrainResult,
+    RetrainRow,
+    StudyRun,
+)
+from services.studies.stats import increase_summary
 
 
 def fold_targets(perturbation: str, camouflage: dict[str, str] | None) -> dict[str, str]:
@@ -56,70 +61,84 @@ def retrain_study(
     folds: dict[str, str],
     data: Path,
     split: str,
-    removal: dict[str, Any],
-) -> dict[str, Any]:
+    removal: IncreaseSummary,
+    dead: dict[str, list[int]],
+    run: StudyRun,
+    perturbation: Literal["zero", "camouflage"],
+) -> RetrainResult:
     """`models`: the all-label models (`seeds` of them), then each folded label's, as
     `retrain_jobs` lists them. Each label's MSE increase on `split` over the all-label model,
     paired by seed and frame, ranked with intervals; beside it, the label's rank under label
-    removal (`removal`, a removal study of the all-label models)."""
+    removal (`removal`, a removal study of the all-label models) and its retrained models'
+    dead seeds (`dead`)."""
     errors = np.stack([squared_errors(m, data, split) for m in models])  # (models, frames)
     errors = errors.reshape(1 + len(folds), seeds, -1).transpose(1, 0, 2)
-    result = increase_summary(errors, list(folds))
-    removal_rank = {row["label"]: row["rank"] for row in removal["labels"] if row["label"] in folds}
+    summary = increase_summary(errors, list(folds))
+    removal_rank = {row.label: row.rank for row in removal.labels if row.label in folds}
     # label removal ranks all 13; among the folded labels only, so that both ranks run 1..n
-    order = sorted(removal_rank, key=removal_rank.get)
+    order = sorted(removal_rank, key=removal_rank.__getitem__)
     removal_rank = {label: k for k, label in enumerate(order, 1)}
-    for row in result["labels"]:
-        row["folded_into"] = folds[row["label"]]
-        row["removal_rank"] = removal_rank[row["label"]]
-    retrained = [row["rank"] for row in result["labels"]]
-    removed = [row["removal_rank"] for row in result["labels"]]
-    result |= {
-        "removal": {
-            "baseline_mse": removal["baseline_mse"],
-            "labels": [r for r in removal["labels"] if r["label"] in folds],
-        },
-        "rank_agreement": {
-            "kendall_tau": float(kendalltau(retrained, removed).statistic),
-            "disagree": [
-                row["label"]
-                for row in result["labels"]
-                if not row["rank_range"][0] <= row["removal_rank"] <= row["rank_range"][1]
+    rows = [
+        RetrainRow(
+            **dict(row),
+            folded_into=folds[row.label],
+            removal_rank=removal_rank[row.label],
+            dead_seeds=dead[row.label],
+        )
+        for row in summary.labels
+    ]
+    retrained = [row.rank for row in rows]
+    removed = [row.removal_rank for row in rows]
+    rule = (
+        f"important: the 95% interval of the {split}-MSE increase of the model retrained "
+        "without the label lies above zero"
+    )
+    return RetrainResult(
+        **(dict(summary) | {"labels": rows, "rule": rule}),
+        removal=RemovalRanking(
+            baseline_mse=removal.baseline_mse,
+            labels=[r for r in removal.labels if r.label in folds],
+        ),
+        rank_agreement=RankAgreement(
+            kendall_tau=float(kendalltau(retrained, removed).statistic),
+            disagree=[
+                row.label
+                for row in rows
+                if not row.rank_range[0] <= row.removal_rank <= row.rank_range[1]
             ],
-            "rule": "a label disagrees where its label-removal rank lies outside its retrain "
+            rule="a label disagrees where its label-removal rank lies outside its retrain "
             "rank's 95% range",
-        },
-        "rule": f"important: the 95% interval of the {split}-MSE increase of the model "
-        "retrained without the label lies above zero",
-    }
-    return result
+        ),
+        **dict(run),
+        perturbation=perturbation,
+    )
 
 
-def rank_figure(result: dict[str, Any], path: Path) -> None:
+def rank_figure(result: RetrainResult, path: Path) -> None:
     """Retrain rank (with its 95% range) against label removal's rank, one point per label:
     on the diagonal, sensitivity and need agree."""
-    rows = result["labels"]
+    rows = result.labels
     n = len(rows)
-    fig, ax = plt.subplots(figsize=(5.2, 5.2))
+    fig = Figure(figsize=(5.2, 5.2))
+    ax = fig.subplots()
     ax.plot([1, n], [1, n], color="grey", linewidth=0.8, linestyle="--", zorder=0)
     for row in rows:
-        colour = np.array(CARLA_LABELS.by_name(row["label"]).color) / 255
-        lo, hi = row["rank_range"]
-        x, y = row["removal_rank"], row["rank"]
+        colour = np.array(CARLA_LABELS.by_name(row.label).color) / 255
+        lo, hi = row.rank_range
+        x, y = row.removal_rank, row.rank
         # the bootstrap's range need not hold the point rank: drawn as a range, not an error
         ax.vlines(x, lo, hi, color="grey", linewidth=1.0)
         ax.scatter(x, y, s=60, color=colour, edgecolor="black", linewidth=0.6, zorder=3)
-        ax.annotate(row["label"], (x, y), xytext=(5, 3), textcoords="offset points", fontsize=7)
+        ax.annotate(row.label, (x, y), xytext=(5, 3), textcoords="offset points", fontsize=7)
     ax.set_xlim(0.3, n + 1.5)
     ax.set_ylim(n + 0.7, 0.3)  # rank 1 at the top
     ax.set_xlabel("rank under label removal (sensitivity of the all-label model)")
     ax.set_ylabel("rank under remove-and-retrain (need), 95% range")
-    tau = result["rank_agreement"]["kendall_tau"]
+    tau = result.rank_agreement.kendall_tau
     ax.set_title(
-        f"remove and retrain vs label removal, {len(result['per_seed'])} seed(s); "
+        f"remove and retrain vs label removal, {len(result.per_seed)} seed(s); "
         f"Kendall's tau {tau:.2f}",
         fontsize=8,
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -15,25 +15,32 @@ import time
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from pydantic import ValidationError
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.core.datasets import require_split, source_version  # noqa: E402
-from services.core.files import atomic_write  # noqa: E402
-from services.core.labels import IDENTITY, PAPER, RemappingTable  # noqa: E402
-from services.models.cache import ModelCache, TrainJob  # noqa: E402
-from services.models.train import TrainConfig, load_split, squared_errors  # noqa: E402
-from services.studies import label_removal  # noqa: E402
-from services.studies.comparisons import drive_pipeline, pipeline_job  # noqa: E402
-from services.studies.data import Progress, preset_data, within  # noqa: E402
-from services.studies.dead import dead_seeds, seeds_named  # noqa: E402
-from services.studies.label_removal import merge_candidates  # noqa: E402
-from services.studies.presets import PRESETS, training_seeds  # noqa: E402
-from services.studies.requests import SearchRequest  # noqa: E402
-from services.studies.stats import bootstrap, interval, paired_difference  # noqa: E402
+from services.core.datasets import require_split, source_version
+from services.core.files import atomic_write
+from services.core.labels import IDENTITY, PAPER, RemappingTable
+from services.models.cache import ModelCache, TrainJob
+from services.models.train import TrainConfig, load_split, squared_errors
+from services.studies import label_removal
+from services.studies.comparisons import drive_pipeline, pipeline_job
+from services.studies.data import Progress, preset_data, within
+from services.studies.dead import dead_seeds, seeds_named
+from services.studies.label_removal import merge_candidates
+from services.studies.presets import PRESETS, training_seeds
+from services.studies.requests import SearchRequest
+from services.studies.results import (
+    ScoredTable,
+    SearchResult,
+    SearchStep,
+    SeedDrive,
+    StepRecord,
+    TableDrive,
+    TriedMerge,
+)
+from services.studies.stats import bootstrap, interval, paired_difference
 
 DRIVE_METRICS = ("time_in_lane", "lane_departures", "offroad_events")
 
@@ -55,38 +62,51 @@ def errors_of(cache: ModelCache, jobs: list[TrainJob], split: str) -> np.ndarray
     return np.stack([squared_errors(cache.fetch(job), job.data, split) for job in jobs])
 
 
-def mse_with_interval(errors: np.ndarray) -> tuple[float, list[float]]:
+def mse_with_interval(errors: np.ndarray) -> tuple[float, tuple[float, float]]:
     """Mean squared error over seeds and frames, with its bootstrap 95% interval."""
     seeds, frames = errors.shape
     draws = bootstrap(lambda s, f: np.array([errors[s][:, f].mean()]), seeds, frames)[:, 0]
-    return float(errors.mean()), [float(v) for v in interval(draws)]
+    lo, hi = interval(draws)
+    return float(errors.mean()), (float(lo), float(hi))
 
 
 def score(
     cache: ModelCache, jobs: list[TrainJob], all_labels: np.ndarray | None
-) -> tuple[dict[str, Any], np.ndarray]:
+) -> tuple[ScoredTable, np.ndarray]:
     """A table's validation and test MSE (with intervals), its test-MSE difference from the
-    all-label table's (`all_labels`: their test errors) paired by seed and frame, and its own
-    test errors."""
+    all-label table's (`all_labels`: their test errors; None: the all-label table itself, no
+    difference) paired by seed and frame, and its own test errors."""
     val = errors_of(cache, jobs, "val")
     test = errors_of(cache, jobs, "test")
     test_mse, test_ci = mse_with_interval(test)
-    scored = {"val_mse": float(val.mean()), "test_mse": test_mse, "test_mse_ci": test_ci}
+    increase, increase_ci = 0.0, (0.0, 0.0)
     if all_labels is not None:
         found = paired_difference(test, all_labels, by_frame=True)
-        scored |= {"test_increase": found["difference"], "test_increase_ci": found["ci"]}
+        assert found.ci is not None  # paired by frame: always an interval
+        increase, increase_ci = found.difference, found.ci
+    scored = ScoredTable(
+        val_mse=float(val.mean()),
+        test_mse=test_mse,
+        test_mse_ci=test_ci,
+        test_increase=increase,
+        test_increase_ci=increase_ci,
+    )
     return scored, test
 
 
-def step_record(table: RemappingTable, merge: list[str] | None, scored: dict) -> dict[str, Any]:
-    return {
-        "classes": len(table.target_labels),
-        "name": table.name,
-        "mapping": table.as_dict(),  # PUT /remappings/{name} takes {"mapping": this}
-        "targets": table.target_labels.names,
-        "merge": merge,
-        **scored,
-    }
+def step_record(
+    table: RemappingTable, merge: tuple[str, str] | None, scored: ScoredTable, **step: Any
+) -> StepRecord:
+    """A table on the path as scored; `step`: the merges tried and the step's wall times."""
+    return StepRecord(
+        classes=len(table.target_labels),
+        name=table.name,
+        mapping=table.as_dict(),
+        targets=table.target_labels.names,
+        merge=merge,
+        **dict(scored),
+        **step,
+    )
 
 
 def run_search(
@@ -96,7 +116,7 @@ def run_search(
     progress: Progress,
     data_dir: Path,
     cost: str | None = None,
-) -> dict[str, Any]:
+) -> SearchResult:
     """The greedy search of `request` on `data` (default: the preset's simulated data);
     `cost`: what the caller has already said it trains at most (measured here when not
     given)."""
@@ -123,9 +143,8 @@ def run_search(
     else:
         if record.exists():
             progress(0.1, f"{record} is another search's or unreadable: starting over")
-        scored |= {"test_increase": 0.0, "test_increase_ci": [0.0, 0.0]}
         steps = [step_record(IDENTITY, None, scored)]
-    table = RemappingTable.from_mapping(steps[-1]["name"], steps[-1]["mapping"])
+    table = RemappingTable.from_mapping(steps[-1].name, steps[-1].mapping)
     for k in range(len(steps) - 1, steps_total):
         lo, hi = 0.1 + 0.7 * k / steps_total, 0.1 + 0.7 * (k + 1) / steps_total
         classes = len(table.target_labels)
@@ -137,61 +156,73 @@ def run_search(
         candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
         ranked_s = time.monotonic() - started
         tried = candidates[:top_k]
-        tables = [table.merged(*c["merge"]) for c in tried]
+        tables = [table.merged(*c.merge) for c in tried]
         step_jobs = [search_jobs(request, data, t) for t in tables]
         trained += cache.ensure(
             [j for js in step_jobs for j in js],
             within(progress, ranked, hi, f"step {k + 1} of {steps_total}"),
         )
-        for candidate, js in zip(tried, step_jobs, strict=True):
-            candidate["val_mse"] = float(errors_of(cache, js, "val").mean())
-        best = min(range(len(tried)), key=lambda i: tried[i]["val_mse"])
+        trained_merges = [
+            TriedMerge(**dict(c), val_mse=float(errors_of(cache, js, "val").mean()))
+            for c, js in zip(tried, step_jobs, strict=True)
+        ]
+        best = min(range(len(tried)), key=lambda i: trained_merges[i].val_mse)
         table = tables[best]
         scored, _ = score(cache, step_jobs[best], all_labels)
         steps.append(
-            step_record(table, tried[best]["merge"], scored)
-            | {
-                "candidates": tried,
-                "candidates_ranked": len(candidates),
-                "ranking_s": ranked_s,  # wall times of the run that took the step
-                "training_s": time.monotonic() - started - ranked_s,
-            }
+            step_record(
+                table,
+                trained_merges[best].merge,
+                scored,
+                candidates=trained_merges,
+                candidates_ranked=len(candidates),
+                ranking_s=ranked_s,  # wall times of the run that took the step
+                training_s=time.monotonic() - started - ranked_s,
+            )
         )
+        # the record as before typing: a step without merges tried has no such fields
+        recorded = [step.model_dump(mode="json", exclude_defaults=True) for step in steps]
         with atomic_write(record) as partial:
-            partial.write_text(json.dumps({"key": key, "steps": steps}, indent=1))
+            partial.write_text(json.dumps({"key": key, "steps": recorded}, indent=1))
 
     paper_jobs = search_jobs(request, data, PAPER)
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
-    paper, _ = score(cache, paper_jobs, all_labels)
-    paper = step_record(PAPER, None, paper)
+    paper_scored, _ = score(cache, paper_jobs, all_labels)
     seeds = training_seeds(request.seed, request.seeds, request.preset)
-    for step in [*steps, paper]:  # a dead model is counted in the means: the reader is told
-        table = RemappingTable.from_mapping(step["name"], step["mapping"])
+
+    def dead_checked(step: StepRecord) -> SearchStep:
+        """A dead model is counted in the means: the reader is told."""
+        table = RemappingTable.from_mapping(step.name, step.mapping)
         models = [cache.fetch(job) for job in search_jobs(request, data, table)]
-        step["dead_seeds"] = dead_seeds(models, seeds, val)
-    limit = steps[0]["val_mse"] * (1 + request.tolerance)
-    chosen = min((s for s in steps if s["val_mse"] <= limit), key=lambda s: s["classes"])
-    result: dict[str, Any] = {
-        "preset": request.preset,
-        "seeds": seeds,
-        "tolerance": request.tolerance,
-        "top_k": top_k,
-        "steps": steps,
-        "chosen": chosen["classes"],
-        "paper": paper,
-        "rule": f"chosen: the fewest classes whose validation MSE is within "
-        f"{request.tolerance:.0%} of all labels' ({limit:.3e})",
-        "cost": cost,
-    }
+        return SearchStep(**dict(step), dead_seeds=dead_seeds(models, seeds, val))
+
+    path = [dead_checked(step) for step in steps]
+    paper = dead_checked(step_record(PAPER, None, paper_scored))
+    limit = path[0].val_mse * (1 + request.tolerance)
+    chosen = min((s for s in path if s.val_mse <= limit), key=lambda s: s.classes)
+    drives = None
     if request.drive:
-        chosen_table = RemappingTable.from_mapping(chosen["name"], chosen["mapping"])
+        chosen_table = RemappingTable.from_mapping(chosen.name, chosen.mapping)
         # all labels first: the reference the other two drive against
         tables = {t.name: t for t in (IDENTITY, chosen_table, PAPER)}
-        result["closed_loop"], pipelines = closed_loop(
+        drives, pipelines = closed_loop(
             request, data, cache, list(tables.values()), workdir, within(progress, 0.85, 1.0)
         )
         trained += pipelines
-    result["trained"] = trained
+    result = SearchResult(
+        preset=request.preset,
+        seeds=seeds,
+        tolerance=request.tolerance,
+        top_k=top_k,
+        steps=path,
+        chosen=chosen.classes,
+        paper=paper,
+        rule=f"chosen: the fewest classes whose validation MSE is within "
+        f"{request.tolerance:.0%} of all labels' ({limit:.3e})",
+        cost=cost,
+        closed_loop=drives,
+        trained=trained,
+    )
     search_figure(result, workdir / "figure.png")
     progress(1.0, "done")
     return result
@@ -207,7 +238,7 @@ def path_key(cache: ModelCache, all_label_jobs: list[TrainJob], top_k: int) -> d
     }
 
 
-def recorded_steps(record: Path, key: dict[str, Any]) -> list[dict[str, Any]]:
+def recorded_steps(record: Path, key: dict[str, Any]) -> list[StepRecord]:
     """The steps an earlier run of the same search recorded in `record` (none when it is
     missing, unreadable or from another search): an interrupted search goes on from its last
     finished step instead of ranking and scoring again."""
@@ -217,7 +248,10 @@ def recorded_steps(record: Path, key: dict[str, Any]) -> list[dict[str, Any]]:
         return []
     if not isinstance(recorded, dict) or recorded.get("key") != key:
         return []
-    return list(recorded.get("steps") or [])
+    try:
+        return [StepRecord.model_validate(step) for step in recorded.get("steps") or []]
+    except ValidationError:
+        return []
 
 
 def search_top_k(request: SearchRequest) -> int:
@@ -249,7 +283,7 @@ def closed_loop(
     tables: list[RemappingTable],
     workdir: Path,
     progress: Progress,
-) -> tuple[list[dict[str, Any]], int]:
+) -> tuple[list[TableDrive], int]:
     """Each table's pipeline (perception and control trained on it, every seed) driven on
     Town02 in a test weather: time in lane, lane departures and off-road events per km; and
     how many models it trained."""
@@ -266,51 +300,51 @@ def closed_loop(
             drive = drive_pipeline(perception, control, seed, km, workdir / f"{table.name}-{seed}")
             distance = max(drive["distance_km"], 1e-9)
             drives.append(
-                {
-                    "time_in_lane": drive["time_in_lane"],
-                    "departures_per_km": drive["lane_departures"] / distance,
-                    "offroad_per_km": drive["offroad_events"] / distance,
-                    "distance_km": drive["distance_km"],
-                }
+                SeedDrive(
+                    time_in_lane=drive["time_in_lane"],
+                    departures_per_km=drive["lane_departures"] / distance,
+                    offroad_per_km=drive["offroad_events"] / distance,
+                    distance_km=drive["distance_km"],
+                )
             )
         out.append(
-            {
-                "table": table.name,
-                "classes": len(table.target_labels),
-                **{
-                    key: float(np.mean([d[key] for d in drives]))
-                    for key in ("time_in_lane", "departures_per_km", "offroad_per_km")
-                },
-                "distance_km": float(np.sum([d["distance_km"] for d in drives])),
-                "per_seed": drives,
-            }
+            TableDrive(
+                table=table.name,
+                classes=len(table.target_labels),
+                time_in_lane=float(np.mean([d.time_in_lane for d in drives])),
+                departures_per_km=float(np.mean([d.departures_per_km for d in drives])),
+                offroad_per_km=float(np.mean([d.offroad_per_km for d in drives])),
+                distance_km=float(np.sum([d.distance_km for d in drives])),
+                per_seed=drives,
+            )
         )
     return out, trained
 
 
-def search_figure(result: dict[str, Any], path: Path) -> None:
+def search_figure(result: SearchResult, path: Path) -> None:
     """Class count against test MSE (95% intervals) along the greedy path, the paper's
     Table I as a star, the chosen table circled."""
-    steps = result["steps"]
-    classes = np.array([s["classes"] for s in steps])
-    mse = np.array([s["test_mse"] for s in steps])
-    ci = np.array([s["test_mse_ci"] for s in steps]).T
-    fig, ax = plt.subplots(figsize=(7, 3.8))
+    steps = result.steps
+    classes = np.array([s.classes for s in steps])
+    mse = np.array([s.test_mse for s in steps])
+    ci = np.array([s.test_mse_ci for s in steps]).T
+    fig = Figure(figsize=(7, 3.8))
+    ax = fig.subplots()
     ax.errorbar(
         classes, mse, yerr=np.abs(ci - mse), marker="o", capsize=3, label="greedy path (test)"
     )
     ax.plot(
         classes,
-        [s["val_mse"] for s in steps],
+        [s.val_mse for s in steps],
         linestyle=":",
         color="grey",
         label="greedy path (validation, what it chose by)",
     )
-    paper = result["paper"]
+    paper = result.paper
     ax.errorbar(
-        paper["classes"],
-        paper["test_mse"],
-        yerr=np.abs(np.array(paper["test_mse_ci"])[:, None] - paper["test_mse"]),
+        paper.classes,
+        paper.test_mse,
+        yerr=np.abs(np.array(paper.test_mse_ci)[:, None] - paper.test_mse),
         marker="*",
         markersize=14,
         color="tab:red",
@@ -318,22 +352,22 @@ def search_figure(result: dict[str, Any], path: Path) -> None:
         linestyle="none",
         label="paper's Table I (test)",
     )
-    chosen = next(s for s in steps if s["classes"] == result["chosen"])
+    chosen = result.chosen_step()
     ax.scatter(
-        chosen["classes"],
-        chosen["test_mse"],
+        chosen.classes,
+        chosen.test_mse,
         s=260,
         facecolor="none",
         edgecolor="tab:green",
         linewidth=2,
-        label=f"chosen: {chosen['classes']} classes (within {result['tolerance']:.0%})",
+        label=f"chosen: {chosen.classes} classes (within {result.tolerance:.0%})",
         zorder=4,
     )
     for step in [*steps, paper]:
-        if step["dead_seeds"]:
+        if step.dead_seeds:
             ax.annotate(
-                f"dead: {seeds_named(step['dead_seeds'])}",
-                (step["classes"], step["test_mse"]),
+                f"dead: {seeds_named(step.dead_seeds)}",
+                (step.classes, step.test_mse),
                 xytext=(8, -12) if step is paper else (8, 6),
                 textcoords="offset points",
                 fontsize=7,
@@ -344,11 +378,10 @@ def search_figure(result: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("classes")
     ax.set_ylabel("steering MSE")
     ax.set_title(
-        f"smallest label set: greedy merges, {len(result['seeds'])} seed(s), "
-        f"top {result['top_k']} merges trained per step",
+        f"smallest label set: greedy merges, {len(result.seeds)} seed(s), "
+        f"top {result.top_k} merges trained per step",
         fontsize=9,
     )
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -7,16 +7,25 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from itertools import combinations
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 from scipy.stats import kendalltau
+
+from services.studies.results import (
+    IncreaseSummary,
+    PairedDifference,
+    RankedLabel,
+    RemovalRow,
+    SeedIncrease,
+)
 
 RESAMPLES = 1000
 CONFIDENCE = 0.95
 BOOTSTRAP_SEED = 0
 
 Statistic = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (seed rows, frame rows) -> (K,)
+Row = TypeVar("Row", bound=RankedLabel)
 
 
 def bootstrap(
@@ -58,35 +67,39 @@ def mean_kendall_tau(per_seed: np.ndarray) -> float | None:
 
 
 def ranked_rows(
+    row: type[Row],
     names: Sequence[str],
     estimate: np.ndarray,  # (K,)
     draws: np.ndarray,  # (resamples, K)
     value: str,
     important: np.ndarray,  # (K,) bool
-    extra: dict[str, np.ndarray] | None = None,
-) -> list[dict[str, Any]]:
-    """One row per label, best first: the estimate, its interval, its rank and rank range."""
+    extra: dict[str, Sequence[object]] | None = None,
+) -> list[Row]:
+    """One `row` per label, best first: the estimate (field `value`), its interval (field
+    `{value}_ci`), its rank and rank range; `extra`: more fields, one value per label."""
     lo, hi = interval(draws)
     rank_lo, rank_hi = interval(ranks(draws))
     point_ranks = ranks(estimate)
     rows = [
-        {
-            "label": names[k],
-            value: float(estimate[k]),
-            f"{value}_ci": [float(lo[k]), float(hi[k])],
-            "rank": int(point_ranks[k]),
-            "rank_range": [int(np.floor(rank_lo[k])), int(np.ceil(rank_hi[k]))],
-            "important": bool(important[k]),
-            **{key: float(column[k]) for key, column in (extra or {}).items()},
-        }
+        row.model_validate(
+            {
+                "label": names[k],
+                value: float(estimate[k]),
+                f"{value}_ci": (float(lo[k]), float(hi[k])),
+                "rank": int(point_ranks[k]),
+                "rank_range": (int(np.floor(rank_lo[k])), int(np.ceil(rank_hi[k]))),
+                "important": bool(important[k]),
+                **{key: column[k] for key, column in (extra or {}).items()},
+            }
+        )
         for k in range(len(names))
     ]
-    return sorted(rows, key=lambda r: r["rank"])
+    return sorted(rows, key=lambda r: r.rank)
 
 
 def paired_difference(
     treated: np.ndarray, control: np.ndarray, by_frame: bool, resamples: int = RESAMPLES
-) -> dict[str, Any]:
+) -> PairedDifference:
     """Mean of treated minus control, paired, with a 95% interval. `by_frame`: the arrays are
     (seeds, frames) of per-frame values and both seeds and frames are drawn; otherwise they are
     (seeds,) and seeds are drawn (no interval from one seed)."""
@@ -104,12 +117,12 @@ def paired_difference(
     elif seeds > 1:
         draws = bootstrap(lambda s, f: np.array([difference[s].mean()]), seeds, 1, resamples)[:, 0]
     else:
-        return {"difference": estimate, "ci": None}
+        return PairedDifference(difference=estimate, ci=None)
     lo, hi = interval(draws)
-    return {"difference": estimate, "ci": [float(lo), float(hi)]}
+    return PairedDifference(difference=estimate, ci=(float(lo), float(hi)))
 
 
-def increase_summary(errors: np.ndarray, names: list[str]) -> dict[str, Any]:
+def increase_summary(errors: np.ndarray, names: list[str]) -> IncreaseSummary:
     """`errors` (seeds, 1 + labels, frames): squared errors of the baseline (row 0) and with
     each label taken away. Each label's MSE increase over the baseline, paired by seed and
     frame, with bootstrap intervals, ranked; important where the interval lies above zero."""
@@ -121,24 +134,26 @@ def increase_summary(errors: np.ndarray, names: list[str]) -> dict[str, Any]:
     increase_draws = mse_draws[:, 1:] - mse_draws[:, :1]
     per_seed = errors[:, 1:].mean(axis=2) - errors[:, :1].mean(axis=2)
     rows = ranked_rows(
+        RemovalRow,
         names,
         increase,
         increase_draws,
         "increase",
         important=interval(increase_draws)[0] > 0,
-        extra={"mse": mse[1:]},
+        extra={"mse": [float(v) for v in mse[1:]]},
     )
-    return {
-        "baseline_mse": float(mse[0]),
-        "baseline_mse_ci": [float(v) for v in interval(mse_draws[:, 0])],
-        "labels": rows,
-        "kendall_tau": mean_kendall_tau(per_seed),
-        "per_seed": [
-            {
-                "baseline_mse": float(errors[k, 0].mean()),
-                "increase": dict(zip(names, map(float, per_seed[k]), strict=True)),
-            }
+    lo, hi = interval(mse_draws[:, 0])
+    return IncreaseSummary(
+        baseline_mse=float(mse[0]),
+        baseline_mse_ci=(float(lo), float(hi)),
+        labels=rows,
+        kendall_tau=mean_kendall_tau(per_seed),
+        per_seed=[
+            SeedIncrease(
+                baseline_mse=float(errors[k, 0].mean()),
+                increase=dict(zip(names, map(float, per_seed[k]), strict=True)),
+            )
             for k in range(seeds)
         ],
-        "rule": "important: the 95% interval of the MSE increase lies above zero",
-    }
+        rule="important: the 95% interval of the MSE increase lies above zero",
+    )

@@ -5,40 +5,52 @@ held-out frames, the ranking with its bootstrap intervals, and the figures."""
 from __future__ import annotations
 
 import textwrap
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from services.core.datasets import require_split  # noqa: E402
-from services.core.labels import CARLA_LABELS  # noqa: E402
-from services.models.cache import ModelCache, TrainingCost, TrainJob  # noqa: E402
-from services.models.checkpoint import Checkpoint  # noqa: E402
-from services.models.train import Split, TrainConfig, load_split, rgb_tensor  # noqa: E402
-from services.studies.data import preset_data, within  # noqa: E402
-from services.studies.dead import dead_seeds  # noqa: E402
-from services.studies.fig3 import fig3, pick_frames, sanity_check  # noqa: E402
-from services.studies.gradcam import (  # noqa: E402
+from services.core.datasets import require_split
+from services.core.labels import CARLA_LABELS
+from services.models.cache import ModelCache, TrainingCost, TrainJob
+from services.models.checkpoint import Checkpoint
+from services.models.train import Split, TrainConfig, load_split, rgb_tensor
+from services.studies.data import preset_data, within
+from services.studies.dead import dead_seeds
+from services.studies.fig3 import fig3, pick_frames, sanity_check
+from services.studies.gradcam import (
     empty_maps,
     gradcam_targets,
     label_heat_mass,
     signed_parts,
 )
-from services.studies.label_removal import DEFAULT_CAMOUFLAGE, removal_errors  # noqa: E402
-from services.studies.presets import PRESETS, training_seeds  # noqa: E402
-from services.studies.requests import StudyRequest  # noqa: E402
-from services.studies.retrain import (  # noqa: E402
+from services.studies.label_removal import DEFAULT_CAMOUFLAGE, removal_errors
+from services.studies.presets import PRESETS, training_seeds
+from services.studies.requests import StudyRequest
+from services.studies.results import (
+    EmptyMaps,
+    FrameCounts,
+    GradcamResult,
+    GradcamRow,
+    IncreaseSummary,
+    LabelRemovalResult,
+    Panel,
+    RankedLabel,
+    RemovalRow,
+    RetrainResult,
+    StudyCost,
+    StudyModels,
+    StudyResult,
+    StudyRun,
+)
+from services.studies.retrain import (
     fold_targets,
     rank_figure,
     retrain_jobs,
     retrain_study,
 )
-from services.studies.stats import (  # noqa: E402
+from services.studies.stats import (
     bootstrap,
     increase_summary,
     interval,
@@ -79,7 +91,7 @@ def run_study(
     progress: Progress,
     data_dir: Path,
     cost: TrainingCost | None = None,
-) -> dict[str, Any]:
+) -> StudyResult:
     """The study of `request` on `data` (default: the preset's simulated data); models come
     from the cache under `data_dir` and train there when missing. `cost`: what the caller has
     already said it trains (measured here when not given)."""
@@ -98,46 +110,50 @@ def run_study(
     # where a dead model is told
     val = evaluation if request.split == "val" else load_split(data, "val", needs_semantic=True)
     progress(0.85, f"evaluating on {len(evaluation)} {request.split} frames")
+    run = StudyRun(
+        seeds=seeds,
+        dead_seeds=dead_seeds(models[: len(seeds)], seeds, val),
+        cost=StudyCost(models=cost.models, cached=cost.cached, estimated_s=cost.seconds),
+        split=request.split,
+        models=[m.path.stem for m in models],
+        trained=trained,
+        model=StudyModels(
+            kind=jobs[0].kind,
+            val_loss=[m.metrics["val_loss"] for m in models],
+            frames=FrameCounts(
+                train=models[0].provenance["split_frames"]["train"], eval=len(evaluation)
+            ),
+        ),
+    )
+    result: StudyResult
     if request.kind == "gradcam":
-        result = gradcam_study(models, evaluation, workdir)
+        result = gradcam_study(models, evaluation, workdir, run)
     else:
         removal = removal_study(models[: len(seeds)], evaluation, camouflage_of(request))
         if request.kind == "retrain":
             folds = fold_targets(request.perturbation, request.camouflage)
-            result = retrain_study(models, len(seeds), folds, data, request.split, removal)
             n = len(seeds)  # models: all labels', then each folded label's, as retrain_jobs
-            by_label = {label: models[n * (k + 1) : n * (k + 2)] for k, label in enumerate(folds)}
-            for row in result["labels"]:
-                row["dead_seeds"] = dead_seeds(by_label[row["label"]], seeds, val)
+            dead = {
+                label: dead_seeds(models[n * (k + 1) : n * (k + 2)], seeds, val)
+                for k, label in enumerate(folds)
+            }
+            result = retrain_study(
+                models, n, folds, data, request.split, removal, dead, run, request.perturbation
+            )
             rank_figure(result, workdir / "figure.png")
             retrain_bars(result, workdir / "bars.png")
         else:
-            result = removal
-            removal_figure(result | {"perturbation": request.perturbation}, workdir / "figure.png")
-        result["perturbation"] = request.perturbation
-    result |= {
-        "seeds": seeds,
-        "dead_seeds": dead_seeds(models[: len(seeds)], seeds, val),
-        "cost": {"models": cost.models, "cached": cost.cached, "estimated_s": cost.seconds},
-        "split": request.split,
-        "models": [m.path.stem for m in models],
-        "trained": trained,
-        "model": {
-            "kind": jobs[0].kind,
-            "val_loss": [m.metrics["val_loss"] for m in models],
-            "frames": {
-                "train": models[0].provenance["split_frames"]["train"],
-                "eval": len(evaluation),
-            },
-        },
-    }
+            result = LabelRemovalResult(
+                **dict(removal), **dict(run), perturbation=request.perturbation
+            )
+            removal_figure(result, workdir / "figure.png")
     progress(1.0, "done")
     return result
 
 
 def removal_study(
     models: list[Checkpoint], evaluation: Split, camouflage: dict[str, str] | None
-) -> dict[str, Any]:
+) -> IncreaseSummary:
     """Each label's MSE increase when removed (or camouflaged), over seeds and frames, with
     bootstrap intervals; important where the interval lies above zero."""
     errors = np.stack(
@@ -150,24 +166,30 @@ def removal_study(
 
 
 def ranking_bars(
-    rows: list[dict[str, Any]], value: str, ylabel: str, title: str, path: Path
+    rows: Sequence[RankedLabel],
+    values: list[float],
+    intervals: list[tuple[float, float]],
+    ylabel: str,
+    title: str,
+    path: Path,
 ) -> None:
-    """Bars per label in rank order, with their 95% intervals as error bars; important labels
-    drawn solid, the others hatched."""
-    fig, ax = plt.subplots(figsize=(8, 3.6))
-    values = np.array([r[value] for r in rows])
-    ci = np.array([r[f"{value}_ci"] for r in rows]).T
+    """Bars per label in rank order (`values` and their 95% `intervals`, row by row, drawn as
+    error bars); important labels drawn solid, the others hatched."""
+    fig = Figure(figsize=(8, 3.6))
+    ax = fig.subplots()
+    heights = np.array(values)
+    ci = np.array(intervals).T
     bars = ax.bar(
-        [r["label"] for r in rows],
-        values,
-        yerr=np.abs(ci - values),
+        [r.label for r in rows],
+        heights,
+        yerr=np.abs(ci - heights),
         capsize=3,
-        color=[np.array(CARLA_LABELS.by_name(r["label"]).color) / 255 for r in rows],
+        color=[np.array(CARLA_LABELS.by_name(r.label).color) / 255 for r in rows],
         edgecolor="black",
         linewidth=0.5,
     )
     for bar, row in zip(bars, rows, strict=True):
-        if not row["important"]:
+        if not row.important:
             bar.set_hatch("//")
             bar.set_alpha(0.6)
     ax.axhline(0, color="black", linewidth=0.5)
@@ -176,36 +198,41 @@ def ranking_bars(
     ax.tick_params(axis="x", rotation=45, labelsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
-def removal_figure(result: dict, path: Path) -> None:
-    """Fig. 4: the MSE increase per removed label in rank order, with 95% intervals."""
-    verb = "folded into another label" if result["perturbation"] == "camouflage" else "removed"
+def increase_bars(rows: Sequence[RemovalRow], ylabel: str, title: str, path: Path) -> None:
     ranking_bars(
-        result["labels"],
-        "increase",
+        rows, [r.increase for r in rows], [r.increase_ci for r in rows], ylabel, title, path
+    )
+
+
+def removal_figure(result: LabelRemovalResult, path: Path) -> None:
+    """Fig. 4: the MSE increase per removed label in rank order, with 95% intervals."""
+    verb = "folded into another label" if result.perturbation == "camouflage" else "removed"
+    increase_bars(
+        result.labels,
         "MSE increase",
-        f"steering MSE increase when a label is {verb} (baseline {result['baseline_mse']:.2e}, "
-        f"{len(result['per_seed'])} seed(s), 95% intervals; hatched: not important)",
+        f"steering MSE increase when a label is {verb} (baseline {result.baseline_mse:.2e}, "
+        f"{len(result.per_seed)} seed(s), 95% intervals; hatched: not important)",
         path,
     )
 
 
-def retrain_bars(result: dict, path: Path) -> None:
+def retrain_bars(result: RetrainResult, path: Path) -> None:
     """The MSE increase of each label's retrained model, in rank order."""
-    ranking_bars(
-        result["labels"],
-        "increase",
+    increase_bars(
+        result.labels,
         "MSE increase, retrained",
         f"remove and retrain: steering MSE increase of the model trained without each label "
-        f"(baseline {result['baseline_mse']:.2e}, {len(result['per_seed'])} seed(s), 95% "
+        f"(baseline {result.baseline_mse:.2e}, {len(result.per_seed)} seed(s), 95% "
         "intervals; hatched: not important)",
         path,
     )
 
 
-def gradcam_study(models: list[Checkpoint], evaluation: Split, workdir: Path) -> dict[str, Any]:
+def gradcam_study(
+    models: list[Checkpoint], evaluation: Split, workdir: Path, run: StudyRun
+) -> GradcamResult:
     """Grad-CAM at layer 7 for the |steer| target: each label's share of the heat over seeds
     and frames with bootstrap intervals, ranked by share; important where the label's share of
     heat exceeds its share of pixels (interval above zero). Fig. 3 from the first seed's model:
@@ -242,25 +269,24 @@ def gradcam_study(models: list[Checkpoint], evaluation: Split, workdir: Path) ->
     names = [n for n, keep in zip(CARLA_LABELS.names, present, strict=True) if keep]
     excess_ci = interval(draws[:, k:][:, present])
     rows = ranked_rows(
+        GradcamRow,
         names,
         everything[:k][present],
         draws[:, :k][:, present],
         "share",
         important=excess_ci[0] > 0,
         extra={
-            "pixel_share": (pixels.sum(axis=0) / pixels.sum())[present],
-            "excess": everything[k:][present],
+            "pixel_share": [float(v) for v in (pixels.sum(axis=0) / pixels.sum())[present]],
+            "excess": [float(v) for v in everything[k:][present]],
+            "excess_ci": [(lo, hi) for lo, hi in excess_ci.T.tolist()],
         },
     )
-    excess_by_label = dict(zip(names, excess_ci.T.tolist(), strict=True))
-    for row in rows:
-        row["excess_ci"] = excess_by_label[row["label"]]
     per_seed = mass.sum(axis=1)[:, present]
     first, layer = models[0].model, models[0].model.layer(7)
     picks = pick_frames(evaluation.steer, evaluation.semantic)
     chosen = [i for i, _ in picks]
     parts = {side: h.numpy() for side, h in signed_parts(first, layer, rgb[chosen]).items()}
-    empty["frames"] = seeds * frames
+    counted = EmptyMaps(**empty, frames=seeds * frames)
     fig3(
         evaluation.rgb[chosen],
         evaluation.semantic[chosen],
@@ -268,23 +294,23 @@ def gradcam_study(models: list[Checkpoint], evaluation: Split, workdir: Path) ->
         parts,
         [(j, why) for j, (_, why) in enumerate(picks)],
         workdir / "figure.png",
-        empty,
+        counted,
     )
-    result = {
-        "target": "|steer|",
-        "labels": rows,
-        "kendall_tau": mean_kendall_tau(per_seed),
-        "empty_maps": empty,
-        "sanity_check": sanity_check(first, layer, rgb[:SANITY_FRAMES]),
-        "panels": [
-            {"frame": int(i), "why": why, "steer": float(evaluation.steer[i])} for i, why in picks
-        ],
-        "rule": "ranked by share of heat; important: the 95% interval of (share of heat - share "
+    result = GradcamResult(
+        target="|steer|",
+        labels=rows,
+        kendall_tau=mean_kendall_tau(per_seed),
+        empty_maps=counted,
+        sanity_check=sanity_check(first, layer, rgb[:SANITY_FRAMES]),
+        panels=[Panel(frame=int(i), why=why, steer=float(evaluation.steer[i])) for i, why in picks],
+        rule="ranked by share of heat; important: the 95% interval of (share of heat - share "
         "of pixels) lies above zero",
-    }
+        **dict(run),
+    )
     ranking_bars(
         rows,
-        "share",
+        [r.share for r in rows],
+        [r.share_ci for r in rows],
         "share of |steer| heat",
         f"Grad-CAM (layer 7): share of heat per label, {seeds} seed(s), 95% intervals; "
         "hatched: no more heat than pixels",

@@ -9,6 +9,7 @@ from services.core.labels import CARLA_LABELS
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.studies.fig3 import fig3, pick_frames, sanity_check, vehicles_ahead
 from services.studies.gradcam import empty_maps, signed_parts
+from services.studies.results import EmptyMaps
 
 ROADS = CARLA_LABELS.by_name("Roads").id
 VEHICLES = CARLA_LABELS.by_name("Vehicles").id
@@ -62,25 +63,25 @@ def test_sanity_check_reports_a_correlation_and_a_verdict(monkeypatch):
     model, x = model_and_frames(seed=2)  # a seed whose |steer| maps all have heat
     before = {k: v.clone() for k, v in model.state_dict().items()}
     result = sanity_check(model, model.layer(7), x, seed=0)
-    assert isinstance(result["spearman"], float) and -1.0 <= result["spearman"] <= 1.0
-    assert isinstance(result["passes"], bool)
-    assert result["frames"] == 4 and result["empty_trained"] == 0
-    assert result["passes"] == (result["spearman"] < 0.5)
-    assert -1.0 <= result["spearman_before_relu"] <= 1.0
-    assert "Spearman" in result["rule"] and "randomised" in result["rule"]
+    assert isinstance(result.spearman, float) and -1.0 <= result.spearman <= 1.0
+    assert isinstance(result.passes, bool)
+    assert result.frames == 4 and result.empty_trained == 0
+    assert result.passes == (result.spearman < 0.5)
+    assert -1.0 <= result.spearman_before_relu <= 1.0
+    assert "Spearman" in result.rule and "randomised" in result.rule
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
     # a "randomised" copy that kept the trained weights correlates perfectly: the check fails
     monkeypatch.setattr(fig3_module, "randomised_copy", lambda net, seed: copy.deepcopy(net))
     unrandomised = sanity_check(model, model.layer(7), x, seed=0)
-    assert unrandomised["spearman"] == pytest.approx(1.0) and unrandomised["frames"] == 4
-    assert unrandomised["passes"] is False
+    assert unrandomised.spearman == pytest.approx(1.0) and unrandomised.frames == 4
+    assert unrandomised.passes is False
 
 
 def test_sanity_check_fails_when_the_trained_maps_are_empty():
     model, x = model_and_frames(seed=0)  # its |steer| maps are all empty after the ReLU
     result = sanity_check(model, model.layer(7), x, seed=0)
-    assert result["empty_trained"] == 4 and result["frames"] == 0
-    assert result["passes"] is False  # a correlation of 0 with nothing compared proves nothing
+    assert result.empty_trained == 4 and result.frames == 0
+    assert result.passes is False  # a correlation of 0 with nothing compared proves nothing
 
 
 def test_fig3_writes_a_png(tmp_path):
@@ -101,7 +102,9 @@ def test_fig3_writes_a_png(tmp_path):
         parts,
         picks,
         path,
-        empty={"frames": len(steer)} | {k: empty_maps(v) for k, v in parts.items()},
+        empty=EmptyMaps(
+            magnitude=0, frames=len(steer), **{k: empty_maps(v) for k, v in parts.items()}
+        ),
     )
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
     with pytest.raises(ValueError):

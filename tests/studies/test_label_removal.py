@@ -150,5 +150,5 @@ def test_ranking_the_merges_says_which_class_it_folds_into():
     )
     assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
     assert len(candidates) == len(classes) * (len(classes) - 1)
-    increases = [c["predicted_increase"] for c in candidates]
+    increases = [c.predicted_increase for c in candidates]
     assert increases == sorted(increases)

@@ -8,6 +8,7 @@ import pytest
 from services.core.labels import CARLA_LABELS
 from services.studies import presets
 from services.studies.requests import StudyRequest
+from services.studies.results import RankAgreement, RetrainResult, RetrainRow, SeedIncrease
 from services.studies.retrain import fold_targets, rank_figure
 from services.studies.studies import run_study, study_jobs
 from tests.helpers.planted import STEERING_LABELS
@@ -32,12 +33,17 @@ def test_fold_targets_leave_none_out_when_zeroing_and_follow_camouflage():
 
 def test_the_rank_figure_draws_a_rank_its_bootstrap_range_leaves_out(tmp_path):
     # a steady label can rank first while the draws mostly rank noisier ones above it
+    # only the fields the figure draws: model_construct leaves the others out
     rows = [
-        {"label": "Roads", "rank": 1, "rank_range": [2, 3], "removal_rank": 2},
-        {"label": "Poles", "rank": 2, "rank_range": [1, 3], "removal_rank": 1},
-        {"label": "Walls", "rank": 3, "rank_range": [1, 3], "removal_rank": 3},
+        RetrainRow.model_construct(label="Roads", rank=1, rank_range=(2, 3), removal_rank=2),
+        RetrainRow.model_construct(label="Poles", rank=2, rank_range=(1, 3), removal_rank=1),
+        RetrainRow.model_construct(label="Walls", rank=3, rank_range=(1, 3), removal_rank=3),
     ]
-    result = {"labels": rows, "per_seed": [{}], "rank_agreement": {"kendall_tau": -0.33}}
+    result = RetrainResult.model_construct(
+        labels=rows,
+        per_seed=[SeedIncrease.model_construct()],
+        rank_agreement=RankAgreement.model_construct(kendall_tau=-0.33),
+    )
     rank_figure(result, tmp_path / "figure.png")
     assert (tmp_path / "figure.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -61,20 +67,21 @@ def test_retrain_ranks_the_two_steering_labels_first(planted, planted_preset, tm
         lambda p, message: messages.append((p, message)),
         data_dir,
     )
-    ranked = [row["label"] for row in result["labels"]]
+    assert isinstance(result, RetrainResult)
+    ranked = [row.label for row in result.labels]
     assert set(ranked[:2]) == set(STEERING_LABELS), ranked
-    assert all(row["important"] for row in result["labels"][:2]), result["labels"][:2]
+    assert all(row.important for row in result.labels[:2]), result.labels[:2]
     assert len(ranked) == len(CARLA_LABELS) - 1 and "None" not in ranked
-    for row in result["labels"]:
-        assert row["increase_ci"][0] <= row["increase"] <= row["increase_ci"][1]
-        assert row["folded_into"] == "None" and 1 <= row["removal_rank"] <= len(ranked)
-        assert set(row["dead_seeds"]) <= set(result["seeds"])
-    assert result["dead_seeds"] == []  # the all-label models learnt to steer by the bands
-    assert sorted(r["removal_rank"] for r in result["labels"]) == list(range(1, len(ranked) + 1))
-    assert -1 <= result["rank_agreement"]["kendall_tau"] <= 1
+    for row in result.labels:
+        assert row.increase_ci[0] <= row.increase <= row.increase_ci[1]
+        assert row.folded_into == "None" and 1 <= row.removal_rank <= len(ranked)
+        assert set(row.dead_seeds) <= set(result.seeds)
+    assert result.dead_seeds == []  # the all-label models learnt to steer by the bands
+    assert sorted(r.removal_rank for r in result.labels) == list(range(1, len(ranked) + 1))
+    assert -1 <= result.rank_agreement.kendall_tau <= 1
     # the cost is said before the first model trains, as the 0.1 mark's message
     cost = next(m for p, m in messages if "models to train" in m)
     assert messages.index(next(x for x in messages if x[1] == cost)) < len(messages) - 1
-    assert result["cost"]["models"] + result["cost"]["cached"] == len(ranked) + 1
+    assert result.cost.models + result.cost.cached == len(ranked) + 1
     for figure in ("figure.png", "bars.png"):
         assert (tmp_path / "retrain" / figure).read_bytes()[:4] == b"\x89PNG"

@@ -13,6 +13,13 @@ from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import Split
 from services.simulator.collect import corl2017_specs, write_dataset
 from services.studies.requests import StudyRequest
+from services.studies.results import (
+    ClosedLoopMeans,
+    ComparisonResult,
+    ComparisonRow,
+    ImportanceWeighting,
+    RemovalRow,
+)
 from services.studies.stats import (
     bootstrap,
     interval,
@@ -58,26 +65,37 @@ def test_ranks_and_kendall_tau():
 def test_rows_rank_best_first_and_important_means_the_interval_is_above_zero():
     estimate = np.array([0.0, 2.0, 1.0])
     draws = estimate + np.random.default_rng(0).normal(0, 0.1, size=(1000, 3))
-    rows = ranked_rows(["a", "b", "c"], estimate, draws, "increase", interval(draws)[0] > 0)
-    assert [r["label"] for r in rows] == ["b", "c", "a"]
-    assert [r["rank"] for r in rows] == [1, 2, 3]
-    assert [r["important"] for r in rows] == [True, True, False]
+    rows = ranked_rows(
+        RemovalRow,
+        ["a", "b", "c"],
+        estimate,
+        draws,
+        "increase",
+        interval(draws)[0] > 0,
+        extra={"mse": [1.0, 3.0, 2.0]},
+    )
+    assert [r.label for r in rows] == ["b", "c", "a"]
+    assert [r.rank for r in rows] == [1, 2, 3]
+    assert [r.important for r in rows] == [True, True, False]
+    assert [r.mse for r in rows] == [3.0, 2.0, 1.0]  # each label keeps its own extra value
     for row in rows:
-        lo, hi = row["increase_ci"]
-        assert lo <= row["increase"] <= hi
-        assert row["rank_range"][0] <= row["rank"] <= row["rank_range"][1]
+        lo, hi = row.increase_ci
+        assert lo <= row.increase <= hi
+        assert row.rank_range[0] <= row.rank <= row.rank_range[1]
 
 
 def test_paired_differences():
     control = np.random.default_rng(2).normal(1.0, 0.3, size=(3, 200))
     found = paired_difference(control + 0.5, control, by_frame=True)
-    assert found["difference"] == pytest.approx(0.5)
-    assert found["ci"][0] == pytest.approx(0.5) and found["ci"][1] == pytest.approx(0.5)
+    assert found.difference == pytest.approx(0.5)
+    assert found.ci is not None
+    assert found.ci[0] == pytest.approx(0.5) and found.ci[1] == pytest.approx(0.5)
     noisy = paired_difference(control[:, ::-1], control, by_frame=True)
-    assert noisy["ci"][0] < noisy["difference"] < noisy["ci"][1]
-    assert paired_difference(np.array([2.0]), np.array([1.0]), by_frame=False)["ci"] is None
+    assert noisy.ci is not None and noisy.ci[0] < noisy.difference < noisy.ci[1]
+    assert paired_difference(np.array([2.0]), np.array([1.0]), by_frame=False).ci is None
     by_seed = paired_difference(np.array([2.0, 2.5, 3.0]), np.array([1.0, 1.0, 1.0]), False)
-    assert by_seed["difference"] == pytest.approx(1.5) and by_seed["ci"][0] >= 1.0
+    assert by_seed.difference == pytest.approx(1.5)
+    assert by_seed.ci is not None and by_seed.ci[0] >= 1.0
 
 
 def seeded_models(count: int) -> list[Checkpoint]:
@@ -100,10 +118,11 @@ def test_the_same_models_give_the_same_rankings():
     models = seeded_models(2)
     first = removal_study(models, frames, None)
     assert removal_study(seeded_models(2), frames, None) == first
-    rows = first["labels"]
-    assert sorted(r["rank"] for r in rows) == list(range(1, len(CARLA_LABELS) + 1))
-    assert all(r["increase_ci"][0] <= r["increase"] <= r["increase_ci"][1] for r in rows)
-    assert len(first["per_seed"]) == 2 and -1 <= first["kendall_tau"] <= 1
+    rows = first.labels
+    assert sorted(r.rank for r in rows) == list(range(1, len(CARLA_LABELS) + 1))
+    assert all(r.increase_ci[0] <= r.increase <= r.increase_ci[1] for r in rows)
+    assert first.kendall_tau is not None
+    assert len(first.per_seed) == 2 and -1 <= first.kendall_tau <= 1
 
 
 @pytest.fixture(scope="module")
@@ -118,27 +137,25 @@ def corl_data(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_a_changed_seed_list_reuses_the_seeds_already_trained(corl_data, tmp_path):
-    def study(seeds: int, kind: str = "gradcam", **extra) -> dict:
+    def study(seeds: int, kind: str = "gradcam", **extra):
         request = StudyRequest(kind=kind, preset="smoke", seeds=seeds, **extra)
         return run_study(request, corl_data, tmp_path / "work", lambda p, m: None, tmp_path)
 
     one = study(1)
-    assert one["trained"] == 1 and one["seeds"] == [0] and one["split"] == "test"
+    assert one.trained == 1 and one.seeds == [0] and one.split == "test"
     two = study(2)
-    assert two["trained"] == 1 and two["models"][0] == one["models"][0]
+    assert two.trained == 1 and two.models[0] == one.models[0]
     again = study(2)
-    assert (
-        again["trained"] == 0 and again["labels"] == two["labels"]
-    )  # a second study trains nothing
-    assert two["empty_maps"]["frames"] == 2 * two["model"]["frames"]["eval"]
+    assert again.trained == 0 and again.labels == two.labels  # a second study trains nothing
+    assert two.empty_maps.frames == 2 * two.model.frames.eval
     assert (tmp_path / "work" / "bars.png").read_bytes()[:4] == b"\x89PNG"
     # label removal and camouflage share their models
     removal = study(1, "label_removal")
     camouflage = study(1, "label_removal", perturbation="camouflage")
-    assert removal["trained"] == 1 and camouflage["trained"] == 0
-    assert camouflage["models"] == removal["models"]
+    assert removal.trained == 1 and camouflage.trained == 0
+    assert camouflage.models == removal.models
     validation = study(1, "label_removal", split="val")
-    assert validation["split"] == "val" and validation["trained"] == 0
+    assert validation.split == "val" and validation.trained == 0
 
 
 def test_the_split_to_measure_on_must_exist(tmp_path):
@@ -161,14 +178,13 @@ def test_importance_weights_follow_the_measured_importance_and_average_one():
 
     increase = dict.fromkeys(CARLA_LABELS.names, 0.0) | {"RoadLines": 3.0, "Poles": 1.0}
     increase["Vegetation"] = -5.0  # below zero: no importance, not negative importance
-    removal = {"labels": [{"label": k, "increase": v} for k, v in increase.items()]}
-    weights = dict(zip(PAPER.target_labels.names, importance_weights(removal, PAPER), strict=True))
+    weights = dict(zip(PAPER.target_labels.names, importance_weights(increase, PAPER), strict=True))
     assert sum(weights.values()) / len(weights) == pytest.approx(1.0, abs=1e-3)  # 3 figures
     assert weights["RoadLines"] > weights["Fences"] > weights["Roads"] == weights["Other"] == 0.5
     # the last bits of a measured MSE leave the weights, and so the models' cache keys, alone
-    nudged = {"labels": [{"label": k, "increase": v * (1 + 1e-12)} for k, v in increase.items()]}
-    assert importance_weights(nudged, PAPER) == importance_weights(removal, PAPER)
-    nothing = {"labels": [{"label": k, "increase": 0.0} for k in CARLA_LABELS.names]}
+    nudged = {k: v * (1 + 1e-12) for k, v in increase.items()}
+    assert importance_weights(nudged, PAPER) == importance_weights(increase, PAPER)
+    nothing = dict.fromkeys(CARLA_LABELS.names, 0.0)
     assert set(importance_weights(nothing, PAPER)) == {1.0}
 
 
@@ -178,13 +194,14 @@ def test_the_table_two_figure_shows_each_class_s_iou_beside_its_weight(tmp_path)
     from services.studies.comparisons import class_iou_bars, table_figure
 
     weights = {"None": 0.8, "RoadLines": 0.5, "Roads": 1.7}
+    # only the fields the figure draws: model_construct leaves the others out
     rows = [
-        {
-            "model": model,
-            "iou": iou,
+        ComparisonRow.model_construct(
+            model=model,
+            iou=iou,
             **dict.fromkeys(("train_mse", "val_mse", "test_mse", "miou"), 0.5),
-            "closed_loop": {"time_in_lane": 0.9, "rms_lateral_m": 1.0},
-        }
+            closed_loop=ClosedLoopMeans.model_construct(time_in_lane=0.9, rms_lateral_m=1.0),
+        )
         for model, iou in (
             ("all_labels", {}),
             ("remapped", {"None": 0.8, "RoadLines": 0.8, "Roads": 0.9}),
@@ -197,6 +214,12 @@ def test_the_table_two_figure_shows_each_class_s_iou_beside_its_weight(tmp_path)
     assert heights[:3] == [0.8, 0.8, 0.9] and heights[3] == 0.7 and heights[5] == 0.95
     assert [t.get_text() for t in ax.get_xticklabels()][1] == "RoadLines\nweighted x0.50"
     plt.close(fig)
-    result = {"rows": rows, "remapping": "paper", "seeds": [0], "preset": "smoke"}
-    table_figure(result | {"importance_weighting": {"weights": weights}}, tmp_path / "w.png")
+    result = ComparisonResult.model_construct(
+        rows=rows,
+        remapping="paper",
+        seeds=[0],
+        preset="smoke",
+        importance_weighting=ImportanceWeighting.model_construct(weights=weights),
+    )
+    table_figure(result, tmp_path / "w.png")
     assert (tmp_path / "w.png").read_bytes()[:4] == b"\x89PNG"

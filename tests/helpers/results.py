@@ -1,0 +1,98 @@
+"""Small results of each kind, valid by the result models, for tests that store a finished job
+without running its study."""
+
+from __future__ import annotations
+
+from services.core.labels import IDENTITY
+from services.studies.results import (
+    EmptyMaps,
+    FrameCounts,
+    GradcamResult,
+    RankAgreement,
+    RemovalRanking,
+    RetrainResult,
+    SanityCheck,
+    SearchResult,
+    SearchStep,
+    StudyCost,
+    StudyModels,
+    StudyRun,
+)
+
+
+def study_run() -> StudyRun:
+    return StudyRun(
+        seeds=[0],
+        dead_seeds=[],
+        cost=StudyCost(models=0, cached=1, estimated_s=0.0),
+        split="test",
+        models=["0123456789abcdef0123"],
+        trained=0,
+        model=StudyModels(
+            kind="steering-semantic", val_loss=[0.01], frames=FrameCounts(train=200, eval=50)
+        ),
+    )
+
+
+def gradcam_result() -> GradcamResult:
+    return GradcamResult(
+        target="|steer|",
+        labels=[],
+        kendall_tau=None,
+        empty_maps=EmptyMaps(magnitude=0, right=0, left=0, frames=50),
+        sanity_check=SanityCheck(
+            spearman=0.1,
+            passes=True,
+            rule="a rule",
+            frames=50,
+            empty_trained=0,
+            empty_randomised=0,
+            spearman_before_relu=0.1,
+        ),
+        panels=[],
+        rule="a rule",
+        **dict(study_run()),
+    )
+
+
+def retrain_result(baseline_mse: float = 0.01) -> RetrainResult:
+    return RetrainResult(
+        baseline_mse=baseline_mse,
+        baseline_mse_ci=(baseline_mse, baseline_mse),
+        labels=[],
+        kendall_tau=None,
+        per_seed=[],
+        rule="a rule",
+        removal=RemovalRanking(baseline_mse=baseline_mse, labels=[]),
+        rank_agreement=RankAgreement(kendall_tau=0.0, disagree=[], rule="a rule"),
+        perturbation="zero",
+        **dict(study_run()),
+    )
+
+
+def search_result() -> SearchResult:
+    all_labels = SearchStep(
+        classes=len(IDENTITY.target_labels),
+        name=IDENTITY.name,
+        mapping=IDENTITY.as_dict(),
+        targets=IDENTITY.target_labels.names,
+        merge=None,
+        val_mse=0.01,
+        test_mse=0.02,
+        test_mse_ci=(0.01, 0.03),
+        test_increase=0.0,
+        test_increase_ci=(0.0, 0.0),
+        dead_seeds=[],
+    )
+    return SearchResult(
+        preset="smoke",
+        seeds=[0],
+        tolerance=0.05,
+        top_k=1,
+        steps=[all_labels],
+        chosen=all_labels.classes,
+        paper=all_labels,
+        rule="a rule",
+        cost="a cost",
+        trained=0,
+    )
