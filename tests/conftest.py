@@ -1,7 +1,9 @@
-"""Shared fixtures: a real Zenoh router on a free loopback port, and settings that use it."""
+"""Shared fixtures: a real Zenoh router on a free loopback port, shared by the session with a
+namespace per test, and settings that use it."""
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,8 +34,9 @@ def slr_in_process(*args: str):
 
 
 def bus_env(endpoint: str, **extra: str) -> dict[str, str]:
-    """Environment for a child process that joins the test's router."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_")}
+    """Environment for a child process that joins the test's router (under the test's
+    namespace, when it has one)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLR_") or k in TEST_ENV}
     env.update(SLR_ZENOH_CONNECT=endpoint, SLR_ZENOH_LISTEN=endpoint, PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = str(REPO)
     env.update(extra)
@@ -49,18 +52,57 @@ def own_data_dir(tmp_path_factory, monkeypatch) -> Path:
     return path
 
 
+TEST_ENV = ("SLR_NAMESPACE",)  # what a test's children inherit of its SLR_* settings
+NAMESPACES = itertools.count()
+
+
+@pytest.fixture(scope="session")
+def session_router() -> Iterator[str]:
+    """A real router (`python -m services.router`) on a free loopback port, for the session."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {k: v for k, v in bus_env(endpoint).items() if k not in TEST_ENV}
+    with router_process(endpoint, env):
+        yield endpoint
+
+
 @pytest.fixture
-def router_endpoint() -> Iterator[str]:
-    """A real router (`python -m services.router`) on a free loopback port."""
+def bus_namespace(monkeypatch) -> str:
+    """A key namespace of the test's own (SLR_NAMESPACE, which `bus_env` passes on to the
+    test's children): no key of an earlier test's, nor a token, reaches it on a shared router."""
+    namespace = f"test{next(NAMESPACES)}"
+    monkeypatch.setenv("SLR_NAMESPACE", namespace)
+    return namespace
+
+
+@pytest.fixture
+def router_endpoint(bus_namespace: str, request) -> Iterator[str]:
+    """The session's router, the test's keys under its own namespace; a test marked `own_router`
+    (one of the router itself: its token, its health) gets a router of its own in that
+    namespace."""
+    if request.node.get_closest_marker("own_router") is None:
+        yield request.getfixturevalue("session_router")
+        return
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with router_process(endpoint, bus_env(endpoint)):
         yield endpoint
 
 
 @pytest.fixture
-def bus_settings(router_endpoint: str) -> Settings:
+def own_router_endpoint() -> Iterator[str]:
+    """A router of the test's own, keys under the default namespace: for a test of keys as the
+    docs write them."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with router_process(endpoint, bus_env(endpoint)):
+        yield endpoint
+
+
+@pytest.fixture
+def bus_settings(router_endpoint: str, bus_namespace: str) -> Settings:
     return Settings(
-        zenoh_connect=[router_endpoint], zenoh_listen=[router_endpoint], instance="pytest"
+        zenoh_connect=[router_endpoint],
+        zenoh_listen=[router_endpoint],
+        instance="pytest",
+        namespace=bus_namespace,
     )
 
 

@@ -74,13 +74,13 @@ def test_record_a_dataset_over_the_bus_then_study_it(router_endpoint, bus_settin
                 study = wait(client, f"/studies/{study['id']}")
                 assert study["status"] == "done", study["message"]
                 assert study["result"]["model"]["frames"]["eval"] == 8
-                seen = []  # progress also went out on slr/analysis/jobs/{id}
+                seen = []  # progress also went out on <namespace>/analysis/jobs/{id}
                 while (received := events.recv(timeout=5)) is not None:
                     if received.message.job == study["id"]:
                         seen.append(received.message)
                         if received.message.status == "done":
                             break
-                assert received.key == f"slr/analysis/jobs/{study['id']}"
+                assert received.key == f"{bus_settings.namespace}/analysis/jobs/{study['id']}"
                 assert seen[-1].status == "done" and seen[-1].result["labels"]
                 progress = [e.progress for e in seen]
                 assert len(progress) > 3 and progress == sorted(progress)

@@ -65,7 +65,8 @@ def test_two_processes_exchange_frames_through_the_router(router_endpoint, bus_s
                 received = subscription.recv(timeout=20)
                 assert received is not None, f"only {len(seen)} of {count} frames arrived"
                 frame = received.message
-                assert isinstance(frame, Frame) and received.key == "slr/sim/sim0/frame"
+                assert isinstance(frame, Frame)
+                assert received.key == f"{bus_settings.namespace}/sim/sim0/frame"
                 assert received.encoding == "application/safetensors;slr.Frame/1"
                 rgb, semantic = pattern(frame.seq, 88, 200)
                 assert np.array_equal(frame.rgb, rgb) and np.array_equal(frame.semantic, semantic)
@@ -135,6 +136,7 @@ def test_malformed_samples_are_counted_per_kind_logged_once_and_dropped(bus_sett
     assert len(warnings) == 2  # once per kind
 
 
+@pytest.mark.own_router
 def test_liveliness_tokens_announce_services(bus_settings):
     with Bus.connect(bus_settings, "probe") as bus:
         bus.declare_alive("simulator")
@@ -245,7 +247,8 @@ def test_a_subscription_accounts_for_every_sample_it_received(bus_settings):
     assert reliable.malformed == {"field": 1, "schema": 1} == live.malformed
     assert (reliable.delivered, reliable.dropped, reliable.queued) == (6, 0, 0)
     assert (live.delivered, live.dropped, live.queued) == (0, 4, 2)  # the newest two wait
-    assert live.key_expr == "slr/control/sim0/steering" and live.delivery == "latest"
+    assert live.key_expr == f"{bus_settings.namespace}/control/sim0/steering"
+    assert live.delivery == "latest"
     assert malformed == {"field": 2, "schema": 2}  # the bus counts both subscriptions
 
 

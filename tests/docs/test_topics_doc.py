@@ -157,11 +157,19 @@ def assert_decoded(stdout: str) -> None:
     assert "label ids in view: {0: 8800, 7: 8800}" in stdout
 
 
+@pytest.fixture
+def doc_settings(own_router_endpoint: str) -> Settings:
+    """A publisher on a router of the test's own, under the namespace the docs' keys name."""
+    return Settings(
+        zenoh_connect=[own_router_endpoint], zenoh_listen=[own_router_endpoint], instance="pytest"
+    )
+
+
 @pytest.mark.bus
 def test_the_frame_snippet_decodes_a_published_frame(
-    router_endpoint: str, bus_settings: Settings, tmp_path: Path
+    own_router_endpoint: str, doc_settings: Settings, tmp_path: Path
 ) -> None:
-    assert_decoded(run_frame_snippet(bus_settings, outside_env(router_endpoint), tmp_path))
+    assert_decoded(run_frame_snippet(doc_settings, outside_env(own_router_endpoint), tmp_path))
 
 
 def first_cli_line(command: list[str], publisher: Settings) -> str:
@@ -198,10 +206,10 @@ def cli_command(name: str, replace: dict[str, str]) -> list[str]:
 
 @pytest.mark.bus
 def test_the_zenoh_cli_command_prints_steering(
-    router_endpoint: str, bus_settings: Settings
+    own_router_endpoint: str, doc_settings: Settings
 ) -> None:
-    command = cli_command("zenoh-cli", {"tcp/127.0.0.1:7447": router_endpoint})
-    assert_steering_line(first_cli_line(command, bus_settings))
+    command = cli_command("zenoh-cli", {"tcp/127.0.0.1:7447": own_router_endpoint})
+    assert_steering_line(first_cli_line(command, doc_settings))
 
 
 @pytest.mark.bus

@@ -47,20 +47,23 @@ def test_a_service_answers_with_its_malformed_counts_and_subscriptions(bus_setti
     assert status.rss_bytes > 2**20 and status.open_fds > 0 and status.threads > 1
     assert status.declared >= 3  # the subscription, the status queryable, the token
     (subscription,) = status.subscriptions
-    assert subscription.key_expr == "slr/control/sim0/steering"
+    assert subscription.key_expr == f"{bus_settings.namespace}/control/sim0/steering"
     assert subscription.malformed == {"garbage": 1, "steer_range": 1}
     assert (subscription.received, subscription.delivered, subscription.queued) == (3, 1, 0)
     lines = describe_status(status)
     assert lines[0].startswith(f"control {bus_settings.instance} (pid {os.getpid()})")
     assert "malformed: garbage 1, steer_range 1" in lines[1]
-    assert "slr/control/sim0/steering (reliable, depth 2): queued 0" in lines[2]
+    assert (
+        f"{bus_settings.namespace}/control/sim0/steering (reliable, depth 2): queued 0" in lines[2]
+    )
     assert "received 3, delivered 1, dropped 0" in lines[2]
 
 
 def test_a_status_query_that_carries_garbage_is_answered_all_the_same(bus_settings: Settings):
     with Bus.connect(bus_settings, "perception") as service, Bus.connect(bus_settings) as asker:
         announce(service, "perception")
-        key = STATUS.key("slr", service="perception", instance=bus_settings.instance)
+        namespace, instance = bus_settings.namespace, bus_settings.instance
+        key = STATUS.key(namespace, service="perception", instance=instance)
         answers = []
         for payload in (b"\xff" * 1000, b"[" * 50_000, b""):
             replies = asker.session.get(key, payload=payload, timeout=5.0)
@@ -76,6 +79,7 @@ def test_the_status_closes_with_the_bus(bus_settings: Settings):
     assert wait_until(lambda: "analysis" not in {s.service for s in statuses(bus_settings, 1.0)})
 
 
+@pytest.mark.own_router
 def test_slr_health_verbose_prints_every_service_status(router_endpoint: str):
     done = subprocess.run(
         [sys.executable, "-m", "services.cli", "health", "router", "--verbose"],

@@ -20,6 +20,7 @@ from tests.helpers.processes import router_process
 
 
 @pytest.mark.bus
+@pytest.mark.own_router
 def test_the_router_is_healthy_and_a_missing_service_is_named(bus_settings: Settings) -> None:
     assert check(bus_settings.model_copy(update={"instance": "x"}), "router").healthy is False
     ours = Settings(zenoh_connect=bus_settings.zenoh_connect)  # default host-pid instance

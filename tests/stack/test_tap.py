@@ -33,8 +33,10 @@ def test_summary_of_arrays_is_shape_dtype_min_max():
 
 
 def test_tap_prints_messages_another_process_published(bus_settings, router_endpoint):
+    namespace = bus_settings.namespace
     tap = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "tap", "slr/**", "--count", "6", "--timeout", "30"],
+        [sys.executable, "-m", "services.cli", "tap", f"{namespace}/**"]
+        + ["--count", "6", "--timeout", "30"],
         env=bus_env(router_endpoint),
         cwd=REPO,
         stdout=subprocess.PIPE,
@@ -69,7 +71,7 @@ def test_tap_prints_messages_another_process_published(bus_settings, router_endp
             time.sleep(0.3)
     out, _ = tap.communicate(timeout=10)
     assert tap.returncode == 0
-    assert "slr/sim/sim0/frame slr.Frame/1" in out
+    assert f"{namespace}/sim/sim0/frame slr.Frame/1" in out
     assert "semantic=uint8[88, 200] min=8 max=8" in out
-    assert "slr/control/sim0/steering slr.Steering/1" in out and "steer=-0.5" in out
-    assert "MALFORMED slr/control/sim0/steering" in out
+    assert f"{namespace}/control/sim0/steering slr.Steering/1" in out and "steer=-0.5" in out
+    assert f"MALFORMED {namespace}/control/sim0/steering" in out
