@@ -2,8 +2,8 @@
 its own origin, the live view moves, the forms start real work and show the service's errors
 (422, 409, 401) in the page, and the API's own documentation renders offline.
 
-With SLR_DASHBOARD_SCREENSHOTS=DIR the tests also save each panel as DIR/dashboard_<panel>.png,
-and a smoke comparison runs for the Comparisons panel's picture."""
+With SLR_DASHBOARD_SCREENSHOTS=DIR the tests also save each panel as DIR/dashboard_<panel>.png
+(the smoke comparison's Table II makes the Comparisons panel's picture)."""
 
 from __future__ import annotations
 
@@ -414,7 +414,6 @@ def test_a_smoke_retrain_study_shows_each_labels_fold_and_removal_rank(
     assert severe_entries(browser) == []
 
 
-@pytest.mark.skipif(not SCREENSHOTS, reason="minutes of training: only for the screenshots")
 @pytest.mark.timeout(START_TIMEOUT_S + COMPARISON_TIMEOUT_S)
 def test_a_smoke_comparison_from_the_form_shows_table_ii(browser: WebDriver, stack: Stack):
     open_page(browser, stack.url, "comparisons")
