@@ -1,7 +1,9 @@
 """One renderer per result kind, for the console: each takes what a command got back and gives
 what it prints (a rich table, or a table and the lines under it), so a command only runs its
-work and prints. Rich markup in a line is the console's. The types come in for the checker
-only: importing this module stays cheap, as every command's start does."""
+work and prints. Where the reproduction report shows the same table (a ranking, the search),
+the rows come from services/studies/tables and are only wrapped here. Rich markup in a line is
+the console's. The types come in for the checker only: importing this module stays cheap, as
+every command's start does."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ if TYPE_CHECKING:
     from services.stack.launcher import Supervisor
     from services.stack.soak import Check, SoakSample
     from services.studies.results import ComparisonResult, SearchResult, StudyResult
+    from services.studies.tables import TextTable
 
 
 def running_stack(supervisor: Supervisor, settings: Settings, start_s: float) -> Table:
@@ -140,48 +143,39 @@ def drive(
     return table
 
 
+def rich_table(table: TextTable, title: str) -> Table:
+    """A table the console shares with the reproduction report, as a rich table."""
+    shown = Table(title=title)
+    for column in table.header:
+        shown.add_column(column)
+    for row in table.rows:
+        shown.add_row(*row)
+    return shown
+
+
 def study(name: str, preset: str, result: StudyResult) -> list[RenderableType]:
     """`slr study NAME`: the labels ranked with their 95% intervals (a retrain also with the
     label each folds into, its label-removal rank and its dead seeds), the dead models, and a
     retrain's agreement with label removal."""
-    from services.studies.dead import DEAD_MODEL, dead_line, seeds_named
-    from services.studies.results import GradcamResult, RankedLabel, RetrainResult
+    from services.studies import tables
+    from services.studies.dead import DEAD_MODEL, dead_line
+    from services.studies.results import GradcamResult, RetrainResult
 
-    retrain = isinstance(result, RetrainResult)
-    value, spec = ("share", ".1%") if isinstance(result, GradcamResult) else ("increase", "+.3e")
-    table = Table(
-        title=f"{name}, preset {preset}, seeds {result.seeds}, {result.split} split "
+    if isinstance(result, RetrainResult):
+        ranking = tables.retrain_ranking(result.labels, "+.3e", "+.3e", folded_into=True)
+    elif isinstance(result, GradcamResult):
+        shares = [row.share for row in result.labels]
+        intervals = [row.share_ci for row in result.labels]
+        ranking = tables.ranking(result.labels, "share", shares, intervals, ".1%")
+    else:
+        increases = [row.increase for row in result.labels]
+        intervals = [row.increase_ci for row in result.labels]
+        ranking = tables.ranking(result.labels, "increase", increases, intervals, "+.3e")
+    title = (
+        f"{name}, preset {preset}, seeds {result.seeds}, {result.split} split "
         f"({result.trained} models trained)"
     )
-    columns = ["rank (95% range)", "label", value, "95% interval", "important"]
-    for column in columns + (["folded into", "label-removal rank", "dead"] if retrain else []):
-        table.add_column(column)
-    # per row: the label's place, its estimate and interval, and a retrain's three columns
-    cells: list[tuple[RankedLabel, float, tuple[float, float], list[str]]]
-    if isinstance(result, GradcamResult):
-        cells = [(row, row.share, row.share_ci, []) for row in result.labels]
-    elif isinstance(result, RetrainResult):
-        cells = [
-            (
-                row,
-                row.increase,
-                row.increase_ci,
-                [row.folded_into, str(row.removal_rank), seeds_named(row.dead_seeds)],
-            )
-            for row in result.labels
-        ]
-    else:
-        cells = [(row, row.increase, row.increase_ci, []) for row in result.labels]
-    for row, estimate, (lo, hi), retrained in cells:
-        table.add_row(
-            f"{row.rank} ({row.rank_range[0]}-{row.rank_range[1]})",
-            row.label,
-            f"{estimate:{spec}}",
-            f"[{lo:{spec}}, {hi:{spec}}]",
-            "yes" if row.important else "no",
-            *retrained,
-        )
-    shown: list[RenderableType] = [table]
+    shown: list[RenderableType] = [rich_table(ranking, title)]
     if line := dead_line(result.dead_seeds):
         shown.append(line)
     if isinstance(result, RetrainResult):
@@ -228,37 +222,23 @@ def comparison(remapping: str, preset: str, result: ComparisonResult) -> list[Re
 def search(preset: str, result: SearchResult) -> list[RenderableType]:
     """`slr search`: every merge step and the paper's table with their MSEs against all labels
     and dead seeds, the chosen step's labels, and the closed loop of each table driven."""
-    from services.studies.dead import DEAD_MODEL, seeds_named
+    from services.studies import tables
+    from services.studies.dead import DEAD_MODEL
 
-    table = Table(
-        title=f"greedy label merges, preset {preset}, seeds {result.seeds} "
+    title = (
+        f"greedy label merges, preset {preset}, seeds {result.seeds} "
         f"({result.trained} models trained)"
     )
-    columns = ("classes", "merged", "val MSE", "test MSE (95%)", "vs all labels (95%)", "dead")
-    for column in columns:
-        table.add_column(column)
-    for step in [*result.steps, result.paper]:
-        merged = " into ".join(step.merge) if step.merge else step.name
-        lo, hi = step.test_increase_ci
-        mark = " (chosen)" if step is not result.paper and step.classes == result.chosen else ""
-        table.add_row(
-            f"{step.classes}{mark}",
-            merged,
-            f"{step.val_mse:.3e}",
-            f"{step.test_mse:.3e} [{step.test_mse_ci[0]:.2e}, {step.test_mse_ci[1]:.2e}]",
-            f"{step.test_increase:+.2e} [{lo:+.2e}, {hi:+.2e}]",
-            seeds_named(step.dead_seeds),
-        )
-    shown: list[RenderableType] = [table]
+    shown: list[RenderableType] = [rich_table(tables.search_steps(result, ".3e", "+.2e"), title)]
     if any(step.dead_seeds for step in [*result.steps, result.paper]):
         shown.append(f"dead: {DEAD_MODEL}")
     shown.append(f"{result.rule}: {', '.join(result.chosen_step().targets)}")
-    for drive_row in result.closed_loop or []:
+    for table, classes, in_lane, departures, offroad, km in tables.closed_loop(
+        result.closed_loop or []
+    ).rows:
         shown.append(
-            f"closed loop, {drive_row.table} ({drive_row.classes} classes): "
-            f"{drive_row.time_in_lane:.1%} in lane, {drive_row.departures_per_km:.1f} "
-            f"departures and {drive_row.offroad_per_km:.1f} off-road per km over "
-            f"{drive_row.distance_km:.2f} km"
+            f"closed loop, {table} ({classes} classes): {in_lane} in lane, {departures} "
+            f"departures and {offroad} off-road per km over {km} km"
         )
     return shown
 

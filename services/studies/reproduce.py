@@ -14,9 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.core.datasets import Dataset
 from services.core.labels import PAPER, RemappingTable
 from services.models.cache import ModelCache
+from services.studies import tables
 from services.studies.comparisons import comparison_jobs, run_comparison
 from services.studies.data import preset_data
-from services.studies.dead import DEAD_MODEL, dead_line, seeds_named
+from services.studies.dead import DEAD_MODEL, dead_line
 from services.studies.fidelity import fidelity
 from services.studies.figures import remapping_figure
 from services.studies.presets import PresetName, training_seeds
@@ -25,7 +26,6 @@ from services.studies.results import (
     ComparisonResult,
     GradcamResult,
     LabelRemovalResult,
-    RankedLabel,
     RemovalRow,
     RetrainResult,
     SearchResult,
@@ -33,6 +33,7 @@ from services.studies.results import (
 )
 from services.studies.search import run_search
 from services.studies.studies import run_study, study_jobs
+from services.studies.tables import interval
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
@@ -171,34 +172,9 @@ def paragraph(line: str | None) -> list[str]:
     return [line, ""] if line else []
 
 
-def fmt_ci(ci: tuple[float, float] | None, scale: float = 1.0, spec: str = ".2e") -> str:
-    return "-" if ci is None else f"[{ci[0] * scale:{spec}}, {ci[1] * scale:{spec}}]"
-
-
-def ranking_table(
-    rows: list[RankedLabel],
-    value: str,
-    values: list[float],
-    intervals: list[tuple[float, float]],
-    spec: str,
-) -> list[str]:
-    """The ranking as a table: `values` (named `value`) and their `intervals`, row by row."""
-    lines = [
-        f"| rank (95% range) | label | {value} | 95% interval | important |",
-        "|---|---|---|---|---|",
-    ]
-    for row, estimate, ci in zip(rows, values, intervals, strict=True):
-        lo, hi = row.rank_range
-        lines.append(
-            f"| {row.rank} ({lo}-{hi}) | {row.label} | {estimate:{spec}} | "
-            f"{fmt_ci(ci, spec=spec)} | {'yes' if row.important else 'no'} |"
-        )
-    return lines
-
-
 def increase_table(rows: list[RemovalRow]) -> list[str]:
     increases, intervals = [r.increase for r in rows], [r.increase_ci for r in rows]
-    return ranking_table(list(rows), "increase", increases, intervals, ".2e")
+    return tables.ranking(rows, "increase", increases, intervals, ".2e").markdown()
 
 
 def paper_agreement(removal: LabelRemovalResult) -> tuple[list[str], str]:
@@ -215,7 +191,7 @@ def paper_agreement(removal: LabelRemovalResult) -> tuple[list[str], str]:
         agreeing += [label] if agrees else []
         lo, hi = row.rank_range
         lines.append(
-            f"| {k} | {label} | {row.rank} ({lo}-{hi}) | {fmt_ci(row.increase_ci)} | "
+            f"| {k} | {label} | {row.rank} ({lo}-{hi}) | {interval(row.increase_ci)} | "
             f"{'yes' if agrees else 'no'} |"
         )
     if len(agreeing) == len(PAPER_TOP):
@@ -299,7 +275,7 @@ def table2_section(t: ComparisonResult) -> list[str]:
     for d in t.differences:
         lines.append(
             f"| {d.metric} | {d.all_labels:.3g} | {d.difference:+.3g} | "
-            f"{fmt_ci(d.ci, spec='.3g')} | {d.verdict} |"
+            f"{interval(d.ci, '.3g')} | {d.verdict} |"
         )
     return lines
 
@@ -321,17 +297,8 @@ def beyond_section(r: Reproduction) -> list[str]:
         f"Kendall's tau between the two rankings: {agreement.kendall_tau:.2f}; where they "
         f"disagree ({agreement.rule}): {', '.join(agreement.disagree) or 'nowhere'}.",
         "",
-        "| rank (95% range) | label | increase | 95% interval | important | label-removal rank "
-        "| dead |",
-        "|---|---|---|---|---|---|---|",
+        *tables.retrain_ranking(retrain.labels, "+.2e", ".2e", folded_into=False).markdown(),
     ]
-    for row in retrain.labels:
-        lo, hi = row.rank_range
-        lines.append(
-            f"| {row.rank} ({lo}-{hi}) | {row.label} | {row.increase:+.2e} | "
-            f"{fmt_ci(row.increase_ci)} | {'yes' if row.important else 'no'} | "
-            f"{row.removal_rank} | {seeds_named(row.dead_seeds)} |"
-        )
     if any(row.dead_seeds for row in retrain.labels):
         lines += ["", f"dead: {DEAD_MODEL}."]
     search = r.search
@@ -347,19 +314,9 @@ def beyond_section(r: Reproduction) -> list[str]:
         "with 95% intervals; the difference from all labels is paired by seed and frame. "
         f"{search.rule}: **{search.chosen} classes**.",
         "",
-        "| classes | merged | val MSE | test MSE (95%) | vs all labels (95%) | dead |",
-        "|---|---|---|---|---|---|",
+        *tables.search_steps(search, ".2e", ".2e").markdown(),
     ]
     scored, merges = [*search.steps, search.paper], search.steps[1:]
-    for step in scored:
-        merged = " into ".join(step.merge) if step.merge else f"({step.name})"
-        chosen = " (chosen)" if step is not search.paper and step.classes == search.chosen else ""
-        lines.append(
-            f"| {step.classes}{chosen} | {merged} | {step.val_mse:.2e} | "
-            f"{step.test_mse:.2e} {fmt_ci(step.test_mse_ci)} | "
-            f"{step.test_increase:+.2e} {fmt_ci(step.test_increase_ci)} | "
-            f"{seeds_named(step.dead_seeds)} |"
-        )
     chosen = search.chosen_step()
     timed = [s for s in merges if s.ranking_s is not None]  # a record may predate step timing
     ranking = sum(s.ranking_s or 0.0 for s in timed) / 60
@@ -379,13 +336,7 @@ def beyond_section(r: Reproduction) -> list[str]:
         "",
         "Closed loop on Town02, test weather, perception and control trained on each table:",
         "",
-        "| table | classes | in lane | departures per km | off-road per km | km |",
-        "|---|---|---|---|---|---|",
-        *(
-            f"| {d.table} | {d.classes} | {d.time_in_lane:.1%} | "
-            f"{d.departures_per_km:.1f} | {d.offroad_per_km:.1f} | {d.distance_km:.2f} |"
-            for d in search.closed_loop or []
-        ),
+        *tables.closed_loop(search.closed_loop or []).markdown(),
     ]
     table2 = r.table2
     if table2.importance_weighting is None or table2.differences_importance is None:
@@ -419,7 +370,7 @@ def beyond_section(r: Reproduction) -> list[str]:
         "|---|---|---|---|---|",
         *(
             f"| {d.metric} | {d.remapped:.3g} | {d.difference:+.3g} | "
-            f"{fmt_ci(d.ci, spec='.3g')} | {d.verdict} |"
+            f"{interval(d.ci, '.3g')} | {d.verdict} |"
             for d in table2.differences_importance
         ),
     ]
@@ -450,7 +401,7 @@ def report(r: Reproduction) -> str:
         "## Label removal (Fig. 4)",
         "",
         f"Baseline steering MSE {removal.baseline_mse:.2e} "
-        f"{fmt_ci(removal.baseline_mse_ci)}. Kendall's tau between the seeds' rankings: "
+        f"{interval(removal.baseline_mse_ci)}. Kendall's tau between the seeds' rankings: "
         + (f"{tau:.2f}." if tau is not None else "one seed."),
         "",
         *increase_table(removal.labels),
@@ -486,13 +437,13 @@ def report(r: Reproduction) -> str:
         "road). Important: the label's share of heat exceeds its share of pixels (95% interval "
         "of the difference above zero).",
         "",
-        *ranking_table(
-            list(gradcam.labels),
+        *tables.ranking(
+            gradcam.labels,
             "share",
             [row.share for row in gradcam.labels],
             [row.share_ci for row in gradcam.labels],
             ".1%",
-        ),
+        ).markdown(),
         "",
         "![grad-cam shares](gradcam/bars.png)",
         "",
