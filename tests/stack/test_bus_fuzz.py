@@ -205,6 +205,9 @@ def test_a_fuzzed_stack_counts_every_malformed_sample_and_keeps_its_rate(stack) 
     )
     assert rate_during >= RATE_KEPT * rate_before, (rate_before, rate_during)
     assert rate_after >= RATE_KEPT * rate_before, (rate_before, rate_after)
+    # the pipeline steered every tick through the fuzz: no steering came later than the
+    # simulator waits for it (SLR_SIM_STEER_TIMEOUT_S), so the expert never took over
+    assert takeovers == 0, f"the expert steered {takeovers} tick(s)"
 
     namespace = settings.namespace
     counted_topics = set()
