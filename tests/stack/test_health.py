@@ -148,3 +148,6 @@ def test_the_router_service_keeps_its_health_file_fresh(tmp_path) -> None:
     env = bus_env(endpoint, SLR_HEALTH_FILE=str(health_file))
     with router_process(endpoint, env):
         assert wait_for(health_file.exists), "a router has no router above it and is healthy"
+        first = health_file.stat().st_mtime
+        assert time.time() - first < 5, "the health file was not touched just now"
+        assert wait_for(lambda: health_file.stat().st_mtime > first), "the file went stale"
