@@ -4,6 +4,8 @@ models retrained without either of them are the worst, and the cost is said befo
 import dataclasses
 
 import pytest
+from matplotlib.collections import LineCollection, PathCollection
+from matplotlib.figure import Figure
 
 from services.core.labels import CARLA_LABELS
 from services.studies import presets
@@ -31,7 +33,7 @@ def test_fold_targets_leave_none_out_when_zeroing_and_follow_camouflage():
     assert camouflage["RoadLines"] == "Sidewalks" and camouflage["None"] == "Buildings"
 
 
-def test_the_rank_figure_draws_a_rank_its_bootstrap_range_leaves_out(tmp_path):
+def test_the_rank_figure_draws_a_rank_its_bootstrap_range_leaves_out(tmp_path, monkeypatch):
     # a steady label can rank first while the draws mostly rank noisier ones above it
     # only the fields the figure draws: model_construct leaves the others out
     rows = [
@@ -44,8 +46,31 @@ def test_the_rank_figure_draws_a_rank_its_bootstrap_range_leaves_out(tmp_path):
         per_seed=[SeedIncrease.model_construct()],
         rank_agreement=RankAgreement.model_construct(kendall_tau=-0.33),
     )
+    drawn: list[Figure] = []
+    save = Figure.savefig
+
+    def keep_and_save(fig: Figure, *args, **kwargs) -> None:
+        drawn.append(fig)
+        save(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep_and_save)
     rank_figure(result, tmp_path / "figure.png")
     assert (tmp_path / "figure.png").read_bytes()[:4] == b"\x89PNG"
+    [ax] = drawn[0].axes
+    # each label at (removal rank, retrain rank), its 95% range a vertical line at the same x
+    points = [tuple(c.get_offsets()[0]) for c in ax.collections if isinstance(c, PathCollection)]
+    ranges = [
+        tuple(map(tuple, c.get_segments()[0]))
+        for c in ax.collections
+        if isinstance(c, LineCollection)
+    ]
+    assert [t.get_text() for t in ax.texts] == ["Roads", "Poles", "Walls"]
+    assert points == [(2, 1), (1, 2), (3, 3)]
+    assert ranges == [((2, 2), (2, 3)), ((1, 1), (1, 3)), ((3, 1), (3, 3))]
+    assert not 2 <= points[0][1] <= 3  # Roads's rank 1 lies outside its range, drawn all the same
+    assert ax.get_ylim()[0] > ax.get_ylim()[1]  # rank 1 at the top
+    assert "Kendall's tau -0.33" in ax.get_title() and "1 seed(s)" in ax.get_title()
+    assert "label removal" in ax.get_xlabel() and "retrain" in ax.get_ylabel()
 
 
 def test_retrain_jobs_share_the_label_removal_models(planted):
