@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import Path
 from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    TypeAdapter,
+    ValidationError,
     WithJsonSchema,
 )
 
@@ -19,6 +21,13 @@ from services.core.messages import JobStatus
 from services.core.topics import CHUNK
 from services.models.ids import MODEL_ID_PATTERN
 from services.studies.requests import NAME
+from services.studies.results import (
+    ComparisonResult,
+    GradcamResult,
+    LabelRemovalResult,
+    RetrainResult,
+    SearchResult,
+)
 
 # What names a stored thing: checked against these before it reaches the store or a file path
 TableName = Annotated[str, Path(pattern=NAME, description="a remapping table's name")]
@@ -91,16 +100,93 @@ class PipelineState(BaseModel):
     services: list[dict]
 
 
-class JobPublic(BaseModel):
+class JobBase(BaseModel):
+    """A job as GET shows it; each kind's model below types its `result` (null until done)."""
+
     id: str
     kind: str
     status: JobStatus
     progress: float
     message: str = ""
     request: dict
-    result: dict | None = None
+    result: Any = None
     created: str
     updated: str
+
+
+class RecordedDataset(BaseModel):
+    """A dataset POST /datasets recorded: its file, size, camera and paint; the towns,
+    weathers, episodes and splits it holds (null when it has no frames)."""
+
+    id: str
+    path: str
+    frames: int
+    camera: dict[str, Any]
+    paint: str
+    has_semantic: bool
+    source: str
+    seed: int | None
+    towns: list[str] | None = None
+    weathers: list[int] | None = None
+    episodes: int | None = None
+    splits: dict[str, int] | None = None
+
+
+class LabelRemovalJob(JobBase):
+    kind: Literal["label_removal"]
+    result: LabelRemovalResult | None = None
+
+
+class GradcamJob(JobBase):
+    kind: Literal["gradcam"]
+    result: GradcamResult | None = None
+
+
+class RetrainJob(JobBase):
+    kind: Literal["retrain"]
+    result: RetrainResult | None = None
+
+
+class ComparisonJob(JobBase):
+    kind: Literal["comparison"]
+    result: ComparisonResult | None = None
+
+
+class SearchJob(JobBase):
+    kind: Literal["search"]
+    result: SearchResult | None = None
+
+
+class DatasetJob(JobBase):
+    kind: Literal["dataset"]
+    result: RecordedDataset | None = None
+
+
+StudyJob = Annotated[LabelRemovalJob | GradcamJob | RetrainJob, Field(discriminator="kind")]
+JobPublic = Annotated[
+    LabelRemovalJob | GradcamJob | RetrainJob | ComparisonJob | SearchJob | DatasetJob,
+    Field(discriminator="kind"),
+]
+JOB_PUBLIC: TypeAdapter[JobBase] = TypeAdapter(JobPublic)
+
+
+def job_public(stored: dict[str, Any]) -> JobBase:
+    """A stored job as its kind's model. A result that does not read as this version's result
+    of its kind (stored by an older one) comes back null, the message saying why."""
+    try:
+        return JOB_PUBLIC.validate_python(stored)
+    except ValidationError as err:
+        if stored.get("result") is None:
+            raise
+        problems = err.errors()
+        where = ".".join(str(part) for part in problems[0]["loc"])
+        job = JOB_PUBLIC.validate_python(stored | {"result": None})
+        job.message = (
+            f"its stored result does not read as a {stored['kind']} result of this version "
+            f"({len(problems)} problem(s), the first at {where}: {problems[0]['msg']}); "
+            f"the job said: {stored.get('message', '')}"
+        )
+        return job
 
 
 class ModelPublic(BaseModel):

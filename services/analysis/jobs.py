@@ -13,7 +13,7 @@ import time
 import traceback
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel
 
@@ -22,6 +22,9 @@ from services.core.bus import Publisher
 from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
 from services.core.messages import JobStatus
+
+if TYPE_CHECKING:
+    from services.analysis.api import RecordedDataset
 
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
@@ -68,7 +71,10 @@ def work(
         return publisher
 
     def report(
-        progress: float, message: str, status: JobStatus = JobStatus.RUNNING, result=None
+        progress: float,
+        message: str,
+        status: JobStatus = JobStatus.RUNNING,
+        result: dict[str, Any] | None = None,
     ) -> None:
         store.update_job(
             job_id,
@@ -93,7 +99,7 @@ def work(
         report(0.0, "starting")
         bus = opening.bus if opening is not None else None
         result = run_job(kind, request, Path(data_dir), job_id, bus, report)
-        report(1.0, "done", JobStatus.DONE, result)
+        report(1.0, "done", JobStatus.DONE, result.model_dump(mode="json"))
     except Exception as err:  # the job failed: say why, keep the traceback for the log
         report(0.0, f"{type(err).__name__}: {err}", JobStatus.FAILED)
         traceback.print_exc()
@@ -119,7 +125,7 @@ def die_with_service() -> None:
     threading.Thread(target=watch, name="watch-service", daemon=True).start()
 
 
-def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> dict:
+def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> BaseModel:
     """One job's work, from the request as stored: the typed request, and what the service
     resolved for it (a stored dataset's path, a comparison's table as it was then)."""
     from services.analysis.api import DatasetCreate
@@ -152,8 +158,9 @@ def dataset_path(data_dir: Path, dataset_id: str) -> Path:
     return data_dir / "datasets" / f"{dataset_id}.h5"
 
 
-def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> dict:
+def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> RecordedDataset:
     """Ask the simulator for collection episodes and record them, sequence checked."""
+    from services.analysis.api import RecordedDataset
     from services.core.datasets import Dataset
     from services.simulator.record import record
 
@@ -171,7 +178,7 @@ def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> dict:
         progress=lambda n: report(n / body.frames, f"recorded {n} of {body.frames} frames"),
     )
     with Dataset(out) as ds:
-        return ds.info() | {"id": job_id}
+        return RecordedDataset.model_validate(ds.info() | {"id": job_id})
 
 
 class JobRunner:

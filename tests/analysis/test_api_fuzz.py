@@ -6,7 +6,8 @@ bodies as declared, invalid input refused, valid input accepted, the token enfor
 The service runs with no router at its endpoint, so `/health` and the two routes that need the
 bus answer their declared 503, saying what they wait for;
 jobs that valid requests start run one at a time (the others wait queued), and the service's
-shutdown stops them."""
+shutdown stops them. The store starts with one finished job of each kind, so the job lists
+answer with results, each checked against its kind's declared model."""
 
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ import pytest
 import schemathesis
 from schemathesis.config import SchemathesisConfig
 
+from services.analysis.store import Store
 from tests.analysis.conftest import served_api
+from tests.helpers.results import FINISHED
 
 TOKEN = "fuzz-token-0123456789abcdef"
 SEED = 1
@@ -53,10 +56,22 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+def finished_jobs(data_dir: Path) -> None:
+    """One finished job of each kind in the store, so that the lists and reads the fuzzing
+    calls answer with results and their shapes are checked against the schema."""
+    store = Store(data_dir / "analysis.sqlite")
+    for kind, result in FINISHED.items():
+        job = store.create_job(kind, {"kind": kind})
+        store.update_job(job, status="done", progress=1.0, result=result().model_dump(mode="json"))
+    store.close()
+
+
 @pytest.fixture(scope="module")
 def api_schema(tmp_path_factory):
     env = {"SLR_API_TOKEN": TOKEN, "SLR_API_MAX_RUNNING_JOBS": "1"}
-    with served_api(tmp_path_factory.mktemp("fuzz"), **env) as api:
+    data_dir = tmp_path_factory.mktemp("fuzz")
+    finished_jobs(data_dir)
+    with served_api(data_dir, **env) as api:
         declared = httpx.get(f"{api.url}/openapi.json").json()
         needs_bus = [
             operation["operationId"]

@@ -5,15 +5,23 @@ from __future__ import annotations
 
 from services.core.labels import IDENTITY
 from services.studies.results import (
+    ClosedLoopMeans,
+    ClosedLoopSpread,
+    ComparisonResult,
+    ComparisonRow,
+    DifferenceFromAllLabels,
     EmptyMaps,
     FrameCounts,
     GradcamResult,
+    LabelRemovalResult,
     RankAgreement,
     RemovalRanking,
+    RemovalRow,
     RetrainResult,
     SanityCheck,
     SearchResult,
     SearchStep,
+    SeedIncrease,
     StudyCost,
     StudyModels,
     StudyRun,
@@ -96,3 +104,68 @@ def search_result() -> SearchResult:
         cost="a cost",
         trained=0,
     )
+
+
+def label_removal_result() -> LabelRemovalResult:
+    row = RemovalRow(
+        label="Roads",
+        rank=1,
+        rank_range=(1, 1),
+        important=True,
+        increase=0.02,
+        increase_ci=(0.01, 0.03),
+        mse=0.03,
+    )
+    return LabelRemovalResult(
+        baseline_mse=0.01,
+        baseline_mse_ci=(0.009, 0.011),
+        labels=[row],
+        kendall_tau=None,
+        per_seed=[SeedIncrease(baseline_mse=0.01, increase={"Roads": 0.02})],
+        rule="a rule",
+        perturbation="zero",
+        **dict(study_run()),
+    )
+
+
+def comparison_result() -> ComparisonResult:
+    closed_loop = {"time_in_lane": 0.9, "rms_lateral_m": 0.5, "lane_departures": 1.0}
+    row = ComparisonRow(
+        model="all_labels",
+        remapping="identity",
+        train_mse=0.001,
+        train_mse_std=None,
+        val_mse=0.002,
+        val_mse_std=None,
+        test_mse=0.003,
+        test_mse_std=None,
+        pixel_accuracy=0.9,
+        pixel_accuracy_std=None,
+        miou=0.5,
+        miou_std=None,
+        iou={"Roads": 0.9, "Poles": None},
+        closed_loop=ClosedLoopMeans(**closed_loop, offroad_events=0.0, distance_km=0.03),
+        closed_loop_std=ClosedLoopSpread(**dict.fromkeys([*closed_loop, "offroad_events"])),
+    )
+    difference = DifferenceFromAllLabels(
+        metric="test_mse", all_labels=0.003, difference=0.0, ci=None, verdict="a verdict"
+    )
+    return ComparisonResult(
+        remapping="paper",
+        seeds=[0],
+        preset="smoke",
+        loss_weights="uniform",
+        rows=[row, row.model_copy(update={"model": "remapped", "remapping": "paper"})],
+        differences=[difference],
+        models=[],
+        trained=0,
+    )
+
+
+FINISHED = {
+    "label_removal": label_removal_result,
+    "gradcam": gradcam_result,
+    "retrain": retrain_result,
+    "comparison": comparison_result,
+    "search": search_result,
+}

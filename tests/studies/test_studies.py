@@ -11,6 +11,7 @@ from services.analysis.jobs import JobRunner
 from services.analysis.store import Store
 from services.core.labels import CARLA_LABELS
 from services.studies.requests import StudyRequest
+from tests.helpers.results import gradcam_result, retrain_result, search_result
 
 pytestmark = pytest.mark.timeout(900)  # end to end, on a busy machine
 
@@ -30,7 +31,8 @@ def wait_done(client, job_id, timeout_s=240):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("perturbation", ["zero", "camouflage"])
-def test_label_removal_study_end_to_end(client, perturbation):
+def test_label_removal_study_end_to_end(shared_cache_client, perturbation):
+    client = shared_cache_client
     answer = client.post(
         "/studies", json={"kind": "label_removal", "preset": "smoke", "perturbation": perturbation}
     )
@@ -59,7 +61,8 @@ def test_label_removal_study_end_to_end(client, perturbation):
 
 
 @pytest.mark.slow
-def test_gradcam_study_ranks_labels_by_heat(client):
+def test_gradcam_study_ranks_labels_by_heat(shared_cache_client):
+    client = shared_cache_client
     job = client.post("/studies", json={"kind": "gradcam", "preset": "smoke"}).json()
     job, _ = wait_done(client, job["id"])
     assert job["status"] == "done", job["message"]
@@ -119,6 +122,9 @@ def test_a_running_study_can_be_cancelled(client):
     assert client.post(f"/studies/{job['id']}/cancel").status_code == 409
 
 
+RESULTS = {"gradcam": gradcam_result, "retrain": retrain_result, "search": search_result}
+
+
 @pytest.mark.parametrize(
     ("kind", "route"),
     [("gradcam", "studies"), ("retrain", "studies"), ("search", "searches")],
@@ -126,20 +132,34 @@ def test_a_running_study_can_be_cancelled(client):
 def test_results_survive_a_restart_and_running_jobs_read_interrupted(settings, kind, route):
     store = Store(settings.data_dir / "analysis.sqlite")
     finished = store.create_job(kind, {"kind": kind})
-    store.update_job(
-        finished, status="done", progress=1.0, result={"baseline_mse": 0.01, "labels": []}
-    )
+    stored = RESULTS[kind]().model_dump(mode="json")
+    store.update_job(finished, status="done", progress=1.0, result=stored)
     running = store.create_job(kind, {"kind": kind})
     store.update_job(running, status="running", progress=0.4)
     queued = store.create_job(kind, {"kind": kind})
     store.close()
     with TestClient(create_app(settings)) as client:
-        assert client.get(f"/{route}/{finished}").json()["result"]["baseline_mse"] == 0.01
+        assert client.get(f"/{route}/{finished}").json()["result"] == stored
         job = client.get(f"/{route}/{running}").json()
         assert job["status"] == "interrupted" and job["progress"] == 0.4
         assert client.get(f"/{route}/{queued}").json()["status"] == "interrupted"
         listed = {j["id"]: j["status"] for j in client.get(f"/{route}").json()}
         assert listed == {finished: "done", running: "interrupted", queued: "interrupted"}
+
+
+def test_a_stored_result_of_an_older_shape_reads_as_null_and_the_message_says_why(settings):
+    store = Store(settings.data_dir / "analysis.sqlite")
+    old = store.create_job("retrain", {"kind": "retrain"})
+    store.update_job(
+        old, status="done", progress=1.0, message="done", result={"baseline_mse": 0.01}
+    )
+    store.close()
+    with TestClient(create_app(settings)) as client:
+        job = client.get(f"/studies/{old}").json()
+        assert job["status"] == "done" and job["result"] is None
+        assert "does not read as a retrain result" in job["message"]
+        assert job["message"].endswith("the job said: done")
+        assert [j["id"] for j in client.get("/studies").json()] == [old]
 
 
 @pytest.mark.parametrize(
@@ -198,7 +218,8 @@ def test_a_retrain_study_starts_and_can_be_cancelled(client):
 
 @pytest.mark.slow
 @pytest.mark.bus
-def test_table_two_comparison_end_to_end(client):
+def test_table_two_comparison_end_to_end(shared_cache_client):
+    client = shared_cache_client
     answer = client.post("/comparisons", json={"remapping": "paper", "preset": "smoke"})
     assert answer.status_code == 202
     job_id = answer.json()["id"]

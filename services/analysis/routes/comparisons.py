@@ -1,7 +1,7 @@
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobId, JobPublic, errors, png
+from services.analysis.api import ComparisonJob, JobBase, JobId, errors, job_public, png
 from services.analysis.deps import State, job_figure, job_or_404, stored_dataset, table_or_404
 from services.studies.requests import ComparisonRequest
 
@@ -11,27 +11,27 @@ KINDS = ("comparison",)
 
 @router.post(
     "",
-    response_model=JobPublic,
+    response_model=ComparisonJob,
     status_code=status.HTTP_202_ACCEPTED,
     responses=errors(404, 422),
 )
-def start_comparison(body: ComparisonRequest, state: State) -> JobPublic:
+def start_comparison(body: ComparisonRequest, state: State) -> JobBase:
     """Table II for a remapping table: all labels vs remapped, trained and driven alike."""
     table = table_or_404(state, body.remapping)
     data = stored_dataset(state, body.dataset, "test") if body.dataset is not None else None
     job_id = state.runner.start("comparison", body, data, table)
-    return JobPublic(**state.store.job(job_id))
+    return job_public(state.store.job(job_id))
 
 
-@router.get("", response_model=list[JobPublic])
-def list_comparisons(state: State) -> list[JobPublic]:
-    return [JobPublic(**job) for job in state.store.jobs(KINDS)]
+@router.get("", response_model=list[ComparisonJob])
+def list_comparisons(state: State) -> list[JobBase]:
+    return [job_public(job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
-def read_comparison(job_id: JobId, state: State) -> JobPublic:
+@router.get("/{job_id}", response_model=ComparisonJob, responses=errors(404, 422))
+def read_comparison(job_id: JobId, state: State) -> JobBase:
     """`{"rows": [{"model": "all_labels"|"remapped", "train_mse", "val_mse", "test_mse", ...}]}`"""
-    return JobPublic(**job_or_404(state, job_id, KINDS, "comparison"))
+    return job_public(job_or_404(state, job_id, KINDS, "comparison"))
 
 
 @router.get(

@@ -1,6 +1,6 @@
 from fastapi import APIRouter, status
 
-from services.analysis.api import DatasetCreate, JobId, JobPublic, errors
+from services.analysis.api import DatasetCreate, DatasetJob, JobBase, JobId, errors, job_public
 from services.analysis.deps import State, job_or_404, require_bus
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -9,26 +9,26 @@ KINDS = ("dataset",)
 
 @router.post(
     "",
-    response_model=JobPublic,
+    response_model=DatasetJob,
     status_code=status.HTTP_202_ACCEPTED,
     responses=errors(422, 503),
 )
-def create_dataset(body: DatasetCreate, state: State) -> JobPublic:
+def create_dataset(body: DatasetCreate, state: State) -> JobBase:
     """Collect episodes from a running simulator over the bus into a stored dataset (the body
     is checked as the simulator will check it: 422 names what is wrong)."""
     require_bus(state)
     job_id = state.runner.start(
         "dataset", body.model_copy(update={"sim": body.sim or state.settings.sim_id})
     )
-    return JobPublic(**state.store.job(job_id))
+    return job_public(state.store.job(job_id))
 
 
-@router.get("", response_model=list[JobPublic])
-def list_datasets(state: State) -> list[JobPublic]:
-    return [JobPublic(**job) for job in state.store.jobs(KINDS)]
+@router.get("", response_model=list[DatasetJob])
+def list_datasets(state: State) -> list[JobBase]:
+    return [job_public(job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{dataset_id}", response_model=JobPublic, responses=errors(404, 422))
-def read_dataset(dataset_id: JobId, state: State) -> JobPublic:
+@router.get("/{dataset_id}", response_model=DatasetJob, responses=errors(404, 422))
+def read_dataset(dataset_id: JobId, state: State) -> JobBase:
     """The recording job; when done, its result describes the stored dataset."""
-    return JobPublic(**job_or_404(state, dataset_id, KINDS, "dataset"))
+    return job_public(job_or_404(state, dataset_id, KINDS, "dataset"))

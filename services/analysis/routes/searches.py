@@ -1,7 +1,7 @@
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobId, JobPublic, errors, png
+from services.analysis.api import JobBase, JobId, SearchJob, errors, job_public, png
 from services.analysis.deps import State, cancel_job, job_figure, job_or_404, stored_dataset
 from services.studies.requests import SearchRequest
 
@@ -11,34 +11,34 @@ KINDS = ("search",)
 
 @router.post(
     "",
-    response_model=JobPublic,
+    response_model=SearchJob,
     status_code=status.HTTP_202_ACCEPTED,
     responses=errors(404, 422),
 )
-def start_search(body: SearchRequest, state: State) -> JobPublic:
+def start_search(body: SearchRequest, state: State) -> JobBase:
     """Search for the smallest label set that still drives; it answers at once with the job,
     whose first message says what it will train."""
     data = stored_dataset(state, body.dataset, "test") if body.dataset is not None else None
     job_id = state.runner.start("search", body, data)
-    return JobPublic(**state.store.job(job_id))
+    return job_public(state.store.job(job_id))
 
 
-@router.get("", response_model=list[JobPublic])
-def list_searches(state: State) -> list[JobPublic]:
-    return [JobPublic(**job) for job in state.store.jobs(KINDS)]
+@router.get("", response_model=list[SearchJob])
+def list_searches(state: State) -> list[JobBase]:
+    return [job_public(job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
-def read_search(job_id: JobId, state: State) -> JobPublic:
+@router.get("/{job_id}", response_model=SearchJob, responses=errors(404, 422))
+def read_search(job_id: JobId, state: State) -> JobBase:
     """Status, progress and, when done, every step's table (`steps[i].mapping`, ready for
     `PUT /remappings/{name}` as `{"mapping": ...}`), its MSEs with intervals, the chosen step,
     the paper's table and the closed loop."""
-    return JobPublic(**job_or_404(state, job_id, KINDS, "search"))
+    return job_public(job_or_404(state, job_id, KINDS, "search"))
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic, responses=errors(404, 409, 422))
-def cancel_search(job_id: JobId, state: State) -> JobPublic:
-    return JobPublic(**cancel_job(state, job_id, KINDS, "search"))
+@router.post("/{job_id}/cancel", response_model=SearchJob, responses=errors(404, 409, 422))
+def cancel_search(job_id: JobId, state: State) -> JobBase:
+    return job_public(cancel_job(state, job_id, KINDS, "search"))
 
 
 @router.get(

@@ -3,7 +3,7 @@ from typing import get_args
 from fastapi import APIRouter, status
 from fastapi.responses import FileResponse
 
-from services.analysis.api import JobId, JobPublic, errors, png
+from services.analysis.api import JobBase, JobId, StudyJob, errors, job_public, png
 from services.analysis.deps import State, cancel_job, job_figure, job_or_404, stored_dataset
 from services.studies.requests import StudyKind, StudyRequest
 
@@ -13,31 +13,31 @@ KINDS = get_args(StudyKind)
 
 @router.post(
     "",
-    response_model=JobPublic,
+    response_model=StudyJob,
     status_code=status.HTTP_202_ACCEPTED,
     responses=errors(404, 422),
 )
-def start_study(body: StudyRequest, state: State) -> JobPublic:
+def start_study(body: StudyRequest, state: State) -> JobBase:
     """Start a study; it answers at once with the job, whose progress GET shows."""
     data = stored_dataset(state, body.dataset, body.split) if body.dataset is not None else None
     job_id = state.runner.start(body.kind, body, data)
-    return JobPublic(**state.store.job(job_id))
+    return job_public(state.store.job(job_id))
 
 
-@router.get("", response_model=list[JobPublic])
-def list_studies(state: State) -> list[JobPublic]:
-    return [JobPublic(**job) for job in state.store.jobs(KINDS)]
+@router.get("", response_model=list[StudyJob])
+def list_studies(state: State) -> list[JobBase]:
+    return [job_public(job) for job in state.store.jobs(KINDS)]
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=errors(404, 422))
-def read_study(job_id: JobId, state: State) -> JobPublic:
+@router.get("/{job_id}", response_model=StudyJob, responses=errors(404, 422))
+def read_study(job_id: JobId, state: State) -> JobBase:
     """Status, progress and, when done, the result (labels ranked)."""
-    return JobPublic(**job_or_404(state, job_id, KINDS, "study"))
+    return job_public(job_or_404(state, job_id, KINDS, "study"))
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic, responses=errors(404, 409, 422))
-def cancel_study(job_id: JobId, state: State) -> JobPublic:
-    return JobPublic(**cancel_job(state, job_id, KINDS, "study"))
+@router.post("/{job_id}/cancel", response_model=StudyJob, responses=errors(404, 409, 422))
+def cancel_study(job_id: JobId, state: State) -> JobBase:
+    return job_public(cancel_job(state, job_id, KINDS, "study"))
 
 
 @router.get(
