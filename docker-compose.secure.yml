@@ -2,11 +2,13 @@
 # the router's access control (README, "Running the bus securely"). Make the set first and hand
 # its secret files to the image's user (uid 10001): a bind mount keeps the host's owner and mode.
 #   slr certs certs
-#   sudo chown 10001 certs/router-key.pem certs/users certs/passwords/{simulator,perception,control,analysis}
+#   sudo chown 10001 certs/router-key.pem certs/users certs/api-token \
+#     certs/passwords/{simulator,perception,control,analysis}
 #   docker compose -f docker-compose.yml -f docker-compose.secure.yml up
 # SLR_CERTS names another folder. Each container gets only the files it needs, read-only: the
 # router its certificate, key and user dictionary; every other service the CA and its own
-# password. Tools on this host connect to tls/localhost:7447 as viewer (certs/viewer.json5).
+# password, and analysis the API token that every state-changing request then needs. Tools on
+# this host connect to tls/localhost:7447 as viewer (certs/viewer.json5).
 
 x-ca: &ca
   type: bind
@@ -78,9 +80,14 @@ services:
     environment:
       <<: *client-env
       SLR_ZENOH_USER: analysis
+      SLR_API_TOKEN_FILE: /run/slr/api-token
     volumes:
       - *ca
       - type: bind
         source: ${SLR_CERTS:-./certs}/passwords/analysis
         target: /run/slr/password
+        read_only: true
+      - type: bind
+        source: ${SLR_CERTS:-./certs}/api-token
+        target: /run/slr/api-token
         read_only: true

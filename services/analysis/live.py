@@ -31,7 +31,6 @@ from services.core.topics import FRAME, JOB, LATENT, STATE, STEERING, Delivery
 if TYPE_CHECKING:
     from services.core.bus import Bus, Subscription
 
-STATES_KEPT = 256  # drive states queued between ticks: all of them at any sane tick rate
 JOBS_KEPT = 50  # job events a tick carries: the newest of each job
 ALIVE_EVERY_S = 2.0  # how often the services alive on the bus are asked for
 HEARTBEAT_S = 1.0  # a tick goes out this often even when nothing changed
@@ -84,9 +83,6 @@ class Newest:
     jobs: collections.OrderedDict[str, dict[str, Any]] = field(
         default_factory=collections.OrderedDict
     )
-    states_seen: int = 0
-    states_in_lane: int = 0
-    last_state_seq: int | None = None
 
 
 class LiveWatch:
@@ -101,8 +97,7 @@ class LiveWatch:
         self.frames = bus.subscribe(FRAME, **live)
         self.latents = bus.subscribe(LATENT, **live)
         self.steering = bus.subscribe(STEERING, **live)
-        # every drive state counts towards the time in lane, whatever the tick rate
-        self.states = bus.subscribe(STATE, **{**live, "depth": STATES_KEPT})
+        self.states = bus.subscribe(STATE, **live)
         self.jobs = bus.subscribe(JOB)  # reliable: every status change
         self._stop = threading.Event()
         self._alive_changed = False
@@ -144,9 +139,8 @@ class LiveWatch:
             self.encoded += newest.reconstruction is not None
         if (steering := self.last(self.steering)) is not None:
             newest.steering, changed = steering, True
-        while (received := self.states.try_recv()) is not None:
-            newest.state, changed = received.message, True
-            self.count_state(received.message)
+        if (state := self.last(self.states)) is not None:
+            newest.state, changed = state, True
         while (received := self.jobs.try_recv()) is not None:
             event: JobEvent = received.message
             newest.jobs[event.job] = event.model_dump(mode="json", exclude={"result"})
@@ -156,18 +150,18 @@ class LiveWatch:
             changed = True
         return changed
 
-    def count_state(self, state: DriveState) -> None:
-        newest = self.newest
-        if newest.last_state_seq is not None and state.seq < newest.last_state_seq:
-            newest.states_seen = newest.states_in_lane = 0  # the simulator started over
-        newest.last_state_seq = state.seq
-        newest.states_seen += 1
-        newest.states_in_lane += state.in_lane
-
     def close(self) -> None:
         self._stop.set()
         for subscription in self.subscriptions:
             self.bus.release(subscription)
+
+
+def in_lane_pct(state: DriveState | None) -> float | None:
+    """The share of the drive in lane (0..100), from the simulator's own counts: the window of
+    its lane departures. None before a state, or from a simulator that does not count."""
+    if state is None or not state.samples:
+        return None
+    return 100.0 * state.in_lane_samples / state.samples
 
 
 def event_of(tick: int, bus_status: str, sim: str, newest: Newest | None) -> dict[str, Any]:
@@ -206,7 +200,7 @@ def event_of(tick: int, bus_status: str, sim: str, newest: Newest | None) -> dic
         },
         "steering": None if n.steering is None else n.steering.model_dump(mode="json"),
         "state": None if n.state is None else n.state.model_dump(mode="json"),
-        "in_lane_pct": 100.0 * n.states_in_lane / n.states_seen if n.states_seen else None,
+        "in_lane_pct": in_lane_pct(n.state),
         "services": n.services,
         "jobs": list(reversed(n.jobs.values())),
     }

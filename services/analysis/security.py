@@ -1,6 +1,6 @@
 """What keeps the analysis API safe to serve: a bearer token on every request that changes
 state, a bound on request bodies, CORS only for configured origins, errors that always
-serialise, and the rule that an API open to the network has a token.
+serialise, and the rule that an API open to the network, or on the secure bus, has a token.
 
 `harden(app, settings)` installs it on the app; `check_bind(settings)` is the rule, checked
 before the service starts.
@@ -28,6 +28,10 @@ from services.core.settings import Settings
 
 STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 SCHEME = "bearer"  # the OpenAPI security scheme's name
+UNAUTHORIZED = (
+    "this request needs 'Authorization: Bearer <token>', the service's SLR_API_TOKEN or the "
+    "line of its SLR_API_TOKEN_FILE (on the secure bus: the api-token of its `slr certs` set)"
+)
 
 
 class InsecureBindError(SystemExit):
@@ -45,11 +49,21 @@ def is_loopback(host: str) -> bool:
 
 
 def check_bind(settings: Settings) -> None:
-    """Refuse an API reachable from other hosts without a token, unless SLR_API_INSECURE=1.
-    A container's API binds 0.0.0.0 inside it; `api_published_host` is then where its port
-    is published, and that is what the rule judges."""
+    """Refuse an API reachable from other hosts without a token, and one whose service logs in
+    to the secure bus (its tables and jobs are then worth a login too), unless
+    SLR_API_INSECURE=1. A container's API binds 0.0.0.0 inside it; `api_published_host` is then
+    where its port is published, and that is what the rule judges."""
+    if settings.api_token is not None or settings.api_insecure:
+        return
+    if settings.zenoh_user is not None:
+        raise InsecureBindError(
+            "analysis: refusing to serve the API without a token on the secure bus: any local "
+            "user could start jobs and change tables. Set SLR_API_TOKEN_FILE to the set's "
+            "api-token (`slr certs DIR` writes DIR/api-token and names it in "
+            "DIR/env/analysis.env), or SLR_API_INSECURE=1 to serve it open."
+        )
     host = settings.api_published_host or settings.api_host
-    if is_loopback(host) or settings.api_token is not None or settings.api_insecure:
+    if is_loopback(host):
         return
     where = f"{host}:{settings.api_port}"
     loopback = (
@@ -86,7 +100,7 @@ class BearerAuth:
         changes_state = scope["type"] == "http" and scope["method"] in STATE_CHANGING
         if changes_state and not self.authorized(scope):
             response = JSONResponse(
-                {"detail": "this request needs 'Authorization: Bearer <SLR_API_TOKEN>'"},
+                {"detail": UNAUTHORIZED},
                 status_code=401,
                 headers={"WWW-Authenticate": 'Bearer realm="slr"'},
             )

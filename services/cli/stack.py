@@ -93,7 +93,10 @@ def certs(
         list[str] | None,
         typer.Option(help="another name or IP the router is reached by (repeatable)"),
     ] = None,
-    port: Annotated[int, typer.Option(help="the router's port in the env files", min=1)] = 7447,
+    port: Annotated[
+        int,
+        typer.Option(help="the router's port: in the env files, and `slr up --secure`'s", min=1),
+    ] = 7447,
     force: Annotated[bool, typer.Option(help="replace an existing set")] = False,
 ) -> None:
     """Make the secure bus profile's files: a CA, the router's certificate (localhost,

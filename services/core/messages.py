@@ -209,6 +209,10 @@ class DriveState(JsonMessage):
     lane_departures: Count = 0
     offroad_events: Count = 0
     expert_takeovers: Count = 0
+    # the drive's states so far and those in lane, the window of lane_departures (gained
+    # fields: absent read as 0, a drive that does not say)
+    samples: Count = 0
+    in_lane_samples: Count = 0
 
 
 class JobStatus(StrEnum):

@@ -1,8 +1,9 @@
 """The secure bus profile: TLS to the router, one user per service, the router's access control.
 
 `write_cert_set(DIR)` (`slr certs DIR`) makes a CA and the router's certificate, one password per
-user, the router's `user:password` dictionary, per-user password files and env files (secrets
-mode 0600, the certificates 0644). `access_control(namespace)` is the router's Zenoh
+user, the router's `user:password` dictionary, per-user password files, the analysis API's
+token, and env files that name them and the router's endpoint (secrets mode 0600, the
+certificates 0644). `access_control(namespace)` is the router's Zenoh
 `access_control` config, built from the typed fields of the topic registry: each user may put
 only the streams it is a publisher of, declare only its own liveliness token and the queryables
 it serves, and query only the queryables that name it a querier (`analysis`, the operator's
@@ -27,11 +28,13 @@ from typing import Any
 from services.core.topics import SERVICES, TOPICS, USERS, VIEWER, Topic
 
 SERVICE_USERS: tuple[str, ...] = SERVICES
+API_SERVICE = "analysis"  # serves the REST API: its env file (the operator's too) names the token
 ROUTER_HOSTS = ("localhost", "127.0.0.1", "router")  # `router`: its name in docker-compose.yml
 DEFAULT_ENDPOINT_HOST = "localhost"
 DEFAULT_PORT = 7447
 CERT_DAYS = 825
 PASSWORD_BYTES = 24
+API_TOKEN_BYTES = 32
 SECRET_MODE = 0o600  # keys, passwords and what holds them
 PUBLIC_MODE = 0o644  # certificates: the CA's is what every client and outside tool reads
 
@@ -190,6 +193,11 @@ class CertSet:
     def users_file(self) -> Path:
         return self.root / "users"
 
+    @property
+    def api_token_file(self) -> Path:
+        """The analysis API's bearer token: every state-changing request needs it."""
+        return self.root / "api-token"
+
     def password_file(self, user: str) -> Path:
         if user not in USERS:
             raise ValueError(f"unknown user {user!r}; known: {', '.join(USERS)}")
@@ -209,6 +217,7 @@ class CertSet:
             self.router_cert,
             self.router_key,
             self.users_file,
+            self.api_token_file,
             *(self.password_file(u) for u in USERS),
             *(self.env_file(n) for n in ("router", *USERS)),
             self.viewer_config,
@@ -224,6 +233,16 @@ class CertSet:
             )
         return self
 
+    @property
+    def router_listen(self) -> str:
+        """The endpoint the set was made for (`slr certs --port`), as its router's env file
+        names it."""
+        for line in self.env_file("router").read_text().splitlines():
+            name, sep, value = line.partition("=")
+            if sep and name.strip() == "SLR_ZENOH_LISTEN":
+                return value.strip()
+        raise CertSetError(f"{self.env_file('router')} names no SLR_ZENOH_LISTEN")
+
     def router_env(self, endpoint: str) -> dict[str, str]:
         """The router's SLR_* settings: listen on `endpoint` (tls/), users, access control."""
         return {
@@ -235,13 +254,17 @@ class CertSet:
         }
 
     def client_env(self, user: str, endpoint: str) -> dict[str, str]:
-        """A client's SLR_* settings: connect to `endpoint` (tls/) as `user`."""
-        return {
+        """A client's SLR_* settings: connect to `endpoint` (tls/) as `user`; the API's user
+        also gets the API token."""
+        env = {
             "SLR_ZENOH_CONNECT": endpoint,
             "SLR_ZENOH_TLS_ROOT_CA": str(self.ca),
             "SLR_ZENOH_USER": user,
             "SLR_ZENOH_PASSWORD_FILE": str(self.password_file(user)),
         }
+        if user == API_SERVICE:
+            env["SLR_API_TOKEN_FILE"] = str(self.api_token_file)
+        return env
 
     def client_settings(self, user: str, endpoint: str) -> dict[str, Any]:
         """`client_env` as Settings fields, for a Settings made in this process."""
@@ -251,6 +274,8 @@ class CertSet:
             "zenoh_user": user,
             "zenoh_password": None,
             "zenoh_password_file": self.password_file(user),
+            "api_token": None,
+            "api_token_file": self.api_token_file if user == API_SERVICE else None,
         }
 
 
@@ -359,8 +384,9 @@ def write_cert_set(
     port: int = DEFAULT_PORT,
 ) -> list[Path]:
     """Make a CA, the router's certificate (for localhost, 127.0.0.1, router and `hosts`), one
-    password per user, the router's dictionary, password, env and viewer files; the paths
-    written. An existing set is replaced only with `force`."""
+    password per user, the router's dictionary, the API token, password, env and viewer files
+    (the router's on `port`, the clients' connecting to it); the paths written. An existing set
+    is replaced only with `force`."""
     certs = CertSet(root.expanduser().resolve())
     present = [p for p in certs.files() if p.exists()]
     if present and not force:
@@ -374,6 +400,7 @@ def write_cert_set(
     secrets_: dict[Path, bytes] = {
         certs.router_key: router_key,
         certs.users_file: "".join(f"{u}:{p}\n" for u, p in passwords.items()).encode(),
+        certs.api_token_file: f"{secrets.token_urlsafe(API_TOKEN_BYTES)}\n".encode(),
         **{certs.password_file(u): f"{p}\n".encode() for u, p in passwords.items()},
         certs.env_file("router"): env_text(
             "the router's settings", certs.router_env(f"tls/127.0.0.1:{port}")

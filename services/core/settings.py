@@ -28,6 +28,8 @@ SECURITY_ENV = tuple(  # the variables of the secure profile
         "zenoh_password_file",
         "zenoh_users_file",
         "zenoh_access_control",
+        "api_token",  # the set's token is the secure stack's
+        "api_token_file",
     )
 )
 SECURITY_FILES = (
@@ -36,6 +38,7 @@ SECURITY_FILES = (
     "zenoh_tls_key",
     "zenoh_password_file",
     "zenoh_users_file",
+    "api_token_file",
 )
 
 
@@ -71,6 +74,7 @@ class Settings(BaseSettings):
     # PATCH and DELETE needs `Authorization: Bearer <token>`; without one the API serves only
     # loopback unless api_insecure says so
     api_token: SecretStr | None = Field(default=None, exclude=True)  # never in a dump
+    api_token_file: Path | None = None  # or the token as a file's one line (`slr certs` writes one)
     api_insecure: bool = False
     # where the API is reachable when that is not api_host: a container binds 0.0.0.0 inside
     # and its port is published on this address (compose: SLR_BIND); the bind rule judges it
@@ -193,6 +197,13 @@ class Settings(BaseSettings):
                 "access control tells users apart: SLR_ZENOH_ACCESS_CONTROL needs "
                 "SLR_ZENOH_USERS_FILE"
             )
+        if self.api_token_file is not None:
+            if self.api_token is not None:
+                raise ValueError("set SLR_API_TOKEN or SLR_API_TOKEN_FILE, not both")
+            token = self.api_token_file.read_text().strip()
+            if not token:
+                raise ValueError(f"the token file {self.api_token_file} is empty")
+            self.api_token = SecretStr(Settings.check_token(token))
         return self
 
     def zenoh_secret(self) -> str | None:

@@ -372,6 +372,8 @@ class World:
             lane_departures=m.lane_departures,
             offroad_events=m.offroad_events,
             expert_takeovers=m.expert_takeovers,
+            samples=m.samples,
+            in_lane_samples=m.in_lane_samples,
         )
 
     def _lateral_at_centre(self, i: int) -> tuple[int, float]:

@@ -82,7 +82,8 @@ def port_open(host: str, port: int) -> bool:
 
 class Supervisor:
     """Runs the router and the services; with `secure` (a `slr certs` set), the router listens
-    on tls/ with users and access control, and each service logs in as its own user."""
+    on tls/ with users and access control, on the set's endpoint unless the settings name one
+    (SLR_ZENOH_LISTEN), and each service logs in as its own user."""
 
     def __init__(
         self,
@@ -99,17 +100,17 @@ class Supervisor:
         self.stop = stop
         self.secure = secure
         self.extra_env: dict[str, str] = {}
-        router = tcp_endpoint(settings.zenoh_listen)
+        listen = settings.zenoh_listen
+        if secure is not None and "zenoh_listen" not in settings.model_fields_set:
+            listen = [secure.router_listen]  # where the set's env files say the router is
+        router = tcp_endpoint(listen)
         if router is None:
             raise StartupError("SLR_ZENOH_LISTEN names no tcp or tls endpoint for the router")
         self.router_host, self.router_port = router
-        sockets = [e for e in settings.zenoh_listen if e.partition("/")[0] in SOCKET_PROTOCOLS]
+        sockets = [e for e in listen if e.partition("/")[0] in SOCKET_PROTOCOLS]
         proto = "tls" if secure is not None else sockets[0].partition("/")[0]
         self.connect = f"{proto}/{self.router_host}:{self.router_port}"
-        self.listen = [
-            as_tls(endpoint) if secure is not None else endpoint
-            for endpoint in settings.zenoh_listen
-        ]
+        self.listen = [as_tls(endpoint) if secure is not None else endpoint for endpoint in listen]
 
     def child_env(self, spec: ProcessSpec | None = None) -> dict[str, str]:
         env = dict(os.environ)

@@ -379,6 +379,30 @@ def test_a_token_or_insecure_lets_the_service_bind_every_address(router_endpoint
         stop_process(process)
 
 
+def test_on_the_secure_bus_a_state_change_needs_the_sets_api_token(cert_set, tmp_path):
+    settings = Settings(
+        **cert_set.client_settings("analysis", "tls/127.0.0.1:7447"), data_dir=tmp_path
+    )
+    check_bind(settings)  # loopback, with the set's token
+    client = TestClient(create_app(settings))
+    body = {"mapping": PAPER.as_dict()}
+    refused = client.put("/remappings/mine", json=body)
+    assert refused.status_code == 401 and "api-token" in refused.json()["detail"]
+    token = cert_set.api_token_file.read_text().strip()
+    wrong = client.put(
+        "/remappings/mine", json=body, headers={"Authorization": "Bearer " + "x" * 32}
+    )
+    assert wrong.status_code == 401
+    bearer = {"Authorization": f"Bearer {token}"}
+    assert client.put("/remappings/mine", json=body, headers=bearer).status_code == 201
+    assert client.get("/remappings/mine").status_code == 200  # reads stay open
+    tokenless = settings.model_copy(update={"api_token": None, "api_token_file": None})
+    with pytest.raises(InsecureBindError, match="without a token on the secure bus"):
+        check_bind(tokenless)  # the service would not start so, even on loopback
+    with pytest.raises(ValidationError, match="not both"):
+        Settings(api_token=TOKEN, api_token_file=cert_set.api_token_file)
+
+
 def test_token_and_origin_settings():
     assert Settings(api_token="").api_token is None  # compose passes an unset one as ""
     for weak in ("short", "a token with spaces in it", "tøken-0123456789abcdef"):

@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from services.analysis.live import LiveFeed, data_url, reconstruction
+from services.analysis.live import LiveFeed, Newest, data_url, event_of, reconstruction
 from services.core.bus import Bus
 from services.core.labels import CARLA_LABELS, PAPER, colourise
 from services.core.messages import DriveState, Frame, JobEvent, JobStatus, Latent, Steering
@@ -112,6 +112,8 @@ class Publisher:
                     in_lane=in_lane_of(seq),
                     distance_m=seq * 0.6,
                     lane_departures=seq // 4,
+                    samples=seq + 1,  # the drive began at seq 0
+                    in_lane_samples=sum(map(in_lane_of, range(seq + 1))),
                 )
             )
             seq += 1
@@ -209,13 +211,15 @@ def test_a_viewer_sees_what_the_pipeline_published(live):
         state = event["state"]
         assert state["in_lane"] == in_lane_of(state["seq"])
         assert state["lane_departures"] == state["seq"] // 4
-    # 3 s of drive states later (about 60): every one counts, though the feed ticks at a
-    # quarter of their rate, so the one-in-four departures do not alias into 0% or 100%
+    # 3 s of drive states later (about 60): the share is the drive's own, the window of its
+    # departures, though the feed ticks at a quarter of their rate and began after the drive
     first = events[0]["state"]["seq"]
     (later,) = live_events(
         api.url, 1, until=lambda e: driving(e) and e["state"]["seq"] >= first + 3 * PUBLISH_HZ
     )
     assert later["in_lane_pct"] == pytest.approx(75.0, abs=5.0)
+    drive = later["state"]
+    assert later["in_lane_pct"] == 100.0 * drive["in_lane_samples"] / drive["samples"]
     assert "analysis" in {s["service"] for s in later["services"]}
 
 
@@ -341,6 +345,26 @@ def test_a_stop_ends_every_open_stream(tmp_path):
         assert ended.wait(2)
         log = api.process.stderr.read()
         assert "Traceback" not in log and "CancelledError" not in log, log
+
+
+def test_the_share_in_lane_is_the_drives_beside_its_departures():
+    # a feed that began watching after the drive's one departure still says it was out of lane
+    state = DriveState(
+        sim=SIM,
+        seq=41,
+        sim_time_s=4.1,
+        steer_applied=0.0,
+        in_lane=True,
+        lane_departures=1,
+        samples=42,
+        in_lane_samples=36,
+    )
+    event = event_of(7, "connected", SIM, Newest(state=state))
+    assert event["in_lane_pct"] == pytest.approx(100.0 * 36 / 42)
+    assert event["state"]["lane_departures"] == 1
+    uncounted = state.model_copy(update={"samples": 0, "in_lane_samples": 0})
+    assert event_of(8, "connected", SIM, Newest(state=uncounted))["in_lane_pct"] is None
+    assert event_of(9, "connected", SIM, None)["in_lane_pct"] is None
 
 
 def test_reconstructions_are_drawn_in_their_label_sets_palette():

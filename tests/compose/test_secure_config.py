@@ -85,4 +85,6 @@ def test_each_service_logs_in_as_itself_with_only_its_own_password(merged) -> No
         zenoh_config(settings)  # TLS endpoints and login fit together
         assert all(v.get("read_only") for v in binds(services[name])), name
         mounted = {Path(v["source"]) for v in binds(services[name])}
-        assert mounted == {certs.ca, certs.password_file(name)}, name
+        api_token = {certs.api_token_file} if name == "analysis" else set()
+        assert mounted == {certs.ca, certs.password_file(name), *api_token}, name
+        assert (settings.api_token_file == certs.api_token_file) == (name == "analysis"), name

@@ -63,6 +63,20 @@ def test_a_set_has_a_ca_that_signed_the_router_for_its_hosts_and_one_password_pe
         assert certs.password_file(user).stat().st_mode & 0o777 == 0o600
 
 
+def test_a_set_holds_the_api_token_and_names_it_and_its_port_in_the_env_files(tmp_path):
+    write_cert_set(tmp_path, port=17447)
+    certs = CertSet(tmp_path).check()
+    token = certs.api_token_file.read_text().strip()
+    assert len(token) >= 32 and certs.api_token_file.stat().st_mode & 0o777 == 0o600
+    assert Settings(**certs.client_settings("analysis", "tls/localhost:17447")).api_token
+    for user in USERS:
+        env = certs.env_file(user).read_text()
+        assert "SLR_ZENOH_CONNECT=tls/localhost:17447" in env, user
+        names = f"SLR_API_TOKEN_FILE={certs.api_token_file}" in env
+        assert names == (user == "analysis") and token not in env, user
+    assert certs.router_listen == "tls/127.0.0.1:17447"
+
+
 def test_an_existing_set_is_replaced_only_with_force(tmp_path):
     write_cert_set(tmp_path)
     before = CertSet(tmp_path).password_file("control").read_text()
@@ -374,6 +388,19 @@ def next_message(subscription, kind: type, timeout_s: float = 10.0):
     received = subscription.recv(timeout=timeout_s)
     assert received is not None, f"no {kind.__name__} within {timeout_s} s"
     return received.message
+
+
+def test_the_readme_names_every_file_of_a_set_and_what_the_api_token_guards():
+    readme = (REPO / "README.md").read_text()
+    section = readme[readme.index("## Running the bus securely") :]
+    certs = CertSet(Path("certs"))
+    for path in certs.files():
+        name = path.relative_to(certs.root).as_posix()
+        for user in USERS:  # one row stands for every user's file
+            name = name.replace(f"passwords/{user}", "passwords/USER")
+            name = name.replace(f"env/{user}.env", "env/USER.env")
+        assert f"`{name}`" in section, name
+    assert "Bearer $(cat certs/api-token)" in section and "--port" in section
 
 
 def test_the_readme_table_shows_what_each_user_may_put_and_declare():

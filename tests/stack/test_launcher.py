@@ -16,7 +16,7 @@ from services.core.settings import Settings
 from services.core.topics import STATE, Delivery
 from services.stack.launcher import StartupError, Supervisor, free_port, stop_process
 from services.stack.processes import PROCESSES, ProcessSpec, by_name
-from tests.conftest import REPO, bus_env, secure_settings
+from tests.conftest import REPO, bus_env, secure_settings, slr_in_process
 
 pytestmark = pytest.mark.bus
 
@@ -136,9 +136,27 @@ def test_slr_up_secure_drives_the_closed_loop_over_tls(cert_set: CertSet):
     assert len({round(state.steer_applied, 6) for state in driven}) > 1  # the model's steering
 
 
+def test_slr_up_secure_listens_where_the_set_says_unless_told_otherwise(tmp_path, monkeypatch):
+    port = free_port()
+    made = slr_in_process("certs", str(tmp_path / "certs"), "--port", str(port))
+    assert made.exit_code == 0, made.output
+    certs = CertSet(tmp_path / "certs").check()
+    assert f"SLR_ZENOH_CONNECT=tls/localhost:{port}" in certs.env_file("viewer").read_text()
+    monkeypatch.delenv("SLR_ZENOH_LISTEN", raising=False)
+    supervisor = Supervisor(
+        Settings(_env_file=None), by_name(None), lambda line: None, threading.Event(), certs
+    )
+    assert supervisor.listen == [f"tls/127.0.0.1:{port}"]
+    assert supervisor.connect == f"tls/127.0.0.1:{port}"
+    told = Settings(_env_file=None, zenoh_listen=["tcp/127.0.0.1:7447"])
+    supervisor = Supervisor(told, by_name(None), lambda line: None, threading.Event(), certs)
+    assert supervisor.listen == ["tls/127.0.0.1:7447"]  # SLR_ZENOH_LISTEN wins
+
+
 def test_secure_children_get_their_own_login_and_never_the_operators(cert_set, monkeypatch):
     monkeypatch.setenv("SLR_ZENOH_USER", "viewer")
     monkeypatch.setenv("SLR_ZENOH_PASSWORD", "the-operators")
+    monkeypatch.setenv("SLR_API_TOKEN", "the-operators-token-0123456789")
     settings = Settings(zenoh_listen=["tcp/0.0.0.0:7447"], zenoh_user=None, zenoh_password=None)
     supervisor = Supervisor(settings, by_name(None), lambda line: None, threading.Event(), cert_set)
     assert supervisor.connect == "tls/127.0.0.1:7447" and supervisor.listen == ["tls/0.0.0.0:7447"]
@@ -149,3 +167,6 @@ def test_secure_children_get_their_own_login_and_never_the_operators(cert_set, m
         env = supervisor.child_env(spec)
         assert env["SLR_ZENOH_USER"] == spec.name and "SLR_ZENOH_PASSWORD" not in env
         assert env["SLR_ZENOH_PASSWORD_FILE"] == str(cert_set.password_file(spec.name))
+        # the API takes the set's token, never one of the operator's environment
+        token_file = str(cert_set.api_token_file) if spec.name == "analysis" else None
+        assert env.get("SLR_API_TOKEN_FILE") == token_file and "SLR_API_TOKEN" not in env
