@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from services.cli import render
-from services.cli.common import console, errors, fail, load_settings, tool_bus
+from services.cli.common import console, errors, fail, load_settings, print_all, tool_bus
 
 
 def up(
@@ -187,8 +187,7 @@ def soak(
         json_file.write_text(json.dumps(result.to_json(), indent=2))
     if not result.checks:
         raise fail("stopped before the soak had two samples: no verdict")
-    for line in render.soak_verdict(result.checks):
-        console.print(line)
+    print_all(render.soak_verdict(result.checks))
     if not all(check.ok for check in result.checks):
         raise typer.Exit(1)
 
