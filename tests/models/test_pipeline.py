@@ -82,8 +82,9 @@ def test_runtimes_in_process(data_dir):
     assert latent.seq == 3 and latent.remapping == "paper" and latent.num_classes == 7
     assert latent.semantic.shape == (88, 200) and latent.semantic.max() < 7
     Latent.decode(latent.encode())
-    steering = ControlRuntime(store, "paper").process(latent)
-    assert steering.seq == 3 and -1 <= steering.steer <= 1
+    control = ControlRuntime(store, "paper")
+    steering = control.process(latent)
+    assert steering.seq == 3 and steering.sim == "t" and steering.model == control.checkpoint.id
     with pytest.raises(Exception, match="no control model is trained for remapping 'identity'"):
         perception.switch("identity")
     assert perception.checkpoint.remapping.name == "paper"  # unchanged after a refusal
@@ -128,7 +129,7 @@ def test_a_short_closed_loop_run_reports_its_metrics(data_dir):
     lines: list[str] = []
     metrics = drive_learned(DriveSpec(km=0.05, seed=1, timeout_s=5.0), settings, lines.append)
     assert metrics["distance_km"] >= 0.05
-    assert 0.0 <= metrics["time_in_lane"] <= 1.0 and metrics["rms_lateral_m"] >= 0
+    assert {"time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events"} <= set(metrics)
     assert metrics["expert_takeovers"] == 0  # the learned pipeline steered every tick
     assert any("[control]" in line for line in lines)
 

@@ -23,7 +23,11 @@ def test_a_pair_is_shipped_for_the_paper_table_and_for_identity():
 def test_shipped_checkpoints_record_how_they_were_made(path):
     checkpoint = load_checkpoint(path)
     provenance = checkpoint.provenance
-    assert "slr train" in provenance["command"] or "train" in provenance["command"]
+    # the command that trained it: `slr train` of its kind and table, written to this file
+    command = provenance["command"].split()
+    assert command[0].endswith("slr") and command[1:3] == ["train", checkpoint.kind]
+    assert command[command.index("--remapping") + 1] == checkpoint.remapping.name
+    assert command[command.index("--out") + 1].endswith(f"shipped/{path.name}")
     assert provenance["dataset_seed"] and provenance["code_version"]
     assert provenance["split_frames"]["train"] > 1000
     assert checkpoint.metrics["val_loss"] > 0

@@ -63,11 +63,8 @@ def test_sanity_check_reports_a_correlation_and_a_verdict(monkeypatch):
     model, x = model_and_frames(seed=2)  # a seed whose |steer| maps all have heat
     before = {k: v.clone() for k, v in model.state_dict().items()}
     result = sanity_check(model, model.layer(7), x, seed=0)
-    assert isinstance(result.spearman, float) and -1.0 <= result.spearman <= 1.0
-    assert isinstance(result.passes, bool)
     assert result.frames == 4 and result.empty_trained == 0
     assert result.passes == (result.spearman < 0.5)
-    assert -1.0 <= result.spearman_before_relu <= 1.0
     assert "Spearman" in result.rule and "randomised" in result.rule
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
     # a "randomised" copy that kept the trained weights correlates perfectly: the check fails

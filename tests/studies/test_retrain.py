@@ -6,9 +6,11 @@ import dataclasses
 import pytest
 from matplotlib.collections import LineCollection, PathCollection
 from matplotlib.figure import Figure
+from scipy.stats import kendalltau
 
 from services.core.labels import CARLA_LABELS
 from services.studies import presets
+from services.studies.data import Caches
 from services.studies.requests import StudyRequest
 from services.studies.results import RankAgreement, RetrainResult, RetrainRow, SeedIncrease
 from services.studies.retrain import fold_targets, rank_figure
@@ -90,7 +92,7 @@ def test_retrain_ranks_the_two_steering_labels_first(planted, planted_preset, tm
         data,
         tmp_path / "retrain",
         lambda p, message: messages.append((p, message)),
-        data_dir,
+        Caches.of(data_dir),
     )
     assert isinstance(result, RetrainResult)
     ranked = [row.label for row in result.labels]
@@ -103,7 +105,10 @@ def test_retrain_ranks_the_two_steering_labels_first(planted, planted_preset, tm
         assert set(row.dead_seeds) <= set(result.seeds)
     assert result.dead_seeds == []  # the all-label models learnt to steer by the bands
     assert sorted(r.removal_rank for r in result.labels) == list(range(1, len(ranked) + 1))
-    assert -1 <= result.rank_agreement.kendall_tau <= 1
+    retrained = [row.rank for row in result.labels]
+    removed = [row.removal_rank for row in result.labels]
+    tau = kendalltau(retrained, removed).statistic  # the two rankings' agreement
+    assert result.rank_agreement.kendall_tau == pytest.approx(tau)
     # the cost is said before the first model trains, as the 0.1 mark's message
     cost = next(m for p, m in messages if "models to train" in m)
     assert messages.index(next(x for x in messages if x[1] == cost)) < len(messages) - 1

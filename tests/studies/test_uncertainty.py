@@ -4,14 +4,17 @@ tau, paired differences; studies over several seeds taken from the model cache."
 import numpy as np
 import pytest
 import torch
+from scipy.stats import kendalltau
 
 from services.core.camera import LANE_FOLLOW
 from services.core.datasets import DatasetError, require_split
 from services.core.labels import CARLA_LABELS, IDENTITY
+from services.core.progress import quiet
 from services.models.checkpoint import Checkpoint
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import Split
 from services.simulator.collect import corl2017_specs, write_dataset
+from services.studies.data import Caches
 from services.studies.requests import StudyRequest
 from services.studies.results import (
     ClosedLoopMeans,
@@ -122,7 +125,10 @@ def test_the_same_models_give_the_same_rankings():
     assert sorted(r.rank for r in rows) == list(range(1, len(CARLA_LABELS) + 1))
     assert all(r.increase_ci[0] <= r.increase <= r.increase_ci[1] for r in rows)
     assert first.kendall_tau is not None
-    assert len(first.per_seed) == 2 and -1 <= first.kendall_tau <= 1
+    # the agreement of the two seeds' rankings: Kendall's tau of their increases
+    increases = [[seed.increase[name] for name in CARLA_LABELS.names] for seed in first.per_seed]
+    assert len(increases) == 2
+    assert first.kendall_tau == pytest.approx(kendalltau(*increases).statistic)
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +145,7 @@ def corl_data(tmp_path_factory):
 def test_a_changed_seed_list_reuses_the_seeds_already_trained(corl_data, tmp_path):
     def study(seeds: int, kind: str = "gradcam", **extra):
         request = StudyRequest(kind=kind, preset="smoke", seeds=seeds, **extra)
-        return run_study(request, corl_data, tmp_path / "work", lambda p, m: None, tmp_path)
+        return run_study(request, corl_data, tmp_path / "work", quiet, Caches.of(tmp_path))
 
     one = study(1)
     assert one.trained == 1 and one.seeds == [0] and one.split == "test"
