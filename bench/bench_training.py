@@ -13,6 +13,7 @@ from bench.harness import table, verdict
 from services.models.cache import ModelCache, TrainJob
 from services.models.train import TrainConfig
 from services.simulator.collect import corl2017_specs, write_dataset
+from services.studies.data import Caches
 from services.studies.reproduce import reproduce
 
 FRAMES = 400  # Town01 frames of the benchmark's data (a quarter more on Town02)
@@ -73,8 +74,8 @@ def run() -> list[str]:
         stages = {}
         for state in ("empty cache", "full cache"):
             started = time.monotonic()
-            results = reproduce("smoke", root / "repro", root / "reproduce-data")
-            stages[state] = results["timings_s"] | {"wall": time.monotonic() - started}
+            results = reproduce("smoke", root / "repro", Caches.of(root / "reproduce-data"))
+            stages[state] = results.timings_s | {"wall": time.monotonic() - started}
         names = list(stages["empty cache"])
         table(
             "slr reproduce --preset smoke, seconds per stage",

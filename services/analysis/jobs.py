@@ -129,12 +129,14 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
     """One job's work, from the request as stored: the typed request, and what the service
     resolved for it (a stored dataset's path, a comparison's table as it was then)."""
     from services.analysis.api import DatasetCreate
+    from services.studies.data import Caches
     from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest
 
     fields = dict(request)
     data = fields.pop("dataset_path", None)
     data = Path(data) if data else None
     workdir = artifacts(data_dir, job_id)
+    caches = Caches.of(data_dir)
     if kind == "dataset":
         return record_dataset(job_id, DatasetCreate.model_validate(fields), data_dir, bus, report)
     if kind == "comparison":
@@ -144,14 +146,14 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
         mapping = fields.pop("mapping")
         comparison = ComparisonRequest.model_validate(fields)
         table = RemappingTable.from_mapping(comparison.remapping, mapping)
-        return run_comparison(comparison, table, data, workdir, report, data_dir)
+        return run_comparison(comparison, table, data, workdir, report, caches)
     if kind == "search":
         from services.studies.search import run_search
 
-        return run_search(SearchRequest.model_validate(fields), data, workdir, report, data_dir)
+        return run_search(SearchRequest.model_validate(fields), data, workdir, report, caches)
     from services.studies.studies import run_study
 
-    return run_study(StudyRequest.model_validate(fields), data, workdir, report, data_dir)
+    return run_study(StudyRequest.model_validate(fields), data, workdir, report, caches)
 
 
 def dataset_path(data_dir: Path, dataset_id: str) -> Path:

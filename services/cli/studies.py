@@ -4,13 +4,16 @@ reproduce and fidelity."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from services.cli import render
 from services.cli.common import console, fail, load_settings, print_all, spec_errors
 from services.cli.progress import progress_bar, with_percent_bar
+
+if TYPE_CHECKING:
+    from services.studies.data import Caches
 
 PresetOption = Annotated[str, typer.Option(help="smoke, default or paper")]
 SeedOption = Annotated[int, typer.Option(help="data seed and first training seed")]
@@ -24,11 +27,11 @@ STUDY_KINDS = {
 }
 
 
-def preset_dataset(preset: str, seed: int, data_dir: Path) -> Path:
+def preset_dataset(preset: str, seed: int, caches: Caches) -> Path:
     """The preset's simulated data (from the dataset cache once simulated), under a bar."""
     from services.studies.data import preset_data
 
-    return with_percent_bar("simulating", lambda p: preset_data(preset, seed, data_dir, p))
+    return with_percent_bar("simulating", lambda p: preset_data(preset, seed, caches, p))
 
 
 def study(
@@ -51,7 +54,7 @@ def study(
     missing); prints what it will train, then the labels ranked with their 95% intervals."""
 
     from services.core.datasets import require_split
-    from services.models.cache import ModelCache
+    from services.studies.data import Caches
     from services.studies.requests import StudyRequest
     from services.studies.studies import run_study, study_jobs
 
@@ -72,11 +75,12 @@ def study(
         if data is not None:  # refused before anything trains
             require_split(data, request.split)
     settings = load_settings()
-    data = data or preset_dataset(request.preset, request.seed, settings.data_dir)
-    cost = ModelCache.default(settings.data_dir).cost(study_jobs(request, data))
+    caches = Caches.of(settings.data_dir)
+    data = data or preset_dataset(request.preset, request.seed, caches)
+    cost = caches.models.cost(study_jobs(request, data))
     console.print(f"{kind}: {cost.describe()}")
     result = with_percent_bar(
-        kind, lambda progress: run_study(request, data, out, progress, settings.data_dir, cost)
+        kind, lambda progress: run_study(request, data, out, progress, caches, cost)
     )
     (out / "result.json").write_text(result.model_dump_json(indent=2))
     print_all(render.study(kind, preset, result))
@@ -108,6 +112,7 @@ def compare(
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES
     from services.studies.comparisons import run_comparison
+    from services.studies.data import Caches
     from services.studies.requests import ComparisonRequest
 
     table_ = BUILTIN_TABLES.get(remapping)
@@ -121,10 +126,10 @@ def compare(
         )
         if data is not None:  # Table II measures on the test split: refused before training
             require_split(data, "test")
-    settings = load_settings()
+    caches = Caches.of(load_settings().data_dir)
     result = with_percent_bar(
         "Table II",
-        lambda progress: run_comparison(request, table_, data, out, progress, settings.data_dir),
+        lambda progress: run_comparison(request, table_, data, out, progress, caches),
     )
     (out / "result.json").write_text(result.model_dump_json(indent=2))
     print_all(render.comparison(remapping, preset, result))
@@ -163,7 +168,7 @@ def search(
     from services.analysis.store import Store
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES, TABLE_NAME_PATTERN, RemappingTable
-    from services.models.cache import ModelCache
+    from services.studies.data import Caches
     from services.studies.requests import SearchRequest
     from services.studies.search import run_search, search_cost
 
@@ -180,12 +185,13 @@ def search(
         if data is not None:  # refused before anything trains
             require_split(data, "test")
     settings = load_settings()
-    data = data or preset_dataset(request.preset, request.seed, settings.data_dir)
-    cost = search_cost(request, data, ModelCache.default(settings.data_dir))
+    caches = Caches.of(settings.data_dir)
+    data = data or preset_dataset(request.preset, request.seed, caches)
+    cost = search_cost(request, data, caches.models)
     console.print(f"search: {cost}")
     result = with_percent_bar(
         "search",
-        lambda progress: run_search(request, data, out, progress, settings.data_dir, cost),
+        lambda progress: run_search(request, data, out, progress, caches, cost),
     )
     (out / "result.json").write_text(result.model_dump_json(indent=2))
     (out / "tables").mkdir(exist_ok=True)
@@ -214,19 +220,20 @@ def reproduce_command(
 ) -> None:
     """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop,
     over several training seeds with 95% intervals."""
+    from services.studies.data import Caches
     from services.studies.presets import PRESETS
     from services.studies.reproduce import reproduce
 
     if preset not in PRESETS:
         raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
-    data_dir = load_settings().data_dir
+    caches = Caches.of(load_settings().data_dir)
     results = with_percent_bar(
         f"reproducing ({preset})",
-        lambda progress: reproduce(preset, out, data_dir, seed, seeds, progress),
+        lambda progress: reproduce(preset, out, caches, seed, seeds, progress),
     )
     console.print(
         f"wrote {out / 'report.md'} and {out / 'results.json'} in "
-        f"{results['timings_s']['total']:.0f} s"
+        f"{results.timings_s['total']:.0f} s"
     )
 
 

@@ -14,7 +14,6 @@ import multiprocessing
 import os
 import queue
 import time
-from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -26,10 +25,10 @@ import torch
 from services.core.datasets import Dataset, source_version
 from services.core.files import atomic_write
 from services.core.labels import IDENTITY, RemappingTable
+from services.core.progress import Progress
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 from services.models.ids import MODEL_ID_PATTERN, model_id_of
 
-Progress = Callable[[float, str], None]
 PACKAGE = Path(__file__).parents[1]
 TRAINING_CODE = tuple(  # the code that turns data into weights
     PACKAGE / name

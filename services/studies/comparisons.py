@@ -14,14 +14,15 @@ from matplotlib.figure import Figure
 
 from services.core.datasets import require_split
 from services.core.labels import IDENTITY, RemappingTable
+from services.core.progress import Progress, within
 from services.core.settings import Settings
 from services.driving.drive import DriveSpec, drive_learned
 from services.models.cache import ModelCache, TrainJob
 from services.models.checkpoint import Checkpoint
 from services.models.store import ModelStore
 from services.models.train import TrainConfig, load_split, squared_errors
-from services.studies.data import preset_data, within
-from services.studies.presets import PRESETS, PresetName, training_seeds
+from services.studies.data import Caches, preset_data
+from services.studies.presets import PRESETS, PresetName
 from services.studies.requests import ComparisonRequest
 from services.studies.results import (
     ClosedLoopMeans,
@@ -101,7 +102,7 @@ def comparison_jobs(request: ComparisonRequest, table: RemappingTable, data: Pat
     """(seed, model name, control job) for every seed and both label sets."""
     return [
         (seed, name, pipeline_job(request.preset, seed, labels, data))
-        for seed in training_seeds(request.seed, request.seeds, request.preset)
+        for seed in request.training_seeds()
         for name, labels in zip(MODELS, (IDENTITY, table), strict=True)
     ]
 
@@ -128,19 +129,19 @@ def run_comparison(
     table: RemappingTable,
     data: Path | None,
     workdir: Path,
-    progress,
-    data_dir: Path,
+    progress: Progress,
+    caches: Caches,
 ) -> ComparisonResult:
     """Table II for `table` on `data` (default: the preset's simulated CoRL2017 split); models
-    come from the cache under `data_dir` and train there when missing."""
+    come from `caches` and train there when missing."""
     preset = PRESETS[request.preset]
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
-        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
+        data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.1))
     require_split(data, "test")
-    cache = ModelCache.default(data_dir)
+    cache = caches.models
     jobs = comparison_jobs(request, table, data)
-    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    seeds = request.training_seeds()
     weighting = None
     if request.loss_weights == "importance":
         weighting = measured_importance(request, table, data, cache, within(progress, 0.1, 0.25))
@@ -222,7 +223,7 @@ def measured_importance(
     table: RemappingTable,
     data: Path,
     cache: ModelCache,
-    progress,
+    progress: Progress,
 ) -> ImportanceWeighting:
     """Label removal on the validation split with the comparison's preset and seeds (the
     label removal study's models), and the loss weight it gives each class of `table`."""

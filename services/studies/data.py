@@ -1,37 +1,42 @@
-"""A preset's data: Town01 (train and validation, training weathers) and Town02 (test, test
-weathers) in the CoRL2017 split, simulated once per preset, seed and paint and then taken from
-the dataset cache."""
+"""What a study reuses from its data dir (`Caches`: the trained models and the simulated
+datasets), and a preset's data: Town01 (train and validation, training weathers) and Town02
+(test, test weathers) in the CoRL2017 split, simulated once per preset, seed and paint and
+then taken from the dataset cache."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from services.core.camera import DEFAULT_PAINT
+from services.core.progress import Progress
+from services.models.cache import ModelCache
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
 
-Progress = Callable[[float, str], None]
 
+@dataclass(frozen=True)
+class Caches:
+    """A data dir's caches: the models studies train (found again by what determines their
+    weights) and the datasets presets simulate."""
 
-def within(progress: Progress, lo: float, hi: float, stage: str = "") -> Progress:
-    """`progress` of a part of the work that spans lo..hi of the whole; its messages follow
-    `stage: ` when a stage is named."""
-    prefix = f"{stage}: " if stage else ""
-    return lambda p, message: progress(lo + (hi - lo) * p, prefix + message)
+    models: ModelCache
+    datasets: Path
 
-
-def dataset_cache(data_dir: Path) -> Path:
-    return data_dir / "cache" / "datasets"
+    @classmethod
+    def of(cls, data_dir: Path) -> Caches:
+        return cls(ModelCache.default(data_dir), data_dir / "cache" / "datasets")
 
 
 def preset_data(
     preset: PresetName,
     seed: int,
-    data_dir: Path,
+    caches: Caches,
     progress: Progress,
     paint: str = DEFAULT_PAINT,
 ) -> Path:
+    """The preset's data for `seed` and `paint`, simulated into the dataset cache when it is
+    not there yet."""
     p = PRESETS[preset]
     specs = corl2017_specs(
         p.frames,
@@ -43,7 +48,7 @@ def preset_data(
     )
     return simulated_dataset(
         specs,
-        dataset_cache(data_dir),
+        caches.datasets,
         source=f"slr preset {preset}",
         split_rule="corl2017",
         progress=lambda done, total: progress(done / total, "simulating"),

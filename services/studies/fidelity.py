@@ -20,17 +20,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-
-from services.core.camera import Camera  # noqa: E402
-from services.core.datasets import Dataset  # noqa: E402
-from services.core.importers import hood_pixels  # noqa: E402
-from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS  # noqa: E402
+from services.core.camera import Camera
+from services.core.datasets import Dataset
+from services.core.importers import hood_pixels
+from services.core.labels import CARLA_LABELS, NUM_CARLA_LABELS
 
 BANDS = 8
 CHUNK_FRAMES = 256
@@ -38,7 +35,7 @@ L = {label.name: label.id for label in CARLA_LABELS}
 BOUNDARY_PAIRS = (("Roads", "RoadLines"), ("Roads", "Sidewalks"), ("Roads", "Vehicles"))
 STEER_BINS = np.linspace(-1.0, 1.0, 21)
 HOOD_LABELS = (L["None"], L["Vehicles"])  # importers set the hood to None; raw data: Vehicles
-Progress = Callable[[int, int], None]
+FramesRead = Callable[[int, int], None]  # frames read so far, of all there are
 
 
 class FidelityError(ValueError):
@@ -216,7 +213,7 @@ def fidelity(
     size: tuple[int, int] | None = None,
     mask_rows_below: int | None = None,
     mask_hood: bool = False,
-    progress: Progress = lambda done, total: None,
+    progress: FramesRead = lambda done, total: None,
 ) -> dict[str, Any]:
     """Compare two datasets' label statistics; writes fidelity.json, .md and .png to `out`."""
     paths = (Path(path_a), Path(path_b))
@@ -406,7 +403,7 @@ def mean_label_map(pixels: np.ndarray) -> np.ndarray:
 
 def figure(result: dict[str, Any], stats: list[LabelStats], path: Path) -> None:
     a, b = result["datasets"]
-    fig = plt.figure(figsize=(10, 7.2))
+    fig = Figure(figsize=(10, 7.2))
     grid = fig.add_gridspec(3, 2, height_ratios=[1.0, 1.1, 0.8])
     for c, (s, d) in enumerate(zip(stats, (a, b), strict=True)):
         ax = fig.add_subplot(grid[0, c])
@@ -450,4 +447,3 @@ def figure(result: dict[str, Any], stats: list[LabelStats], path: Path) -> None:
     )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -21,9 +21,9 @@ from services.studies.results import MergeCandidate
 
 if TYPE_CHECKING:
     from services.core.labels import RemappingTable
+    from services.core.progress import Progress
     from services.models.checkpoint import Checkpoint
     from services.models.train import Split
-    from services.studies.data import Progress
 
 # Camouflage defaults: a label becomes the one it is most easily mistaken for on the road.
 DEFAULT_CAMOUFLAGE = {

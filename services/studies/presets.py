@@ -62,9 +62,3 @@ def check_preset(name: object) -> object:
     if isinstance(name, str) and name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     return name
-
-
-def training_seeds(first: int, count: int | None, preset: PresetName) -> list[int]:
-    """The training seeds of a study or comparison: `count` (default: the preset's) from
-    `first` on, so asking for more seeds keeps the ones already trained."""
-    return list(range(first, first + (count or PRESETS[preset].seeds)))

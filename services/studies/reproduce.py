@@ -13,14 +13,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.core.datasets import Dataset
 from services.core.labels import PAPER, RemappingTable
-from services.models.cache import ModelCache
+from services.core.progress import Progress, quiet
 from services.studies import tables
 from services.studies.comparisons import comparison_jobs, run_comparison
-from services.studies.data import preset_data
+from services.studies.data import Caches, preset_data
 from services.studies.dead import DEAD_MODEL, dead_line
 from services.studies.fidelity import fidelity
 from services.studies.figures import remapping_figure
-from services.studies.presets import PresetName, training_seeds
+from services.studies.presets import PresetName
 from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest
 from services.studies.results import (
     ComparisonResult,
@@ -73,10 +73,10 @@ def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples:
 def reproduce(
     preset: PresetName,
     out: Path,
-    data_dir: Path,
+    caches: Caches,
     seed: int = 0,
     seeds: int | None = None,
-    progress=lambda p, m: None,
+    progress: Progress = quiet,
 ) -> Reproduction:
     """Every study and Table II over the preset's seeds. All models train first, in one pool
     of worker processes (the cores stay busy across studies); each study then takes its
@@ -91,12 +91,12 @@ def reproduce(
         timings[name] = time.monotonic() - t
         return value
 
-    data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, data_dir, p))
+    data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
     data_other = timed(
         f"data_{OTHER_PAINT}",
         0.03,
         0.06,
-        lambda p: preset_data(preset, seed, data_dir, p, paint=OTHER_PAINT),
+        lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
     )
     removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
     gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
@@ -108,7 +108,7 @@ def reproduce(
     jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
     jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
     jobs += study_jobs(gradcam, data)
-    cache = ModelCache.default(data_dir)
+    cache = caches.models
     progress(0.06, f"models: {cache.cost(jobs).describe()}")
     trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
     studies: dict[str, StudyResult] = {}
@@ -123,7 +123,7 @@ def reproduce(
             name,
             lo,
             lo + 0.01,
-            lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, data_dir),
+            lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, caches),
         )
     paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
     remap_figure(data, out / "fig5_remapping.png")
@@ -131,11 +131,11 @@ def reproduce(
         "table2",
         0.65,
         0.75,
-        lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, data_dir),
+        lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, caches),
     )
     search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
     searched = timed(
-        "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, data_dir)
+        "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, caches)
     )
     timings["total"] = time.monotonic() - started
     with Dataset(data) as ds:
@@ -143,7 +143,7 @@ def reproduce(
     results = Reproduction(
         preset=preset,
         seed=seed,
-        seeds=training_seeds(seed, seeds, preset),
+        seeds=removal.training_seeds(),
         models_trained=trained,
         label_removal=studies["label_removal"],
         camouflage=studies["camouflage"],

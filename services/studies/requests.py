@@ -10,7 +10,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, fiel
 
 from services.core.collect_spec import Count, integral
 from services.core.labels import CARLA_LABELS, TABLE_NAME_PATTERN
-from services.studies.presets import PresetName, check_preset
+from services.studies.presets import PRESETS, PresetName, check_preset
 
 NAME = TABLE_NAME_PATTERN.pattern  # a remapping table, or a dataset file's stem
 
@@ -47,6 +47,11 @@ class PresetRun(BaseModel):
     )
 
     known_preset = field_validator("preset", mode="before")(check_preset)
+
+    def training_seeds(self) -> list[int]:
+        """The training seeds: `seeds` of them (default: the preset's) from `seed` on, so
+        asking for more seeds keeps the ones already trained."""
+        return list(range(self.seed, self.seed + (self.seeds or PRESETS[self.preset].seeds)))
 
 
 class StudyRequest(PresetRun):

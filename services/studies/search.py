@@ -22,14 +22,15 @@ from pydantic import ValidationError
 from services.core.datasets import require_split, source_version
 from services.core.files import atomic_write
 from services.core.labels import IDENTITY, PAPER, RemappingTable
+from services.core.progress import Progress, within
 from services.models.cache import ModelCache, TrainJob
 from services.models.train import TrainConfig, load_split, squared_errors
 from services.studies import label_removal
 from services.studies.comparisons import drive_pipeline, pipeline_job
-from services.studies.data import Progress, preset_data, within
+from services.studies.data import Caches, preset_data
 from services.studies.dead import dead_seeds, seeds_named
 from services.studies.label_removal import merge_candidates
-from services.studies.presets import PRESETS, training_seeds
+from services.studies.presets import PRESETS
 from services.studies.requests import SearchRequest
 from services.studies.results import (
     ScoredTable,
@@ -53,7 +54,7 @@ def search_jobs(request: SearchRequest, data: Path, table: RemappingTable) -> li
         TrainJob(
             "steering-semantic", data, TrainConfig(epochs=epochs, seed=seed, patience=epochs), table
         )
-        for seed in training_seeds(request.seed, request.seeds, request.preset)
+        for seed in request.training_seeds()
     ]
 
 
@@ -114,17 +115,17 @@ def run_search(
     data: Path | None,
     workdir: Path,
     progress: Progress,
-    data_dir: Path,
+    caches: Caches,
     cost: str | None = None,
 ) -> SearchResult:
-    """The greedy search of `request` on `data` (default: the preset's simulated data);
-    `cost`: what the caller has already said it trains at most (measured here when not
-    given)."""
+    """The greedy search of `request` on `data` (default: the preset's simulated data), its
+    models from `caches`; `cost`: what the caller has already said it trains at most
+    (measured here when not given)."""
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
-        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.05))
+        data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.05))
     require_split(data, "test")
-    cache = ModelCache.default(data_dir)
+    cache = caches.models
     top_k = search_top_k(request)
     steps_total = len(IDENTITY.target_labels) - 2
     cost = cost or search_cost(request, data, cache)
@@ -188,7 +189,7 @@ def run_search(
     paper_jobs = search_jobs(request, data, PAPER)
     trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
     paper_scored, _ = score(cache, paper_jobs, all_labels)
-    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    seeds = request.training_seeds()
 
     def dead_checked(step: StepRecord) -> SearchStep:
         """A dead model is counted in the means: the reader is told."""
@@ -261,7 +262,7 @@ def search_top_k(request: SearchRequest) -> int:
 def search_cost(request: SearchRequest, data: Path, cache: ModelCache) -> str:
     """What the search trains at most, said before it starts: the models per step are known
     ahead; which of them the cache has is found as the path is."""
-    seeds = len(training_seeds(request.seed, request.seeds, request.preset))
+    seeds = len(request.training_seeds())
     steps = len(IDENTITY.target_labels) - 2
     each = cache.training_seconds(search_jobs(request, data, IDENTITY)[0])
     top_k = search_top_k(request)
@@ -287,7 +288,7 @@ def closed_loop(
     """Each table's pipeline (perception and control trained on it, every seed) driven on
     Town02 in a test weather: time in lane, lane departures and off-road events per km; and
     how many models it trained."""
-    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    seeds = request.training_seeds()
     jobs = {t.name: [pipeline_job(request.preset, s, t, data) for s in seeds] for t in tables}
     trained = cache.ensure([j for js in jobs.values() for j in js], within(progress, 0, 0.6))
     km = PRESETS[request.preset].km

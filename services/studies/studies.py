@@ -5,7 +5,7 @@ held-out frames, the ranking with its bootstrap intervals, and the figures."""
 from __future__ import annotations
 
 import textwrap
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +13,11 @@ from matplotlib.figure import Figure
 
 from services.core.datasets import require_split
 from services.core.labels import CARLA_LABELS
-from services.models.cache import ModelCache, TrainingCost, TrainJob
+from services.core.progress import Progress, within
+from services.models.cache import TrainingCost, TrainJob
 from services.models.checkpoint import Checkpoint
 from services.models.train import Split, TrainConfig, load_split, rgb_tensor
-from services.studies.data import preset_data, within
+from services.studies.data import Caches, preset_data
 from services.studies.dead import dead_seeds
 from services.studies.fig3 import fig3, pick_frames, sanity_check
 from services.studies.gradcam import (
@@ -26,7 +27,7 @@ from services.studies.gradcam import (
     signed_parts,
 )
 from services.studies.label_removal import DEFAULT_CAMOUFLAGE, removal_errors
-from services.studies.presets import PRESETS, training_seeds
+from services.studies.presets import PRESETS
 from services.studies.requests import StudyRequest
 from services.studies.results import (
     EmptyMaps,
@@ -58,7 +59,6 @@ from services.studies.stats import (
     ranked_rows,
 )
 
-Progress = Callable[[float, str], None]
 GRADCAM_BATCH = 32
 SANITY_FRAMES = 64
 
@@ -70,7 +70,7 @@ def study_jobs(request: StudyRequest, data: Path) -> list[TrainJob]:
     kind = "steering-rgb" if request.kind == "gradcam" else "steering-semantic"
     baseline = [
         TrainJob(kind, data, TrainConfig(epochs=epochs, seed=seed, patience=epochs))
-        for seed in training_seeds(request.seed, request.seeds, request.preset)
+        for seed in request.training_seeds()
     ]
     if request.kind == "retrain":
         return retrain_jobs(baseline, fold_targets(request.perturbation, request.camouflage))
@@ -89,19 +89,19 @@ def run_study(
     data: Path | None,
     workdir: Path,
     progress: Progress,
-    data_dir: Path,
+    caches: Caches,
     cost: TrainingCost | None = None,
 ) -> StudyResult:
     """The study of `request` on `data` (default: the preset's simulated data); models come
-    from the cache under `data_dir` and train there when missing. `cost`: what the caller has
-    already said it trains (measured here when not given)."""
+    from `caches` and train there when missing. `cost`: what the caller has already said it
+    trains (measured here when not given)."""
     workdir.mkdir(parents=True, exist_ok=True)
     if data is None:
-        data = preset_data(request.preset, request.seed, data_dir, within(progress, 0, 0.1))
+        data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.1))
     require_split(data, request.split)
-    cache = ModelCache.default(data_dir)
+    cache = caches.models
     jobs = study_jobs(request, data)
-    seeds = training_seeds(request.seed, request.seeds, request.preset)
+    seeds = request.training_seeds()
     cost = cost or cache.cost(jobs)
     progress(0.1, cost.describe())
     trained = cache.ensure(jobs, within(progress, 0.1, 0.8))

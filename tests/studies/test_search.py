@@ -13,6 +13,7 @@ from services.analysis.app import create_app
 from services.core.labels import CARLA_LABELS, RemappingTable
 from services.core.settings import Settings
 from services.studies import presets, search
+from services.studies.data import Caches
 from services.studies.requests import SearchRequest
 from services.studies.results import StepRecord
 from services.studies.search import run_search
@@ -40,6 +41,7 @@ def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_
     planted, planted_preset, tmp_path, monkeypatch
 ):
     data, data_dir = planted
+    caches = Caches.of(data_dir)
     request = SearchRequest(seed=1, top_k=2, drive=False)
 
     def stop_at_step_3(p: float, message: str) -> None:
@@ -47,7 +49,7 @@ def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_
             raise Interrupted
 
     with pytest.raises(Interrupted):
-        run_search(request, data, tmp_path / "search", stop_at_step_3, data_dir)
+        run_search(request, data, tmp_path / "search", stop_at_step_3, caches)
 
     # run again into the same folder, it ranks only the steps it has not finished
     ranked, said = [], []
@@ -55,7 +57,7 @@ def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_
     monkeypatch.setattr(
         search, "merge_candidates", lambda *a, **k: ranked.append(1) or rank(*a, **k)
     )
-    result = run_search(request, data, tmp_path / "search", lambda p, m: said.append(m), data_dir)
+    result = run_search(request, data, tmp_path / "search", lambda p, m: said.append(m), caches)
     steps_total = len(CARLA_LABELS) - 2
     assert (
         f"resuming after step 2 of {steps_total} from {tmp_path / 'search' / 'path.json'}" in said
