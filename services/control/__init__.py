@@ -1,1 +1,2 @@
-"""Control service: latent vectors in, steering out."""
+"""Control service shell: latent vectors in, steering out. Imports models, runtime and core;
+run as a process, imported by nothing."""
