@@ -168,7 +168,7 @@ def sim_chunk(value: str) -> str:
     return value
 
 
-SteerValue = Field(ge=-1.0, le=1.0, allow_inf_nan=False)
+SteerValue = Field(ge=-1.0, le=1.0, allow_inf_nan=False, strict=True)  # a number, never "0.5"
 SimId = Annotated[str, AfterValidator(sim_chunk)]  # it names keys, as the array messages' sim
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NotNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]

@@ -257,7 +257,7 @@ def test_rejects_nan_latent_and_bad_fields():
 
 
 def test_encoding_refuses_to_write_nan_json():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="finite number"):
         Steering(sim="a", seq=1, steer=float("nan"))
 
 
@@ -555,8 +555,8 @@ def test_a_tensor_table_entry_of_another_type_is_malformed(entry):
 
 def test_thousands_of_fuzzed_samples_are_all_decode_errors():
     # every strategy of the bus fuzz's generator, on every live key: the generator decodes each
-    # candidate and raises when a malformed request decodes, or when decoding raises something
-    # other than DecodeError
+    # candidate and raises when garbage, a cut payload, an out-of-range value or a malformed
+    # request decodes, or when decoding raises something other than DecodeError
     fuzzer = Fuzzer(seed=7)
     made = collections.Counter(
         (sample.topic.name, sample.strategy) for sample in fuzzer.samples(3000)

@@ -4,8 +4,10 @@ malformed requests for the queryables.
 
 Each sample carries the DecodeError kind a subscriber of its topic counts it as, found by
 decoding it the way `Subscription.recv` does; a candidate that decodes is never handed out, so
-every sample is malformed and counts can be compared exactly; a malformed request that decodes,
-and any exception other than DecodeError, is a bug of the decoder and is raised.
+every sample is malformed and counts can be compared exactly. Only a mutation, or a wrong schema
+drawn as the topic's own, may decode: any other candidate that decodes (garbage, a cut payload,
+an out-of-range value, a malformed request), and any exception other than DecodeError, is a bug
+of the decoder and is raised.
 """
 
 from __future__ import annotations
@@ -75,7 +77,6 @@ REQUESTS = {
 }
 ODD_REQUESTS = (
     {"action": "explode"},
-    {"action": "collect"},
     {"action": "collect", "spec": {"frames": -1}},
     {"action": "collect", "spec": {"frames": 10, "town": "Atlantis"}},
     {"action": "collect", "spec": {"frames": 10, "weather": "99"}},
@@ -163,7 +164,18 @@ class Fuzzer:
             kind = kind_of(topic, payload, encoding)
             if kind is not None:
                 return Malformed(topic, payload, encoding, chosen, kind)
+            if not self.may_decode(topic, chosen, payload, encoding):
+                raise AssertionError(f"a {chosen} {topic.name} sample decoded: {payload[:200]!r}")
         raise RuntimeError(f"no malformed {strategy} sample for {topic.name} in 1000 tries")
+
+    def may_decode(self, topic: Topic, strategy: str, payload: bytes, encoding: str) -> bool:
+        """Whether a candidate of `strategy` may be a valid message: a mutation can land where
+        it changes nothing, and a wrong schema can be drawn as the topic's own encoding over its
+        own payload. Garbage, a cut payload and an out-of-range value never are."""
+        if strategy == "mutated":
+            return True
+        own = (self.payloads[topic.name], CODECS[topic.schema].encoding)
+        return strategy == "wrong_schema" and (payload, encoding) == own
 
     def request(self, schema: str) -> MalformedRequest:
         """A malformed request for a queryable that reads `schema`."""
