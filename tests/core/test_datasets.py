@@ -200,5 +200,5 @@ def test_the_source_version_follows_every_file_and_folder_it_is_given(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no Python sources"):
         source_version(tmp_path / "empty")
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="missing.py"):
         source_version(tmp_path / "missing.py")

@@ -80,7 +80,7 @@ def test_colourise_and_one_hot():
     assert batch.shape == (2, 13, 2, 2)
     with pytest.raises(ValueError, match="13"):
         colourise(np.array([[13]], dtype=np.uint8))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="label id 7 >= num_classes 7"):
         one_hot(np.array([[7]]), num_classes=7)
 
 

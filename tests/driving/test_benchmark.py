@@ -106,8 +106,13 @@ def test_bad_policies_and_missing_models_are_refused_before_driving(tmp_path, mo
         run_benchmark(BenchmarkSpec(routes=1), ["steering-semantic:identity"], [[tmp_path]])
     with pytest.raises(CheckpointError, match="remapping 'paper'"):
         run_benchmark(BenchmarkSpec(routes=1), ["pipeline:paper"], [[model_folders[0]]])
-    for bad in (dict(routes=0), dict(distance_m=-1.0), dict(weathers=()), dict(weathers=(99,))):
-        with pytest.raises(ValueError):
+    for bad, message in (
+        (dict(routes=0), "routes must be in 1..1000, not 0"),
+        (dict(distance_m=-1.0), r"a route's distance must be in \(0, 100000\] m, not -1.0"),
+        (dict(weathers=()), "name at least one weather"),
+        (dict(weathers=(99,)), "unknown weather 99"),
+    ):
+        with pytest.raises(ValueError, match=message):
             BenchmarkSpec(**bad)
 
 

@@ -190,7 +190,7 @@ def test_an_unknown_or_malformed_id_is_a_checkpoint_error(cached, model_id):
     root, _, _ = cached
     with pytest.raises(CheckpointError, match="no cached model"):
         ModelCache(root).entry(model_id)
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError, match="no cached model"):
         ModelCache(root).remove(model_id)
 
 

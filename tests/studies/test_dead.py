@@ -68,5 +68,5 @@ def test_dead_seeds_names_the_seeds_of_the_dead_models_and_a_line_says_so():
     assert dead.dead_seeds([alive, failed, alive], [4, 5, 6], val) == [5]
     assert dead.dead_line([]) is None
     assert dead.dead_line([5]).startswith("Dead models: seed 5 (")
-    with pytest.raises(ValueError):  # a model per seed
+    with pytest.raises(ValueError, match="argument 2 is longer"):  # a model per seed
         dead.dead_seeds([alive], [4, 5], val)

@@ -104,5 +104,5 @@ def test_fig3_writes_a_png(tmp_path):
         ),
     )
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="no frames to show"):
         fig3(rgb, semantic, steer, parts, [], tmp_path / "none.png")

@@ -70,7 +70,7 @@ def test_label_heat_mass_equals_a_loop_and_gives_the_shares():
     for label in range(13):  # a label's share of the frames' heat, from the mass
         share = heat[semantic == label].sum() / heat.sum()
         assert mass[:, label].sum() / mass.sum() == pytest.approx(share)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"label ids must lie in 0\.\.4"):
         label_heat_mass(heat, semantic, 5)  # ids up to 12 do not fit 5 labels
 
 
@@ -121,5 +121,5 @@ def test_rank_correlation_is_spearman_per_frame():
     y = np.array([0.0, 1.0, 2.0, 3.0]).reshape(1, 2, 2)
     expected = np.corrcoef([1.5, 1.5, 3, 4], [1, 2, 3, 4])[0, 1]
     assert rank_correlation(x, y) == pytest.approx(expected)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"need two \(N, H, W\) stacks"):
         rank_correlation(a, a[:1])
