@@ -152,9 +152,47 @@ def tiny_dataset(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="session")
+def shared_caches(tmp_path_factory) -> Path:
+    """The model and dataset caches the end-to-end study tests share. Both are
+    content-addressed (a model's id hashes its config, its data's content and the training
+    code; a dataset's name its specs and the simulator's code), so a test finds there only what
+    it would have made itself, and only the first to need a model trains it."""
+    return tmp_path_factory.mktemp("shared-caches")
+
+
+def share_caches(data_dir: Path, shared: Path, models: bool = True) -> Path:
+    """`data_dir` with its dataset cache, and its model cache unless `models` is False, linked
+    to `shared`; everything else in it (the job store, the drives' folders) stays the test's
+    own."""
+    for name in ("models", "datasets") if models else ("datasets",):
+        (shared / name).mkdir(parents=True, exist_ok=True)
+        link = data_dir / "cache" / name
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(shared / name, target_is_directory=True)
+    return data_dir
+
+
+def offer_models(data_dir: Path, shared: Path) -> None:
+    """The models `data_dir`'s own cache trained, linked into the shared one for the study
+    tests after it (a model's file name is its id: the same name holds the same weights)."""
+    (shared / "models").mkdir(parents=True, exist_ok=True)
+    for model in (data_dir / "cache" / "models").glob("*.safetensors"):
+        if not (shared / "models" / model.name).exists():
+            os.link(model, shared / "models" / model.name)
+
+
 @pytest.fixture
 def settings(tmp_path):
     return Settings(data_dir=tmp_path)
+
+
+@pytest.fixture
+def shared_cache_client(tmp_path, shared_caches):
+    """The API on a data dir of the test's own whose caches are the shared ones."""
+    settings = Settings(data_dir=share_caches(tmp_path / "data", shared_caches))
+    with TestClient(create_app(settings)) as c:
+        yield c
 
 
 @pytest.fixture

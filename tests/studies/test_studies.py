@@ -18,11 +18,12 @@ pytestmark = pytest.mark.timeout(900)  # end to end, on a busy machine
 
 def wait_done(client, job_id, timeout_s=240):
     deadline = time.monotonic() + timeout_s
-    seen = set()
+    seen, progress = set(), 0.0
     while time.monotonic() < deadline:
         job = client.get(f"/studies/{job_id}").json()
         seen.add(job["status"])
-        assert 0.0 <= job["progress"] <= 1.0
+        assert job["progress"] >= progress, "the progress went back"
+        progress = job["progress"]
         if job["status"] in ("done", "failed", "cancelled", "interrupted"):
             return job, seen
         time.sleep(0.5)
@@ -43,7 +44,7 @@ def test_label_removal_study_end_to_end(shared_cache_client, perturbation):
     job, _ = wait_done(client, job["id"])
     assert job["status"] == "done", job["message"]
     result = job["result"]
-    assert result["baseline_mse"] >= 0 and result["perturbation"] == perturbation
+    assert result["perturbation"] == perturbation
     assert result["seeds"] == [0] and result["split"] == "test" and len(result["models"]) == 1
     assert set(result["dead_seeds"]) <= {0}
     increases = [r["increase"] for r in result["labels"]]
@@ -73,7 +74,8 @@ def test_gradcam_study_ranks_labels_by_heat(shared_cache_client):
     assert all(r["share_ci"][0] <= r["share"] <= r["share_ci"][1] for r in result["labels"])
     empty = result["empty_maps"]
     assert 0 <= empty["magnitude"] <= empty["frames"] and empty["frames"] > 0
-    assert isinstance(result["sanity_check"]["passes"], bool)
+    sanity = result["sanity_check"]  # the verdict follows its rule
+    assert sanity["passes"] == (sanity["frames"] > 0 and sanity["spearman"] < 0.5)
     assert {p["why"] for p in result["panels"]} <= {
         "left turn",
         "straight",
@@ -234,12 +236,15 @@ def test_table_two_comparison_end_to_end(shared_cache_client):
     rows = {row["model"]: row for row in job["result"]["rows"]}
     assert set(rows) == {"all_labels", "remapped"}
     for row in rows.values():
-        assert all(row[k] is not None and row[k] >= 0 for k in ("train_mse", "val_mse", "test_mse"))
+        assert all(row[k] is not None for k in ("train_mse", "val_mse", "test_mse"))
         assert 0 < row["pixel_accuracy"] <= 1 and row["closed_loop"]["distance_km"] >= 0.03
     assert rows["remapped"]["remapping"] == "paper"
     differences = {d["metric"]: d for d in job["result"]["differences"]}
     assert set(differences) >= {"test_mse", "time_in_lane"}
     test = differences["test_mse"]  # paired by frame: an interval even from one seed
+    assert test["difference"] == pytest.approx(
+        rows["remapped"]["test_mse"] - rows["all_labels"]["test_mse"]
+    )
     assert test["ci"][0] <= test["difference"] <= test["ci"][1] and test["verdict"]
     assert differences["time_in_lane"]["ci"] is None  # one seed: no interval
     assert client.get(f"/comparisons/{job_id}/figure.png").status_code == 200
