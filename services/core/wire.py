@@ -267,28 +267,21 @@ class Meta:
         return str(value)
 
     def number(self, key: str, default: float | None = None) -> float:
-        raw = self.metadata.get(key)
-        if raw is None:
-            if default is None:
-                raise DecodeError("field", f"metadata field {key!r} is missing")
-            return default
-        try:
-            return float(raw)
-        except (TypeError, ValueError):
-            raise DecodeError("field", f"metadata field {key!r}={raw!r} is not a number") from None
+        return self._converted(key, default, float, "a number")
 
     def integer(self, key: str, default: int | None = None) -> int:
+        return self._converted(key, default, int, "an integer")
+
+    def _converted(self, key: str, default: Any, convert: Callable[[str], Any], what: str) -> Any:
         raw = self.metadata.get(key)
         if raw is None:
             if default is None:
                 raise DecodeError("field", f"metadata field {key!r} is missing")
             return default
         try:
-            return int(raw)
+            return convert(raw)
         except (TypeError, ValueError):
-            raise DecodeError(
-                "field", f"metadata field {key!r}={raw!r} is not an integer"
-            ) from None
+            raise DecodeError("field", f"metadata field {key!r}={raw!r} is not {what}") from None
 
     def parsed(self, key: str, default: Any, parse: Callable[[str], Any]) -> Any:
         """`parse` of a text field (a Camera's JSON); absent, `default` when there is one."""
