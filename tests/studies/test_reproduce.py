@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from services.studies.dead import dead_line
-from tests.conftest import REPO
+from tests.conftest import REPO, offer_models, share_caches
 
 pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(1500)]
 
@@ -23,7 +23,12 @@ def reproduce_smoke(out) -> None:
     assert run.returncode == 0, run.stderr[-2000:]
 
 
-def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
+def test_smoke_reproduction_writes_report_results_and_figures(
+    tmp_path, own_data_dir, shared_caches
+):
+    # the session's simulated data; a model cache of its own, so that it counts every model
+    # it trains, offered to the study tests after it once it is done
+    share_caches(own_data_dir, shared_caches, models=False)
     out = tmp_path / "repro"
     reproduce_smoke(out)
     results = json.loads((out / "results.json").read_text())
@@ -88,3 +93,4 @@ def test_smoke_reproduction_writes_report_results_and_figures(tmp_path):
     reproduce_smoke(out)
     assert json.loads((out / "results.json").read_text())["models_trained"] == 0
     assert search_time in (out / "report.md").read_text().splitlines()
+    offer_models(own_data_dir, shared_caches)
