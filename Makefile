@@ -17,8 +17,10 @@ install: $(STAMP)
 up: install
 	$(BIN)/slr up
 
+# two workers: most tests wait on routers, processes and HTTP; the three longest trainings
+# share one worker (xdist_group "training") so the other takes the rest
 test: install lint
-	$(BIN)/pytest
+	$(BIN)/pytest -n 2 --dist loadgroup
 
 # the dashboard in a real headless Chromium against a real `slr up` (Debian's chromium and
 # chromium-driver are installed first when missing)

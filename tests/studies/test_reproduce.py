@@ -23,6 +23,7 @@ def reproduce_smoke(out) -> None:
     assert run.returncode == 0, run.stderr[-2000:]
 
 
+@pytest.mark.xdist_group("training")
 def test_smoke_reproduction_writes_report_results_and_figures(
     tmp_path, own_data_dir, shared_caches
 ):

@@ -84,6 +84,7 @@ def test_retrain_jobs_share_the_label_removal_models(planted):
     assert {job.config.seed for job in retrain} == {0, 1}
 
 
+@pytest.mark.xdist_group("training")
 def test_retrain_ranks_the_two_steering_labels_first(planted, planted_preset, tmp_path):
     data, data_dir = planted
     messages = []

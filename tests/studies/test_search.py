@@ -37,6 +37,7 @@ class Interrupted(Exception):
     pass
 
 
+@pytest.mark.xdist_group("training")
 def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_stopped(
     planted, planted_preset, tmp_path, monkeypatch
 ):
