@@ -13,6 +13,7 @@ import pytest
 from services.analysis.store import BUSY_TIMEOUT_S, Store
 from services.core.messages import JobStatus
 from tests.analysis.conftest import served_api
+from tests.helpers.results import label_removal_result
 
 
 def test_the_store_writes_ahead_and_waits_for_a_busy_writer(tmp_path):
@@ -53,7 +54,9 @@ def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_runnin
     finished = {}
     for seed in range(20):
         job_id = store.create_job("label_removal", {"kind": "label_removal", "seed": seed})
-        result = {"rows": [{"label": "Roads", "increase": seed / 10}], "seed": seed}
+        # a finished study's whole typed result, each one its own
+        typed = label_removal_result().model_copy(update={"baseline_mse": seed / 10})
+        result = typed.model_dump(mode="json")
         store.update_job(job_id, status=JobStatus.DONE, progress=1.0, message="done", result=result)
         finished[job_id] = result
     store.close()
