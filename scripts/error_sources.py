@@ -14,24 +14,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from services.core.camera import LANE_FOLLOW  # noqa: E402
-from services.driving.benchmark import BenchmarkSpec  # noqa: E402
-from services.driving.closed_loop import (  # noqa: E402
+from services.core.camera import LANE_FOLLOW
+from services.driving.benchmark import BenchmarkSpec
+from services.driving.closed_loop import (
     ExpertPolicy,
     PipelinePolicy,
     SemanticPolicy,
-    drive_route,  # noqa: E402
+    drive_route,
 )
-from services.models.store import ModelStore  # noqa: E402
-from services.simulator.town import load_town  # noqa: E402
+from services.models.store import ModelStore
+from services.simulator.town import load_town
 
 
 def frame_miou(predicted: np.ndarray, true: np.ndarray, classes: int) -> float:

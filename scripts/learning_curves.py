@@ -17,14 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.driving.benchmark import BenchmarkSpec, run_benchmark
 from services.driving.dagger import DaggerConfig, dagger

@@ -195,7 +195,7 @@ def test_importance_weights_follow_the_measured_importance_and_average_one():
 
 
 def test_the_table_two_figure_shows_each_class_s_iou_beside_its_weight(tmp_path):
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from services.studies.comparisons import class_iou_bars, table_figure
 
@@ -214,12 +214,11 @@ def test_the_table_two_figure_shows_each_class_s_iou_beside_its_weight(tmp_path)
             ("remapped_importance", {"None": 0.7, "RoadLines": None, "Roads": 0.95}),
         )
     ]
-    fig, ax = plt.subplots()
+    ax = Figure().subplots()
     class_iou_bars(ax, rows[1:], weights)
     heights = [bar.get_height() for bar in ax.patches]
     assert heights[:3] == [0.8, 0.8, 0.9] and heights[3] == 0.7 and heights[5] == 0.95
     assert [t.get_text() for t in ax.get_xticklabels()][1] == "RoadLines\nweighted x0.50"
-    plt.close(fig)
     result = ComparisonResult.model_construct(
         rows=rows,
         remapping="paper",
