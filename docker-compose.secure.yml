@@ -80,6 +80,7 @@ services:
     environment:
       <<: *client-env
       SLR_ZENOH_USER: analysis
+      SLR_API_TOKEN: ""  # the cert set's token below is the API's one token
       SLR_API_TOKEN_FILE: /run/slr/api-token
     volumes:
       - *ca

@@ -190,7 +190,8 @@ def test_the_secure_profile_drives_the_loop_and_admits_only_logged_in_tls_client
     certs = CertSet(tmp_path_factory.mktemp("certs"))
     write_cert_set(certs.root)
     image_user = 10001  # the Dockerfile's `slr`: a bind mount keeps the host's owner and mode
-    for secret in (certs.router_key, certs.users_file, *map(certs.password_file, SERVICE_USERS)):
+    secrets = (certs.router_key, certs.users_file, certs.api_token_file)
+    for secret in (*secrets, *map(certs.password_file, SERVICE_USERS)):
         os.chown(secret, image_user, -1)
     stack.env["SLR_CERTS"] = str(certs.root)
     secure = ("-f", "docker-compose.yml", "-f", "docker-compose.secure.yml")
