@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 from services.analysis.app import create_app
 from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter
+from services.core.files import made_once
 from services.core.secure import CertSet, write_cert_set
 from services.core.settings import Settings
 from services.simulator.collect import collect, corl2017_split
@@ -157,8 +158,19 @@ def shared_caches(tmp_path_factory) -> Path:
     """The model and dataset caches the end-to-end study tests share. Both are
     content-addressed (a model's id hashes its config, its data's content and the training
     code; a dataset's name its specs and the simulator's code), so a test finds there only what
-    it would have made itself, and only the first to need a model trains it."""
-    return tmp_path_factory.mktemp("shared-caches")
+    it would have made itself, and only the first to need a model trains it. The pytest-xdist
+    workers of one run share them too: a model or dataset one worker is making, another waits
+    for (the caches' own lock files)."""
+    path = run_folder(tmp_path_factory) / "shared-caches"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+def run_folder(tmp_path_factory) -> Path:
+    """The folder this pytest run's workers share: the one above each worker's own base
+    folder under pytest-xdist, the base folder itself without it."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
 def share_caches(data_dir: Path, shared: Path, models: bool = True) -> Path:
@@ -207,6 +219,9 @@ def planted(tmp_path_factory) -> tuple[Path, Path]:
     studies and searches on it share."""
     from tests.helpers.planted import planted_two_labels
 
-    root = tmp_path_factory.mktemp("planted")
-    data = planted_two_labels(root / "planted.h5", {"train": 600, "val": 150, "test": 150}, 1)
+    root = run_folder(tmp_path_factory) / "planted"
+    data = root / "planted.h5"
+    with made_once(data) as missing:  # one worker writes it, the others wait and read it
+        if missing:
+            planted_two_labels(data, {"train": 600, "val": 150, "test": 150}, 1)
     return data, root / "data"

@@ -1,4 +1,5 @@
-"""Writing a file so that a reader never sees half of it: write beside it, then rename."""
+"""Writing a file so that a reader never sees half of it (write beside it, then rename), and
+making a cached file once when several processes share the cache."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+
+from filelock import FileLock
 
 
 def partial_path(path: Path) -> Path:
@@ -25,3 +28,13 @@ def atomic_write(path: Path) -> Iterator[Path]:
         partial.replace(path)
     finally:
         partial.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def made_once(path: Path) -> Iterator[bool]:
+    """Holds `path`'s lock file (`path.lock`) across processes; yields whether `path` still has
+    to be made. A second process that needs the same file waits for the first to make it and
+    then finds it, instead of making it again beside it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(path.with_name(f"{path.name}.lock")):
+        yield not path.exists()

@@ -9,11 +9,13 @@ what that gains against one process using all cores)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
 import queue
 import time
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,7 +25,7 @@ import safetensors
 import torch
 
 from services.core.datasets import Dataset, source_version
-from services.core.files import atomic_write
+from services.core.files import atomic_write, made_once
 from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
@@ -114,6 +116,22 @@ class ModelCache:
         self.root = Path(root)
         self.code = source_version(*TRAINING_CODE)
         self.index = self.root / "datasets.json"  # content ids by path, size and mtime
+        self._pool: TrainingPool | None = None
+
+    @contextlib.contextmanager
+    def kept_workers(self) -> Iterator[None]:
+        """Every `ensure` within the block trains in one pool of worker processes, started at
+        its first round that needs several and stopped when the block ends: work that trains in
+        many rounds (a search's steps) starts its workers, and imports torch in them, once."""
+        if self._pool is not None:  # an outer block keeps them already
+            yield
+            return
+        self._pool = TrainingPool()
+        try:
+            yield
+        finally:
+            pool, self._pool = self._pool, None
+            pool.close()
 
     @classmethod
     def default(cls, data_dir: Path) -> ModelCache:
@@ -152,6 +170,12 @@ class ModelCache:
         path = self.path(self.model_id(job))
         if path.exists():
             return load_checkpoint(path)
+        with made_once(path) as missing:  # another process sharing the cache may train it
+            if not missing:
+                return load_checkpoint(path)
+            return self._train(job, path, on_progress)
+
+    def _train(self, job: TrainJob, path: Path, on_progress: Progress | None) -> Checkpoint:
         from services.models.train import train  # torch training code, only when training
 
         report = on_progress or (lambda fraction, what: None)
@@ -248,28 +272,14 @@ class ModelCache:
             self._train_in_workers(todo, progress, count)
 
     def _train_in_workers(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
-        updates = CONTEXT.Queue()
-        done = [0.0] * len(todo)
-        with ProcessPoolExecutor(
-            workers, mp_context=CONTEXT, initializer=start_worker, initargs=(updates,)
-        ) as pool:
-            running: dict[Future, int] = {
-                pool.submit(train_in_worker, str(self.root), job, k): k
-                for k, job in enumerate(todo)
-            }
-            while running:
-                finished, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    done[running.pop(future)] = 1.0
-                    future.result()  # a failed training fails the whole request, loudly
-                message = ""
-                while True:
-                    try:
-                        k, fraction, message = updates.get_nowait()
-                    except queue.Empty:
-                        break
-                    done[k] = max(done[k], fraction)
-                progress(sum(done) / len(todo), message or f"training {len(todo)} models")
+        if self._pool is not None:
+            self._pool.train(self.root, todo, progress, workers)
+            return
+        pool = TrainingPool()
+        try:
+            pool.train(self.root, todo, progress, workers)
+        finally:
+            pool.close()
 
     def entries(self) -> list[ModelEntry]:
         out = []
@@ -313,6 +323,52 @@ class ModelCache:
         return entry
 
 
+class TrainingPool:
+    """Worker processes that train a cache's models, started when first needed; a round that
+    needs more workers than are running starts a larger pool in their place."""
+
+    def __init__(self) -> None:
+        self.updates: Any = None
+        self.executor: ProcessPoolExecutor | None = None
+        self.size = 0
+        self.rounds = 0  # tags the progress updates, so a round never reads an earlier one's
+
+    def train(self, root: Path, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+        if self.executor is None or self.size < workers:
+            self.close()
+            self.updates = CONTEXT.Queue()
+            self.executor = ProcessPoolExecutor(
+                workers, mp_context=CONTEXT, initializer=start_worker, initargs=(self.updates,)
+            )
+            self.size = workers
+        self.rounds += 1
+        done = [0.0] * len(todo)
+        running: dict[Future, int] = {
+            self.executor.submit(train_in_worker, str(root), job, (self.rounds, k)): k
+            for k, job in enumerate(todo)
+        }
+        while running:
+            finished, _ = wait(running, timeout=0.5, return_when=FIRST_COMPLETED)
+            for future in finished:
+                done[running.pop(future)] = 1.0
+                future.result()  # a failed training fails the whole request, loudly
+            message = ""
+            while True:
+                try:
+                    (round_number, k), fraction, what = self.updates.get_nowait()
+                except queue.Empty:
+                    break
+                if round_number == self.rounds:
+                    done[k], message = max(done[k], fraction), what
+            progress(sum(done) / len(todo), message or f"training {len(todo)} models")
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(cancel_futures=True)
+            self.executor = None
+            self.size = 0
+
+
 _updates: Any = None
 
 
@@ -328,7 +384,7 @@ def start_worker(updates: Any) -> None:
     _updates = updates
 
 
-def train_in_worker(root: str, job: TrainJob, k: int) -> str:
+def train_in_worker(root: str, job: TrainJob, k: tuple[int, int]) -> str:
     def report(fraction: float, what: str) -> None:
         _updates.put((k, fraction, what))
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from services.core.collect_spec import CollectSpec
 from services.core.datasets import DatasetWriter, source_version
+from services.core.files import made_once
 from services.core.messages import Frame
 from services.simulator.props import Props
 from services.simulator.town import load_town
@@ -179,6 +180,9 @@ def simulated_dataset(
         sort_keys=True,
     )
     out = cache / f"{hashlib.blake2b(key.encode(), digest_size=10).hexdigest()}.h5"
-    if not out.exists():
-        write_dataset(specs, out, source=source, split_rule=split_rule, progress=progress)
+    if out.exists():
+        return out
+    with made_once(out) as missing:
+        if missing:
+            write_dataset(specs, out, source=source, split_rule=split_rule, progress=progress)
     return out

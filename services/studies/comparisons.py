@@ -134,71 +134,76 @@ def run_comparison(
 ) -> ComparisonResult:
     """Table II for `table` on `data` (default: the preset's simulated CoRL2017 split); models
     come from `caches` and train there when missing."""
-    preset = PRESETS[request.preset]
-    workdir.mkdir(parents=True, exist_ok=True)
-    if data is None:
-        data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.1))
-    require_split(data, "test")
-    cache = caches.models
-    jobs = comparison_jobs(request, table, data)
-    seeds = request.training_seeds()
-    weighting = None
-    if request.loss_weights == "importance":
-        weighting = measured_importance(request, table, data, cache, within(progress, 0.1, 0.25))
-        weights = tuple(weighting.weights.values())
-        jobs += [
-            (seed, IMPORTANCE, pipeline_job(request.preset, seed, table, data, weights))
-            for seed in seeds
+    with caches.models.kept_workers():  # one pool for every round of training
+        preset = PRESETS[request.preset]
+        workdir.mkdir(parents=True, exist_ok=True)
+        if data is None:
+            data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.1))
+        require_split(data, "test")
+        cache = caches.models
+        jobs = comparison_jobs(request, table, data)
+        seeds = request.training_seeds()
+        weighting = None
+        if request.loss_weights == "importance":
+            weighting = measured_importance(
+                request, table, data, cache, within(progress, 0.1, 0.25)
+            )
+            weights = tuple(weighting.weights.values())
+            jobs += [
+                (seed, IMPORTANCE, pipeline_job(request.preset, seed, table, data, weights))
+                for seed in seeds
+            ]
+        trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.25, 0.7))
+        names = list(dict.fromkeys(name for _, name, _ in jobs))
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
+        errors: dict[str, dict[str, list[np.ndarray]]] = {
+            name: {key: [] for key in MSE_SPLITS} for name in names
+        }
+        models = []
+        for k, (seed, name, job) in enumerate(jobs):
+            progress(0.7 + 0.3 * k / len(jobs), f"seed {seed}: {name} closed loop")
+            perception, control = cache.fetch(job.perception), cache.fetch(job)
+            models += [perception.path.stem, control.path.stem]
+            for key, split in MSE_SPLITS.items():
+                errors[name][key].append(squared_errors(control, data, split, perception))
+            drive = drive_pipeline(
+                perception, control, seed, preset.km, workdir / f"seed{seed}-{name}"
+            )
+            runs[name].append(
+                {
+                    **{key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS},
+                    "pixel_accuracy": perception.metrics["pixel_accuracy"],
+                    "miou": perception.metrics["miou"],
+                    "iou": perception.metrics["iou"],
+                    "closed_loop": drive,
+                }
+            )
+        rows = [
+            summarise(name, "identity" if name == "all_labels" else table.name, values)
+            for name, values in runs.items()
         ]
-    trained = cache.ensure([job for _, _, job in jobs], within(progress, 0.25, 0.7))
-    names = list(dict.fromkeys(name for _, name, _ in jobs))
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
-    errors: dict[str, dict[str, list[np.ndarray]]] = {
-        name: {key: [] for key in MSE_SPLITS} for name in names
-    }
-    models = []
-    for k, (seed, name, job) in enumerate(jobs):
-        progress(0.7 + 0.3 * k / len(jobs), f"seed {seed}: {name} closed loop")
-        perception, control = cache.fetch(job.perception), cache.fetch(job)
-        models += [perception.path.stem, control.path.stem]
-        for key, split in MSE_SPLITS.items():
-            errors[name][key].append(squared_errors(control, data, split, perception))
-        drive = drive_pipeline(perception, control, seed, preset.km, workdir / f"seed{seed}-{name}")
-        runs[name].append(
-            {
-                **{key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS},
-                "pixel_accuracy": perception.metrics["pixel_accuracy"],
-                "miou": perception.metrics["miou"],
-                "iou": perception.metrics["iou"],
-                "closed_loop": drive,
-            }
+        result = ComparisonResult(
+            remapping=table.name,
+            seeds=seeds,
+            preset=request.preset,
+            loss_weights=request.loss_weights,
+            rows=rows,
+            differences=[
+                DifferenceFromAllLabels(metric=metric, all_labels=baseline, **found)
+                for metric, baseline, found in differences(runs, errors, "remapped", "all_labels")
+            ],
+            models=models,
+            trained=trained,
         )
-    rows = [
-        summarise(name, "identity" if name == "all_labels" else table.name, values)
-        for name, values in runs.items()
-    ]
-    result = ComparisonResult(
-        remapping=table.name,
-        seeds=seeds,
-        preset=request.preset,
-        loss_weights=request.loss_weights,
-        rows=rows,
-        differences=[
-            DifferenceFromAllLabels(metric=metric, all_labels=baseline, **found)
-            for metric, baseline, found in differences(runs, errors, "remapped", "all_labels")
-        ],
-        models=models,
-        trained=trained,
-    )
-    if weighting is not None:
-        result.importance_weighting = weighting
-        result.differences_importance = [
-            DifferenceFromUniform(metric=metric, remapped=baseline, **found)
-            for metric, baseline, found in differences(runs, errors, IMPORTANCE, "remapped")
-        ]
-    table_figure(result, workdir / "figure.png")
-    progress(1.0, "done")
-    return result
+        if weighting is not None:
+            result.importance_weighting = weighting
+            result.differences_importance = [
+                DifferenceFromUniform(metric=metric, remapped=baseline, **found)
+                for metric, baseline, found in differences(runs, errors, IMPORTANCE, "remapped")
+            ]
+        table_figure(result, workdir / "figure.png")
+        progress(1.0, "done")
+        return result
 
 
 def verdict(metric: str, difference: float, ci: tuple[float, float] | None, baseline: float) -> str:

@@ -81,84 +81,85 @@ def reproduce(
     """Every study and Table II over the preset's seeds. All models train first, in one pool
     of worker processes (the cores stay busy across studies); each study then takes its
     models from the cache."""
-    out.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
-    started = time.monotonic()
+    with caches.models.kept_workers():  # one pool for every round of training
+        out.mkdir(parents=True, exist_ok=True)
+        timings: dict[str, float] = {}
+        started = time.monotonic()
 
-    def timed(name: str, lo: float, hi: float, work):
-        t = time.monotonic()
-        value = work(lambda p, message: progress(lo + (hi - lo) * p, f"{name}: {message}"))
-        timings[name] = time.monotonic() - t
-        return value
+        def timed(name: str, lo: float, hi: float, work):
+            t = time.monotonic()
+            value = work(lambda p, message: progress(lo + (hi - lo) * p, f"{name}: {message}"))
+            timings[name] = time.monotonic() - t
+            return value
 
-    data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
-    data_other = timed(
-        f"data_{OTHER_PAINT}",
-        0.03,
-        0.06,
-        lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
-    )
-    removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
-    gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
-    retrain = StudyRequest(kind="retrain", preset=preset, seed=seed, seeds=seeds)
-    comparison = ComparisonRequest(
-        remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds, loss_weights="importance"
-    )
-    # the longest trainings first, so the pool does not end on one of them alone
-    jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
-    jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
-    jobs += study_jobs(gradcam, data)
-    cache = caches.models
-    progress(0.06, f"models: {cache.cost(jobs).describe()}")
-    trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
-    studies: dict[str, StudyResult] = {}
-    for name, request, dataset, lo in (
-        ("label_removal", removal, data, 0.6),
-        ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.61),
-        ("gradcam", gradcam, data, 0.62),
-        (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
-        ("retrain", retrain, data, 0.64),
-    ):
-        studies[name] = timed(
-            name,
-            lo,
-            lo + 0.01,
-            lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, caches),
+        data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
+        data_other = timed(
+            f"data_{OTHER_PAINT}",
+            0.03,
+            0.06,
+            lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
         )
-    paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
-    remap_figure(data, out / "fig5_remapping.png")
-    table2 = timed(
-        "table2",
-        0.65,
-        0.75,
-        lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, caches),
-    )
-    search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
-    searched = timed(
-        "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, caches)
-    )
-    timings["total"] = time.monotonic() - started
-    with Dataset(data) as ds:
-        info = ds.info()
-    results = Reproduction(
-        preset=preset,
-        seed=seed,
-        seeds=removal.training_seeds(),
-        models_trained=trained,
-        label_removal=studies["label_removal"],
-        camouflage=studies["camouflage"],
-        gradcam=studies["gradcam"],
-        label_removal_other_paint=studies[f"label_removal_{OTHER_PAINT}"],
-        retrain=studies["retrain"],
-        paint_fidelity=paint_fidelity,
-        table2=table2,
-        search=searched,
-        timings_s=timings,
-        data=info,
-    )
-    (out / "results.json").write_text(results.model_dump_json(indent=2))
-    (out / "report.md").write_text(report(results))
-    return results
+        removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
+        gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
+        retrain = StudyRequest(kind="retrain", preset=preset, seed=seed, seeds=seeds)
+        comparison = ComparisonRequest(
+            remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds, loss_weights="importance"
+        )
+        # the longest trainings first, so the pool does not end on one of them alone
+        jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
+        jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
+        jobs += study_jobs(gradcam, data)
+        cache = caches.models
+        progress(0.06, f"models: {cache.cost(jobs).describe()}")
+        trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
+        studies: dict[str, StudyResult] = {}
+        for name, request, dataset, lo in (
+            ("label_removal", removal, data, 0.6),
+            ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.61),
+            ("gradcam", gradcam, data, 0.62),
+            (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
+            ("retrain", retrain, data, 0.64),
+        ):
+            studies[name] = timed(
+                name,
+                lo,
+                lo + 0.01,
+                lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, caches),
+            )
+        paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
+        remap_figure(data, out / "fig5_remapping.png")
+        table2 = timed(
+            "table2",
+            0.65,
+            0.75,
+            lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, caches),
+        )
+        search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
+        searched = timed(
+            "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, caches)
+        )
+        timings["total"] = time.monotonic() - started
+        with Dataset(data) as ds:
+            info = ds.info()
+        results = Reproduction(
+            preset=preset,
+            seed=seed,
+            seeds=removal.training_seeds(),
+            models_trained=trained,
+            label_removal=studies["label_removal"],
+            camouflage=studies["camouflage"],
+            gradcam=studies["gradcam"],
+            label_removal_other_paint=studies[f"label_removal_{OTHER_PAINT}"],
+            retrain=studies["retrain"],
+            paint_fidelity=paint_fidelity,
+            table2=table2,
+            search=searched,
+            timings_s=timings,
+            data=info,
+        )
+        (out / "results.json").write_text(results.model_dump_json(indent=2))
+        (out / "report.md").write_text(report(results))
+        return results
 
 
 AGREEMENT_RULE = (

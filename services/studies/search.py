@@ -121,112 +121,113 @@ def run_search(
     """The greedy search of `request` on `data` (default: the preset's simulated data), its
     models from `caches`; `cost`: what the caller has already said it trains at most
     (measured here when not given)."""
-    workdir.mkdir(parents=True, exist_ok=True)
-    if data is None:
-        data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.05))
-    require_split(data, "test")
-    cache = caches.models
-    top_k = search_top_k(request)
-    steps_total = len(IDENTITY.target_labels) - 2
-    cost = cost or search_cost(request, data, cache)
-    progress(0.05, cost)
-    val = load_split(data, "val", needs_semantic=True)
-    trained = 0
+    with caches.models.kept_workers():  # one pool for every round of training
+        workdir.mkdir(parents=True, exist_ok=True)
+        if data is None:
+            data = preset_data(request.preset, request.seed, caches, within(progress, 0, 0.05))
+        require_split(data, "test")
+        cache = caches.models
+        top_k = search_top_k(request)
+        steps_total = len(IDENTITY.target_labels) - 2
+        cost = cost or search_cost(request, data, cache)
+        progress(0.05, cost)
+        val = load_split(data, "val", needs_semantic=True)
+        trained = 0
 
-    jobs = search_jobs(request, data, IDENTITY)
-    trained += cache.ensure(jobs, within(progress, 0.05, 0.1))
-    scored, all_labels = score(cache, jobs, None)
-    record = workdir / "path.json"
-    key = path_key(cache, jobs, top_k)
-    steps = recorded_steps(record, key)
-    if steps:
-        progress(0.1, f"resuming after step {len(steps) - 1} of {steps_total} from {record}")
-    else:
-        if record.exists():
-            progress(0.1, f"{record} is another search's or unreadable: starting over")
-        steps = [step_record(IDENTITY, None, scored)]
-    table = RemappingTable.from_mapping(steps[-1].name, steps[-1].mapping)
-    for k in range(len(steps) - 1, steps_total):
-        lo, hi = 0.1 + 0.7 * k / steps_total, 0.1 + 0.7 * (k + 1) / steps_total
-        classes = len(table.target_labels)
-        ranking = f"step {k + 1} of {steps_total}: ranking merges of {classes} classes"
-        progress(lo, ranking)
-        started = time.monotonic()
-        models = [cache.fetch(job) for job in search_jobs(request, data, table)]
-        ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
-        candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
-        ranked_s = time.monotonic() - started
-        tried = candidates[:top_k]
-        tables = [table.merged(*c.merge) for c in tried]
-        step_jobs = [search_jobs(request, data, t) for t in tables]
-        trained += cache.ensure(
-            [j for js in step_jobs for j in js],
-            within(progress, ranked, hi, f"step {k + 1} of {steps_total}"),
-        )
-        trained_merges = [
-            TriedMerge(**dict(c), val_mse=float(errors_of(cache, js, "val").mean()))
-            for c, js in zip(tried, step_jobs, strict=True)
-        ]
-        best = min(range(len(tried)), key=lambda i: trained_merges[i].val_mse)
-        table = tables[best]
-        scored, _ = score(cache, step_jobs[best], all_labels)
-        steps.append(
-            step_record(
-                table,
-                trained_merges[best].merge,
-                scored,
-                candidates=trained_merges,
-                candidates_ranked=len(candidates),
-                ranking_s=ranked_s,  # wall times of the run that took the step
-                training_s=time.monotonic() - started - ranked_s,
+        jobs = search_jobs(request, data, IDENTITY)
+        trained += cache.ensure(jobs, within(progress, 0.05, 0.1))
+        scored, all_labels = score(cache, jobs, None)
+        record = workdir / "path.json"
+        key = path_key(cache, jobs, top_k)
+        steps = recorded_steps(record, key)
+        if steps:
+            progress(0.1, f"resuming after step {len(steps) - 1} of {steps_total} from {record}")
+        else:
+            if record.exists():
+                progress(0.1, f"{record} is another search's or unreadable: starting over")
+            steps = [step_record(IDENTITY, None, scored)]
+        table = RemappingTable.from_mapping(steps[-1].name, steps[-1].mapping)
+        for k in range(len(steps) - 1, steps_total):
+            lo, hi = 0.1 + 0.7 * k / steps_total, 0.1 + 0.7 * (k + 1) / steps_total
+            classes = len(table.target_labels)
+            ranking = f"step {k + 1} of {steps_total}: ranking merges of {classes} classes"
+            progress(lo, ranking)
+            started = time.monotonic()
+            models = [cache.fetch(job) for job in search_jobs(request, data, table)]
+            ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
+            candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
+            ranked_s = time.monotonic() - started
+            tried = candidates[:top_k]
+            tables = [table.merged(*c.merge) for c in tried]
+            step_jobs = [search_jobs(request, data, t) for t in tables]
+            trained += cache.ensure(
+                [j for js in step_jobs for j in js],
+                within(progress, ranked, hi, f"step {k + 1} of {steps_total}"),
             )
+            trained_merges = [
+                TriedMerge(**dict(c), val_mse=float(errors_of(cache, js, "val").mean()))
+                for c, js in zip(tried, step_jobs, strict=True)
+            ]
+            best = min(range(len(tried)), key=lambda i: trained_merges[i].val_mse)
+            table = tables[best]
+            scored, _ = score(cache, step_jobs[best], all_labels)
+            steps.append(
+                step_record(
+                    table,
+                    trained_merges[best].merge,
+                    scored,
+                    candidates=trained_merges,
+                    candidates_ranked=len(candidates),
+                    ranking_s=ranked_s,  # wall times of the run that took the step
+                    training_s=time.monotonic() - started - ranked_s,
+                )
+            )
+            # the record as before typing: a step without merges tried has no such fields
+            recorded = [step.model_dump(mode="json", exclude_defaults=True) for step in steps]
+            with atomic_write(record) as partial:
+                partial.write_text(json.dumps({"key": key, "steps": recorded}, indent=1))
+
+        paper_jobs = search_jobs(request, data, PAPER)
+        trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
+        paper_scored, _ = score(cache, paper_jobs, all_labels)
+        seeds = request.training_seeds()
+
+        def dead_checked(step: StepRecord) -> SearchStep:
+            """A dead model is counted in the means: the reader is told."""
+            table = RemappingTable.from_mapping(step.name, step.mapping)
+            models = [cache.fetch(job) for job in search_jobs(request, data, table)]
+            return SearchStep(**dict(step), dead_seeds=dead_seeds(models, seeds, val))
+
+        path = [dead_checked(step) for step in steps]
+        paper = dead_checked(step_record(PAPER, None, paper_scored))
+        limit = path[0].val_mse * (1 + request.tolerance)
+        chosen = min((s for s in path if s.val_mse <= limit), key=lambda s: s.classes)
+        drives = None
+        if request.drive:
+            chosen_table = RemappingTable.from_mapping(chosen.name, chosen.mapping)
+            # all labels first: the reference the other two drive against
+            tables = {t.name: t for t in (IDENTITY, chosen_table, PAPER)}
+            drives, pipelines = closed_loop(
+                request, data, cache, list(tables.values()), workdir, within(progress, 0.85, 1.0)
+            )
+            trained += pipelines
+        result = SearchResult(
+            preset=request.preset,
+            seeds=seeds,
+            tolerance=request.tolerance,
+            top_k=top_k,
+            steps=path,
+            chosen=chosen.classes,
+            paper=paper,
+            rule=f"chosen: the fewest classes whose validation MSE is within "
+            f"{request.tolerance:.0%} of all labels' ({limit:.3e})",
+            cost=cost,
+            closed_loop=drives,
+            trained=trained,
         )
-        # the record as before typing: a step without merges tried has no such fields
-        recorded = [step.model_dump(mode="json", exclude_defaults=True) for step in steps]
-        with atomic_write(record) as partial:
-            partial.write_text(json.dumps({"key": key, "steps": recorded}, indent=1))
-
-    paper_jobs = search_jobs(request, data, PAPER)
-    trained += cache.ensure(paper_jobs, within(progress, 0.8, 0.85))
-    paper_scored, _ = score(cache, paper_jobs, all_labels)
-    seeds = request.training_seeds()
-
-    def dead_checked(step: StepRecord) -> SearchStep:
-        """A dead model is counted in the means: the reader is told."""
-        table = RemappingTable.from_mapping(step.name, step.mapping)
-        models = [cache.fetch(job) for job in search_jobs(request, data, table)]
-        return SearchStep(**dict(step), dead_seeds=dead_seeds(models, seeds, val))
-
-    path = [dead_checked(step) for step in steps]
-    paper = dead_checked(step_record(PAPER, None, paper_scored))
-    limit = path[0].val_mse * (1 + request.tolerance)
-    chosen = min((s for s in path if s.val_mse <= limit), key=lambda s: s.classes)
-    drives = None
-    if request.drive:
-        chosen_table = RemappingTable.from_mapping(chosen.name, chosen.mapping)
-        # all labels first: the reference the other two drive against
-        tables = {t.name: t for t in (IDENTITY, chosen_table, PAPER)}
-        drives, pipelines = closed_loop(
-            request, data, cache, list(tables.values()), workdir, within(progress, 0.85, 1.0)
-        )
-        trained += pipelines
-    result = SearchResult(
-        preset=request.preset,
-        seeds=seeds,
-        tolerance=request.tolerance,
-        top_k=top_k,
-        steps=path,
-        chosen=chosen.classes,
-        paper=paper,
-        rule=f"chosen: the fewest classes whose validation MSE is within "
-        f"{request.tolerance:.0%} of all labels' ({limit:.3e})",
-        cost=cost,
-        closed_loop=drives,
-        trained=trained,
-    )
-    search_figure(result, workdir / "figure.png")
-    progress(1.0, "done")
-    return result
+        search_figure(result, workdir / "figure.png")
+        progress(1.0, "done")
+        return result
 
 
 def path_key(cache: ModelCache, all_label_jobs: list[TrainJob], top_k: int) -> dict[str, Any]:

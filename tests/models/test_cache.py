@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import psutil
 import pytest
 import torch
 
@@ -165,6 +166,30 @@ def test_missing_models_train_in_worker_processes(tmp_path, data, monkeypatch):
     assert sorted((e.seed, e.kind) for e in entries) == [(4, "steering-rgb"), (5, "steering-rgb")]
     assert {e.id for e in entries} == {cache.model_id(job) for job in jobs}
     assert cache.ensure(jobs, no_progress, workers=2) == 0
+
+
+def test_kept_workers_train_every_round_in_the_same_processes(tmp_path, data):
+    cache = ModelCache(tmp_path)
+    me = psutil.Process()
+    rounds = [
+        [
+            TrainJob("steering-rgb", data, TrainConfig(epochs=1, batch_size=8, max_train=8, seed=s))
+            for s in seeds
+        ]
+        for seeds in ((6, 7), (8, 9))
+    ]
+
+    def children() -> set[int]:  # less multiprocessing's resource tracker, which stays
+        return {p.pid for p in me.children() if "resource_tracker" not in " ".join(p.cmdline())}
+
+    workers = []
+    with cache.kept_workers():
+        for jobs in rounds:
+            assert cache.ensure(jobs, no_progress, workers=2) == 2
+            workers.append(children())
+    assert len(workers[0]) == 2 and workers[1] == workers[0]  # started once, for both rounds
+    assert not children() & workers[0]  # and stopped with the block
+    assert all(cache.has(job) for jobs in rounds for job in jobs)
 
 
 def test_an_entry_says_what_trained_the_model(cached, data):
