@@ -9,12 +9,22 @@ from __future__ import annotations
 import typer
 
 from services.cli import data, drive, models, stack, studies, train
+from services.runtime.process import keep_freed_memory
 
 app = typer.Typer(
     help="slr: which semantic labels does a driving policy need? (Zenoh pipeline + studies)",
     no_args_is_help=True,
     add_completion=False,
 )
+
+
+@app.callback()
+def every_command() -> None:
+    # a command that trains or evaluates in this process reuses its freed buffers, as the
+    # analysis service's jobs and the training workers do
+    keep_freed_memory()
+
+
 app.command()(stack.up)
 app.command()(stack.health)
 app.command()(stack.certs)

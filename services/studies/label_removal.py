@@ -59,6 +59,12 @@ class RemovalResult:
         return {"baseline_mse": self.baseline_mse, "labels": [r.__dict__ for r in self.labels]}
 
 
+# A batch's perturbed activations stay this small: they then fit the processor's cache and
+# malloc's heap instead of being mapped, faulted in and unmapped again for every batch
+# (docs/benchmarks.md, the label-set search).
+PERTURBED_BATCH_BYTES = 16 * 2**20
+
+
 def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
     """Zero `channel`; with `into`, move its pixels into that channel (camouflage)."""
     out = x.clone()
@@ -120,10 +126,11 @@ def removal_errors(
     steer: np.ndarray,  # (N,)
     labels: LabelSet = CARLA_LABELS,
     camouflage: dict[str, str] | None = None,
-    batch_size: int = 64,
+    batch_size: int | None = None,
 ) -> np.ndarray:
     """(K + 1, N) squared steering errors frame by frame: row 0 unperturbed, row 1 + c with
-    label c zeroed (or folded into `camouflage[label]`)."""
+    label c zeroed (or folded into `camouflage[label]`). `batch_size`: frames per forward
+    pass (default: as many as `PERTURBED_BATCH_BYTES` allows)."""
     model.eval()
     k = len(labels)
     into = camouflage_targets(labels, camouflage)
@@ -131,6 +138,11 @@ def removal_errors(
     ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
     fig2 = isinstance(model, SteeringCNN)
     kernels = perturbation_kernels(model.layer(1), into) if fig2 else None
+    if batch_size is None:
+        h, w = ids.shape[1:]
+        # the (k + 1) stacked inputs of a frame, or on Fig. 2's net its first layer's outputs
+        frame = (k + 1) * (model.layer(1).out_channels * (h - 4) * (w - 4) if fig2 else k * h * w)
+        batch_size = max(1, PERTURBED_BATCH_BYTES // (4 * frame))
     errors = []
     for part in batches(len(ids), batch_size):
         x = one_hot(ids[part], k)
@@ -151,7 +163,7 @@ def label_removal(
     steer: np.ndarray,
     labels: LabelSet = CARLA_LABELS,
     camouflage: dict[str, str] | None = None,
-    batch_size: int = 64,
+    batch_size: int | None = None,
 ) -> RemovalResult:
     """One model's MSE increase per label over the data, largest first."""
     errors = removal_errors(model, semantic, steer, labels, camouflage, batch_size)

@@ -179,8 +179,11 @@ def test_kept_workers_train_every_round_in_the_same_processes(tmp_path, data):
         for seeds in ((6, 7), (8, 9))
     ]
 
+    others = {p.pid for p in me.children()}  # the session's router, say
+
     def children() -> set[int]:  # less multiprocessing's resource tracker, which stays
-        return {p.pid for p in me.children() if "resource_tracker" not in " ".join(p.cmdline())}
+        pids = {p.pid for p in me.children() if "resource_tracker" not in " ".join(p.cmdline())}
+        return pids - others
 
     workers = []
     with cache.kept_workers():
