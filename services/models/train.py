@@ -29,7 +29,9 @@ from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 
 MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
-EVAL_BATCH = 256  # no gradients kept: evaluation takes larger batches than training
+# evaluation's batches as small as training's: a batch's inputs and activations then stay in
+# cache and in malloc's heap, where larger ones are mapped and faulted in anew each time
+EVAL_BATCH = 32
 
 
 @dataclass(frozen=True)

@@ -35,25 +35,23 @@ def shutdown_event() -> threading.Event:
     return stop
 
 
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
-HEAP_BLOCK_MAX_BYTES = 32 * 2**20  # glibc's largest mmap threshold on 64-bit
-KEEP_FREED_BYTES = 64 * 2**20
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's mallopt parameters
+KEEP_FREED_BYTES = 2**30  # above a training step's working set, which it keeps for the next
 MALLOC_ENVIRONMENT = ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
 
 
 def keep_freed_memory() -> bool:
-    """Have glibc's malloc serve blocks up to 32 MiB from its heap and trim the heap only once
-    more than 64 MiB lies free at its top. By default a model's multi-megabyte activations go
-    back to the kernel after each forward pass and fault in again on the next: about a
-    thousand page faults per 200x88 perception frame (docs/benchmarks.md, bench_pipeline).
-    Work that frees more than 64 MiB at once is still trimmed. Leaves malloc alone (False)
-    where the C library is not glibc or the operator set its tunables."""
+    """Have glibc's malloc serve every block from its heap, never from a mapping of its own,
+    and trim the heap only once more than 1 GiB lies free at its top. By default a model's
+    multi-megabyte activations go back to the kernel after each forward pass and fault in
+    again on the next: about a thousand page faults per 200x88 perception frame
+    (docs/benchmarks.md, bench_pipeline); a training batch's blocks are larger than the
+    largest mmap threshold glibc takes (32 MiB), so only no mapping at all keeps them. Leaves
+    malloc alone (False) where the C library is not glibc or the operator set its tunables."""
     if any(name in os.environ for name in MALLOC_ENVIRONMENT):
         return False
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):
         return False
-    return bool(mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_MAX_BYTES)) and bool(
-        mallopt(M_TRIM_THRESHOLD, KEEP_FREED_BYTES)
-    )
+    return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, KEEP_FREED_BYTES))

@@ -10,7 +10,8 @@ import pytest
 from services.runtime.process import MALLOC_ENVIRONMENT, keep_freed_memory
 from tests.conftest import REPO
 
-# one perception forward pass in a fresh process, counting the page faults of the later passes
+# perception forward passes in a fresh process, counting the page faults per frame of the later
+# passes
 FORWARDS = """
 import resource, sys, torch
 from services.runtime.process import keep_freed_memory
@@ -18,21 +19,26 @@ from services.models.perception import PerceptionConfig, PerceptionNet
 if sys.argv[1] == "tuned" and not keep_freed_memory():
     sys.exit("keep_freed_memory() left malloc alone")
 torch.set_num_threads(1)
-model, x = PerceptionNet(PerceptionConfig(7)).eval(), torch.rand(1, 3, 88, 200)
+batch = int(sys.argv[2])
+model, x = PerceptionNet(PerceptionConfig(7)).eval(), torch.rand(batch, 3, 88, 200)
 with torch.no_grad():
     for _ in range(3):
         model.decode(model.encode(x))
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(10):
         model.decode(model.encode(x))
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 10 / batch)
 """
 
 
-def faults_per_forward(mode: str) -> float:
+def faults_per_frame(mode: str, batch: int) -> float:
     env = {k: v for k, v in os.environ.items() if k not in MALLOC_ENVIRONMENT}
     out = subprocess.run(
-        [sys.executable, "-c", FORWARDS, mode], cwd=REPO, capture_output=True, text=True, env=env
+        [sys.executable, "-c", FORWARDS, mode, str(batch)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=env,
     )
     # with glibc and no tunables set it must tune malloc: a False there fails here
     assert out.returncode == 0, out.stderr
@@ -43,8 +49,9 @@ def faults_per_forward(mode: str) -> float:
     sys.platform != "linux" or platform.libc_ver()[0] != "glibc",
     reason="keep_freed_memory applies to glibc only",
 )
-def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again():
-    default, tuned = faults_per_forward("default"), faults_per_forward("tuned")
+@pytest.mark.parametrize("batch", [1, 32])  # 32 frames: blocks above glibc's mmap thresholds
+def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again(batch):
+    default, tuned = faults_per_frame("default", batch), faults_per_frame("tuned", batch)
     assert default > 200  # the kernel hands the activations back page by page, every pass
     assert tuned < default / 20
 
