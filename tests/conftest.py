@@ -154,6 +154,17 @@ def tiny_dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def tiny_perception(tiny_dataset, tmp_path_factory):
+    """A perception model trained for one epoch on `tiny_dataset` (all labels, seed 0), for
+    the tests that drive or record with a learned pipeline rather than test training."""
+    from services.models.train import TrainConfig, train
+
+    out = tmp_path_factory.mktemp("tiny-perception") / "perception--identity.safetensors"
+    checkpoint, _ = train("perception", tiny_dataset, out, TrainConfig(epochs=1, seed=0))
+    return checkpoint
+
+
+@pytest.fixture(scope="session")
 def shared_caches(tmp_path_factory) -> Path:
     """The model and dataset caches the end-to-end study tests share. Both are
     content-addressed (a model's id hashes its config, its data's content and the training
@@ -173,25 +184,15 @@ def run_folder(tmp_path_factory) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
-def share_caches(data_dir: Path, shared: Path, models: bool = True) -> Path:
-    """`data_dir` with its dataset cache, and its model cache unless `models` is False, linked
-    to `shared`; everything else in it (the job store, the drives' folders) stays the test's
-    own."""
-    for name in ("models", "datasets") if models else ("datasets",):
+def share_caches(data_dir: Path, shared: Path) -> Path:
+    """`data_dir` with its model and dataset caches linked to `shared`; everything else in it
+    (the job store, the drives' folders) stays the test's own."""
+    for name in ("models", "datasets"):
         (shared / name).mkdir(parents=True, exist_ok=True)
         link = data_dir / "cache" / name
         link.parent.mkdir(parents=True, exist_ok=True)
         link.symlink_to(shared / name, target_is_directory=True)
     return data_dir
-
-
-def offer_models(data_dir: Path, shared: Path) -> None:
-    """The models `data_dir`'s own cache trained, linked into the shared one for the study
-    tests after it (a model's file name is its id: the same name holds the same weights)."""
-    (shared / "models").mkdir(parents=True, exist_ok=True)
-    for model in (data_dir / "cache" / "models").glob("*.safetensors"):
-        if not (shared / "models" / model.name).exists():
-            os.link(model, shared / "models" / model.name)
 
 
 @pytest.fixture

@@ -50,6 +50,7 @@ class Reproduction(BaseModel):
     seed: int
     seeds: list[int]
     models_trained: int
+    models_cached: int = 0  # of those its studies train up front, found in the cache at the start
     label_removal: LabelRemovalResult
     camouflage: LabelRemovalResult
     gradcam: GradcamResult
@@ -110,7 +111,8 @@ def reproduce(
         jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
         jobs += study_jobs(gradcam, data)
         cache = caches.models
-        progress(0.06, f"models: {cache.cost(jobs).describe()}")
+        cost = cache.cost(jobs)
+        progress(0.06, f"models: {cost.describe()}")
         trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
         studies: dict[str, StudyResult] = {}
         for name, request, dataset, lo in (
@@ -146,6 +148,7 @@ def reproduce(
             seed=seed,
             seeds=removal.training_seeds(),
             models_trained=trained,
+            models_cached=cost.cached,
             label_removal=studies["label_removal"],
             camouflage=studies["camouflage"],
             gradcam=studies["gradcam"],

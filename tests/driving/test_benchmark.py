@@ -66,15 +66,11 @@ def test_the_expert_scores_full_marks(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def model_folders(tiny_dataset, tmp_path_factory):
+def model_folders(tiny_dataset, tiny_perception, tmp_path_factory):
     """Two model folders holding the same pipeline: two 'training seeds' that agree."""
     first = tmp_path_factory.mktemp("seed0")
-    perception, _ = train(
-        "perception",
-        tiny_dataset,
-        first / "perception--identity.safetensors",
-        TrainConfig(epochs=1),
-    )
+    perception = tiny_perception
+    shutil.copy(perception.path, first / "perception--identity.safetensors")
     train(
         "control",
         tiny_dataset,

@@ -5,7 +5,7 @@ from services.core.datasets import Dataset
 from services.driving.closed_loop import RouteSpec, drive_route
 from services.driving.dagger import DaggerConfig, ExpertTakeover, dagger, drive_and_record
 from services.models.checkpoint import load_checkpoint
-from services.models.train import TrainConfig, train
+from services.models.train import TrainConfig
 from services.simulator.town import load_town
 
 
@@ -16,13 +16,6 @@ class ConstantPolicy:
 
     def steer(self, frame):
         return 0.3
-
-
-@pytest.fixture(scope="module")
-def perception(tiny_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("perception") / "perception--identity.safetensors"
-    checkpoint, _ = train("perception", tiny_dataset, out, TrainConfig(epochs=1, seed=0))
-    return checkpoint
 
 
 def test_recorded_states_are_the_visited_ones_labelled_by_the_expert(tmp_path, tiny_dataset):
@@ -53,12 +46,12 @@ def test_recorded_states_are_the_visited_ones_labelled_by_the_expert(tmp_path, t
 
 @pytest.mark.slow
 def test_a_dagger_round_adds_the_visited_states_with_their_provenance(
-    tiny_dataset, perception, tmp_path
+    tiny_dataset, tiny_perception, tmp_path
 ):
     out = tmp_path / "control--identity.safetensors"
     config = DaggerConfig(rounds=1, frames_per_round=40, episode_frames=20, seed=2)
     kept, records = dagger(
-        tiny_dataset, perception, out, config, TrainConfig(epochs=2, seed=0, commands=True)
+        tiny_dataset, tiny_perception, out, config, TrainConfig(epochs=2, seed=0, commands=True)
     )
     base = records[0].train_frames
     assert [r.round for r in records] == [0, 1]

@@ -7,12 +7,13 @@ import sys
 import pytest
 
 from services.studies.dead import dead_line
-from tests.conftest import REPO, offer_models, share_caches
+from tests.conftest import REPO, share_caches
 
 pytestmark = [pytest.mark.slow, pytest.mark.bus, pytest.mark.timeout(1500)]
 
 
-def reproduce_smoke(out) -> None:
+def reproduce_smoke(out) -> dict:
+    """Runs it; its results.json."""
     run = subprocess.run(
         [sys.executable, "-m", "services.cli", "reproduce", "--preset", "smoke", "--out", str(out)],
         cwd=REPO,
@@ -21,18 +22,17 @@ def reproduce_smoke(out) -> None:
         timeout=1200,
     )
     assert run.returncode == 0, run.stderr[-2000:]
+    return json.loads((out / "results.json").read_text())
 
 
 @pytest.mark.xdist_group("training")
 def test_smoke_reproduction_writes_report_results_and_figures(
     tmp_path, own_data_dir, shared_caches
 ):
-    # the session's simulated data; a model cache of its own, so that it counts every model
-    # it trains, offered to the study tests after it once it is done
-    share_caches(own_data_dir, shared_caches, models=False)
+    # the session's simulated data and models: what a study test trained first is cached
+    share_caches(own_data_dir, shared_caches)
     out = tmp_path / "repro"
-    reproduce_smoke(out)
-    results = json.loads((out / "results.json").read_text())
+    results = reproduce_smoke(out)
     assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
     assert {"retrain", "search"} <= set(results)
     assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
@@ -43,8 +43,9 @@ def test_smoke_reproduction_writes_report_results_and_figures(
     assert [r["model"] for r in rows] == ["all_labels", "remapped", "remapped_importance"]
     assert set(rows[2]["iou"]) == set(results["table2"]["importance_weighting"]["weights"])
     # smoke, one seed, trained up front: two perception and control pairs, three steering
-    # CNNs, and the 12 retrained without one label each
-    assert results["seeds"] == [0] and results["models_trained"] == 7 + 12
+    # CNNs, and the 12 retrained without one label each; those not cached yet train
+    assert results["seeds"] == [0]
+    assert results["models_trained"] + results["models_cached"] == 7 + 12
     assert {r["label"] for r in results["retrain"]["labels"]} == {
         r["label"] for r in results["label_removal"]["labels"]
     } - {"None"}
@@ -91,7 +92,6 @@ def test_smoke_reproduction_writes_report_results_and_figures(
     [search_time] = [line for line in report.splitlines() if line.startswith("Its steps took ")]
     # a second run finds every model in the cache and trains none, and the search goes on from
     # its record of finished steps: their times are the first run's
-    reproduce_smoke(out)
-    assert json.loads((out / "results.json").read_text())["models_trained"] == 0
+    again = reproduce_smoke(out)
+    assert (again["models_trained"], again["models_cached"]) == (0, 7 + 12)
     assert search_time in (out / "report.md").read_text().splitlines()
-    offer_models(own_data_dir, shared_caches)
