@@ -272,14 +272,8 @@ class ModelCache:
             self._train_in_workers(todo, progress, count)
 
     def _train_in_workers(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
-        if self._pool is not None:
+        with self.kept_workers():  # for this round alone, unless a caller keeps them longer
             self._pool.train(self.root, todo, progress, workers)
-            return
-        pool = TrainingPool()
-        try:
-            pool.train(self.root, todo, progress, workers)
-        finally:
-            pool.close()
 
     def entries(self) -> list[ModelEntry]:
         out = []
