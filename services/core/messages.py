@@ -209,6 +209,7 @@ class DriveState(JsonMessage):
     lane_departures: Count = 0
     offroad_events: Count = 0
     expert_takeovers: Count = 0
+    resets: Count = 0  # times the car was put back on its route (lost past 8 m)
     # the drive's states so far and those in lane, the window of lane_departures (gained
     # fields: absent read as 0, a drive that does not say)
     samples: Count = 0

@@ -59,6 +59,7 @@ class DriveMetrics:
         self.lane_departures = state.lane_departures
         self.offroad_events = state.offroad_events
         self.expert_takeovers = state.expert_takeovers
+        self.resets = state.resets
 
     def merge(self, other: DriveMetrics) -> None:
         """Add another drive's counts (one summary over several routes)."""
@@ -374,6 +375,7 @@ class World:
             expert_takeovers=m.expert_takeovers,
             samples=m.samples,
             in_lane_samples=m.in_lane_samples,
+            resets=m.resets,
         )
 
     def _lateral_at_centre(self, i: int) -> tuple[int, float]:
