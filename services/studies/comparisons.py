@@ -15,8 +15,8 @@ from matplotlib.figure import Figure
 from services.core.datasets import require_split
 from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress, within
-from services.core.settings import Settings
-from services.driving.drive import DriveSpec, drive_learned
+from services.driving.closed_loop import PipelinePolicy
+from services.driving.drive import DriveSpec, drive_in_process
 from services.models.cache import ModelCache, TrainJob
 from services.models.checkpoint import Checkpoint
 from services.models.store import ModelStore
@@ -110,18 +110,16 @@ def comparison_jobs(request: ComparisonRequest, table: RemappingTable, data: Pat
 def drive_pipeline(
     perception: Checkpoint, control: Checkpoint, seed: int, km: float, drive_dir: Path
 ) -> dict[str, Any]:
-    """The closed loop of one pipeline on Town02 in a test weather: its two checkpoints in a
-    model store of their own, driven over the bus."""
+    """The closed loop of one pipeline on Town02 in a test weather, in this process: its two
+    checkpoints in a model store of their own, run by the services' own runtimes, frame N
+    steering tick N as the lockstep loop over the bus does (the same metrics; tested)."""
     store = ModelStore(drive_dir / "models")
     for checkpoint in (perception, control):
         target = store.path(checkpoint.kind, checkpoint.remapping.name)
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(checkpoint.path, target)
-    return drive_learned(
-        DriveSpec(km=km, seed=seed, remapping=control.remapping.name, timeout_s=10.0),
-        Settings(data_dir=drive_dir, shipped_models=False),
-        lambda line: None,
-    )
+    spec = DriveSpec(km=km, seed=seed, remapping=control.remapping.name)
+    return drive_in_process(spec, PipelinePolicy(store, spec.remapping))
 
 
 def run_comparison(

@@ -13,7 +13,8 @@ from services.core.labels import IDENTITY, PAPER
 from services.core.messages import Frame, Latent, RemapCommand, RemapReply, Steering
 from services.core.settings import Settings
 from services.core.topics import FRAME, LATENT, REMAP, STEERING
-from services.driving.drive import DriveSpec, drive_learned
+from services.driving.closed_loop import PipelinePolicy
+from services.driving.drive import DriveSpec, drive_in_process, drive_learned
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
 from services.models.store import ModelStore
 from services.models.train import TrainConfig, train
@@ -124,14 +125,18 @@ def test_services_exchange_messages_and_switch_on_request(router_endpoint, bus_s
         stop_process(control)
 
 
-def test_a_short_closed_loop_run_reports_its_metrics(data_dir):
+def test_a_closed_loop_over_the_bus_measures_what_the_same_drive_in_process_does(data_dir):
     settings = Settings(data_dir=data_dir, shipped_models=False)
     lines: list[str] = []
-    metrics = drive_learned(DriveSpec(km=0.05, seed=1, timeout_s=5.0), settings, lines.append)
+    spec = DriveSpec(km=0.05, seed=1, timeout_s=5.0)
+    metrics = drive_learned(spec, settings, lines.append)
     assert metrics["distance_km"] >= 0.05
-    assert {"time_in_lane", "rms_lateral_m", "lane_departures", "offroad_events"} <= set(metrics)
     assert metrics["expert_takeovers"] == 0  # the learned pipeline steered every tick
     assert any("[control]" in line for line in lines)
+    # lockstep: frame N steers tick N, so the drive is the one the studies run in process,
+    # every measure alike (the states carry the world's own counts)
+    in_process = drive_in_process(spec, PipelinePolicy(ModelStore(data_dir / "models"), "paper"))
+    assert metrics == in_process
 
 
 def test_rest_switches_the_live_pipeline(router_endpoint, bus_settings, data_dir):
