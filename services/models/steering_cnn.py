@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from services.models.control import with_command
@@ -50,10 +51,10 @@ class SteeringCNNConfig:
 
 def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
     """(N, H, W) int64 class ids -> (N, K, H, W) float one-hot, channels last in memory (the
-    layout the convolutions run fastest in on CPU). Written straight as floats: an int64 one-hot
-    cast afterwards moves several times the memory."""
-    out = torch.zeros((*ids.shape, num_classes), device=ids.device)
-    return out.scatter_(-1, ids.unsqueeze(-1), 1.0).permute(0, 3, 1, 2)
+    layout the convolutions run fastest in on CPU). Each pixel's row of the identity matrix,
+    gathered: one pass that writes every float once, where zeros then scatter write twice."""
+    identity = torch.eye(num_classes, device=ids.device)
+    return F.embedding(ids, identity).permute(0, 3, 1, 2)
 
 
 class SteeringCNN(nn.Module):
