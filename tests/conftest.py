@@ -226,3 +226,9 @@ def planted(tmp_path_factory) -> tuple[Path, Path]:
         if missing:
             planted_two_labels(data, {"train": 600, "val": 150, "test": 150}, 1)
     return data, root / "data"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The longest tests (the "training" group, on one pytest-xdist worker) first: started last,
+    they would keep that worker busy long after the other has run out of tests."""
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
