@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install up test browser-test compose-test lint format bench clean
+.PHONY: install bytecode up test browser-test compose-test lint format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,23 +14,28 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-up: install
+# the project's modules compiled once (changed ones again): where PYTHONDONTWRITEBYTECODE is
+# set, every process would compile every module it imports, each time it starts
+bytecode: install
+	$(BIN)/python -m compileall -q services
+
+up: bytecode
 	$(BIN)/slr up
 
 # two workers: most tests wait on routers, processes and HTTP; the three longest trainings
 # share one worker (xdist_group "training") so the other takes the rest
-test: install lint
+test: bytecode lint
 	$(BIN)/pytest -n 2 --dist loadgroup
 
 # the dashboard in a real headless Chromium against a real `slr up` (Debian's chromium and
 # chromium-driver are installed first when missing)
-browser-test: install
+browser-test: bytecode
 	scripts/browser/install.sh
 	$(BIN)/pytest tests/browser -m browser
 
 # docker compose for real: start a Docker engine if none runs (and stop only that one), build
 # the image from this checkout, bring the stack up, test REST, host subscribers and faults.
-compose-test: install
+compose-test: bytecode
 	trap 'scripts/compose/engine.sh stop' EXIT; \
 	  scripts/compose/engine.sh start && $(BIN)/pytest tests/compose -m compose -s
 
