@@ -94,10 +94,19 @@ def progress_bar(description: str, total: float | None) -> Iterator[tuple[Any, A
 
 
 def with_percent_bar(description: str, work: Callable[[Callable[[float, str], None]], T]) -> T:
-    """Run `work(progress)` under a 0..100 % bar; `progress(fraction, message)` moves it."""
-    with progress_bar(description, 100) as (bar, task):
-        return work(
-            lambda p, m: bar.update(
-                task, completed=round(p * 100), description=f"{description}: {m}"
+    """Run `work(progress)` under a 0..100 % bar; `progress(fraction, message)` moves it.
+    Interrupted (Ctrl-C, SIGTERM), it says what was kept before the command ends."""
+    try:
+        with progress_bar(description, 100) as (bar, task):
+            return work(
+                lambda p, m: bar.update(
+                    task, completed=round(p * 100), description=f"{description}: {m}"
+                )
             )
+    except KeyboardInterrupt:
+        errors.print(
+            f"{description}: stopped. What finished is kept (trained models in the cache, a "
+            "search's finished steps); the same command goes on from there.",
+            markup=False,
         )
+        raise

@@ -111,7 +111,7 @@ def compare(
 
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES
-    from services.studies.comparisons import run_comparison
+    from services.studies.comparisons import comparison_jobs, run_comparison
     from services.studies.data import Caches
     from services.studies.requests import ComparisonRequest
 
@@ -127,6 +127,10 @@ def compare(
         if data is not None:  # Table II measures on the test split: refused before training
             require_split(data, "test")
     caches = Caches.of(load_settings().data_dir)
+    if data is None:
+        data = preset_dataset(preset, request.seed, caches)
+    jobs = [job for _, _, job in comparison_jobs(request, table_, data)]
+    console.print(f"Table II: {caches.models.cost(jobs).describe()}")
     result = with_percent_bar(
         "Table II",
         lambda progress: run_comparison(request, table_, data, out, progress, caches),

@@ -1,9 +1,11 @@
 """Writing a file so that a reader never sees half of it (write beside it, then rename), and
-making a cached file once when several processes share the cache."""
+making a cached file once when several processes share the cache (what a killed writer left
+half-written is removed by the next one)."""
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import threading
 from collections.abc import Iterator
@@ -37,4 +39,8 @@ def made_once(path: Path) -> Iterator[bool]:
     then finds it, instead of making it again beside it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(path.with_name(f"{path.name}.lock")):
+        # a writer of `path` holds this lock, so any partial file of it now is one a killed
+        # writer left (atomic_write removes its own otherwise)
+        for stale in path.parent.glob(f"{glob.escape(path.name)}.*.partial"):
+            stale.unlink(missing_ok=True)
         yield not path.exists()

@@ -14,6 +14,7 @@ import json
 import multiprocessing
 import os
 import queue
+import signal
 import time
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -45,6 +46,7 @@ TRAINING_CODE = tuple(  # the code that turns data into weights
     )
 )
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
+STOP_WAIT_S = 3.0  # a terminated worker that has not ended by then is killed
 
 
 @dataclass(frozen=True)
@@ -129,9 +131,12 @@ class ModelCache:
         self._pool = TrainingPool()
         try:
             yield
-        finally:
+        except BaseException:  # interrupted (Ctrl-C, SIGTERM) or failed: no training goes on
             pool, self._pool = self._pool, None
-            pool.close()
+            pool.stop()
+            raise
+        pool, self._pool = self._pool, None
+        pool.close()
 
     @classmethod
     def default(cls, data_dir: Path) -> ModelCache:
@@ -362,6 +367,22 @@ class TrainingPool:
             self.executor = None
             self.size = 0
 
+    def stop(self) -> None:
+        """End the running trainings now: every worker is terminated. What one was writing
+        never became a cache entry (atomic writes), and its lock file is free again."""
+        if self.executor is None:
+            return
+        workers = list((self.executor._processes or {}).values())  # public only from 3.14
+        for worker in workers:
+            worker.terminate()
+        self.executor.shutdown(wait=False, cancel_futures=True)
+        for worker in workers:
+            worker.join(STOP_WAIT_S)
+            if worker.is_alive():
+                worker.kill()
+        self.executor = None
+        self.size = 0
+
 
 _updates: Any = None
 
@@ -375,6 +396,9 @@ def start_worker(updates: Any) -> None:
 
     torch.set_num_threads(1)
     keep_freed_memory()
+    # Ctrl-C reaches the whole process group: the process that started the pool decides, and
+    # stops the workers (a worker would otherwise fail its job and take the next one)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _updates = updates
 
 

@@ -35,6 +35,16 @@ def shutdown_event() -> threading.Event:
     return stop
 
 
+def interrupt_on_sigterm() -> None:
+    """SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does, so that a command
+    cleans up the same way for both (its training workers stopped with it)."""
+
+    def on_sigterm(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+
+
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's mallopt parameters
 KEEP_FREED_BYTES = 2**30  # above a training step's working set, which it keeps for the next
 MALLOC_ENVIRONMENT = ("GLIBC_TUNABLES", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")

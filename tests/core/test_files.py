@@ -36,3 +36,14 @@ def test_a_file_already_there_is_not_made_again(tmp_path):
     with made_once(path) as missing:
         assert not missing
     assert path.read_text() == "old"
+
+
+def test_what_a_killed_writer_left_half_written_goes_when_the_file_is_next_made(tmp_path):
+    path = tmp_path / "model.safetensors"
+    left = tmp_path / "model.safetensors.4242.1.partial"  # atomic_write's name in a dead process
+    other = tmp_path / "other.safetensors.4242.1.partial"
+    left.write_bytes(b"half")
+    other.write_bytes(b"half")
+    with made_once(path) as missing:
+        assert missing and not left.exists()
+    assert other.exists()  # another file's writer may still be alive: its lock is not held

@@ -1,0 +1,121 @@
+"""Ctrl-C (SIGINT to the command's process group) and SIGTERM stop a study, a comparison, a
+search and a reproduction within 5 s, their training workers with them; nothing half-written
+stays in the model cache, and the same command run again counts the models it had trained as
+cached."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from services.models.cache import ModelCache
+from tests.conftest import REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+COMMANDS = {
+    "study": ["study", "retrain", "--seeds", "2"],
+    "compare": ["compare"],
+    "search": ["search", "--no-drive", "--top-k", "2"],  # two merges a step: in workers
+    "reproduce": ["reproduce"],
+}
+# the commands whose plan line counts the cached models (a search says what it trains at most
+# and goes on after its last finished step; a reproduction's plan is a progress message)
+SAYS_WHAT_IS_CACHED = {"study", "compare"}
+STOP_WITHIN_S = 5.0
+PLAN = re.compile(r"(\d+) models to train \((\d+) cached\)")
+
+
+class Command:
+    """`slr ARGS --preset smoke` in a process group of its own, its output collected."""
+
+    def __init__(self, args: list[str], data_dir: Path, out: Path):
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *args, "--preset", "smoke", "--out", str(out)],
+            cwd=REPO,
+            env={**os.environ, "SLR_DATA_DIR": str(data_dir)},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, done, what: str, timeout_s: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not done():
+            assert self.process.poll() is None, f"ended before {what}: {self.lines[-5:]}"
+            assert time.monotonic() < deadline, f"no {what} in {timeout_s} s: {self.lines[-5:]}"
+            time.sleep(0.1)
+
+    def workers(self) -> list[psutil.Process]:
+        return psutil.Process(self.process.pid).children(recursive=True)
+
+    def stop(self, signum: int) -> float:
+        """Ctrl-C's SIGINT to the whole group, SIGTERM to the command alone; seconds it took."""
+        started = time.monotonic()
+        if signum == signal.SIGINT:
+            os.killpg(self.process.pid, signum)
+        else:
+            self.process.send_signal(signum)
+        self.process.wait(timeout=30)
+        return time.monotonic() - started
+
+
+def cached(cache: ModelCache) -> list[str]:
+    return sorted(path.stem for path in cache.root.glob("*.safetensors"))
+
+
+@pytest.mark.parametrize(
+    ("command", "signum"),
+    [
+        ("study", signal.SIGINT),
+        ("compare", signal.SIGINT),
+        ("search", signal.SIGINT),
+        ("reproduce", signal.SIGTERM),
+    ],
+)
+def test_a_stopped_command_ends_with_its_workers_and_goes_on_from_its_models(
+    command, signum, tmp_path, shared_caches
+):
+    data_dir = tmp_path / "data"
+    # the simulated data from the session's cache, the models the test's own
+    (shared_caches / "datasets").mkdir(parents=True, exist_ok=True)
+    (data_dir / "cache").mkdir(parents=True)
+    (data_dir / "cache" / "datasets").symlink_to(shared_caches / "datasets")
+    cache = ModelCache.default(data_dir)
+    run = Command(COMMANDS[command], data_dir, tmp_path / "out")
+    # training in workers, and at least one model already trained
+    run.wait_for(lambda: cache.root.is_dir() and cached(cache), "trained model")
+    run.wait_for(lambda: len(run.workers()) >= 2, "training workers")
+    workers = run.workers()
+    took = run.stop(signum)
+    assert took <= STOP_WITHIN_S, f"{command} took {took:.1f} s to stop"
+    assert run.process.returncode != 0
+    _, alive = psutil.wait_procs(workers, timeout=2)
+    assert not alive, f"{[w.pid for w in alive]} of {command}'s processes still run"
+    assert "stopped. What finished is kept" in "\n".join(run.lines)
+    # every file in the cache a whole model: a killed worker's write is no entry
+    kept = cached(cache)
+    assert kept and all(cache.entry(model_id).path.stat().st_size > 0 for model_id in kept)
+
+    if command not in SAYS_WHAT_IS_CACHED:
+        return
+    again = Command(COMMANDS[command], data_dir, tmp_path / "out")
+    plans = lambda: [m for line in again.lines if (m := PLAN.search(line))]  # noqa: E731
+    again.wait_for(plans, "plan")
+    again.stop(signal.SIGINT)
+    models, found = (int(n) for n in plans()[0].groups())
+    assert found >= len(kept) and models >= 1
