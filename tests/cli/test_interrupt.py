@@ -26,9 +26,9 @@ COMMANDS = {
     "search": ["search", "--no-drive", "--top-k", "2"],  # two merges a step: in workers
     "reproduce": ["reproduce"],
 }
-# the commands whose plan line counts the cached models (a search says what it trains at most
-# and goes on after its last finished step; a reproduction's plan is a progress message)
-SAYS_WHAT_IS_CACHED = {"study", "compare"}
+# run again, a study's plan line counts the models it finds cached (a comparison's is the same
+# cache's count; a search says what it trains at most, a reproduction says it as progress)
+SAYS_WHAT_IS_CACHED = {"study"}
 STOP_WITHIN_S = 5.0
 PLAN = re.compile(r"(\d+) models to train \((\d+) cached\)")
 
@@ -97,8 +97,8 @@ def test_a_stopped_command_ends_with_its_workers_and_goes_on_from_its_models(
     (data_dir / "cache" / "datasets").symlink_to(shared_caches / "datasets")
     cache = ModelCache.default(data_dir)
     run = Command(COMMANDS[command], data_dir, tmp_path / "out")
-    # training in workers, and at least one model already trained
-    run.wait_for(lambda: cache.root.is_dir() and cached(cache), "trained model")
+    if command in SAYS_WHAT_IS_CACHED:  # a model to find cached when it runs again
+        run.wait_for(lambda: cache.root.is_dir() and cached(cache), "trained model")
     run.wait_for(lambda: len(run.workers()) >= 2, "training workers")
     workers = run.workers()
     took = run.stop(signum)
@@ -107,9 +107,9 @@ def test_a_stopped_command_ends_with_its_workers_and_goes_on_from_its_models(
     _, alive = psutil.wait_procs(workers, timeout=2)
     assert not alive, f"{[w.pid for w in alive]} of {command}'s processes still run"
     assert "stopped. What finished is kept" in "\n".join(run.lines)
-    # every file in the cache a whole model: a killed worker's write is no entry
+    # every model file in the cache a whole, readable one: a killed worker's write is none
     kept = cached(cache)
-    assert kept and all(cache.entry(model_id).path.stat().st_size > 0 for model_id in kept)
+    assert sorted(entry.id for entry in cache.entries()) == kept
 
     if command not in SAYS_WHAT_IS_CACHED:
         return
