@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from services.cli import render
-from services.cli.common import console, fail, load_settings, print_all, spec_errors
+from services.cli.common import console, errors, fail, load_settings, print_all, spec_errors
 from services.cli.progress import progress_bar, with_percent_bar
 
 if TYPE_CHECKING:
@@ -233,7 +233,15 @@ def reproduce_command(
     caches = Caches.of(load_settings().data_dir)
     results = with_percent_bar(
         f"reproducing ({preset})",
-        lambda progress: reproduce(preset, out, caches, seed, seeds, progress),
+        lambda progress: reproduce(
+            preset,
+            out,
+            caches,
+            seed,
+            seeds,
+            progress,
+            lambda cost: errors.print(f"reproducing ({preset}): {cost.describe()}", markup=False),
+        ),
     )
     console.print(
         f"wrote {out / 'report.md'} and {out / 'results.json'} in "

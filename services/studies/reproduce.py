@@ -5,6 +5,7 @@ report.md (every figure and table, and where we agree with the paper or not) and
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.core.datasets import Dataset
 from services.core.labels import PAPER, RemappingTable
 from services.core.progress import Progress, quiet
+from services.models.cache import TrainingCost
 from services.studies import tables
 from services.studies.comparisons import comparison_jobs, run_comparison
 from services.studies.data import Caches, preset_data
@@ -78,10 +80,11 @@ def reproduce(
     seed: int = 0,
     seeds: int | None = None,
     progress: Progress = quiet,
+    on_plan: Callable[[TrainingCost], None] = lambda cost: None,
 ) -> Reproduction:
     """Every study and Table II over the preset's seeds. All models train first, in one pool
     of worker processes (the cores stay busy across studies); each study then takes its
-    models from the cache."""
+    models from the cache. `on_plan` hears what that costs before any of it trains."""
     with caches.models.kept_workers():  # one pool for every round of training
         out.mkdir(parents=True, exist_ok=True)
         timings: dict[str, float] = {}
@@ -112,6 +115,7 @@ def reproduce(
         jobs += study_jobs(gradcam, data)
         cache = caches.models
         cost = cache.cost(jobs)
+        on_plan(cost)
         progress(0.06, f"models: {cost.describe()}")
         trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
         studies: dict[str, StudyResult] = {}

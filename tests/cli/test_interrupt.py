@@ -26,9 +26,9 @@ COMMANDS = {
     "search": ["search", "--no-drive", "--top-k", "2"],  # two merges a step: in workers
     "reproduce": ["reproduce"],
 }
-# run again, a study's plan line counts the models it finds cached (a comparison's is the same
-# cache's count; a search says what it trains at most, a reproduction says it as progress)
-SAYS_WHAT_IS_CACHED = {"study"}
+# run again, a study's and a reproduction's plan line count the models they find cached (a
+# comparison's is the same cache's count; a search says what it trains at most)
+SAYS_WHAT_IS_CACHED = {"study", "reproduce"}
 STOP_WITHIN_S = 5.0
 PLAN = re.compile(r"(\d+) models to train \((\d+) cached\)")
 
