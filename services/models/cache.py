@@ -128,15 +128,16 @@ class ModelCache:
         if self._pool is not None:  # an outer block keeps them already
             yield
             return
-        self._pool = TrainingPool()
+        pool = self._pool = TrainingPool()
         try:
             yield
         except BaseException:  # interrupted (Ctrl-C, SIGTERM) or failed: no training goes on
-            pool, self._pool = self._pool, None
             pool.stop()
             raise
-        pool, self._pool = self._pool, None
-        pool.close()
+        else:
+            pool.close()
+        finally:
+            self._pool = None
 
     @classmethod
     def default(cls, data_dir: Path) -> ModelCache:
