@@ -102,7 +102,10 @@ def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, kernels: torch.Tensor
     stacked = torch.empty((k + 1, n, channels, h, w), dtype=base.dtype, device=base.device)
     stacked[0] = base
     torch.add(base[None], changes.view(n, k, channels, h, w).transpose(0, 1), out=stacked[1:])
-    return model.run(stacked.flatten(0, 1), first=2).squeeze(1)
+    # max-pooling (layer 3) before the ReLU (layer 2): ReLU is monotone, so the two commute
+    # exactly, and the ReLU then runs on a quarter of the values
+    pooled = model.layer(3)(stacked.flatten(0, 1))
+    return model.run(model.layer(2)(pooled), first=4).squeeze(1)
 
 
 def batches(n: int, size: int) -> Iterator[slice]:
