@@ -25,7 +25,7 @@ import numpy as np
 import psutil
 import zenoh
 
-from bench.harness import table, verdict
+from bench.harness import Verdict, table, verdict
 from services.analysis.live import IDLE_STOP_S
 from services.core.bus import Bus
 from services.core.messages import decode
@@ -246,7 +246,7 @@ def cpu_percent(window: Window, process: str) -> float | str:
     return 100 * window.cpu_s[process] / window.seconds
 
 
-def run() -> list[str]:
+def run() -> list[Verdict]:
     windows: list[Window] = []
     image_bytes = images = 0
     with tempfile.TemporaryDirectory() as data_dir, httpx.Client(timeout=10.0) as client:

@@ -1,6 +1,6 @@
-"""Models and the live pipeline: training samples/s per model at 200x88, and frame -> steering
-latency (p50/p99) and throughput through perception and control over the router, side by side
-with the same models called in one process in a plain loop.
+"""The live pipeline: frame -> steering latency (p50/p99) and throughput through perception and
+control over the router, side by side with the same models called in one process in a plain
+loop (training rates: bench_training).
 
 Goal: the bus adds at most 10% latency and keeps at least 90% of the throughput.
 """
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.harness import table, verdict
+from bench.harness import Verdict, table, verdict
 from services.core.bus import Bus, open_session
 from services.core.labels import PAPER
 from services.core.messages import Frame
@@ -29,13 +29,11 @@ from services.models.checkpoint import save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.store import ModelStore
 from services.stack.launcher import free_port, stop_process
 from tests.helpers.processes import router_process
 
 FRAMES = 300
-BATCH = 32
 
 
 def frames(n: int) -> list[Frame]:
@@ -50,43 +48,6 @@ def frames(n: int) -> list[Frame]:
         )
         for i in range(n)
     ]
-
-
-def training_rates() -> list[list[object]]:
-    """Samples/s of one optimisation step (forward, backward, Adam) per model, batch 32."""
-    torch.manual_seed(0)
-    rgb = torch.rand(BATCH, 3, 88, 200)
-    onehot = torch.rand(BATCH, 13, 88, 200)
-    target = torch.rand(BATCH)
-    labels = torch.randint(0, 7, (BATCH, 88, 200))
-    perception = PerceptionNet(PerceptionConfig(7))
-    cases = {
-        "steering-rgb": (
-            SteeringCNN(SteeringCNNConfig.rgb()),
-            lambda m: ((m(rgb) - target) ** 2).mean(),
-        ),
-        "steering-semantic": (
-            SteeringCNN(SteeringCNNConfig.semantic()),
-            lambda m: ((m(onehot) - target) ** 2).mean(),
-        ),
-        "perception": (perception, lambda m: torch.nn.functional.cross_entropy(m(rgb)[1], labels)),
-        "control": (
-            ControlNet(ControlConfig()),
-            lambda m: ((m(torch.rand(BATCH, 64)) - target) ** 2).mean(),
-        ),
-    }
-    rows = []
-    for name, (model, loss_of) in cases.items():
-        optimiser = torch.optim.Adam(model.parameters())
-        steps = 0
-        start = time.perf_counter()
-        while time.perf_counter() - start < 3.0 or steps < 3:
-            optimiser.zero_grad()
-            loss_of(model).backward()
-            optimiser.step()
-            steps += 1
-        rows.append([name, steps * BATCH / (time.perf_counter() - start)])
-    return rows
 
 
 def store_with_models(root: Path) -> ModelStore:
@@ -258,8 +219,7 @@ def stream_rate(
     return count / (time.perf_counter() - start)
 
 
-def run() -> list[str]:
-    table("training samples/s at 200x88 (batch 32, CPU)", ["model", "samples/s"], training_rates())
+def run() -> list[Verdict]:
     inputs = frames(FRAMES)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

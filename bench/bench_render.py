@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from bench.harness import table, verdict
+from bench.harness import Verdict, table, verdict
 from services.core.camera import Camera
 from services.simulator.town import load_town
 from services.simulator.weather import WEATHERS
@@ -64,7 +64,7 @@ def stages(renderer, x, y, yaw, weather, dynamic, repeats=30) -> dict[str, float
     return {"faces": faces, "total": (time.perf_counter() - start) / repeats}
 
 
-def run() -> list[str]:
+def run() -> list[Verdict]:
     with one_core():
         return measure()
 

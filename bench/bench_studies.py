@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
 
-from bench.harness import table, verdict
+from bench.harness import Verdict, table, verdict
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
 from services.models.train import rgb_tensor
 from services.studies.gradcam import gradcam_targets
@@ -43,7 +43,7 @@ def timed_pair(ours, theirs, repeats: int) -> tuple[float, object, float, object
     )
 
 
-def run() -> list[str]:
+def run() -> list[Verdict]:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     semantic = rng.integers(0, 13, (FRAMES, 88, 200)).astype(np.uint8)

@@ -1,103 +1,115 @@
-"""Training and the reproduction: samples/s per model through slr's training loop, two models
-trained in one process (both cores) beside the same two in two worker processes (one torch
-thread each), and `slr reproduce --preset smoke` stage by stage with an empty model cache beside
-a full one."""
+"""Training against this machine: for each model kind, samples/s of slr's training step (the
+step `train` takes, built by services.models.rate), FLOP per sample (forward and backward,
+counted by torch.utils.flop_counter), the GFLOP/s that makes, and its share of a square float32
+matmul timed in the same run with the same threads; then where each kind's step spends its
+time. `python -m bench training --json PATH` also writes
+{kind: {samples_per_s, flop_per_sample, gflops, gemm_gflops, share}}.
+
+Goal: a share of at least 0.45 for perception and for the semantic steering CNN."""
 
 from __future__ import annotations
 
+import json
 import tempfile
-import time
 from pathlib import Path
 
-from bench.harness import table, verdict
-from services.models.cache import ModelCache, TrainJob
-from services.models.train import TrainConfig
+import torch
+from torch.profiler import ProfilerActivity, profile
+from torch.utils.flop_counter import FlopCounterMode
+
+from bench.harness import Verdict, table, time_per_call, verdict
+from services.models.rate import training_step
+from services.models.train import TrainConfig, train
 from services.simulator.collect import corl2017_specs, write_dataset
-from services.studies.data import Caches
-from services.studies.reproduce import reproduce
 
-FRAMES = 400  # Town01 frames of the benchmark's data (a quarter more on Town02)
 KINDS = ("steering-rgb", "steering-semantic", "perception", "control")
+GOALS = {"steering-semantic": 0.45, "perception": 0.45}
+THREADS = 1  # what each of the model cache's training workers runs with
+GEMM_SIZE = 2048
+PROFILED_STEPS = 5
+TOP_OPS = 6
 
 
-def jobs(kind: str, data: Path) -> list[TrainJob]:
-    """Two models of `kind` that differ only by seed (control reads its own perception)."""
-    out = []
-    for seed in (0, 1):
-        config = TrainConfig(epochs=1, seed=seed)
-        if kind == "control":
-            perception = TrainJob("perception", data, config)
-            out.append(
-                TrainJob("control", data, TrainConfig(epochs=5, seed=seed), perception=perception)
-            )
-        else:
-            out.append(TrainJob(kind, data, config))
-    return out
+def gemm_gflops() -> float:
+    a, b = torch.rand(GEMM_SIZE, GEMM_SIZE), torch.rand(GEMM_SIZE, GEMM_SIZE)
+    return 2 * GEMM_SIZE**3 / time_per_call(lambda: a @ b, min_time_s=2.0) / 1e9
 
 
-def train_twice(kind: str, data: Path, root: Path) -> list[list[object]]:
-    rows = []
-    for workers in (1, 2):
-        cache = ModelCache(root / f"{kind}-{workers}")
-        todo = jobs(kind, data)
-        if kind == "control":  # its perception models are not what this row measures
-            cache.ensure([job.perception for job in todo], lambda p, m: None, workers)
-        started = time.monotonic()
-        cache.ensure(todo, lambda p, m: None, workers)
-        wall = time.monotonic() - started
-        models = [cache.fetch(job) for job in todo]
-        rate = [m.metrics["samples_per_s"] for m in models]
-        samples = sum(
-            m.provenance["split_frames"]["train"] * m.provenance["train_config"]["epochs"]
-            for m in models
-        )
-        rows.append([kind, f"{workers} x {2 // workers} threads", min(rate), samples / wall, wall])
-    return rows
+def flop_per_sample(step, batch: int) -> float:
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return counter.get_total_flops() / batch
 
 
-def run() -> list[str]:
-    with tempfile.TemporaryDirectory() as folder:
-        root = Path(folder)
-        data = root / "data.h5"
-        write_dataset(
-            corl2017_specs(FRAMES, FRAMES // 4, 0, episode_frames=40),
-            data,
-            source="bench",
-            split_rule="corl2017",
-        )
-        rows = [row for kind in KINDS for row in train_twice(kind, data, root)]
+def where_time_goes(step) -> list[tuple[str, float]]:
+    """The step's costliest operators and their shares of its CPU time."""
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(PROFILED_STEPS):
+            step()
+    ops = [e for e in prof.key_averages() if not e.key.startswith("ProfilerStep")]
+    total = sum(e.self_cpu_time_total for e in ops)
+    ops.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    return [(e.key, e.self_cpu_time_total / total) for e in ops[:TOP_OPS]]
+
+
+def measure(data: Path, root: Path) -> tuple[dict[str, dict[str, float]], dict[str, list]]:
+    config = TrainConfig()
+    # control reads a perception model's latents: one trained briefly (its weights do not
+    # change what a step costs)
+    perception, _ = train(
+        "perception", data, root / "perception.safetensors", TrainConfig(epochs=1, max_train=32)
+    )
+    record, profiles = {}, {}
+    for kind in KINDS:
+        step, batch = training_step(kind, data, config, perception=perception)
+        gemm = gemm_gflops()  # beside each kind: the machine's drift hits both alike
+        samples_per_s = batch / time_per_call(step, min_time_s=5.0)
+        flops = flop_per_sample(step, batch)
+        gflops = samples_per_s * flops / 1e9
+        record[kind] = {
+            "samples_per_s": samples_per_s,
+            "flop_per_sample": flops,
+            "gflops": gflops,
+            "gemm_gflops": gemm,
+            "share": gflops / gemm,
+        }
+        profiles[kind] = where_time_goes(step)
+    return record, profiles
+
+
+def run(json_path: Path | None = None) -> list[Verdict]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(THREADS)
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            root = Path(folder)
+            data = root / "data.h5"
+            specs = corl2017_specs(160, 40, 0, episode_frames=20)
+            write_dataset(specs, data, source="bench", split_rule="corl2017")
+            record, profiles = measure(data, root)
+    finally:
+        torch.set_num_threads(threads)
+    table(
+        f"training steps at 200x88, batch 32, {THREADS} thread(s), beside a "
+        f"{GEMM_SIZE}x{GEMM_SIZE} float32 matmul",
+        ["model", "samples/s", "MFLOP/sample", "GFLOP/s", "matmul GFLOP/s", "share"],
+        [
+            [kind, r["samples_per_s"], r["flop_per_sample"] / 1e6, r["gflops"]]
+            + [r["gemm_gflops"], r["share"]]
+            for kind, r in record.items()
+        ],
+    )
+    for kind, ops in profiles.items():
         table(
-            f"training at 200x88, batch 32, two models per row ({FRAMES} Town01 frames)",
-            ["model", "processes x threads", "samples/s per model", "samples/s, both", "wall s"],
-            rows,
+            f"{kind}: where a training step's CPU time goes ({PROFILED_STEPS} steps profiled)",
+            ["operator", "share of the step"],
+            [[name, share] for name, share in ops],
         )
-        stages = {}
-        for state in ("empty cache", "full cache"):
-            started = time.monotonic()
-            results = reproduce("smoke", root / "repro", Caches.of(root / "reproduce-data"))
-            stages[state] = results.timings_s | {"wall": time.monotonic() - started}
-        names = list(stages["empty cache"])
-        table(
-            "slr reproduce --preset smoke, seconds per stage",
-            ["stage", "empty cache", "full cache", "full / empty"],
-            [
-                [
-                    n,
-                    stages["empty cache"][n],
-                    stages["full cache"][n],
-                    stages["full cache"][n] / max(stages["empty cache"][n], 1e-9),
-                ]
-                for n in names
-            ],
-        )
-    # the training loop's own rate: what decides long trainings, where starting the workers and
-    # loading the data (the wall column's difference) no longer weigh
-    per_model = {(r[0], r[1]): r[2] for r in rows}
+    if json_path is not None:
+        json_path.write_text(json.dumps(record, indent=2))
     return [
-        verdict(
-            f"{kind}: training loop, two workers (one thread each) over one process (two threads)",
-            2 * per_model[(kind, "2 x 1 threads")] / per_model[(kind, "1 x 2 threads")],
-            1.0,
-        )
-        for kind in KINDS
+        verdict(f"{kind}: training step, share of the matmul", r["share"], GOALS[kind])
+        if kind in GOALS
+        else Verdict(f"{kind}: training step, share of the matmul", r["share"])
+        for kind, r in record.items()
     ]

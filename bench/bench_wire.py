@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from bench.harness import table, time_per_call, verdict
+from bench.harness import Verdict, table, time_per_call, verdict
 from services.core.bus import Bus
 from services.core.camera import Camera
 from services.core.messages import Frame
@@ -169,14 +169,14 @@ class WireSession:
             self.subscriber.wait()
 
 
-def run() -> list[str]:
+def run() -> list[Verdict]:
     table(
         "Frame encode + decode alone (median, one core)",
         ["size", "bytes", "encode µs", "decode µs", "round trip MB/s", "raw pixel copy µs"],
         codec_rows(),
     )
     rows: list[list[object]] = []
-    verdicts: list[str] = []
+    verdicts: list[Verdict] = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with router_process(endpoint):
         for name, (h, w, count) in SIZES.items():
@@ -201,10 +201,13 @@ def run() -> list[str]:
             if name in GOALS:
                 verdicts.append(verdict(label, frame / raw, GOALS[name]))
             else:
-                verdicts.append(f"{label}: ratio {frame / raw:.3f} (context, no goal)")
+                verdicts.append(Verdict(label, frame / raw))
             verdicts.append(
-                f"wire throughput {name} (Frame / raw-copy bytes): ratio {frame / copy:.3f} "
-                "(context: what the pixel copy alone leaves)"
+                Verdict(
+                    f"wire throughput {name} (Frame / raw-copy bytes, what the pixel copy alone "
+                    "leaves)",
+                    frame / copy,
+                )
             )
     table(
         f"pub -> router -> sub between two processes (median of {ROUNDS} interleaved rounds)",

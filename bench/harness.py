@@ -6,6 +6,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from rich.console import Console
 from rich.table import Table
@@ -43,7 +44,30 @@ def table(title: str, columns: list[str], rows: list[list[object]]) -> None:
     console.print(out)
 
 
-def verdict(name: str, ratio: float, goal: float, higher_is_better: bool = True) -> str:
-    ok = ratio >= goal if higher_is_better else ratio <= goal
-    sign = ">=" if higher_is_better else "<="
-    return f"{name}: ratio {ratio:.3f} (goal {sign} {goal}) {'MET' if ok else 'NOT MET'}"
+@dataclass(frozen=True)
+class Verdict:
+    """A benchmark's measured ratio against its goal; `goal` None: context, judged by nothing."""
+
+    name: str
+    ratio: float
+    goal: float | None = None
+    higher_is_better: bool = True
+
+    @property
+    def met(self) -> bool:
+        if self.goal is None:
+            return True
+        return self.ratio >= self.goal if self.higher_is_better else self.ratio <= self.goal
+
+    def __str__(self) -> str:
+        if self.goal is None:
+            return f"{self.name}: ratio {self.ratio:.3f} (context, no goal)"
+        sign = ">=" if self.higher_is_better else "<="
+        return (
+            f"{self.name}: ratio {self.ratio:.3f} (goal {sign} {self.goal}) "
+            f"{'MET' if self.met else 'NOT MET'}"
+        )
+
+
+def verdict(name: str, ratio: float, goal: float, higher_is_better: bool = True) -> Verdict:
+    return Verdict(name, ratio, goal, higher_is_better)
