@@ -11,6 +11,7 @@ from pathlib import Path
 from bench.harness import Verdict, table
 from services.studies.data import Caches
 from services.studies.reproduce import reproduce
+from services.studies.requests import ReproductionRequest
 
 
 def run() -> list[Verdict]:
@@ -19,7 +20,8 @@ def run() -> list[Verdict]:
         root = Path(folder)
         for state in ("empty cache", "full cache"):
             started = time.monotonic()
-            results = reproduce("smoke", root / "repro", Caches.of(root / "data"))
+            request = ReproductionRequest(preset="smoke", part="all")
+            results = reproduce(request, root / "repro", Caches.of(root / "data"))
             stages[state] = results.timings_s | {"wall": time.monotonic() - started}
     empty, full = stages["empty cache"], stages["full cache"]
     table(

@@ -25,6 +25,7 @@ from services.studies.results import (
     ComparisonResult,
     GradcamResult,
     LabelRemovalResult,
+    Reproduction,
     RetrainResult,
     SearchResult,
 )
@@ -162,9 +163,29 @@ class DatasetJob(JobBase):
     result: RecordedDataset | None = None
 
 
+class TrainingPlan(BaseModel):
+    """What a reproduction trains, said once its data is there and before any of it trains."""
+
+    models: int = Field(description="models to train")
+    cached: int = Field(description="models it needs that the cache already has")
+    seconds: float = Field(description="about how long their training takes here")
+
+
+class ReproductionJob(JobBase):
+    kind: Literal["reproduction"]
+    plan: TrainingPlan | None = None
+    result: Reproduction | None = None
+
+
 StudyJob = Annotated[LabelRemovalJob | GradcamJob | RetrainJob, Field(discriminator="kind")]
 JobPublic = Annotated[
-    LabelRemovalJob | GradcamJob | RetrainJob | ComparisonJob | SearchJob | DatasetJob,
+    LabelRemovalJob
+    | GradcamJob
+    | RetrainJob
+    | ComparisonJob
+    | SearchJob
+    | DatasetJob
+    | ReproductionJob,
     Field(discriminator="kind"),
 ]
 JOB_PUBLIC: TypeAdapter[JobBase] = TypeAdapter(JobPublic)

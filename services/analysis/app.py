@@ -23,6 +23,7 @@ from services.analysis.routes import (
     models,
     pipeline,
     remappings,
+    reproductions,
     searches,
     studies,
 )
@@ -80,6 +81,7 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         studies,
         comparisons,
         searches,
+        reproductions,
         models,
         dashboard,
         docs,

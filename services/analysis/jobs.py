@@ -5,6 +5,7 @@ result to the SQLite store and, when the service has a bus, publishes slr.JobEve
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 import signal
@@ -25,6 +26,7 @@ from services.core.messages import JobStatus
 
 if TYPE_CHECKING:
     from services.analysis.api import RecordedDataset
+    from services.models.cache import TrainingCost
 
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
@@ -75,6 +77,7 @@ def work(
         message: str,
         status: JobStatus = JobStatus.RUNNING,
         result: dict[str, Any] | None = None,
+        plan: dict[str, Any] | None = None,
     ) -> None:
         store.update_job(
             job_id,
@@ -82,6 +85,7 @@ def work(
             progress=round(progress, 4),
             message=message,
             **({"result": result} if result is not None else {}),
+            **({"plan": plan} if plan is not None else {}),
         )
         if (events_publisher := events()) is not None:
             events_publisher.put(
@@ -151,6 +155,15 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
         from services.studies.search import run_search
 
         return run_search(SearchRequest.model_validate(fields), data, workdir, report, caches)
+    if kind == "reproduction":
+        from services.studies.reproduce import reproduce
+        from services.studies.requests import ReproductionRequest
+
+        def planned(cost: TrainingCost) -> None:
+            report(0.06, f"models: {cost.describe()}", plan=dataclasses.asdict(cost))
+
+        request = ReproductionRequest.model_validate(fields)
+        return reproduce(request, workdir, caches, report, planned)
     from services.studies.studies import run_study
 
     return run_study(StudyRequest.model_validate(fields), data, workdir, report, caches)

@@ -28,7 +28,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     result TEXT,
     message TEXT NOT NULL DEFAULT '',
     created TEXT NOT NULL DEFAULT (datetime('now')),
-    updated TEXT NOT NULL DEFAULT (datetime('now'))
+    updated TEXT NOT NULL DEFAULT (datetime('now')),
+    plan TEXT
 );
 """
 BUSY_TIMEOUT_S = 30.0
@@ -44,6 +45,7 @@ JOB_FIELDS = (
     "message",
     "created",
     "updated",
+    "plan",
 )
 
 
@@ -66,6 +68,9 @@ class Store:
         self._db = sqlite3.connect(self.path, check_same_thread=False, timeout=BUSY_TIMEOUT_S)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(SCHEMA)
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}
+        if "plan" not in columns:  # a file from before jobs said their plan
+            self._db.execute("ALTER TABLE jobs ADD COLUMN plan TEXT")
         self._db.commit()
 
     def close(self) -> None:
@@ -84,8 +89,9 @@ class Store:
         return job_id
 
     def update_job(self, job_id: str, **fields) -> None:
-        if "result" in fields and fields["result"] is not None:
-            fields["result"] = json.dumps(fields["result"], default=plain)
+        for name in ("result", "plan"):
+            if fields.get(name) is not None:
+                fields[name] = json.dumps(fields[name], default=plain)
         names = ", ".join(f"{k} = ?" for k in fields)
         with self._lock:
             self._db.execute(
@@ -127,6 +133,7 @@ class Store:
         job = dict(zip(JOB_FIELDS, row, strict=True))
         job["request"] = json.loads(job["request"])
         job["result"] = json.loads(job["result"]) if job["result"] else None
+        job["plan"] = json.loads(job["plan"]) if job["plan"] else None
         return job
 
     def tables(self) -> list[RemappingTable]:

@@ -213,7 +213,14 @@ def search(
 
 
 def reproduce_command(
-    preset: Annotated[str, typer.Option(help="smoke (about 6 min), default, paper")] = "smoke",
+    preset: Annotated[str, typer.Option(help="smoke (a few minutes), default, paper")] = "smoke",
+    part: Annotated[
+        str,
+        typer.Option(
+            help="paper: Fig. 3 and 4, camouflage, the paint check, Table II; beyond: remove "
+            "and retrain, the label-set search, importance-weighted perception; all: both"
+        ),
+    ] = "paper",
     out: Annotated[Path, typer.Option(help="folder for report.md, results.json, figures")] = Path(
         "reproduction"
     ),
@@ -222,25 +229,24 @@ def reproduce_command(
         int | None, typer.Option(help="training seeds (default: the preset's)", min=1, max=10)
     ] = None,
 ) -> None:
-    """The whole paper: data, models, Grad-CAM, label removal, camouflage, Table II, closed loop,
-    over several training seeds with 95% intervals."""
+    """The paper's studies, Table II and the closed loop (or what goes beyond them), over
+    several training seeds with 95% intervals; says what it trains before it starts."""
     from services.studies.data import Caches
-    from services.studies.presets import PRESETS
     from services.studies.reproduce import reproduce
+    from services.studies.requests import ReproductionRequest
 
-    if preset not in PRESETS:
-        raise fail(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}", 2)
+    with spec_errors():
+        request = ReproductionRequest(preset=preset, part=part, seed=seed, seeds=seeds)
     caches = Caches.of(load_settings().data_dir)
+    title = f"reproducing ({preset}, {part})"
     results = with_percent_bar(
-        f"reproducing ({preset})",
+        title,
         lambda progress: reproduce(
-            preset,
+            request,
             out,
             caches,
-            seed,
-            seeds,
             progress,
-            lambda cost: errors.print(f"reproducing ({preset}): {cost.describe()}", markup=False),
+            lambda cost: errors.print(f"{title}: {cost.describe()}", markup=False),
         ),
     )
     console.print(

@@ -7,10 +7,8 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from services.core.datasets import Dataset
 from services.core.labels import PAPER, RemappingTable
@@ -22,15 +20,18 @@ from services.studies.data import Caches, preset_data
 from services.studies.dead import DEAD_MODEL, dead_line
 from services.studies.fidelity import fidelity
 from services.studies.figures import remapping_figure
-from services.studies.presets import PresetName
-from services.studies.requests import ComparisonRequest, SearchRequest, StudyRequest
+from services.studies.requests import (
+    ComparisonRequest,
+    ReproductionRequest,
+    SearchRequest,
+    StudyRequest,
+)
 from services.studies.results import (
+    OTHER_PAINT,
     ComparisonResult,
-    GradcamResult,
     LabelRemovalResult,
     RemovalRow,
-    RetrainResult,
-    SearchResult,
+    Reproduction,
     StudyResult,
 )
 from services.studies.search import run_search
@@ -39,30 +40,6 @@ from services.studies.tables import interval
 
 PAPER_TOP = ["Sidewalks", "RoadLines", "Roads", "Fences"]  # Fig. 4's most important labels
 PAPER_TABLE2 = {"all_labels": (5.68, 9.59, 9.15), "remapped": (4.64, 9.20, 9.11)}  # 1e-3
-OTHER_PAINT = "carla09"  # the paint label removal is repeated under, beside the default
-
-
-class Reproduction(BaseModel):
-    """results.json: every study of `slr reproduce`, Table II, the search, the paint fidelity
-    report and the data they ran on."""
-
-    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True)
-
-    preset: PresetName
-    seed: int
-    seeds: list[int]
-    models_trained: int
-    models_cached: int = 0  # of those its studies train up front, found in the cache at the start
-    label_removal: LabelRemovalResult
-    camouflage: LabelRemovalResult
-    gradcam: GradcamResult
-    label_removal_other_paint: LabelRemovalResult = Field(alias=f"label_removal_{OTHER_PAINT}")
-    retrain: RetrainResult
-    paint_fidelity: dict[str, Any]  # services.studies.fidelity's report
-    table2: ComparisonResult
-    search: SearchResult
-    timings_s: dict[str, float]
-    data: dict[str, Any]  # the dataset's info
 
 
 def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples: int = 3) -> None:
@@ -74,17 +51,18 @@ def remap_figure(data: Path, path: Path, table: RemappingTable = PAPER, samples:
 
 
 def reproduce(
-    preset: PresetName,
+    request: ReproductionRequest,
     out: Path,
     caches: Caches,
-    seed: int = 0,
-    seeds: int | None = None,
     progress: Progress = quiet,
     on_plan: Callable[[TrainingCost], None] = lambda cost: None,
 ) -> Reproduction:
-    """Every study and Table II over the preset's seeds. All models train first, in one pool
-    of worker processes (the cores stay busy across studies); each study then takes its
-    models from the cache. `on_plan` hears what that costs before any of it trains."""
+    """The request's part over the preset's seeds: the paper's studies and Table II, what goes
+    beyond it, or both. All models train first, in one pool of worker processes (the cores
+    stay busy across studies); each study then takes its models from the cache. `on_plan`
+    hears what that costs before any of it trains."""
+    preset, seed, seeds = request.preset, request.seed, request.seeds
+    paper_part, beyond_part = request.part in ("paper", "all"), request.part in ("beyond", "all")
     with caches.models.kept_workers():  # one pool for every round of training
         out.mkdir(parents=True, exist_ok=True)
         timings: dict[str, float] = {}
@@ -97,67 +75,90 @@ def reproduce(
             return value
 
         data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
-        data_other = timed(
-            f"data_{OTHER_PAINT}",
-            0.03,
-            0.06,
-            lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
-        )
+        data_other = None
+        if paper_part:
+            data_other = timed(
+                f"data_{OTHER_PAINT}",
+                0.03,
+                0.06,
+                lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
+            )
         removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
         gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
         retrain = StudyRequest(kind="retrain", preset=preset, seed=seed, seeds=seeds)
         comparison = ComparisonRequest(
-            remapping=PAPER.name, preset=preset, seed=seed, seeds=seeds, loss_weights="importance"
+            remapping=PAPER.name,
+            preset=preset,
+            seed=seed,
+            seeds=seeds,
+            loss_weights="importance" if beyond_part else "uniform",
         )
         # the longest trainings first, so the pool does not end on one of them alone
         jobs = [job for _, _, job in comparison_jobs(comparison, PAPER, data)]
-        jobs += study_jobs(retrain, data) + study_jobs(removal, data_other)
-        jobs += study_jobs(gradcam, data)
+        if beyond_part:  # its all-label models are label removal's
+            jobs += study_jobs(retrain, data)
+        if paper_part:
+            jobs += study_jobs(removal, data) + study_jobs(removal, data_other)
+            jobs += study_jobs(gradcam, data)
         cache = caches.models
         cost = cache.cost(jobs)
         on_plan(cost)
         progress(0.06, f"models: {cost.describe()}")
         trained = timed("models", 0.06, 0.6, lambda p: cache.ensure(jobs, p))
         studies: dict[str, StudyResult] = {}
-        for name, request, dataset, lo in (
-            ("label_removal", removal, data, 0.6),
-            ("camouflage", removal.model_copy(update={"perturbation": "camouflage"}), data, 0.61),
-            ("gradcam", gradcam, data, 0.62),
-            (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
-            ("retrain", retrain, data, 0.64),
-        ):
+        runs = []
+        if paper_part:
+            runs += [
+                ("label_removal", removal, data, 0.6),
+                (
+                    "camouflage",
+                    removal.model_copy(update={"perturbation": "camouflage"}),
+                    data,
+                    0.61,
+                ),
+                ("gradcam", gradcam, data, 0.62),
+                (f"label_removal_{OTHER_PAINT}", removal, data_other, 0.63),
+            ]
+        if beyond_part:
+            runs += [("retrain", retrain, data, 0.64)]
+        for name, study, dataset, lo in runs:
             studies[name] = timed(
                 name,
                 lo,
                 lo + 0.01,
-                lambda p, r=request, d=dataset, n=name: run_study(r, d, out / n, p, caches),
+                lambda p, r=study, d=dataset, n=name: run_study(r, d, out / n, p, caches),
             )
-        paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
-        remap_figure(data, out / "fig5_remapping.png")
+        paint_fidelity = None
+        if paper_part:
+            paint_fidelity = fidelity(data_other, data, out / "paint_fidelity")
+            remap_figure(data, out / "fig5_remapping.png")
         table2 = timed(
             "table2",
             0.65,
             0.75,
             lambda p: run_comparison(comparison, PAPER, data, out / "table2", p, caches),
         )
-        search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
-        searched = timed(
-            "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, caches)
-        )
+        searched = None
+        if beyond_part:
+            search = SearchRequest(preset=preset, seed=seed, seeds=seeds)
+            searched = timed(
+                "search", 0.75, 1.0, lambda p: run_search(search, data, out / "search", p, caches)
+            )
         timings["total"] = time.monotonic() - started
         with Dataset(data) as ds:
             info = ds.info()
         results = Reproduction(
             preset=preset,
+            part=request.part,
             seed=seed,
             seeds=removal.training_seeds(),
             models_trained=trained,
             models_cached=cost.cached,
-            label_removal=studies["label_removal"],
-            camouflage=studies["camouflage"],
-            gradcam=studies["gradcam"],
-            label_removal_other_paint=studies[f"label_removal_{OTHER_PAINT}"],
-            retrain=studies["retrain"],
+            label_removal=studies.get("label_removal"),
+            camouflage=studies.get("camouflage"),
+            gradcam=studies.get("gradcam"),
+            label_removal_other_paint=studies.get(f"label_removal_{OTHER_PAINT}"),
+            retrain=studies.get("retrain"),
             paint_fidelity=paint_fidelity,
             table2=table2,
             search=searched,
@@ -386,19 +387,17 @@ def beyond_section(r: Reproduction) -> list[str]:
 
 
 def report(r: Reproduction) -> str:
-    removal = r.label_removal
-    agreement, verdict = paper_agreement(removal)
+    studied = r.label_removal or r.retrain
     splits = r.data.get("splits", {})
-    gradcam = r.gradcam
-    empty = gradcam.empty_maps
-    sanity = gradcam.sanity_check
-    tau = removal.kendall_tau
+    part = {"paper": "the paper's part", "beyond": "the part beyond the paper", "all": "all"}
     lines = [
-        f"# slr reproduce — preset `{r.preset}`, seeds {', '.join(map(str, r.seeds))}",
+        f"# slr reproduce — preset `{r.preset}`, seeds {', '.join(map(str, r.seeds))}, "
+        f"{part[r.part]}",
         "",
         f"Data: {r.data['frames']} frames of the embedded simulator, CoRL2017 splits "
         f"({', '.join(f'{k} {v}' for k, v in splits.items())}); Town01 trains, Town02 tests. "
-        f"Studies measure on the {removal.split} split. {r.models_trained} models trained. "
+        f"Studies measure on the {studied.split if studied else 'test'} split. "
+        f"{r.models_trained} models trained. "
         f"Took {r.timings_s['total']:.0f} s "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in r.timings_s.items() if k != 'total')}).",
         "",
@@ -406,6 +405,32 @@ def report(r: Reproduction) -> str:
         "bootstrap over evaluation frames and seeds (1,000 resamples) and each label's 95% "
         "rank range.",
         "",
+        *(paper_sections(r) if r.label_removal is not None else []),
+        "## Table II",
+        "",
+        *table2_section(r.table2),
+        "",
+        "Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
+        "are reported.",
+        "",
+        *(beyond_section(r) if r.retrain is not None else []),
+        "",
+        "Caveats: the data is our embedded simulator, not CARLA; small presets train small "
+        "models briefly, so rankings move with the seed: read the intervals.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def paper_sections(r: Reproduction) -> list[str]:
+    """Fig. 4 under both paints, camouflage, Fig. 3 and Fig. 5."""
+    removal, gradcam = r.label_removal, r.gradcam
+    assert removal is not None and gradcam is not None and r.camouflage is not None
+    assert r.label_removal_other_paint is not None
+    agreement, verdict = paper_agreement(removal)
+    empty = gradcam.empty_maps
+    sanity = gradcam.sanity_check
+    tau = removal.kendall_tau
+    return [
         "## Label removal (Fig. 4)",
         "",
         f"Baseline steering MSE {removal.baseline_mse:.2e} "
@@ -476,16 +501,4 @@ def report(r: Reproduction) -> str:
         "",
         "![remapping](fig5_remapping.png)",
         "",
-        "## Table II",
-        "",
-        *table2_section(r.table2),
-        "",
-        "Offline MSE and driving quality need not agree (Codevilla et al., ECCV 2018): both "
-        "are reported.",
-        "",
-        *beyond_section(r),
-        "",
-        "Caveats: the data is our embedded simulator, not CARLA; small presets train small "
-        "models briefly, so rankings move with the seed: read the intervals.",
     ]
-    return "\n".join(lines) + "\n"

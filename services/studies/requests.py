@@ -11,6 +11,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict, fiel
 from services.core.collect_spec import Count, integral
 from services.core.labels import CARLA_LABELS, TABLE_NAME_PATTERN
 from services.studies.presets import PRESETS, PresetName, check_preset
+from services.studies.results import ReproductionPart
 
 NAME = TABLE_NAME_PATTERN.pattern  # a remapping table, or a dataset file's stem
 
@@ -26,19 +27,13 @@ StudyKind = Literal["label_removal", "gradcam", "retrain"]
 EvaluationSplit = Literal["test", "val"]
 
 
-class PresetRun(BaseModel):
-    """What every study, comparison and search takes: the preset's sizes, its data (or a
-    stored dataset) and the training seeds."""
+class SeededRun(BaseModel):
+    """The preset's sizes and the training seeds: what every study, comparison, search and
+    reproduction takes."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     preset: PresetName = "smoke"
-    dataset: str | None = Field(
-        default=None,
-        pattern=NAME,
-        description="a stored dataset id; without it "
-        "the preset's data is simulated in-process, deterministically",
-    )
     seed: Count = Field(
         default=0, ge=0, le=REQUEST_SEED_MAX, description="data seed and first training seed"
     )
@@ -52,6 +47,28 @@ class PresetRun(BaseModel):
         """The training seeds: `seeds` of them (default: the preset's) from `seed` on, so
         asking for more seeds keeps the ones already trained."""
         return list(range(self.seed, self.seed + (self.seeds or PRESETS[self.preset].seeds)))
+
+
+class PresetRun(SeededRun):
+    """A study, comparison or search: on the preset's simulated data or a stored dataset."""
+
+    dataset: str | None = Field(
+        default=None,
+        pattern=NAME,
+        description="a stored dataset id; without it "
+        "the preset's data is simulated in-process, deterministically",
+    )
+
+
+class ReproductionRequest(SeededRun):
+    """`slr reproduce` as POST /reproductions takes it, on the preset's simulated data."""
+
+    part: ReproductionPart = Field(
+        default="paper",
+        description="paper: Fig. 3 and 4, camouflage, the paint check and Table II; beyond: "
+        "remove and retrain, the label-set search and importance-weighted perception (Table II "
+        "with its third row); all: both",
+    )
 
 
 class StudyRequest(PresetRun):

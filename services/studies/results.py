@@ -2,13 +2,15 @@
 `slr reproduce`, the analysis service's REST API, the CLI and the tests read by field, and
 that serialise (`model_dump(mode="json")`) to the JSON of docs/design.md's result contract.
 An interval is a `[lo, hi]` pair; a part a request did not ask for is null. Imports only
-pydantic."""
+pydantic and the presets' names."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.studies.presets import PresetName
 
 Interval = tuple[float, float]  # a 95% bootstrap interval, [lo, hi]
 RankRange = tuple[int, int]  # a label's 95% rank range, [best, worst]
@@ -372,3 +374,35 @@ class SearchResult(BaseModel):
 
     def chosen_step(self) -> SearchStep:
         return next(step for step in self.steps if step.classes == self.chosen)
+
+
+ReproductionPart = Literal["paper", "beyond", "all"]
+OTHER_PAINT = "carla09"  # the paint label removal is repeated under, beside the default
+
+
+class Reproduction(BaseModel):
+    """results.json: the studies of `slr reproduce`'s part, Table II, the search, the paint
+    fidelity report and the data they ran on."""
+
+    model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True)
+
+    preset: PresetName
+    part: ReproductionPart = "all"  # a results.json from before the parts held them all
+    seed: int
+    seeds: list[int]
+    models_trained: int
+    models_cached: int = 0  # of those its studies train up front, found in the cache at the start
+    # the paper's part (null when only the part beyond it ran)
+    label_removal: LabelRemovalResult | None = None
+    camouflage: LabelRemovalResult | None = None
+    gradcam: GradcamResult | None = None
+    label_removal_other_paint: LabelRemovalResult | None = Field(
+        default=None, alias=f"label_removal_{OTHER_PAINT}"
+    )
+    paint_fidelity: dict[str, Any] | None = None  # services.studies.fidelity's report
+    table2: ComparisonResult  # with the importance-weighted row where the part beyond ran
+    # the part beyond the paper (null when only the paper's ran)
+    retrain: RetrainResult | None = None
+    search: SearchResult | None = None
+    timings_s: dict[str, float]
+    data: dict[str, Any]  # the dataset's info

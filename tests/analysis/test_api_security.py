@@ -46,6 +46,8 @@ EXPECTED = {
     ("POST", "/studies/{job_id}/cancel"): 200,
     ("POST", "/searches"): 202,
     ("POST", "/searches/{job_id}/cancel"): 200,
+    ("POST", "/reproductions"): 202,
+    ("POST", "/reproductions/{job_id}/cancel"): 200,
 }
 
 
@@ -147,6 +149,10 @@ def test_every_state_changing_route_needs_the_token(api_of_its_own, routes):
     assert search["status"] == "queued"
     path = f"/searches/{search['id']}/cancel"
     assert send("POST", "/searches/{job_id}/cancel", path).json()["status"] == "cancelled"
+    reproduction = send("POST", "/reproductions", "/reproductions", {"part": "paper"}).json()
+    assert reproduction["status"] == "queued" and reproduction["plan"] is None
+    path = f"/reproductions/{reproduction['id']}/cancel"
+    assert send("POST", "/reproductions/{job_id}/cancel", path).json()["status"] == "cancelled"
     assert answers == EXPECTED
     lower = {"Authorization": f"bearer {TOKEN}"}  # the scheme is case-insensitive
     assert httpx.put(f"{api.url}/remappings/x", headers=lower, json={}).status_code == 422

@@ -17,6 +17,7 @@ from services.studies.results import (
     RankAgreement,
     RemovalRanking,
     RemovalRow,
+    Reproduction,
     RetrainResult,
     SanityCheck,
     SearchResult,
@@ -162,10 +163,30 @@ def comparison_result() -> ComparisonResult:
     )
 
 
+def reproduction_result() -> Reproduction:
+    """The paper's part: its studies and Table II, nothing beyond."""
+    return Reproduction(
+        preset="smoke",
+        part="paper",
+        seed=0,
+        seeds=[0],
+        models_trained=7,
+        label_removal=label_removal_result(),
+        camouflage=label_removal_result(),
+        gradcam=gradcam_result(),
+        label_removal_carla09=label_removal_result(),
+        paint_fidelity={"datasets": []},
+        table2=comparison_result(),
+        timings_s={"total": 1.0},
+        data={"frames": 10},
+    )
+
+
 FINISHED = {
     "label_removal": label_removal_result,
     "gradcam": gradcam_result,
     "retrain": retrain_result,
     "comparison": comparison_result,
     "search": search_result,
+    "reproduction": reproduction_result,
 }
