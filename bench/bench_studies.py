@@ -1,6 +1,7 @@
 """Studies against Captum: label removal vs FeatureAblation (with the best batching Captum
 allows: every channel's perturbation in one forward pass) and Grad-CAM vs LayerGradCam, on the
-same model and data. Goal: identical numbers, at least 2x faster."""
+same model and data. Goal: identical numbers (within float32 rounding, 1e-6), at least 2x
+faster."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ FRAMES = 128
 # medians of pairs timed in alternation: a short call is at the mercy of the shared machine
 REMOVAL_REPEATS = 3
 GRADCAM_REPEATS = 11
+SAME_NUMBERS = 1e-6  # the most two results may differ by and still be the same numbers
 
 
 def timed_pair(ours, theirs, repeats: int) -> tuple[float, object, float, object]:
@@ -114,9 +116,20 @@ def run() -> list[Verdict]:
             ],
         ],
     )
+    # the same numbers: float32 sums in another order differ in the last digits, nothing more
     return [
-        verdict("label removal speed-up over Captum FeatureAblation", theirs_s / ours_s, 2.0)
-        + f" (max difference {removal_diff:.1e})",
-        verdict("Grad-CAM speed-up over Captum LayerGradCam", theirs_g_s / ours_g_s, 2.0)
-        + f" (max difference {gradcam_diff:.1e})",
+        verdict(
+            "label removal, max |difference| from Captum FeatureAblation",
+            removal_diff,
+            SAME_NUMBERS,
+            higher_is_better=False,
+        ),
+        verdict("label removal speed-up over Captum FeatureAblation", theirs_s / ours_s, 2.0),
+        verdict(
+            "Grad-CAM, max |difference| from Captum LayerGradCam",
+            gradcam_diff,
+            SAME_NUMBERS,
+            higher_is_better=False,
+        ),
+        verdict("Grad-CAM speed-up over Captum LayerGradCam", theirs_g_s / ours_g_s, 2.0),
     ]

@@ -60,11 +60,13 @@ class Verdict:
         return self.ratio >= self.goal if self.higher_is_better else self.ratio <= self.goal
 
     def __str__(self) -> str:
+        # a difference far below 1 (a tolerance's side) keeps its digits
+        ratio = f"{self.ratio:.1e}" if 0 < abs(self.ratio) < 1e-3 else f"{self.ratio:.3f}"
         if self.goal is None:
-            return f"{self.name}: ratio {self.ratio:.3f} (context, no goal)"
+            return f"{self.name}: ratio {ratio} (context, no goal)"
         sign = ">=" if self.higher_is_better else "<="
         return (
-            f"{self.name}: ratio {self.ratio:.3f} (goal {sign} {self.goal}) "
+            f"{self.name}: ratio {ratio} (goal {sign} {self.goal}) "
             f"{'MET' if self.met else 'NOT MET'}"
         )
 

@@ -34,3 +34,6 @@ def test_a_verdict_is_met_on_its_goals_side_and_context_judges_nothing():
     assert Verdict("context", 0.01).met
     assert str(Verdict("rate", 0.44, 0.45)) == "rate: ratio 0.440 (goal >= 0.45) NOT MET"
     assert str(Verdict("context", 0.01)) == "context: ratio 0.010 (context, no goal)"
+    # a difference held under a tolerance keeps its digits
+    same = Verdict("max |difference|", 9.1e-9, 1e-6, higher_is_better=False)
+    assert same.met and str(same) == "max |difference|: ratio 9.1e-09 (goal <= 1e-06) MET"
