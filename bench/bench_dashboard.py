@@ -1,7 +1,9 @@
 """The closed loop with dashboards open: a real `slr up` on free loopback ports drives in
-lockstep while three clients of `GET /live` read every event (parse the stream, decode its JSON
-and its three images) or none do, in interleaved windows; the loop's rate and frame -> steering
-latency from a subscriber on the bus, the feed's ticks and images from `GET /live/status`.
+lockstep as fast as the loop goes (unpaced: at a paced 10 Hz the loop would keep its rate by
+construction while it has headroom, so the ratio would judge nothing) while three clients of
+`GET /live` read every event (parse the stream, decode its JSON and its three images) or none
+do, in interleaved windows; the loop's rate and frame -> steering latency from a subscriber on
+the bus, the feed's ticks and images from `GET /live/status`.
 
 Goal: with three dashboards the loop keeps >= 95% of its rate and p50 latency grows <= 5%.
 """
@@ -59,6 +61,7 @@ class Stack(UpProcess):
             SLR_ZENOH_LISTEN=self.endpoint,
             SLR_API_PORT=self.api.rpartition(":")[2],
             SLR_DATA_DIR=data_dir,
+            SLR_SIM_RATE_HZ="0",  # as fast as the loop goes: the rate is the headroom
             PYTHONPATH=str(REPO),
             PYTHONUNBUFFERED="1",
         )
