@@ -18,6 +18,10 @@ if TYPE_CHECKING:
 PresetOption = Annotated[str, typer.Option(help="smoke, default or paper")]
 SeedOption = Annotated[int, typer.Option(help="data seed and first training seed")]
 SeedsOption = Annotated[int | None, typer.Option(help="training seeds (default: the preset's)")]
+ClusterOption = Annotated[
+    str | None,
+    typer.Option(help="a Ray cluster's HOST:PORT to train missing models on (env SLR_CLUSTER)"),
+]
 STUDY_KINDS = {
     "label-removal": ("label_removal", "zero"),
     "camouflage": ("label_removal", "camouflage"),
@@ -25,6 +29,23 @@ STUDY_KINDS = {
     "retrain": ("retrain", "zero"),
     "retrain-camouflage": ("retrain", "camouflage"),
 }
+
+
+def command_caches(cluster: str | None) -> Caches:
+    """The caches of the settings' data directory; with a cluster (the option, else
+    SLR_CLUSTER) missing models train there, and a cluster that is not there stops the command
+    before any work."""
+    from services.models.cluster import ClusterError
+    from services.studies.data import Caches
+
+    settings = load_settings()
+    caches = Caches.of(settings.data_dir, cluster or settings.cluster)
+    if caches.models.cluster is not None:
+        try:
+            caches.models.cluster.connect()
+        except ClusterError as err:
+            raise fail(str(err), 2) from None
+    return caches
 
 
 def preset_dataset(preset: str, seed: int, caches: Caches) -> Path:
@@ -49,12 +70,12 @@ def study(
     seed: SeedOption = 0,
     seeds: SeedsOption = None,
     split: Annotated[str, typer.Option(help="frames measured on: test or val")] = "test",
+    cluster: ClusterOption = None,
 ) -> None:
     """Run one sensitivity study in this process (models from the cache, trained when
     missing); prints what it will train, then the labels ranked with their 95% intervals."""
 
     from services.core.datasets import require_split
-    from services.studies.data import Caches
     from services.studies.requests import StudyRequest
     from services.studies.studies import run_study, study_jobs
 
@@ -74,8 +95,7 @@ def study(
         )
         if data is not None:  # refused before anything trains
             require_split(data, request.split)
-    settings = load_settings()
-    caches = Caches.of(settings.data_dir)
+    caches = command_caches(cluster)
     data = data or preset_dataset(request.preset, request.seed, caches)
     cost = caches.models.cost(study_jobs(request, data))
     console.print(f"{kind}: {cost.describe()}")
@@ -106,13 +126,13 @@ def compare(
             "importance as its per-class loss weights"
         ),
     ] = "uniform",
+    cluster: ClusterOption = None,
 ) -> None:
     """Table II in this process: all labels vs a remapping, control MSE and the closed loop."""
 
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES
     from services.studies.comparisons import comparison_jobs, run_comparison
-    from services.studies.data import Caches
     from services.studies.requests import ComparisonRequest
 
     table_ = BUILTIN_TABLES.get(remapping)
@@ -126,7 +146,7 @@ def compare(
         )
         if data is not None:  # Table II measures on the test split: refused before training
             require_split(data, "test")
-    caches = Caches.of(load_settings().data_dir)
+    caches = command_caches(cluster)
     if data is None:
         data = preset_dataset(preset, request.seed, caches)
     jobs = [job for _, _, job in comparison_jobs(request, table_, data)]
@@ -163,6 +183,7 @@ def search(
         str | None,
         typer.Option(help="save the chosen table as a remapping of this name (analysis store)"),
     ] = None,
+    cluster: ClusterOption = None,
 ) -> None:
     """The smallest label set that still drives: greedy merges from 13 labels down to 2, each
     scored by the retrained semantic steering CNN. Prints what it will train first; writes
@@ -172,7 +193,6 @@ def search(
     from services.analysis.store import Store
     from services.core.datasets import require_split
     from services.core.labels import BUILTIN_TABLES, TABLE_NAME_PATTERN, RemappingTable
-    from services.studies.data import Caches
     from services.studies.requests import SearchRequest
     from services.studies.search import run_search, search_cost
 
@@ -189,7 +209,7 @@ def search(
         if data is not None:  # refused before anything trains
             require_split(data, "test")
     settings = load_settings()
-    caches = Caches.of(settings.data_dir)
+    caches = command_caches(cluster)
     data = data or preset_dataset(request.preset, request.seed, caches)
     cost = search_cost(request, data, caches.models)
     console.print(f"search: {cost}")
@@ -228,16 +248,16 @@ def reproduce_command(
     seeds: Annotated[
         int | None, typer.Option(help="training seeds (default: the preset's)", min=1, max=10)
     ] = None,
+    cluster: ClusterOption = None,
 ) -> None:
     """The paper's studies, Table II and the closed loop (or what goes beyond them), over
     several training seeds with 95% intervals; says what it trains before it starts."""
-    from services.studies.data import Caches
     from services.studies.reproduce import reproduce
     from services.studies.requests import ReproductionRequest
 
     with spec_errors():
         request = ReproductionRequest(preset=preset, part=part, seed=seed, seeds=seeds)
-    caches = Caches.of(load_settings().data_dir)
+    caches = command_caches(cluster)
     title = f"reproducing ({preset}, {part})"
     results = with_percent_bar(
         title,

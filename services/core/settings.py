@@ -84,6 +84,8 @@ class Settings(BaseSettings):
     api_cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     # jobs run one at a time by default (training takes every core); later ones wait queued
     api_max_running_jobs: int = Field(default=1, ge=1, le=64)
+    # a Ray cluster's HOST:PORT: missing models train there (None: on this machine's cores)
+    cluster: str | None = None
     dashboard_hz: float = Field(default=10.0, gt=0.0, le=60.0)  # live events per second, at most
     live_depth: int = Field(default=2, ge=1, le=1024)  # samples a latest-only stream keeps
     # simulator service

@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import safetensors
 import torch
@@ -47,6 +47,16 @@ TRAINING_CODE = tuple(  # the code that turns data into weights
 )
 CONTEXT = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
 STOP_WAIT_S = 3.0  # a terminated worker that has not ended by then is killed
+
+
+class Cluster(Protocol):
+    """Where a cache's missing models train instead of here (services.models.cluster)."""
+
+    address: str
+
+    def connect(self) -> Any: ...
+
+    def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -114,8 +124,15 @@ class ModelEntry:
 
 
 class ModelCache:
-    def __init__(self, root: str | Path):
+    def __init__(
+        self,
+        root: str | Path,
+        cluster: Cluster | None = None,
+        provenance: dict[str, Any] | None = None,
+    ):
         self.root = Path(root)
+        self.cluster = cluster  # where missing models train (None: here, in worker processes)
+        self.provenance = provenance or {}  # what each model trained here records beside
         self.code = source_version(*TRAINING_CODE)
         self.index = self.root / "datasets.json"  # content ids by path, size and mtime
         self._pool: TrainingPool | None = None
@@ -140,8 +157,8 @@ class ModelCache:
             self._pool = None
 
     @classmethod
-    def default(cls, data_dir: Path) -> ModelCache:
-        return cls(data_dir / "cache" / "models")
+    def default(cls, data_dir: Path, cluster: Cluster | None = None) -> ModelCache:
+        return cls(data_dir / "cache" / "models", cluster)
 
     def dataset_id(self, data: Path) -> str:
         """The content id of a dataset file, hashed again whenever the file changed."""
@@ -208,6 +225,7 @@ class ModelCache:
                 "dataset_id": self.dataset_id(job.data),
                 "training_code": self.code,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                **self.provenance,
             },
         )
         return checkpoint
@@ -270,6 +288,9 @@ class ModelCache:
         return len(missing)
 
     def _train_round(self, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+        if self.cluster is not None:
+            self.cluster.train(self, todo, progress)
+            return
         count = min(workers or os.cpu_count() or 1, len(todo))
         if count == 1:  # in this process, with all its torch threads
             for k, job in enumerate(todo):

@@ -24,8 +24,13 @@ class Caches:
     datasets: Path
 
     @classmethod
-    def of(cls, data_dir: Path) -> Caches:
-        return cls(ModelCache.default(data_dir), data_dir / "cache" / "datasets")
+    def of(cls, data_dir: Path, cluster: str | None = None) -> Caches:
+        """The caches of `data_dir`; with `cluster` (a Ray head's HOST:PORT) missing models
+        train there."""
+        from services.models.cluster import RayCluster
+
+        remote = RayCluster(cluster) if cluster else None
+        return cls(ModelCache.default(data_dir, remote), data_dir / "cache" / "datasets")
 
 
 def preset_data(

@@ -1,0 +1,123 @@
+"""Training on a Ray cluster (`--cluster ADDRESS`, `SLR_CLUSTER`): each missing model trains as
+a Ray task of one CPU on whichever node has one free.
+The task gets the dataset (and a control model's perception checkpoint) through Ray's object
+store, so the nodes need no shared disk; it trains into a model cache of its own on that node
+and returns the checkpoint's bytes, which land in the local cache under the same id a local
+run gives it. A task whose node dies is run again elsewhere (Ray's retries). Ray is the
+optional `cluster` extra: this module imports it only when a cluster is used."""
+
+from __future__ import annotations
+
+import socket
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from services.core.files import atomic_write
+from services.core.progress import Progress
+
+if TYPE_CHECKING:
+    from services.models.cache import ModelCache, TrainJob
+
+CONNECT_TIMEOUT_S = 5.0  # how long the cluster's address may take to answer at all
+TASK_RETRIES = 3  # runs of a task whose node died, before the training fails
+POLL_S = 0.5
+
+
+class ClusterError(RuntimeError):
+    """No Ray cluster at the address, or Ray is not installed."""
+
+
+def host_and_port(address: str) -> tuple[str, int]:
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ClusterError(f"a cluster address is HOST:PORT (a Ray head's GCS), not {address!r}")
+    return host, int(port)
+
+
+class RayCluster:
+    """A connection to the Ray cluster at `address`, made when first used."""
+
+    def __init__(self, address: str):
+        self.address = address
+        self._ray: Any = None
+
+    def connect(self) -> Any:
+        if self._ray is not None:
+            return self._ray
+        host, port = host_and_port(self.address)
+        try:  # Ray itself would wait a minute for a head that is not there
+            socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
+        except OSError as err:
+            raise ClusterError(f"no Ray cluster at {self.address} ({err})") from None
+        try:
+            import ray
+        except ImportError:
+            raise ClusterError(
+                "training on a cluster needs Ray: pip install 'slr[cluster]'"
+            ) from None
+        if not ray.is_initialized():  # one driver connection per process
+            ray.init(address=f"{host}:{port}", logging_level="ERROR", log_to_driver=False)
+        self._ray = ray
+        return ray
+
+    def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None:
+        """Train `todo` (none of them reading a model trained in this round) as Ray tasks and
+        file each model in `cache`."""
+        ray = self.connect()
+        remote = ray.remote(train_on_node).options(
+            num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False
+        )
+        datasets: dict[Path, Any] = {}
+        pending: dict[Any, TrainJob] = {}
+        for job in todo:
+            if job.data not in datasets:  # each file through the object store once
+                datasets[job.data] = ray.put(job.data.read_bytes())
+            perception = None
+            if job.perception is not None:
+                perception = cache.path(cache.model_id(job.perception)).read_bytes()
+            ref = remote.remote(job, datasets[job.data], perception, cache.model_id(job))
+            pending[ref] = job
+        done = 0
+        try:
+            while pending:
+                finished, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
+                for ref in finished:
+                    job = pending.pop(ref)
+                    with atomic_write(cache.path(cache.model_id(job))) as partial:
+                        partial.write_bytes(ray.get(ref))
+                    done += 1
+                progress(
+                    done / len(todo), f"trained {done} of {len(todo)} models on {self.address}"
+                )
+        except BaseException:  # Ctrl-C or a failed training: the other tasks stop too
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+
+
+def train_on_node(job: TrainJob, data: bytes, perception: bytes | None, model_id: str) -> bytes:
+    """A Ray task: the job trained on this node, its checkpoint's bytes. The node's id is in
+    the model's provenance."""
+    import ray
+    import torch
+
+    from services.models.cache import ModelCache
+
+    torch.set_num_threads(1)  # one CPU per task, as a local training worker
+    node = ray.get_runtime_context().get_node_id()
+    with tempfile.TemporaryDirectory() as folder:
+        root = Path(folder)
+        local = root / job.data.name
+        local.write_bytes(data)
+        cache = ModelCache(root / "models", provenance={"node": node})
+        here = replace(job, data=local)
+        if job.perception is not None:
+            here = replace(here, perception=replace(job.perception, data=local))
+            path = cache.path(cache.model_id(here.perception))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(perception)
+        if cache.model_id(here) != model_id:  # the same data and code give the same id
+            raise RuntimeError(f"node {node} makes model {cache.model_id(here)}, not {model_id}")
+        return cache.fetch(here).path.read_bytes()

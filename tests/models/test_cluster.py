@@ -1,0 +1,178 @@
+"""Training on a real Ray cluster on loopback: a head and a second node started with
+`ray start`, one CPU each. A study trains on both nodes and gives the local run's result, a
+node stopped mid-training has its task run again on the other, and an address where no
+cluster answers is refused within seconds, naming it."""
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import psutil
+import pytest
+import torch
+
+from services.models.cache import ModelCache, TrainJob
+from services.models.cluster import RayCluster
+from services.models.train import TrainConfig
+from services.stack.launcher import free_port
+from services.studies.data import Caches
+from services.studies.requests import StudyRequest
+from services.studies.studies import run_study, study_jobs
+from tests.conftest import REPO
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+RAY = str(Path(sys.executable).parent / "ray")
+# a node whose raylet is gone is marked dead within seconds, not Ray's default half-minute
+RAY_ENV = {
+    **os.environ,
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "RAY_health_check_period_ms": "500",
+    "RAY_health_check_failure_threshold": "4",
+}
+
+
+def ray_node(*args: str) -> subprocess.Popen:
+    """`ray start --block` in a session of its own: stopping it stops its node."""
+    return subprocess.Popen(
+        [RAY, "start", "--block", "--num-cpus=1", "--node-ip-address=127.0.0.1", *args],
+        env=RAY_ENV,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def stop_node(process: subprocess.Popen) -> None:
+    family = [process.pid, *(p.pid for p in psutil.Process(process.pid).children(recursive=True))]
+    for pid in family:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    process.wait(timeout=30)
+
+
+@dataclass
+class Cluster:
+    address: str
+    head: subprocess.Popen
+    node: subprocess.Popen
+
+    def node_ids(self) -> set[str]:
+        import ray
+
+        return {n["NodeID"] for n in ray.nodes() if n["Alive"]}
+
+
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[Cluster]:
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    head = ray_node("--head", f"--port={port}", "--include-dashboard=false")
+    node = None
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                RayCluster(address).connect()
+                break
+            except Exception:
+                assert time.monotonic() < deadline, "the Ray head did not start"
+                time.sleep(0.5)
+        node = ray_node(f"--address={address}")
+        cluster = Cluster(address, head, node)
+        while len(cluster.node_ids()) < 2:
+            assert time.monotonic() < deadline, "the second Ray node did not join"
+            time.sleep(0.5)
+        yield cluster
+    finally:
+        import ray
+
+        ray.shutdown()
+        for process in (node, head):
+            if process is not None and process.poll() is None:
+                stop_node(process)
+
+
+def weights(cache: ModelCache, job: TrainJob) -> list[torch.Tensor]:
+    return list(cache.fetch(job).model.state_dict().values())
+
+
+def test_a_study_trains_on_both_nodes_and_gives_the_local_result(ray_cluster, planted, tmp_path):
+    data, _ = planted
+    request = StudyRequest(kind="label_removal", seeds=2)
+    on_cluster = Caches(ModelCache(tmp_path / "cluster", RayCluster(ray_cluster.address)), tmp_path)
+    here = Caches(ModelCache(tmp_path / "here"), tmp_path)
+    said = []
+    remote = run_study(request, data, tmp_path / "a", lambda p, m: said.append(m), on_cluster)
+    local = run_study(request, data, tmp_path / "b", lambda p, m: None, here)
+    assert remote.labels == local.labels and remote.baseline_mse == local.baseline_mse
+    jobs = study_jobs(request, data)
+    # the same ids as here, and each model on a node of its own (one CPU each)
+    assert remote.models == local.models
+    nodes = {on_cluster.models.fetch(job).provenance["node"] for job in jobs}
+    assert nodes == ray_cluster.node_ids()
+    for job in jobs:
+        assert all(
+            torch.equal(a, b)
+            for a, b in zip(weights(on_cluster.models, job), weights(here.models, job), strict=True)
+        )
+    assert any(f"on {ray_cluster.address}" in m for m in said)
+
+
+def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path):
+    address = f"127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "study", "label-removal", "--cluster", address],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "SLR_DATA_DIR": str(tmp_path)},
+    )
+    assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
+    assert time.monotonic() - started < 15
+    assert not (tmp_path / "cache" / "datasets").exists()  # refused before any work
+
+
+def test_a_node_stopped_mid_training_has_its_task_run_again_elsewhere(
+    ray_cluster, planted, tmp_path
+):
+    data, _ = planted
+    # long enough that the second node is stopped while it trains
+    jobs = [TrainJob("steering-semantic", data, TrainConfig(epochs=12, seed=s)) for s in (5, 6)]
+    cache = ModelCache(tmp_path / "cluster", RayCluster(ray_cluster.address))
+    failed = []
+
+    def train() -> None:
+        try:
+            cache.ensure(jobs, lambda p, m: None)
+        except BaseException as err:
+            failed.append(err)
+
+    worker = threading.Thread(target=train)
+    worker.start()
+    import ray
+
+    deadline = time.monotonic() + 60
+    while ray.available_resources().get("CPU", 0) > 0:  # one CPU a node: a task on each
+        assert time.monotonic() < deadline and worker.is_alive(), failed
+        time.sleep(0.2)
+    stop_node(ray_cluster.node)
+    worker.join(timeout=300)
+    assert not worker.is_alive() and not failed, failed
+    [head] = ray_cluster.node_ids()  # the node left
+    # both models in the cache, the stopped node's trained again on the head, as here
+    here = ModelCache(tmp_path / "here")
+    for job in jobs:
+        assert cache.fetch(job).provenance["node"] == head
+        assert all(
+            torch.equal(a, b) for a, b in zip(weights(cache, job), weights(here, job), strict=True)
+        )
