@@ -1,7 +1,7 @@
 """Training on a real Ray cluster on loopback: a head and a second node started with
-`ray start`, one CPU each. A study trains on both nodes and gives the local run's result, a
-node stopped mid-training has its task run again on the other, and an address where no
-cluster answers is refused within seconds, naming it."""
+`ray start`, one CPU each. A study trains on both nodes and gives the local run's result, an
+interrupted training cancels its tasks, a node stopped mid-training has its task run again on
+the other, and an address where no cluster answers is refused within seconds, naming it."""
 
 import contextlib
 import os
@@ -140,6 +140,36 @@ def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path)
     assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
     assert time.monotonic() - started < 15
     assert not (tmp_path / "cache" / "datasets").exists()  # refused before any work
+
+
+class Interrupted(Exception):
+    pass
+
+
+def test_an_interrupted_training_cancels_its_tasks_and_keeps_nothing_half_made(
+    ray_cluster, planted, tmp_path
+):
+    import ray
+
+    data, _ = planted
+    jobs = [TrainJob("steering-semantic", data, TrainConfig(epochs=12, seed=s)) for s in (7, 8)]
+    cache = ModelCache(tmp_path / "cluster", RayCluster(ray_cluster.address))
+
+    def interrupt_once_both_run(fraction: float, message: str) -> None:
+        # what Ctrl-C raises while the command waits on its tasks
+        if ray.available_resources().get("CPU", 0) == 0:
+            raise Interrupted
+
+    started = time.monotonic()
+    with pytest.raises(Interrupted):
+        cache.ensure(jobs, interrupt_once_both_run)
+    deadline = time.monotonic() + 30
+    while ray.available_resources().get("CPU", 0) < 2:  # both tasks' CPUs free again
+        assert time.monotonic() < deadline, "the cancelled tasks still hold their CPUs"
+        time.sleep(0.2)
+    assert time.monotonic() - started < 60  # well before the trainings could have ended
+    assert not any(cache.has(job) for job in jobs)
+    assert not cache.root.exists() or not list(cache.root.glob("*.partial"))
 
 
 def test_a_node_stopped_mid_training_has_its_task_run_again_elsewhere(
