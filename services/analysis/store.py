@@ -69,7 +69,7 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(SCHEMA)
         columns = {row[1] for row in self._db.execute("PRAGMA table_info(jobs)")}
-        if "plan" not in columns:  # a file from before jobs said their plan
+        if "plan" not in columns:  # older store files lack the column
             self._db.execute("ALTER TABLE jobs ADD COLUMN plan TEXT")
         self._db.commit()
 

@@ -70,22 +70,21 @@ class RayCluster:
             num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False
         )
         datasets: dict[Path, Any] = {}
-        pending: dict[Any, TrainJob] = {}
+        pending: dict[Any, str] = {}  # task -> the id its model is filed under
         for job in todo:
             if job.data not in datasets:  # each file through the object store once
                 datasets[job.data] = ray.put(job.data.read_bytes())
             perception = None
             if job.perception is not None:
                 perception = cache.path(cache.model_id(job.perception)).read_bytes()
-            ref = remote.remote(job, datasets[job.data], perception, cache.model_id(job))
-            pending[ref] = job
+            model_id = cache.model_id(job)
+            pending[remote.remote(job, datasets[job.data], perception, model_id)] = model_id
         done = 0
         try:
             while pending:
                 finished, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in finished:
-                    job = pending.pop(ref)
-                    with atomic_write(cache.path(cache.model_id(job))) as partial:
+                    with atomic_write(cache.path(pending.pop(ref))) as partial:
                         partial.write_bytes(ray.get(ref))
                     done += 1
                 progress(

@@ -387,7 +387,7 @@ class Reproduction(BaseModel):
     model_config = ConfigDict(populate_by_name=True, serialize_by_alias=True)
 
     preset: PresetName
-    part: ReproductionPart = "all"  # a results.json from before the parts held them all
+    part: ReproductionPart = "all"  # a results.json without the field holds every part
     seed: int
     seeds: list[int]
     models_trained: int
