@@ -13,7 +13,8 @@ import torch
 from captum.attr import FeatureAblation, LayerAttribution, LayerGradCam
 
 from bench.harness import Verdict, table, verdict
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
+from services.models.one_hot_conv import one_hot
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import rgb_tensor
 from services.studies.gradcam import gradcam_targets
 from services.studies.label_removal import label_removal

@@ -19,7 +19,6 @@ from services.core.camera import command_branch
 from services.core.messages import DriveState, Frame, Latent
 from services.models.checkpoint import Checkpoint
 from services.models.pipeline import ControlRuntime, PerceptionRuntime
-from services.models.steering_cnn import one_hot
 from services.models.store import ModelStore
 from services.simulator.town import Town, load_town
 from services.simulator.weather import WEATHERS
@@ -54,10 +53,9 @@ class SemanticPolicy:
     @torch.no_grad()
     def steer(self, frame: Frame | None) -> float:
         remapping = self.checkpoint.remapping
-        ids = torch.from_numpy(remapping.apply(frame.semantic).astype(np.int64))
-        x = one_hot(ids[None], len(remapping.target_labels))
+        ids = torch.from_numpy(remapping.apply(frame.semantic))
         branch = torch.tensor([command_branch(frame.command)])
-        return float(np.clip(self.checkpoint.model(x, branch)[0], -1.0, 1.0))
+        return float(np.clip(self.checkpoint.model(ids[None], branch)[0], -1.0, 1.0))
 
 
 class PipelinePolicy:

@@ -39,6 +39,7 @@ TRAINING_CODE = tuple(  # the code that turns data into weights
         "models/train.py",
         "models/checkpoint.py",
         "models/steering_cnn.py",
+        "models/one_hot_conv.py",
         "models/perception.py",
         "models/control.py",
         "core/datasets.py",

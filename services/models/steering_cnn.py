@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from services.models.control import with_command
+from services.models.one_hot_conv import one_hot_conv2d
 
 
 @dataclass(frozen=True)
@@ -49,14 +49,6 @@ class SteeringCNNConfig:
         return self.f3, h, w
 
 
-def one_hot(ids: torch.Tensor, num_classes: int) -> torch.Tensor:
-    """(N, H, W) int64 class ids -> (N, K, H, W) float one-hot, channels last in memory (the
-    layout the convolutions run fastest in on CPU). Each pixel's row of the identity matrix,
-    gathered: one pass that writes every float once, where zeros then scatter write twice."""
-    identity = torch.eye(num_classes, device=ids.device)
-    return F.embedding(ids, identity).permute(0, 3, 1, 2)
-
-
 class SteeringCNN(nn.Module):
     def __init__(self, config: SteeringCNNConfig):
         super().__init__()
@@ -74,7 +66,8 @@ class SteeringCNN(nn.Module):
         return self.layers[str(number)]
 
     def forward(self, x: torch.Tensor, branch: torch.Tensor | None = None) -> torch.Tensor:
-        """(N, C, H, W) float -> (N,) steer; `branch` (N,) int64 is each row's command."""
+        """(N, C, H, W) float, or for a semantic model (N, H, W) integer label ids -> (N,)
+        steer; `branch` (N,) int64 is each row's command."""
         return self.run(x, branch=branch).squeeze(1)
 
     def run(
@@ -88,5 +81,9 @@ class SteeringCNN(nn.Module):
         for number in range(first, last + 1):
             if number == 10:
                 x = with_command(x.flatten(1), branch, self.config.commands)
-            x = self.layers[str(number)](x)
+            if number == 1 and not x.is_floating_point():
+                conv = self.layers["1"]
+                x = one_hot_conv2d(x, conv.weight, conv.bias)  # label ids: no one-hot map
+            else:
+                x = self.layers[str(number)](x)
         return x

@@ -26,7 +26,7 @@ from services.core.labels import IDENTITY, RemappingTable
 from services.models.checkpoint import KINDS, Checkpoint, load_checkpoint, save_checkpoint
 from services.models.control import ControlConfig, ControlNet
 from services.models.perception import PerceptionConfig, PerceptionNet
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 
 MEMORY_BUDGET_BYTES = 4 * 2**30  # splits larger than this stream from disk instead
 # evaluation's batches as small as training's: a batch's inputs and activations then stay in
@@ -186,10 +186,6 @@ def rgb_tensor(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(rgb).to(device).permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def one_hot_tensor(ids: np.ndarray, num_classes: int, device: torch.device) -> torch.Tensor:
-    return one_hot(torch.from_numpy(ids.astype(np.int64)).to(device), num_classes)
-
-
 # ---------------------------------------------------------------- what each kind learns
 
 
@@ -297,8 +293,10 @@ def rgb_inputs(context: Context, split: Split) -> ByRow:
 
 
 def semantic_inputs(context: Context, split: Split) -> ByRow:
-    return lambda rows: one_hot_tensor(
-        context.remapping.apply(split.semantic[rows]), context.classes, context.device
+    """The semantic map in the remapping's classes, as label ids (the steering CNN's first
+    layer reads them without a one-hot map)."""
+    return lambda rows: torch.from_numpy(context.remapping.apply(split.semantic[rows])).to(
+        context.device
     )
 
 

@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from services.core.labels import CARLA_LABELS, LabelSet
-from services.models.steering_cnn import SteeringCNN, one_hot
+from services.models.one_hot_conv import one_hot, perturbed_one_hot_conv2d
+from services.models.steering_cnn import SteeringCNN
 from services.studies.results import MergeCandidate
 
 if TYPE_CHECKING:
@@ -74,34 +74,30 @@ def perturb(x: torch.Tensor, channel: int, into: int | None) -> torch.Tensor:
     return out
 
 
-def perturbation_kernels(conv: nn.Conv2d, into: list[int | None]) -> torch.Tensor:
-    """(k * out, 1, kh, kw): for each label c, the kernel its pixels meet in place of their own
-    once `perturb(x, c, into[c])` has moved them (nothing, when zeroed)."""
+def perturbation_changes(conv: nn.Conv2d, into: list[int | None]) -> torch.Tensor:
+    """(out, k, kh, kw): for each label c, how the weights its pixels meet change once
+    `perturb(x, c, into[c])` has moved them (to nothing, when zeroed)."""
     weight = conv.weight  # (out, k, kh, kw)
     return torch.stack(
         [
             weight[:, into[c]] - weight[:, c] if into[c] is not None else -weight[:, c]
             for c in range(weight.shape[1])
-        ]
-    ).flatten(0, 1)[:, None]
+        ],
+        dim=1,
+    )
 
 
-def perturbed_outputs(model: SteeringCNN, x: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
-    """What `model` gives for `x` and for each `perturb(x, c, into[c])`, stacked: ((k + 1) * n,),
-    with `kernels` from `perturbation_kernels`.
+def perturbed_outputs(model: SteeringCNN, ids: torch.Tensor, changes: torch.Tensor) -> torch.Tensor:
+    """What `model` gives for the label ids `ids` (n, h, w) and for each `perturb(x, c,
+    into[c])` of their one-hot map x, stacked: ((k + 1) * n,), with `changes` from
+    `perturbation_changes`.
 
     The first convolution is linear and one-hot channels are disjoint (so camouflage's clamp
-    never binds): a perturbation changes its output by one kernel applied to one channel, and
-    all k changes come from one grouped convolution the size of the layer itself, instead of
-    k more passes through the costliest layer."""
+    never binds): a perturbation of label c changes only the weights its pixels meet, and all
+    k + 1 first-layer outputs come from one pass over the label ids
+    (`perturbed_one_hot_conv2d`), instead of k more passes through the costliest layer."""
     conv = model.layer(1)
-    k = x.shape[1]
-    base = conv(x)  # (n, out, h, w)
-    changes = F.conv2d(x, kernels, None, conv.stride, conv.padding, conv.dilation, groups=k)
-    n, channels, h, w = base.shape
-    stacked = torch.empty((k + 1, n, channels, h, w), dtype=base.dtype, device=base.device)
-    stacked[0] = base
-    torch.add(base[None], changes.view(n, k, channels, h, w).transpose(0, 1), out=stacked[1:])
+    stacked = perturbed_one_hot_conv2d(ids, conv.weight, conv.bias, changes)
     # max-pooling (layer 3) before the ReLU (layer 2): ReLU is monotone, so the two commute
     # exactly, and the ReLU then runs on a quarter of the values
     pooled = model.layer(3)(stacked.flatten(0, 1))
@@ -140,7 +136,7 @@ def removal_errors(
     target = torch.from_numpy(np.asarray(steer, dtype=np.float32))
     ids = torch.from_numpy(np.asarray(semantic, dtype=np.int64))
     fig2 = isinstance(model, SteeringCNN)
-    kernels = perturbation_kernels(model.layer(1), into) if fig2 else None
+    changes = perturbation_changes(model.layer(1), into) if fig2 else None
     if batch_size is None:
         h, w = ids.shape[1:]
         # the (k + 1) stacked inputs of a frame, or on Fig. 2's net its first layer's outputs
@@ -148,13 +144,13 @@ def removal_errors(
         batch_size = max(1, PERTURBED_BATCH_BYTES // (4 * frame))
     errors = []
     for part in batches(len(ids), batch_size):
-        x = one_hot(ids[part], k)
         t = target[part]
         n = len(t)
         # every perturbation of this batch in one forward pass: (k + 1) * n inputs
         if fig2:
-            out = perturbed_outputs(model, x, kernels).view(k + 1, n)
+            out = perturbed_outputs(model, ids[part], changes).view(k + 1, n)
         else:
+            x = one_hot(ids[part], k)
             out = model(torch.cat([x] + [perturb(x, c, into[c]) for c in range(k)])).view(k + 1, n)
         errors.append((out - t[None]) ** 2)
     return torch.cat(errors, dim=1).numpy()

@@ -2,8 +2,9 @@ import torch
 from torch import nn
 
 from services.models.control import ControlConfig, ControlNet
+from services.models.one_hot_conv import one_hot
 from services.models.perception import PerceptionConfig, PerceptionNet
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 
 
 def test_fig2_rgb_network_layers_and_shapes():

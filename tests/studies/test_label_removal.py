@@ -8,7 +8,8 @@ from captum.attr import FeatureAblation
 from services.core.camera import Camera
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
-from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig, one_hot
+from services.models.one_hot_conv import one_hot
+from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import TrainConfig, load_split, train
 from services.studies.label_removal import DEFAULT_CAMOUFLAGE, label_removal, merge_candidates
 
@@ -90,7 +91,7 @@ def test_the_fig2_shortcut_matches_the_generic_stacked_pass(case, camouflage):
     model, semantic, steer = case
     fast = label_removal(model, semantic, steer, camouflage=camouflage, batch_size=5)
     generic = label_removal(Wrapped(model), semantic, steer, camouflage=camouflage, batch_size=5)
-    assert fast.baseline_mse == generic.baseline_mse
+    assert fast.baseline_mse == pytest.approx(generic.baseline_mse, abs=1e-6)
     generic_by = {r.label: r.mse for r in generic.labels}
     for result in fast.labels:
         assert result.mse == pytest.approx(generic_by[result.label], abs=1e-6)

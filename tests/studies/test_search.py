@@ -25,7 +25,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 @pytest.fixture
 def planted_preset(monkeypatch):
-    smoke = dataclasses.replace(presets.PRESETS["smoke"], study_epochs=12)
+    smoke = dataclasses.replace(presets.PRESETS["smoke"], study_epochs=30)
     monkeypatch.setitem(presets.PRESETS, "smoke", smoke)
 
 
