@@ -15,9 +15,11 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 # the project's modules compiled once (changed ones again): where PYTHONDONTWRITEBYTECODE is
-# set, every process would compile every module it imports, each time it starts
+# set, every process would compile every module it imports, each time it starts; and the
+# one-hot convolution's numba kernels into numba's cache, so that no command waits on them
 bytecode: install
 	$(BIN)/python -m compileall -q services
+	$(BIN)/python -c "from services.models.one_hot_conv import compile_kernels; compile_kernels()"
 
 up: bytecode
 	$(BIN)/slr up

@@ -7,7 +7,7 @@ weight gradient adds each output gradient into the columns it read. Both run in 
 fixed order, so training stays deterministic. On other devices the op is the dense convolution
 of the one-hot map.
 
-`one_hot_conv2d` is a torch custom op with its autograd and its FLOP count registered: the count
+`one_hot_conv2d` is a torch operator with its autograd and its FLOP count registered: the count
 is the dense convolution's, so `torch.utils.flop_counter` gives the model's FLOP whichever way
 it runs.
 """
@@ -49,7 +49,8 @@ def _runs(frame, starts, counts):  # pragma: no cover (compiled)
 def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compiled)
     """out[0, n, i, j] = bias + the sum over offsets (dy, dx) of the weight row
     table[(dy * kw + dx) * K + ids[n, i + dy, j + dx]]; out[1 + c] the same with each row of
-    label c plus its row of `changes` (when out has more than one group). A run of one label
+    label c plus its row of `changes` (when out has more than one group; a label absent from
+    the rows output row i reads leaves that row of its group the base row). A run of one label
     in input row i + dy adds one row to a span of output row i: a difference array takes each
     span as two adds, and its running sum (float64) gives the row."""
     n_frames, height, width = ids.shape
@@ -57,12 +58,13 @@ def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compi
     groups, wo = out.shape[0] - 1, width - kw + 1
     starts = np.empty((height, width + 1), np.int64)
     counts = np.empty(height, np.int64)
-    steps = np.empty((1 + groups, wo + 1, channels), np.float64)
+    steps = np.zeros((1 + groups, wo + 1, channels), np.float64)  # zeroed again once read
     row_out = np.empty((wo, channels), np.float64)
+    touched = np.empty(groups, np.bool_)  # a label of rows i to i + kh - 1: its group differs
     for n in range(n_frames):
         _runs(ids[n], starts, counts)
         for i in range(height - kh + 1):
-            steps[:] = 0.0
+            touched[:] = False
             for dy in range(kh):
                 r = i + dy
                 for q in range(counts[r]):
@@ -76,6 +78,7 @@ def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compi
                                 steps[0, lo, o] += table[row, o]
                                 steps[0, hi, o] -= table[row, o]
                             if groups:
+                                touched[label] = True
                                 for o in range(channels):
                                     steps[1 + label, lo, o] += changes[row, o]
                                     steps[1 + label, hi, o] -= changes[row, o]
@@ -85,12 +88,17 @@ def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compi
                     total += steps[0, j, o]
                     row_out[j, o] = total
                     out[0, n, i, j, o] = total
+            steps[0] = 0.0
             for c in range(groups):
+                if not touched[c]:
+                    out[1 + c, n, i] = out[0, n, i]
+                    continue
                 for o in range(channels):
                     total = 0.0
                     for j in range(wo):
                         total += steps[1 + c, j, o]
                         out[1 + c, n, i, j, o] = row_out[j, o] + total
+                steps[1 + c] = 0.0
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
@@ -134,15 +142,25 @@ def check_ids(ids: Tensor, num_classes: int) -> None:
         raise ValueError(f"label ids must lie in [0, {num_classes}): got {low} to {high}")
 
 
-@torch.library.custom_op("slr::one_hot_conv2d", mutates_args=())
+# The ops: a dense default for every device, the kernels on CPU, and autograd. Registered with
+# torch.library's Library (not its custom_op decorator, which loads torch._dynamo into every
+# process, a second and more of start-up).
+_LIBRARY = torch.library.Library("slr", "DEF")
+_LIBRARY.define("one_hot_conv2d(Tensor ids, Tensor weight, Tensor bias) -> Tensor")
+_LIBRARY.define("one_hot_conv2d_weight_grad(Tensor ids, Tensor grad, Tensor weight) -> Tensor")
+
+
 def one_hot_conv2d(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     """conv2d(one_hot(ids, K), weight, bias), stride 1, no padding: ids (N, H, W), weight
     (O, K, KH, KW), bias (O,) -> (N, O, H - KH + 1, W - KW + 1), channels last in memory."""
+    return torch.ops.slr.one_hot_conv2d(ids, weight, bias)
+
+
+def _one_hot_conv2d_dense(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     check_ids(ids, weight.shape[1])
     return F.conv2d(one_hot(ids, weight.shape[1]), weight, bias)
 
 
-@one_hot_conv2d.register_kernel("cpu")
 def _one_hot_conv2d_cpu(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     check_ids(ids, weight.shape[1])
     channels, classes, kh, kw = weight.shape
@@ -153,6 +171,39 @@ def _one_hot_conv2d_cpu(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     _forward(ids.contiguous().numpy(), table, table[:0], kh, kw, bias.detach().numpy(),
              out.numpy())  # fmt: skip
     return out[0].permute(0, 3, 1, 2)
+
+
+def _weight_grad_dense(ids: Tensor, grad: Tensor, weight: Tensor) -> Tensor:
+    return torch.nn.grad.conv2d_weight(one_hot(ids, weight.shape[1]), weight.shape, grad)
+
+
+def _weight_grad_cpu(ids: Tensor, grad: Tensor, weight: Tensor) -> Tensor:
+    channels, classes, kh, kw = weight.shape
+    rows = grad.permute(0, 2, 3, 1).contiguous()  # (N, Ho, Wo, O): a channels-last view
+    table = torch.empty((kh * kw * classes, channels), dtype=torch.float32)
+    _weight_grad(ids.contiguous().numpy(), rows.numpy(), kh, kw, table.numpy())
+    return table.view(kh, kw, classes, channels).permute(3, 2, 0, 1).contiguous()
+
+
+def _setup(ctx, inputs, output) -> None:
+    ids, weight, _ = inputs
+    ctx.save_for_backward(ids, weight)
+
+
+def _backward(ctx, grad: Tensor) -> tuple[None, Tensor | None, Tensor | None]:
+    ids, weight = ctx.saved_tensors
+    _, needs_weight, needs_bias = ctx.needs_input_grad
+    weight_grad = None
+    if needs_weight:
+        weight_grad = torch.ops.slr.one_hot_conv2d_weight_grad(ids, grad, weight)
+    return None, weight_grad, grad.sum((0, 2, 3)) if needs_bias else None
+
+
+_LIBRARY.impl("one_hot_conv2d", _one_hot_conv2d_dense, "CompositeExplicitAutograd")
+_LIBRARY.impl("one_hot_conv2d", _one_hot_conv2d_cpu, "CPU")
+_LIBRARY.impl("one_hot_conv2d_weight_grad", _weight_grad_dense, "CompositeExplicitAutograd")
+_LIBRARY.impl("one_hot_conv2d_weight_grad", _weight_grad_cpu, "CPU")
+torch.library.register_autograd("slr::one_hot_conv2d", _backward, setup_context=_setup)
 
 
 def perturbed_one_hot_conv2d(ids: Tensor, weight: Tensor, bias: Tensor, changes: Tensor) -> Tensor:
@@ -174,49 +225,6 @@ def perturbed_one_hot_conv2d(ids: Tensor, weight: Tensor, bias: Tensor, changes:
     return out.permute(0, 1, 4, 2, 3)
 
 
-@one_hot_conv2d.register_fake
-def _one_hot_conv2d_shape(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
-    n, h, w = ids.shape
-    channels, _, kh, kw = weight.shape
-    return weight.new_empty((n, channels, h - kh + 1, w - kw + 1))
-
-
-@torch.library.custom_op("slr::one_hot_conv2d_weight_grad", mutates_args=())
-def one_hot_conv2d_weight_grad(ids: Tensor, grad: Tensor, weight: Tensor) -> Tensor:
-    """d loss / d weight of `one_hot_conv2d`, given d loss / d output `grad`."""
-    x = one_hot(ids, weight.shape[1])
-    return torch.nn.grad.conv2d_weight(x, weight.shape, grad)
-
-
-@one_hot_conv2d_weight_grad.register_kernel("cpu")
-def _one_hot_conv2d_weight_grad_cpu(ids: Tensor, grad: Tensor, weight: Tensor) -> Tensor:
-    channels, classes, kh, kw = weight.shape
-    rows = grad.permute(0, 2, 3, 1).contiguous()  # (N, Ho, Wo, O): a channels-last view
-    table = torch.empty((kh * kw * classes, channels), dtype=torch.float32)
-    _weight_grad(ids.contiguous().numpy(), rows.numpy(), kh, kw, table.numpy())
-    return table.view(kh, kw, classes, channels).permute(3, 2, 0, 1).contiguous()
-
-
-@one_hot_conv2d_weight_grad.register_fake
-def _one_hot_conv2d_weight_grad_shape(ids: Tensor, grad: Tensor, weight: Tensor) -> Tensor:
-    return torch.empty_like(weight)
-
-
-def _setup(ctx, inputs, output) -> None:
-    ids, weight, _ = inputs
-    ctx.save_for_backward(ids, weight)
-
-
-def _backward(ctx, grad: Tensor) -> tuple[None, Tensor | None, Tensor | None]:
-    ids, weight = ctx.saved_tensors
-    _, needs_weight, needs_bias = ctx.needs_input_grad
-    weight_grad = one_hot_conv2d_weight_grad(ids, grad, weight) if needs_weight else None
-    return None, weight_grad, grad.sum((0, 2, 3)) if needs_bias else None
-
-
-one_hot_conv2d.register_autograd(_backward, setup_context=_setup)
-
-
 def _dense_shape(ids_shape: list[int], w_shape: list[int]) -> list[int]:
     return [ids_shape[0], w_shape[1], *ids_shape[1:]]
 
@@ -229,3 +237,14 @@ def _forward_flop(ids_shape, w_shape, bias_shape, *args, out_shape=None, **kwarg
 @register_flop_formula(torch.ops.slr.one_hot_conv2d_weight_grad)
 def _weight_grad_flop(ids_shape, grad_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
     return conv_flop_count(_dense_shape(ids_shape, w_shape), w_shape, grad_shape)
+
+
+def compile_kernels() -> None:
+    """Compiles the kernels into numba's cache for the id types slr passes (uint8 from a
+    remapping, int64 in label removal), so that no command stops to compile them."""
+    weight = torch.zeros(5, 2, 5, 5, requires_grad=True)
+    bias = torch.zeros(5, requires_grad=True)
+    for dtype in (torch.uint8, torch.int64):
+        ids = torch.zeros(1, 5, 5, dtype=dtype)
+        one_hot_conv2d(ids, weight, bias).sum().backward()
+        perturbed_one_hot_conv2d(ids, weight, bias, weight.detach())
