@@ -140,9 +140,11 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
     data = fields.pop("dataset_path", None)
     data = Path(data) if data else None
     from services.core.settings import Settings
+    from services.models.cluster import RayCluster
 
     workdir = artifacts(data_dir, job_id)
-    caches = Caches.of(data_dir, Settings().cluster)  # SLR_CLUSTER: the service's environment
+    address = Settings().cluster  # SLR_CLUSTER: the service's environment
+    caches = Caches.of(data_dir, RayCluster(address) if address else None)
     if kind == "dataset":
         return record_dataset(job_id, DatasetCreate.model_validate(fields), data_dir, bus, report)
     if kind == "comparison":

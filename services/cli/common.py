@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Iterable, Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console, RenderableType
@@ -15,6 +15,7 @@ from services.core.settings import Settings
 
 if TYPE_CHECKING:
     from services.core.bus import Bus
+    from services.models.cluster import RayCluster
 
 console = Console(highlight=False)
 errors = Console(stderr=True, highlight=False)
@@ -65,3 +66,25 @@ def load_settings() -> Settings:
         return Settings()
     except Exception as err:  # pydantic ValidationError: say which SLR_ variable is wrong
         raise fail(f"bad settings (SLR_* environment): {err}", 2) from None
+
+
+ClusterOption = Annotated[
+    str | None,
+    typer.Option(help="a Ray cluster's HOST:PORT to run the work on (env SLR_CLUSTER)"),
+]
+
+
+def connected_cluster(address: str | None) -> RayCluster | None:
+    """The Ray cluster at `address` (else SLR_CLUSTER's, else none), connected: a cluster that
+    is not there stops the command before any work."""
+    from services.models.cluster import ClusterError, RayCluster
+
+    address = address or load_settings().cluster
+    if not address:
+        return None
+    cluster = RayCluster(address)
+    try:
+        cluster.connect()
+    except ClusterError as err:
+        raise fail(str(err), 2) from None
+    return cluster

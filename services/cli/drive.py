@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from services.cli import render
-from services.cli.common import console, fail, load_settings
+from services.cli.common import ClusterOption, connected_cluster, console, fail, load_settings
 from services.cli.progress import progress_bar
 
 
@@ -99,6 +99,7 @@ def benchmark(
     weather: Annotated[str, typer.Option(help="weather ids or names")] = "4,14",
     seed: Annotated[int, typer.Option(help="route seed: same seed, same routes")] = 0,
     workers: Annotated[int, typer.Option(help="processes driving routes", min=1)] = 2,
+    cluster: ClusterOption = None,
     out: Annotated[Path, typer.Option(help="folder for benchmark.json, .md and .png")] = Path(
         "benchmark"
     ),
@@ -126,6 +127,7 @@ def benchmark(
         store = [settings.data_dir / "models", *([SHIPPED] if settings.shipped_models else [])]
         roots = [store]
     names = policy or DEFAULT_POLICIES
+    remote = connected_cluster(cluster)
     with progress_bar("benchmark", None) as (bar, task):
         try:
             result = run_benchmark(
@@ -134,6 +136,7 @@ def benchmark(
                 roots,
                 workers,
                 lambda done, total: bar.update(task, completed=done, total=total),
+                remote,
             )
         except (CheckpointError, ValueError) as err:
             raise fail(str(err), 2) from None

@@ -9,7 +9,16 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from services.cli import render
-from services.cli.common import console, errors, fail, load_settings, print_all, spec_errors
+from services.cli.common import (
+    ClusterOption,
+    connected_cluster,
+    console,
+    errors,
+    fail,
+    load_settings,
+    print_all,
+    spec_errors,
+)
 from services.cli.progress import progress_bar, with_percent_bar
 
 if TYPE_CHECKING:
@@ -18,10 +27,6 @@ if TYPE_CHECKING:
 PresetOption = Annotated[str, typer.Option(help="smoke, default or paper")]
 SeedOption = Annotated[int, typer.Option(help="data seed and first training seed")]
 SeedsOption = Annotated[int | None, typer.Option(help="training seeds (default: the preset's)")]
-ClusterOption = Annotated[
-    str | None,
-    typer.Option(help="a Ray cluster's HOST:PORT to train missing models on (env SLR_CLUSTER)"),
-]
 STUDY_KINDS = {
     "label-removal": ("label_removal", "zero"),
     "camouflage": ("label_removal", "camouflage"),
@@ -35,17 +40,9 @@ def command_caches(cluster: str | None) -> Caches:
     """The caches of the settings' data directory; with a cluster (the option, else
     SLR_CLUSTER) missing models train there, and a cluster that is not there stops the command
     before any work."""
-    from services.models.cluster import ClusterError
     from services.studies.data import Caches
 
-    settings = load_settings()
-    caches = Caches.of(settings.data_dir, cluster or settings.cluster)
-    if caches.models.cluster is not None:
-        try:
-            caches.models.cluster.connect()
-        except ClusterError as err:
-            raise fail(str(err), 2) from None
-    return caches
+    return Caches.of(load_settings().data_dir, connected_cluster(cluster))
 
 
 def preset_dataset(preset: str, seed: int, caches: Caches) -> Path:

@@ -6,17 +6,20 @@ A route succeeds when the car neither leaves its lane nor the road on it. Per we
 overall: success rate, km per lane departure, km per off-road event, time in lane and RMS
 lateral deviation, pooled over the routes' ticks. Policies that are trained (the semantic CNN on
 true maps, the pipeline of each remapping) are driven once per model folder (one per training
-seed) and reported as mean and std over them."""
+seed) and reported as mean and std over them. Chunks of routes drive in a pool of local
+processes, or with a cluster as Ray tasks that get their policy's checkpoints through the
+object store (`services.models.cluster`)."""
 
 from __future__ import annotations
 
 import json
+import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +36,9 @@ from services.simulator.collect import CORL2017_TEST_TOWN
 from services.simulator.town import load_town
 from services.simulator.weather import TEST_WEATHERS, WEATHERS
 from services.simulator.world import DriveMetrics
+
+if TYPE_CHECKING:
+    from services.models.cluster import RayCluster
 
 ROUTE_SEED_STRIDE = 1000  # the routes of benchmark seed s are s * 1000 + k
 CHUNK_ROUTES = 5  # routes a worker drives per task (the town loads once per task)
@@ -75,18 +81,37 @@ class BenchmarkSpec:
         ]
 
 
+POLICY_KINDS = {  # the models each kind of policy drives with
+    "expert": (),
+    "steering-semantic": ("steering-semantic",),
+    "pipeline": ("perception", "control"),
+}
+
+
+def policy_kinds(name: str) -> tuple[str, str]:
+    """(kind, remapping) of a policy name, or a ValueError naming the forms there are."""
+    kind, _, remapping = name.partition(":")
+    if kind not in POLICY_KINDS or (kind == "expert") == bool(remapping):
+        forms = "expert, steering-semantic:<remapping> or pipeline:<remapping>"
+        raise ValueError(f"unknown policy {name!r}: {forms}")
+    return kind, remapping
+
+
 def make_policy(name: str, store: ModelStore) -> Policy:
     """`expert`, `steering-semantic:<remapping>` or `pipeline:<remapping>`."""
-    kind, _, remapping = name.partition(":")
-    if kind == "expert" and not remapping:
+    kind, remapping = policy_kinds(name)
+    if kind == "expert":
         return ExpertPolicy()
-    if kind == "steering-semantic" and remapping:
+    if kind == "steering-semantic":
         return SemanticPolicy(store.load("steering-semantic", remapping))
-    if kind == "pipeline" and remapping:
-        return PipelinePolicy(store, remapping)
-    raise ValueError(
-        f"unknown policy {name!r}: expert, steering-semantic:<remapping> or pipeline:<remapping>"
-    )
+    return PipelinePolicy(store, remapping)
+
+
+def policy_files(name: str, store: ModelStore) -> list[Path]:
+    """The checkpoints policy `name` loads from `store` (checked to be there)."""
+    kind, remapping = policy_kinds(name)
+    make_policy(name, store)
+    return [store.find(model, remapping) for model in POLICY_KINDS[kind]]
 
 
 def check_policies(names: Sequence[str], stores: Sequence[ModelStore]) -> None:
@@ -111,6 +136,17 @@ def drive_chunk(name: str, roots: list[str], routes: list[RouteSpec]) -> list[di
     policy = make_policy(name, store)
     town = load_town(routes[0].town)
     return [route_result(route, drive_route(policy, route, town=town).metrics) for route in routes]
+
+
+def drive_chunk_on_node(name: str, files: dict[str, Any], routes: list[RouteSpec]) -> list:
+    """A Ray task: `drive_chunk` with the policy's checkpoints (file name -> object
+    reference) written into a model folder of the task's own."""
+    import ray
+
+    with tempfile.TemporaryDirectory() as folder:
+        for file_name, ref in files.items():
+            (Path(folder) / file_name).write_bytes(ray.get(ref))
+        return drive_chunk(name, [folder], routes)
 
 
 def pooled(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -175,9 +211,11 @@ def run_benchmark(
     model_roots: Sequence[Sequence[Path]],
     workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
+    cluster: RayCluster | None = None,
 ) -> BenchmarkResult:
     """Drive every route with every policy, the trained ones once per model folder (each
-    entry of `model_roots` is one store: its folders in the order they are searched)."""
+    entry of `model_roots` is one store: its folders in the order they are searched); with
+    `cluster`, as Ray tasks there instead of in `workers` local processes."""
     stores = [ModelStore(roots[0], tuple(roots[1:])) for roots in model_roots]
     check_policies(policies, stores)
     routes = spec.route_list()
@@ -187,19 +225,36 @@ def run_benchmark(
         for k, roots in enumerate(folders):
             for start in range(0, len(routes), CHUNK_ROUTES):
                 tasks.append((name, k, roots, routes[start : start + CHUNK_ROUTES]))
-    total = len(tasks) * CHUNK_ROUTES
+    total = sum(len(chunk) for *_, chunk in tasks)  # routes to drive, every seed's
     results: dict[tuple[str, int], list[dict[str, Any]]] = {}
     done = 0
-    with ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn")) as pool:
-        futures = {
-            pool.submit(drive_chunk, name, roots or [str(stores[0].root)], chunk): (name, k)
-            for name, k, roots, chunk in tasks
-        }
-        for future in as_completed(futures):
-            results.setdefault(futures[future], []).extend(future.result())
-            done += CHUNK_ROUTES
-            if progress is not None:
-                progress(min(done, total), total)
+
+    def collect(k: int, chunk_results: list[dict[str, Any]]) -> None:
+        nonlocal done
+        name, seed_index = tasks[k][:2]
+        results.setdefault((name, seed_index), []).extend(chunk_results)
+        done += len(chunk_results)
+        if progress is not None:
+            progress(done, total)
+
+    calls = [(name, roots or [str(stores[0].root)], chunk) for name, _, roots, chunk in tasks]
+    if cluster is not None:
+        shipped: dict[Path, Any] = {}  # each checkpoint through the object store once
+        remote_calls = []
+        for name, roots, chunk in calls:
+            store = ModelStore(roots[0], tuple(Path(r) for r in roots[1:]))
+            files = {}
+            for path in policy_files(name, store):
+                if path not in shipped:
+                    shipped[path] = cluster.put(path.read_bytes())
+                files[path.name] = shipped[path]
+            remote_calls.append((name, files, chunk))
+        cluster.run(drive_chunk_on_node, remote_calls, collect)
+    else:
+        with ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn")) as pool:
+            futures = {pool.submit(drive_chunk, *call): k for k, call in enumerate(calls)}
+            for future in as_completed(futures):
+                collect(futures[future], future.result())
     out = BenchmarkResult(spec, models=[":".join(map(str, roots)) for roots in model_roots])
     for name in policies:
         per_seed = [

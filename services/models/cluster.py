@@ -1,5 +1,5 @@
-"""Training on a Ray cluster (`--cluster ADDRESS`, `SLR_CLUSTER`): each missing model trains as
-a Ray task of one CPU on whichever node has one free.
+"""Work on a Ray cluster (`--cluster ADDRESS`, `SLR_CLUSTER`): each missing model trains, and
+each chunk of benchmark routes drives, as a Ray task of one CPU on whichever node has one free.
 The task gets the dataset (and a control model's perception checkpoint) through Ray's object
 store, so the nodes need no shared disk; it trains into a model cache of its own on that node
 and returns the checkpoint's bytes, which land in the local cache under the same id a local
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -62,38 +63,60 @@ class RayCluster:
         self._ray = ray
         return ray
 
-    def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None:
-        """Train `todo` (none of them reading a model trained in this round) as Ray tasks and
-        file each model in `cache`."""
+    def put(self, value: Any) -> Any:
+        """`value` in the cluster's object store, once: tasks given the reference share it."""
+        return self.connect().put(value)
+
+    def run(
+        self,
+        function: Callable[..., Any],
+        calls: Sequence[tuple[Any, ...]],
+        on_result: Callable[[int, Any], None],
+        on_wait: Callable[[int], None] = lambda done: None,
+    ) -> None:
+        """`function(*calls[k])` for every k as Ray tasks of one CPU, run again elsewhere when
+        their node dies; `on_result(k, value)` as each ends, `on_wait(done)` between. An
+        exception there (Ctrl-C, a failed task) cancels the tasks still running."""
         ray = self.connect()
-        remote = ray.remote(train_on_node).options(
+        remote = ray.remote(function).options(
             num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False
         )
-        datasets: dict[Path, Any] = {}
-        pending: dict[Any, str] = {}  # task -> the id its model is filed under
-        for job in todo:
-            if job.data not in datasets:  # each file through the object store once
-                datasets[job.data] = ray.put(job.data.read_bytes())
-            perception = None
-            if job.perception is not None:
-                perception = cache.path(cache.model_id(job.perception)).read_bytes()
-            model_id = cache.model_id(job)
-            pending[remote.remote(job, datasets[job.data], perception, model_id)] = model_id
+        pending = {remote.remote(*call): k for k, call in enumerate(calls)}
         done = 0
         try:
             while pending:
                 finished, _ = ray.wait(list(pending), num_returns=1, timeout=POLL_S)
                 for ref in finished:
-                    with atomic_write(cache.path(pending.pop(ref))) as partial:
-                        partial.write_bytes(ray.get(ref))
+                    on_result(pending.pop(ref), ray.get(ref))
                     done += 1
-                progress(
-                    done / len(todo), f"trained {done} of {len(todo)} models on {self.address}"
-                )
-        except BaseException:  # Ctrl-C or a failed training: the other tasks stop too
+                on_wait(done)
+        except BaseException:
             for ref in pending:
                 ray.cancel(ref, force=True)
             raise
+
+    def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None:
+        """Train `todo` (none of them reading a model trained in this round) as Ray tasks and
+        file each model in `cache`."""
+        datasets: dict[Path, Any] = {}
+        calls, ids = [], []
+        for job in todo:
+            if job.data not in datasets:  # each file through the object store once
+                datasets[job.data] = self.put(job.data.read_bytes())
+            perception = None
+            if job.perception is not None:
+                perception = cache.path(cache.model_id(job.perception)).read_bytes()
+            ids.append(cache.model_id(job))
+            calls.append((job, datasets[job.data], perception, ids[-1]))
+
+        def file(k: int, checkpoint: bytes) -> None:
+            with atomic_write(cache.path(ids[k])) as partial:
+                partial.write_bytes(checkpoint)
+
+        def said(done: int) -> None:
+            progress(done / len(todo), f"trained {done} of {len(todo)} models on {self.address}")
+
+        self.run(train_on_node, calls, file, said)
 
 
 def train_on_node(job: TrainJob, data: bytes, perception: bytes | None, model_id: str) -> bytes:

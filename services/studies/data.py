@@ -10,7 +10,7 @@ from pathlib import Path
 
 from services.core.camera import DEFAULT_PAINT
 from services.core.progress import Progress
-from services.models.cache import ModelCache
+from services.models.cache import Cluster, ModelCache
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
 
@@ -24,13 +24,9 @@ class Caches:
     datasets: Path
 
     @classmethod
-    def of(cls, data_dir: Path, cluster: str | None = None) -> Caches:
-        """The caches of `data_dir`; with `cluster` (a Ray head's HOST:PORT) missing models
-        train there."""
-        from services.models.cluster import RayCluster
-
-        remote = RayCluster(cluster) if cluster else None
-        return cls(ModelCache.default(data_dir, remote), data_dir / "cache" / "datasets")
+    def of(cls, data_dir: Path, cluster: Cluster | None = None) -> Caches:
+        """The caches of `data_dir`; with `cluster` missing models train there."""
+        return cls(ModelCache.default(data_dir, cluster), data_dir / "cache" / "datasets")
 
 
 def preset_data(

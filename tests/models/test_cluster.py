@@ -1,7 +1,8 @@
-"""Training on a real Ray cluster on loopback: a head and a second node started with
-`ray start`, one CPU each. A study trains on both nodes and gives the local run's result, an
-interrupted training cancels its tasks, a node stopped mid-training has its task run again on
-the other, and an address where no cluster answers is refused within seconds, naming it."""
+"""Training and driving on a real Ray cluster on loopback: a head and a second node started
+with `ray start`, one CPU each. A study trains on both nodes and gives the local run's result,
+so does a benchmark's driving, an interrupted training cancels its tasks, a node stopped
+mid-training has its task run again on the other, and an address where no cluster answers is
+refused within seconds, naming it."""
 
 import contextlib
 import os
@@ -18,8 +19,11 @@ import psutil
 import pytest
 import torch
 
+from services.driving import benchmark
+from services.driving.benchmark import BenchmarkSpec, run_benchmark
 from services.models.cache import ModelCache, TrainJob
 from services.models.cluster import RayCluster
+from services.models.store import SHIPPED
 from services.models.train import TrainConfig
 from services.stack.launcher import free_port
 from services.studies.data import Caches
@@ -126,6 +130,29 @@ def test_a_study_trains_on_both_nodes_and_gives_the_local_result(ray_cluster, pl
     assert any(f"on {ray_cluster.address}" in m for m in said)
 
 
+def test_a_benchmark_drives_on_the_cluster_and_gives_the_local_result(
+    ray_cluster, tmp_path, monkeypatch
+):
+    spec = BenchmarkSpec(routes=3, distance_m=40.0)  # 6 routes: two chunks for each policy
+    policies, roots = ["expert", "pipeline:paper"], [[tmp_path, SHIPPED]]
+    local = run_benchmark(spec, policies, roots, workers=2)
+
+    def not_here(*args: object) -> None:
+        raise AssertionError("a route chunk was driven in this process")
+
+    monkeypatch.setattr(benchmark, "drive_chunk", not_here)  # the Ray workers import their own
+    said = []
+    remote = run_benchmark(
+        spec,
+        policies,
+        roots,
+        progress=lambda *p: said.append(p),
+        cluster=RayCluster(ray_cluster.address),
+    )
+    assert remote.policies == local.policies
+    assert said[-1] == (12, 12)
+
+
 def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path):
     address = f"127.0.0.1:{free_port()}"
     started = time.monotonic()
@@ -140,6 +167,16 @@ def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path)
     assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
     assert time.monotonic() - started < 15
     assert not (tmp_path / "cache" / "datasets").exists()  # refused before any work
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "benchmark", "--cluster", address, "--out", "b"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "SLR_DATA_DIR": str(tmp_path)},
+    )
+    assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
+    assert not (tmp_path / "b").exists()
 
 
 class Interrupted(Exception):
