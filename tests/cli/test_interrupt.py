@@ -33,6 +33,13 @@ STOP_WITHIN_S = 5.0
 PLAN = re.compile(r"(\d+) models to train \((\d+) cached\)")
 
 
+def as_a_shell_starts_it() -> None:
+    """SIGINT's default action, as a terminal's shell gives a command; tests run in the
+    background of a shell without job control inherit SIGINT ignored, and so would the
+    command."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 class Command:
     """`slr ARGS --preset smoke` in a process group of its own, its output collected."""
 
@@ -45,6 +52,7 @@ class Command:
             stderr=subprocess.STDOUT,
             text=True,
             start_new_session=True,
+            preexec_fn=as_a_shell_starts_it,
         )
         self.lines: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()
