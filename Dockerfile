@@ -50,10 +50,8 @@ USER slr
 WORKDIR /home/slr
 # compile the numba kernels (the renderer's, the one-hot convolution's) once, here, instead of
 # in every process that starts
-RUN python -c "from services.simulator.town import load_town; \
-from services.simulator.world import World; from services.simulator.weather import WEATHERS; \
-w = World(load_town('Town01')); w.start_episode(WEATHERS[1], noisy=False); w.observe(); \
-from services.models.one_hot_conv import compile_kernels; compile_kernels()"
+RUN python -c "from services.simulator.world import compile_kernels as renderer; \
+from services.models.one_hot_conv import compile_kernels as one_hot; renderer(); one_hot()"
 VOLUME ["/data"]
 EXPOSE 7447 8000
 CMD ["slr", "--help"]

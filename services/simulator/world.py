@@ -388,3 +388,13 @@ class World:
         t = b - a
         norm = math.hypot(*t) or 1.0
         return j, ((self.pose.x - a[0]) * -t[1] + (self.pose.y - a[1]) * t[0]) / norm
+
+
+def compile_kernels() -> None:
+    """Renders one frame of Town01, so that the renderer's numba kernels are in numba's cache
+    before a simulator, a collection or a closed loop needs them."""
+    from services.simulator.town import load_town
+
+    world = World(load_town("Town01"))
+    world.start_episode(WEATHERS[1], noisy=False)
+    world.observe()
