@@ -29,7 +29,6 @@ from services.stack.launcher import free_port
 from services.studies.data import Caches
 from services.studies.requests import StudyRequest
 from services.studies.studies import run_study, study_jobs
-from tests.conftest import REPO
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -153,22 +152,18 @@ def test_a_benchmark_drives_on_the_cluster_and_gives_the_local_result(
     assert said[-1] == (12, 12)
 
 
-def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path):
+@pytest.mark.parametrize(
+    ("command", "made_first"),
+    [(["study", "label-removal"], "cache/datasets"), (["benchmark", "--out", "b"], "b")],
+    ids=["study", "benchmark"],
+)
+def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(
+    command, made_first, tmp_path
+):
     address = f"127.0.0.1:{free_port()}"
     started = time.monotonic()
     run = subprocess.run(
-        [sys.executable, "-m", "services.cli", "study", "label-removal", "--cluster", address],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env={**os.environ, "SLR_DATA_DIR": str(tmp_path)},
-    )
-    assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
-    assert time.monotonic() - started < 15
-    assert not (tmp_path / "cache" / "datasets").exists()  # refused before any work
-    run = subprocess.run(
-        [sys.executable, "-m", "services.cli", "benchmark", "--cluster", address, "--out", "b"],
+        [sys.executable, "-m", "services.cli", *command, "--cluster", address],
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -176,7 +171,8 @@ def test_no_cluster_at_the_address_is_refused_within_seconds_naming_it(tmp_path)
         env={**os.environ, "SLR_DATA_DIR": str(tmp_path)},
     )
     assert run.returncode == 2 and f"no Ray cluster at {address}" in run.stderr
-    assert not (tmp_path / "b").exists()
+    assert time.monotonic() - started < 15
+    assert not (tmp_path / made_first).exists()  # refused before any work
 
 
 class Interrupted(Exception):
