@@ -161,13 +161,20 @@ def _one_hot_conv2d_dense(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     return F.conv2d(one_hot(ids, weight.shape[1]), weight, bias)
 
 
+def weight_rows(weight: Tensor) -> np.ndarray:
+    """(O, K, KH, KW) -> the kernels' table: row (dy * KW + dx) * K + k is the weight column
+    label k meets at offset (dy, dx)."""
+    channels, classes, kh, kw = weight.shape
+    rows = weight.detach().permute(2, 3, 1, 0).reshape(kh * kw * classes, channels)
+    return rows.contiguous().numpy()
+
+
 def _one_hot_conv2d_cpu(ids: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     check_ids(ids, weight.shape[1])
-    channels, classes, kh, kw = weight.shape
-    table = weight.detach().permute(2, 3, 1, 0).reshape(kh * kw * classes, channels)
+    channels, _, kh, kw = weight.shape
     n, h, w = ids.shape
     out = torch.empty((1, n, h - kh + 1, w - kw + 1, channels), dtype=torch.float32)
-    table = table.contiguous().numpy()
+    table = weight_rows(weight)
     _forward(ids.contiguous().numpy(), table, table[:0], kh, kw, bias.detach().numpy(),
              out.numpy())  # fmt: skip
     return out[0].permute(0, 3, 1, 2)
@@ -214,13 +221,7 @@ def perturbed_one_hot_conv2d(ids: Tensor, weight: Tensor, bias: Tensor, changes:
     channels, classes, kh, kw = weight.shape
     n, h, w = ids.shape
     out = torch.empty((1 + classes, n, h - kh + 1, w - kw + 1, channels), dtype=torch.float32)
-
-    def rows(t: Tensor) -> np.ndarray:
-        return (
-            t.detach().permute(2, 3, 1, 0).reshape(kh * kw * classes, channels).contiguous().numpy()
-        )
-
-    _forward(ids.contiguous().numpy(), rows(weight), rows(changes), kh, kw,
+    _forward(ids.contiguous().numpy(), weight_rows(weight), weight_rows(changes), kh, kw,
              bias.detach().numpy(), out.numpy())  # fmt: skip
     return out.permute(0, 1, 4, 2, 3)
 
