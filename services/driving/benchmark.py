@@ -108,9 +108,8 @@ def make_policy(name: str, store: ModelStore) -> Policy:
 
 
 def policy_files(name: str, store: ModelStore) -> list[Path]:
-    """The checkpoints policy `name` loads from `store` (checked to be there)."""
+    """The checkpoints policy `name` loads from `store` (`check_policies` found them there)."""
     kind, remapping = policy_kinds(name)
-    make_policy(name, store)
     return [store.find(model, remapping) for model in POLICY_KINDS[kind]]
 
 

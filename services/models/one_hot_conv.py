@@ -143,8 +143,8 @@ def check_ids(ids: Tensor, num_classes: int) -> None:
 
 
 # The ops: a dense default for every device, the kernels on CPU, and autograd. Registered with
-# torch.library's Library (not its custom_op decorator, which loads torch._dynamo into every
-# process, a second and more of start-up).
+# torch.library's Library, not its custom_op decorator, which would load torch._dynamo into
+# every process that calls them.
 _LIBRARY = torch.library.Library("slr", "DEF")
 _LIBRARY.define("one_hot_conv2d(Tensor ids, Tensor weight, Tensor bias) -> Tensor")
 _LIBRARY.define("one_hot_conv2d_weight_grad(Tensor ids, Tensor grad, Tensor weight) -> Tensor")
