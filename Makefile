@@ -16,14 +16,16 @@ install: $(STAMP)
 
 # the project's modules compiled once (changed ones again): where PYTHONDONTWRITEBYTECODE is
 # set, every process would compile every module it imports, each time it starts; and the numba
-# kernels (the renderer's, the one-hot convolution's) into numba's cache, so that no command
-# waits on them nor holds Ctrl-C while it compiles, and parallel processes do not each compile
+# kernels (the renderer's, the one-hot convolution's, the pooling's) into numba's cache, so
+# that no command waits on them nor holds Ctrl-C while it compiles, and parallel processes do
+# not each compile
 bytecode: install
 	$(BIN)/python -m compileall -q services
 	$(BIN)/python -c "$$COMPILE_KERNELS"
 
 export COMPILE_KERNELS := from services.simulator.world import compile_kernels as renderer; \
-  from services.models.one_hot_conv import compile_kernels as one_hot; renderer(); one_hot()
+  from services.models.one_hot_conv import compile_kernels as one_hot; \
+  from services.models.relu_max_pool import compile_kernels as pool; renderer(); one_hot(); pool()
 
 up: bytecode
 	$(BIN)/slr up

@@ -40,6 +40,7 @@ TRAINING_CODE = tuple(  # the code that turns data into weights
         "models/checkpoint.py",
         "models/steering_cnn.py",
         "models/one_hot_conv.py",
+        "models/relu_max_pool.py",
         "models/perception.py",
         "models/control.py",
         "core/datasets.py",

@@ -16,6 +16,9 @@ from torch import nn
 
 from services.models.control import with_command
 from services.models.one_hot_conv import one_hot_conv2d
+from services.models.relu_max_pool import relu_max_pool2d
+
+RELU_BEFORE_POOL = (2, 5, 8)  # each ReLU followed by a 2x2 max-pooling
 
 
 @dataclass(frozen=True)
@@ -78,12 +81,17 @@ class SteeringCNN(nn.Module):
         branch: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Layers `first` to `last` on `x` (the output of layer `first - 1`)."""
-        for number in range(first, last + 1):
+        number = first
+        while number <= last:
             if number == 10:
                 x = with_command(x.flatten(1), branch, self.config.commands)
             if number == 1 and not x.is_floating_point():
                 conv = self.layers["1"]
                 x = one_hot_conv2d(x, conv.weight, conv.bias)  # label ids: no one-hot map
+            elif number in RELU_BEFORE_POOL and number < last and x.dtype == torch.float32:
+                x = relu_max_pool2d(x)  # this ReLU and the pooling after it, in one pass
+                number += 1
             else:
                 x = self.layers[str(number)](x)
+            number += 1
         return x

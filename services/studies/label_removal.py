@@ -98,10 +98,7 @@ def perturbed_outputs(model: SteeringCNN, ids: torch.Tensor, changes: torch.Tens
     (`perturbed_one_hot_conv2d`), instead of k more passes through the costliest layer."""
     conv = model.layer(1)
     stacked = perturbed_one_hot_conv2d(ids, conv.weight, conv.bias, changes)
-    # max-pooling (layer 3) before the ReLU (layer 2): ReLU is monotone, so the two commute
-    # exactly, and the ReLU then runs on a quarter of the values
-    pooled = model.layer(3)(stacked.flatten(0, 1))
-    return model.run(model.layer(2)(pooled), first=4).squeeze(1)
+    return model.run(stacked.flatten(0, 1), first=2).squeeze(1)
 
 
 def batches(n: int, size: int) -> Iterator[slice]:
