@@ -7,9 +7,14 @@ STAMP := $(VENV)/.installed-stamp
 
 .PHONY: install bytecode up test browser-test compose-test lint format bench clean
 
+# the installed packages byte-compiled on every core (pip compiles on one); like pip's own
+# compile step this skips the few files that do not compile under this Python (torch ships one
+# written for 3.12), which is why compileall's status is not checked
+export PURELIB := import sysconfig; print(sysconfig.get_path("purelib"))
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --disable-pip-version-check -q -e '.[dev]'
+	$(BIN)/python -m pip install --disable-pip-version-check -q --no-compile -e '.[dev]'
+	$(BIN)/python -m compileall -qq -j 0 "$$($(BIN)/python -c "$$PURELIB")" || true
 	touch $(STAMP)
 
 install: $(STAMP)
