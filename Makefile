@@ -23,14 +23,15 @@ install: $(STAMP)
 # set, every process would compile every module it imports, each time it starts; and the numba
 # kernels (the renderer's, the one-hot convolution's, the pooling's) into numba's cache, so
 # that no command waits on them nor holds Ctrl-C while it compiles, and parallel processes do
-# not each compile
+# not each compile (the renderer's in a process of its own, beside the models')
 bytecode: install
-	$(BIN)/python -m compileall -q services
-	$(BIN)/python -c "$$COMPILE_KERNELS"
+	$(BIN)/python -m compileall -q -j 0 services
+	$(BIN)/python -c "$$COMPILE_RENDERER" & \
+	  $(BIN)/python -c "$$COMPILE_MODEL_KERNELS"; models=$$?; wait $$! && exit $$models
 
-export COMPILE_KERNELS := from services.simulator.world import compile_kernels as renderer; \
-  from services.models.one_hot_conv import compile_kernels as one_hot; \
-  from services.models.relu_max_pool import compile_kernels as pool; renderer(); one_hot(); pool()
+export COMPILE_RENDERER := from services.simulator.world import compile_kernels; compile_kernels()
+export COMPILE_MODEL_KERNELS := from services.models.one_hot_conv import compile_kernels as one_hot; \
+  from services.models.relu_max_pool import compile_kernels as pool; one_hot(); pool()
 
 up: bytecode
 	$(BIN)/slr up
