@@ -16,7 +16,7 @@ import os
 import queue
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -52,11 +52,22 @@ STOP_WAIT_S = 3.0  # a terminated worker that has not ended by then is killed
 
 
 class Cluster(Protocol):
-    """Where a cache's missing models train instead of here (services.models.cluster)."""
+    """Where a cache's missing models train instead of here, and where the studies' other
+    work can run as tasks (services.models.cluster)."""
 
     address: str
 
     def connect(self) -> Any: ...
+
+    def put(self, value: Any) -> Any: ...
+
+    def run(
+        self,
+        function: Callable[..., Any],
+        calls: Sequence[tuple[Any, ...]],
+        on_result: Callable[[int, Any], None],
+        on_wait: Callable[[int], None] = ...,
+    ) -> None: ...
 
     def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None: ...
 

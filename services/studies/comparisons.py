@@ -6,6 +6,9 @@ remapped minus all labels with its 95% interval and a verdict per metric."""
 from __future__ import annotations
 
 import shutil
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +20,8 @@ from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress, within
 from services.driving.closed_loop import PipelinePolicy
 from services.driving.drive import DriveSpec, drive_in_process
-from services.models.cache import ModelCache, TrainJob
-from services.models.checkpoint import Checkpoint
+from services.models.cache import Cluster, ModelCache, TrainJob
+from services.models.checkpoint import Checkpoint, load_checkpoint
 from services.models.store import ModelStore
 from services.models.train import TrainConfig, load_split, squared_errors
 from services.studies.data import Caches, preset_data
@@ -122,6 +125,67 @@ def drive_pipeline(
     return drive_in_process(spec, PipelinePolicy(store, spec.remapping))
 
 
+@dataclass(frozen=True)
+class PipelineDrive:
+    """One closed-loop drive of a trained pipeline (what `drive_pipeline` takes)."""
+
+    name: str  # what the pipeline is trained on, for progress
+    perception: Checkpoint
+    control: Checkpoint
+    seed: int
+    km: float
+    folder: Path  # the drive's model store, here
+
+
+def drive_pipelines(
+    drives: Sequence[PipelineDrive], cluster: Cluster | None, progress: Progress
+) -> list[dict[str, Any]]:
+    """Each drive's closed-loop metrics, in order: one after another here, or all at once as
+    Ray tasks on `cluster`, each pipeline's checkpoints through its object store once."""
+    if cluster is None:
+        out = []
+        for k, drive in enumerate(drives):
+            progress(k / len(drives), f"{drive.name}: seed {drive.seed} closed loop")
+            out.append(
+                drive_pipeline(drive.perception, drive.control, drive.seed, drive.km, drive.folder)
+            )
+        return out
+    shipped: dict[Path, Any] = {}
+    calls = []
+    for drive in drives:
+        for checkpoint in (drive.perception, drive.control):
+            if checkpoint.path not in shipped:
+                shipped[checkpoint.path] = cluster.put(checkpoint.path.read_bytes())
+        pair = [shipped[drive.perception.path], shipped[drive.control.path]]
+        calls.append((pair, drive.seed, drive.km))
+    results: list[dict[str, Any]] = [{} for _ in drives]
+
+    def said(done: int) -> None:
+        progress(
+            done / len(drives), f"drove {done} of {len(drives)} pipelines on {cluster.address}"
+        )
+
+    cluster.run(drive_pipeline_on_node, calls, results.__setitem__, said)
+    return results
+
+
+def drive_pipeline_on_node(pair: list[Any], seed: int, km: float) -> dict[str, Any]:
+    """A Ray task: `drive_pipeline` of the perception and control checkpoints (object
+    references to their bytes), written into a folder of the task's own; one torch thread, as
+    each task has one CPU."""
+    import ray
+    import torch
+
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as folder:
+        root = Path(folder)
+        checkpoints = []
+        for name, ref in zip(("perception", "control"), pair, strict=True):
+            (root / f"{name}.safetensors").write_bytes(ray.get(ref))
+            checkpoints.append(load_checkpoint(root / f"{name}.safetensors"))
+        return drive_pipeline(*checkpoints, seed, km, root / "drive")
+
+
 def run_comparison(
     request: ComparisonRequest,
     table: RemappingTable,
@@ -157,23 +221,24 @@ def run_comparison(
         errors: dict[str, dict[str, list[np.ndarray]]] = {
             name: {key: [] for key in MSE_SPLITS} for name in names
         }
-        models = []
-        for k, (seed, name, job) in enumerate(jobs):
-            progress(0.7 + 0.3 * k / len(jobs), f"seed {seed}: {name} closed loop")
+        models, drives, mses = [], [], []
+        for seed, name, job in jobs:
             perception, control = cache.fetch(job.perception), cache.fetch(job)
             models += [perception.path.stem, control.path.stem]
             for key, split in MSE_SPLITS.items():
                 errors[name][key].append(squared_errors(control, data, split, perception))
-            drive = drive_pipeline(
-                perception, control, seed, preset.km, workdir / f"seed{seed}-{name}"
-            )
+            mses.append({key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS})
+            folder = workdir / f"seed{seed}-{name}"
+            drives.append(PipelineDrive(name, perception, control, seed, preset.km, folder))
+        driven = drive_pipelines(drives, caches.cluster, within(progress, 0.7, 1.0))
+        for (_, name, _), drive, mse, closed_loop in zip(jobs, drives, mses, driven, strict=True):
             runs[name].append(
                 {
-                    **{key: float(errors[name][key][-1].mean()) for key in MSE_SPLITS},
-                    "pixel_accuracy": perception.metrics["pixel_accuracy"],
-                    "miou": perception.metrics["miou"],
-                    "iou": perception.metrics["iou"],
-                    "closed_loop": drive,
+                    **mse,
+                    "pixel_accuracy": drive.perception.metrics["pixel_accuracy"],
+                    "miou": drive.perception.metrics["miou"],
+                    "iou": drive.perception.metrics["iou"],
+                    "closed_loop": closed_loop,
                 }
             )
         rows = [

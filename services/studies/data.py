@@ -23,6 +23,11 @@ class Caches:
     models: ModelCache
     datasets: Path
 
+    @property
+    def cluster(self) -> Cluster | None:
+        """Where missing models train and closed-loop drives run (None: here)."""
+        return self.models.cluster
+
     @classmethod
     def of(cls, data_dir: Path, cluster: Cluster | None = None) -> Caches:
         """The caches of `data_dir`; with `cluster` missing models train there."""

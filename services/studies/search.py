@@ -26,7 +26,7 @@ from services.core.progress import Progress, within
 from services.models.cache import ModelCache, TrainJob
 from services.models.train import TrainConfig, load_split, squared_errors
 from services.studies import label_removal
-from services.studies.comparisons import drive_pipeline, pipeline_job
+from services.studies.comparisons import PipelineDrive, drive_pipelines, pipeline_job
 from services.studies.data import Caches, preset_data
 from services.studies.dead import dead_seeds, seeds_named
 from services.studies.label_removal import merge_candidates
@@ -287,19 +287,30 @@ def closed_loop(
     progress: Progress,
 ) -> tuple[list[TableDrive], int]:
     """Each table's pipeline (perception and control trained on it, every seed) driven on
-    Town02 in a test weather: time in lane, lane departures and off-road events per km; and
-    how many models it trained."""
+    Town02 in a test weather, here or on the cache's cluster: time in lane, lane departures and
+    off-road events per km; and how many models it trained."""
     seeds = request.training_seeds()
     jobs = {t.name: [pipeline_job(request.preset, s, t, data) for s in seeds] for t in tables}
     trained = cache.ensure([j for js in jobs.values() for j in js], within(progress, 0, 0.6))
     km = PRESETS[request.preset].km
+    pipelines = [
+        PipelineDrive(
+            table.name,
+            cache.fetch(job.perception),
+            cache.fetch(job),
+            seed,
+            km,
+            workdir / f"{table.name}-{seed}",
+        )
+        for table in tables
+        for seed, job in zip(seeds, jobs[table.name], strict=True)
+    ]
+    driven = iter(drive_pipelines(pipelines, cache.cluster, within(progress, 0.6, 1.0)))
     out = []
-    for k, table in enumerate(tables):
+    for table in tables:
         drives = []
-        for seed, job in zip(seeds, jobs[table.name], strict=True):
-            progress(0.6 + 0.4 * k / len(tables), f"{table.name}: seed {seed} closed loop")
-            perception, control = cache.fetch(job.perception), cache.fetch(job)
-            drive = drive_pipeline(perception, control, seed, km, workdir / f"{table.name}-{seed}")
+        for _ in seeds:
+            drive = next(driven)
             distance = max(drive["distance_km"], 1e-9)
             drives.append(
                 SeedDrive(

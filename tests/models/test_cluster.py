@@ -2,7 +2,8 @@
 with `ray start`, one CPU each. A study trains on both nodes and gives the local run's result,
 so does a benchmark's driving, an interrupted training cancels its tasks, a node stopped
 mid-training has its task run again on the other, and an address where no cluster answers is
-refused within seconds, naming it."""
+refused within seconds, naming it. A comparison drives its pipelines there and gives the local
+run's result."""
 
 import contextlib
 import os
@@ -19,6 +20,7 @@ import psutil
 import pytest
 import torch
 
+from services.core.labels import PAPER
 from services.driving import benchmark
 from services.driving.benchmark import BenchmarkSpec, run_benchmark
 from services.models.cache import ModelCache, TrainJob
@@ -26,9 +28,12 @@ from services.models.cluster import RayCluster
 from services.models.store import SHIPPED
 from services.models.train import TrainConfig
 from services.stack.launcher import free_port
+from services.studies import comparisons
+from services.studies.comparisons import run_comparison
 from services.studies.data import Caches
-from services.studies.requests import StudyRequest
+from services.studies.requests import ComparisonRequest, StudyRequest
 from services.studies.studies import run_study, study_jobs
+from tests.conftest import share_caches
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -150,6 +155,30 @@ def test_a_benchmark_drives_on_the_cluster_and_gives_the_local_result(
     )
     assert remote.policies == local.policies
     assert said[-1] == (12, 12)
+
+
+def test_a_comparison_drives_its_pipelines_on_the_cluster_and_gives_the_local_result(
+    ray_cluster, shared_caches, tmp_path, monkeypatch
+):
+    # the session's smoke models (Table II's test trains the same): only the drives differ
+    local_caches = Caches.of(share_caches(tmp_path / "here", shared_caches))
+    request = ComparisonRequest(remapping="paper", preset="smoke")
+    local = run_comparison(request, PAPER, None, tmp_path / "a", lambda p, m: None, local_caches)
+
+    def not_here(*args: object) -> None:
+        raise AssertionError("a pipeline was driven in this process")
+
+    monkeypatch.setattr(comparisons, "drive_pipeline", not_here)  # Ray workers import their own
+    on_cluster = Caches(
+        ModelCache(local_caches.models.root, RayCluster(ray_cluster.address)),
+        local_caches.datasets,
+    )
+    said = []
+    remote = run_comparison(
+        request, PAPER, None, tmp_path / "b", lambda p, m: said.append(m), on_cluster
+    )
+    assert remote.rows == local.rows and remote.differences == local.differences
+    assert remote.trained == 0 and "drove 2 of 2 pipelines on " + ray_cluster.address in said
 
 
 @pytest.mark.parametrize(
