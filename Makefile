@@ -36,11 +36,10 @@ export COMPILE_MODEL_KERNELS := from services.models.one_hot_conv import compile
 up: bytecode
 	$(BIN)/slr up
 
-# three workers on the two cores: many tests wait on routers, processes and HTTP, and a third
-# worker fills that time; the three longest trainings share one worker (xdist_group
-# "training") so the others take the rest
+# two workers: most tests wait on routers, processes and HTTP; the three longest trainings
+# share one worker (xdist_group "training") so the other takes the rest
 test: bytecode lint
-	$(BIN)/pytest -n 3 --dist loadgroup
+	$(BIN)/pytest -n 2 --dist loadgroup
 
 # the dashboard in a real headless Chromium against a real `slr up` (Debian's chromium and
 # chromium-driver are installed first when missing)
