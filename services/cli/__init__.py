@@ -9,7 +9,7 @@ from __future__ import annotations
 import typer
 
 from services.cli import data, drive, models, stack, studies, train
-from services.runtime.process import interrupt_on_sigterm, keep_freed_memory
+from services.runtime.process import interrupt_on_signals, keep_freed_memory
 
 app = typer.Typer(
     help="slr: which semantic labels does a driving policy need? (Zenoh pipeline + studies)",
@@ -23,7 +23,7 @@ def every_command() -> None:
     # a command that trains or evaluates in this process reuses its freed buffers, as the
     # analysis service's jobs and the training workers do
     keep_freed_memory()
-    interrupt_on_sigterm()  # commands that run services install their own handlers
+    interrupt_on_signals()  # commands that run services install their own handlers
 
 
 app.command()(stack.up)

@@ -10,6 +10,7 @@ from typing import Any, TypeVar
 from rich.console import Console
 
 from services.cli.common import errors
+from services.runtime.process import raise_if_interrupted
 
 T = TypeVar("T")
 
@@ -98,11 +99,13 @@ def with_percent_bar(description: str, work: Callable[[Callable[[float, str], No
     Interrupted (Ctrl-C, SIGTERM), it says what was kept before the command ends."""
     try:
         with progress_bar(description, 100) as (bar, task):
-            return work(
-                lambda p, m: bar.update(
-                    task, completed=round(p * 100), description=f"{description}: {m}"
-                )
-            )
+
+            def moved(fraction: float, message: str) -> None:
+                raise_if_interrupted()  # a Ctrl-C that Python dropped still ends the work
+                text = f"{description}: {message}"
+                bar.update(task, completed=round(fraction * 100), description=text)
+
+            return work(moved)
     except KeyboardInterrupt:
         errors.print(
             f"{description}: stopped. What finished is kept (trained models in the cache, a "

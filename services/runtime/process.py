@@ -35,14 +35,28 @@ def shutdown_event() -> threading.Event:
     return stop
 
 
-def interrupt_on_sigterm() -> None:
-    """SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does, so that a command
-    cleans up the same way for both (its training workers stopped with it)."""
+INTERRUPTS: list[str] = []  # the signals that have asked this command to stop
 
-    def on_sigterm(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
-    signal.signal(signal.SIGTERM, on_sigterm)
+def interrupt_on_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt in the main thread, so that a command cleans
+    up the same way for both (its training workers stopped with it), and are remembered for
+    `raise_if_interrupted`."""
+
+    def on_signal(signum: int, _frame: object) -> None:
+        INTERRUPTS.append(signal.Signals(signum).name)
+        raise KeyboardInterrupt(f"signal {INTERRUPTS[-1]}")
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+
+
+def raise_if_interrupted() -> None:
+    """KeyboardInterrupt again when a signal has asked to stop: one raised while a weakref
+    callback or a destructor ran (h5py's run often) is printed and dropped by Python, and the
+    work would go on. Called between steps of the work, where nothing drops it."""
+    if INTERRUPTS:
+        raise KeyboardInterrupt(f"signal {INTERRUPTS[-1]}")
 
 
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's mallopt parameters

@@ -5,6 +5,10 @@ then taken from the dataset cache."""
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import signal
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +17,9 @@ from services.core.progress import Progress
 from services.models.cache import Cluster, ModelCache
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
+
+SPAWN = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
+STOP_WAIT_S = 3.0  # a terminated simulation that has not ended by then is killed
 
 
 @dataclass(frozen=True)
@@ -43,6 +50,22 @@ def preset_data(
 ) -> Path:
     """The preset's data for `seed` and `paint`, simulated into the dataset cache when it is
     not there yet."""
+    return simulate_preset(
+        preset,
+        seed,
+        caches.datasets,
+        paint,
+        lambda done, total: progress(done / total, "simulating"),
+    )
+
+
+def simulate_preset(
+    preset: PresetName,
+    seed: int,
+    datasets: Path,
+    paint: str,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
     p = PRESETS[preset]
     specs = corl2017_specs(
         p.frames,
@@ -53,9 +76,42 @@ def preset_data(
         paint=paint,
     )
     return simulated_dataset(
-        specs,
-        caches.datasets,
-        source=f"slr preset {preset}",
-        split_rule="corl2017",
-        progress=lambda done, total: progress(done / total, "simulating"),
+        specs, datasets, source=f"slr preset {preset}", split_rule="corl2017", progress=progress
     )
+
+
+@contextlib.contextmanager
+def simulating_beside(preset: PresetName, seed: int, caches: Caches, paint: str) -> Iterator[None]:
+    """The preset's data under `paint` simulated into the dataset cache in a process of its
+    own while the block runs (the block's `preset_data` for it then waits on its lock and finds
+    it made); the process is stopped when the block ends, Ctrl-C included, and what it left
+    half-written is removed by the next writer."""
+    process = SPAWN.Process(
+        target=simulate_quietly, args=(preset, seed, caches.datasets, paint), daemon=True
+    )
+    process.start()
+    try:
+        yield
+    finally:
+        if process.is_alive():
+            process.terminate()
+        process.join(STOP_WAIT_S)
+        if process.is_alive():
+            process.kill()
+            process.join()
+
+
+def simulate_quietly(preset: PresetName, seed: int, datasets: Path, paint: str) -> None:
+    """`simulating_beside`'s process: Ctrl-C is its parent's alone, whose SIGTERM then ends it
+    at the next frame, its writer removing the half-written file; a failure here shows again
+    where the parent simulates the same data itself."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stopped = []
+    signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
+
+    def stop_when_told(done: int, total: int) -> None:
+        if stopped:  # raised here, between frames, not from inside whatever the signal met
+            raise KeyboardInterrupt("stopped by its parent")
+
+    with contextlib.suppress(Exception, KeyboardInterrupt):
+        simulate_preset(preset, seed, datasets, paint, stop_when_told)

@@ -4,6 +4,7 @@ report.md (every figure and table, and where we agree with the paper or not) and
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +17,7 @@ from services.core.progress import Progress, quiet
 from services.models.cache import TrainingCost
 from services.studies import tables
 from services.studies.comparisons import comparison_jobs, run_comparison
-from services.studies.data import Caches, preset_data
+from services.studies.data import Caches, preset_data, simulating_beside
 from services.studies.dead import DEAD_MODEL, dead_line
 from services.studies.fidelity import fidelity
 from services.studies.figures import remapping_figure
@@ -74,15 +75,18 @@ def reproduce(
             timings[name] = time.monotonic() - t
             return value
 
-        data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
         data_other = None
-        if paper_part:
-            data_other = timed(
-                f"data_{OTHER_PAINT}",
-                0.03,
-                0.06,
-                lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
-            )
+        with contextlib.ExitStack() as beside:
+            if paper_part:  # the other paint's data in a process of its own meanwhile
+                beside.enter_context(simulating_beside(preset, seed, caches, OTHER_PAINT))
+            data = timed("data", 0.0, 0.03, lambda p: preset_data(preset, seed, caches, p))
+            if paper_part:
+                data_other = timed(
+                    f"data_{OTHER_PAINT}",
+                    0.03,
+                    0.06,
+                    lambda p: preset_data(preset, seed, caches, p, paint=OTHER_PAINT),
+                )
         removal = StudyRequest(kind="label_removal", preset=preset, seed=seed, seeds=seeds)
         gradcam = StudyRequest(kind="gradcam", preset=preset, seed=seed, seeds=seeds)
         retrain = StudyRequest(kind="retrain", preset=preset, seed=seed, seeds=seeds)

@@ -59,3 +59,35 @@ def test_freed_activations_stay_in_the_heap_instead_of_faulting_in_again(batch):
 def test_an_operators_malloc_tunables_are_left_alone(monkeypatch):
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1048576")
     assert keep_freed_memory() is False
+
+
+DROPPED_CTRL_C = """
+import gc, os, signal, weakref
+from services.runtime.process import interrupt_on_signals, raise_if_interrupted
+
+interrupt_on_signals()
+
+
+class Thing:
+    pass
+
+
+thing = Thing()
+# Ctrl-C arriving while a weakref callback runs: Python prints the KeyboardInterrupt and drops it
+watch = weakref.ref(thing, lambda ref: os.kill(os.getpid(), signal.SIGINT))
+del thing
+gc.collect()
+print("the work went on")
+try:
+    raise_if_interrupted()
+except KeyboardInterrupt as stop:
+    print("stopped:", stop)
+"""
+
+
+def test_a_ctrl_c_python_dropped_in_a_weakref_callback_still_stops_the_work():
+    run = subprocess.run(
+        [sys.executable, "-c", DROPPED_CTRL_C], capture_output=True, text=True, timeout=60
+    )
+    assert "Exception ignored" in run.stderr and "KeyboardInterrupt" in run.stderr
+    assert run.stdout.splitlines() == ["the work went on", "stopped: signal SIGINT"]
