@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from numba import njit
 from torch import Tensor
+from torch._prims_common import suggest_memory_format  # the rule torch's own ops follow
 
 NO_WINNER = -1  # a window whose values are all <= 0: ReLU sends no gradient back to it
 
@@ -82,8 +83,9 @@ def relu_max_pool2d(x: Tensor) -> Tensor:
 
 
 def memory_format(x: Tensor) -> torch.memory_format:
-    channels_last = x.dim() == 4 and not x.is_contiguous()
-    return torch.channels_last if channels_last else torch.contiguous_format
+    """The layout torch's own pooling gives x's output and gradient: by its strides' order,
+    whether contiguous or a view."""
+    return suggest_memory_format(x)
 
 
 def _dense(x: Tensor) -> tuple[Tensor, Tensor]:

@@ -51,6 +51,12 @@ def interrupt_on_signals() -> None:
     signal.signal(signal.SIGTERM, on_signal)
 
 
+def stop_at_steps_on(signum: signal.Signals) -> None:
+    """The signal only remembered, for `raise_if_interrupted` to raise at the work's next step:
+    for work that must stop between steps, never inside one."""
+    signal.signal(signum, lambda got, _frame: INTERRUPTS.append(signal.Signals(got).name))
+
+
 def raise_if_interrupted() -> None:
     """KeyboardInterrupt again when a signal has asked to stop: one raised while a weakref
     callback or a destructor ran (h5py's run often) is printed and dropped by Python, and the

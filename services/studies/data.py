@@ -15,6 +15,7 @@ from pathlib import Path
 from services.core.camera import DEFAULT_PAINT
 from services.core.progress import Progress
 from services.models.cache import Cluster, ModelCache
+from services.runtime.process import raise_if_interrupted, stop_at_steps_on
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
 
@@ -106,12 +107,6 @@ def simulate_quietly(preset: PresetName, seed: int, datasets: Path, paint: str) 
     at the next frame, its writer removing the half-written file; a failure here shows again
     where the parent simulates the same data itself."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    stopped = []
-    signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
-
-    def stop_when_told(done: int, total: int) -> None:
-        if stopped:  # raised here, between frames, not from inside whatever the signal met
-            raise KeyboardInterrupt("stopped by its parent")
-
+    stop_at_steps_on(signal.SIGTERM)
     with contextlib.suppress(Exception, KeyboardInterrupt):
-        simulate_preset(preset, seed, datasets, paint, stop_when_told)
+        simulate_preset(preset, seed, datasets, paint, lambda done, total: raise_if_interrupted())

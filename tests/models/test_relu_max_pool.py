@@ -40,6 +40,20 @@ def test_it_is_relu_then_max_pooling_to_the_last_bit_and_so_is_its_gradient(chan
     assert out[1, 1, 1, 1].isnan() and ours.grad[1, 1, 2, 3] == grad[1, 1, 1, 1]
 
 
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_a_view_of_either_layout_pools_into_the_layout_torch_gives(channels_last):
+    x = activations(2, 3, 10, 13, channels_last)
+    ours, theirs = x.clone().requires_grad_(), x.clone().requires_grad_()
+    view, its_view = ours[:, :, 1:, 1:], theirs[:, :, 1:, 1:]  # contiguous in neither layout
+    out, expected = relu_max_pool2d(view), F.max_pool2d(F.relu(its_view), 2)
+    torch.testing.assert_close(out, expected, rtol=0, atol=0, equal_nan=True)
+    assert out.stride() == expected.stride()
+    grad = torch.randn(expected.shape, generator=torch.Generator().manual_seed(3))
+    out.backward(grad)
+    expected.backward(grad)
+    assert torch.equal(ours.grad, theirs.grad)
+
+
 def test_the_dense_path_other_devices_take_gives_the_same():
     x = activations(2, 3, 9, 11, channels_last=True)
     expected = x.clone().requires_grad_()

@@ -2,6 +2,7 @@
 
 import os
 import platform
+import signal
 import subprocess
 import sys
 
@@ -91,3 +92,25 @@ def test_a_ctrl_c_python_dropped_in_a_weakref_callback_still_stops_the_work():
     )
     assert "Exception ignored" in run.stderr and "KeyboardInterrupt" in run.stderr
     assert run.stdout.splitlines() == ["the work went on", "stopped: signal SIGINT"]
+
+
+STOPPED_AT_A_STEP = """
+import os, signal
+from services.runtime.process import raise_if_interrupted, stop_at_steps_on
+
+stop_at_steps_on(signal.SIGTERM)
+for step in range(3):
+    raise_if_interrupted()
+    if step == 1:
+        os.kill(os.getpid(), signal.SIGTERM)  # mid-step: the step still ends
+    print("step", step, "done")
+"""
+
+
+def test_a_signal_told_to_stop_at_steps_ends_the_work_at_the_next_step_not_inside_one():
+    run = subprocess.run(
+        [sys.executable, "-c", STOPPED_AT_A_STEP], capture_output=True, text=True, timeout=60
+    )
+    assert run.stdout.splitlines() == ["step 0 done", "step 1 done"]
+    assert run.returncode == -signal.SIGINT  # how Python ends on a KeyboardInterrupt
+    assert "KeyboardInterrupt: signal SIGTERM" in run.stderr
