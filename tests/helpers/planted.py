@@ -9,7 +9,9 @@ from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS
 
 STEERING_LABELS = ("RoadLines", "Vehicles")
-HEIGHT, WIDTH, MAX_BAND = 40, 96, 24
+# 36 rows: the fewest the steering CNN's three 5x5 convolutions and 2x2 poolings bring down to
+# one; each half of the 64 columns holds a steering band of up to 24 columns
+HEIGHT, WIDTH, MAX_BAND = 36, 64, 24
 
 
 def planted_two_labels(path: Path, splits: dict[str, int], seed: int) -> Path:
