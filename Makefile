@@ -5,27 +5,26 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install bytecode up test browser-test compose-test lint format bench clean
+.PHONY: install kernels up test browser-test compose-test lint format bench clean
 
-# the installed packages byte-compiled on every core (pip compiles on one); like pip's own
-# compile step this skips the few files that do not compile under this Python (torch ships one
-# written for 3.12), which is why compileall's status is not checked
-export PURELIB := import sysconfig; print(sysconfig.get_path("purelib"))
+# Every module, the project's and the installed packages', is byte-compiled by the first
+# process that imports it and read from its .pyc after: where PYTHONDONTWRITEBYTECODE is set,
+# every process would compile every module it imports, each time it starts. pip's own compile
+# step would compile every file installed, most of which nothing here imports.
+unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --disable-pip-version-check -q --no-compile -e '.[dev]'
-	$(BIN)/python -m compileall -qq -j 0 "$$($(BIN)/python -c "$$PURELIB")" || true
 	touch $(STAMP)
 
 install: $(STAMP)
 
-# the project's modules compiled once (changed ones again): where PYTHONDONTWRITEBYTECODE is
-# set, every process would compile every module it imports, each time it starts; and the numba
-# kernels (the renderer's, the one-hot convolution's, the pooling's) into numba's cache, so
-# that no command waits on them nor holds Ctrl-C while it compiles, and parallel processes do
-# not each compile (the renderer's in a process of its own, beside the models')
-bytecode: install
-	$(BIN)/python -m compileall -q -j 0 services
+# the numba kernels (the renderer's, the one-hot convolution's, the pooling's) compiled into
+# numba's cache, so that no command waits on them nor holds Ctrl-C while it compiles, and
+# parallel processes do not each compile (the renderer's in a process of its own, beside the
+# models')
+kernels: install
 	$(BIN)/python -c "$$COMPILE_RENDERER" & \
 	  $(BIN)/python -c "$$COMPILE_MODEL_KERNELS"; models=$$?; wait $$! && exit $$models
 
@@ -33,23 +32,23 @@ export COMPILE_RENDERER := from services.simulator.world import compile_kernels;
 export COMPILE_MODEL_KERNELS := from services.models.one_hot_conv import compile_kernels as one_hot; \
   from services.models.relu_max_pool import compile_kernels as pool; one_hot(); pool()
 
-up: bytecode
+up: kernels
 	$(BIN)/slr up
 
 # two workers: most tests wait on routers, processes and HTTP; the three longest trainings
 # share one worker (xdist_group "training") so the other takes the rest
-test: bytecode lint
+test: kernels lint
 	$(BIN)/pytest -n 2 --dist loadgroup
 
 # the dashboard in a real headless Chromium against a real `slr up` (Debian's chromium and
 # chromium-driver are installed first when missing)
-browser-test: bytecode
+browser-test: kernels
 	scripts/browser/install.sh
 	$(BIN)/pytest tests/browser -m browser
 
 # docker compose for real: start a Docker engine if none runs (and stop only that one), build
 # the image from this checkout, bring the stack up, test REST, host subscribers and faults.
-compose-test: bytecode
+compose-test: kernels
 	trap 'scripts/compose/engine.sh stop' EXIT; \
 	  scripts/compose/engine.sh start && $(BIN)/pytest tests/compose -m compose -s
 
