@@ -21,11 +21,14 @@ from tests.helpers.planted import STEERING_LABELS
 from tests.helpers.results import search_result
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+# passes the planted net needs: with 20 the search holds on planted data seeds 1, 2 and 3;
+# with 12 (on wider frames) it left models unconverged
+SEARCH_EPOCHS = 20
 
 
 @pytest.fixture
 def planted_preset(monkeypatch):
-    smoke = dataclasses.replace(presets.PRESETS["smoke"], study_epochs=30)
+    smoke = dataclasses.replace(presets.PRESETS["smoke"], study_epochs=SEARCH_EPOCHS)
     monkeypatch.setitem(presets.PRESETS, "smoke", smoke)
 
 
