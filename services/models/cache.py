@@ -71,6 +71,8 @@ class Cluster(Protocol):
 
     def train(self, cache: ModelCache, todo: list[TrainJob], progress: Progress) -> None: ...
 
+    def device(self) -> str: ...
+
 
 @dataclass(frozen=True)
 class TrainJob:
@@ -83,10 +85,12 @@ class TrainJob:
     perception: TrainJob | None = None  # the model whose latents a control model reads
     latent_dim: int = 64
 
-    def key(self, dataset_id: str, code: str) -> dict[str, Any]:
+    def key(self, dataset_id: str, code: str, auto_device: str) -> dict[str, Any]:
+        """What determines the weights; "auto" as the device it resolves to where it trains
+        (`auto_device`): weights differ by device."""
         train = asdict(self.config)
-        if train["device"] == "auto":  # the device it resolves to here: weights differ by device
-            train["device"] = "cuda" if torch.cuda.is_available() else "cpu"
+        if train["device"] == "auto":
+            train["device"] = auto_device
         return {
             "kind": self.kind,
             "dataset": dataset_id,
@@ -190,10 +194,16 @@ class ModelCache:
         return found
 
     def model_id(self, job: TrainJob) -> str:
-        key = job.key(self.dataset_id(job.data), self.code)
+        key = job.key(self.dataset_id(job.data), self.code, self.training_device())
         if job.perception is not None:
             key["perception"] = self.model_id(job.perception)
         return model_id_of(json.dumps(key, sort_keys=True, default=str))
+
+    def training_device(self) -> str:
+        """Where a model with device "auto" trains: the cluster's device, else this machine's."""
+        if self.cluster is not None:
+            return self.cluster.device()
+        return "cuda" if torch.cuda.is_available() else "cpu"
 
     def path(self, model_id: str) -> Path:
         return self.root / f"{model_id}.safetensors"

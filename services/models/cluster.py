@@ -1,5 +1,7 @@
 """Work on a Ray cluster (`--cluster ADDRESS`, `SLR_CLUSTER`): each missing model trains, and
-each chunk of benchmark routes drives, as a Ray task of one CPU on whichever node has one free.
+each chunk of benchmark routes drives, as a Ray task of one CPU on whichever node has one free;
+where the cluster has GPUs, each training asks for one of them as well and trains on cuda (its
+model id says so, as a local run on cuda would).
 The task gets the dataset (and a control model's perception checkpoint) through Ray's object
 store, so the nodes need no shared disk; it trains into a model cache of its own on that node
 and returns the checkpoint's bytes, which land in the local cache under the same id a local
@@ -43,6 +45,7 @@ class RayCluster:
     def __init__(self, address: str):
         self.address = address
         self._ray: Any = None
+        self._device: str | None = None
 
     def connect(self) -> Any:
         if self._ray is not None:
@@ -63,6 +66,14 @@ class RayCluster:
         self._ray = ray
         return ray
 
+    def device(self) -> str:
+        """Where its trainings run: "cuda" when any node has a GPU (each training then takes
+        one, so only GPU nodes train), else "cpu"."""
+        if self._device is None:
+            gpus = self.connect().cluster_resources().get("GPU", 0)
+            self._device = "cuda" if gpus >= 1 else "cpu"
+        return self._device
+
     def put(self, value: Any) -> Any:
         """`value` in the cluster's object store, once: tasks given the reference share it."""
         return self.connect().put(value)
@@ -73,13 +84,14 @@ class RayCluster:
         calls: Sequence[tuple[Any, ...]],
         on_result: Callable[[int, Any], None],
         on_wait: Callable[[int], None] = lambda done: None,
+        gpus: int = 0,
     ) -> None:
-        """`function(*calls[k])` for every k as Ray tasks of one CPU, run again elsewhere when
-        their node dies; `on_result(k, value)` as each ends, `on_wait(done)` between. An
-        exception there (Ctrl-C, a failed task) cancels the tasks still running."""
+        """`function(*calls[k])` for every k as Ray tasks of one CPU (and `gpus` GPUs), run
+        again elsewhere when their node dies; `on_result(k, value)` as each ends, `on_wait(done)`
+        between. An exception there (Ctrl-C, a failed task) cancels the tasks still running."""
         ray = self.connect()
         remote = ray.remote(function).options(
-            num_cpus=1, max_retries=TASK_RETRIES, retry_exceptions=False
+            num_cpus=1, num_gpus=gpus, max_retries=TASK_RETRIES, retry_exceptions=False
         )
         pending = {remote.remote(*call): k for k, call in enumerate(calls)}
         done = 0
@@ -100,6 +112,7 @@ class RayCluster:
         file each model in `cache`."""
         datasets: dict[Path, Any] = {}
         calls, ids = [], []
+        device = self.device()
         for job in todo:
             if job.data not in datasets:  # each file through the object store once
                 datasets[job.data] = self.put(job.data.read_bytes())
@@ -107,7 +120,7 @@ class RayCluster:
             if job.perception is not None:
                 perception = cache.path(cache.model_id(job.perception)).read_bytes()
             ids.append(cache.model_id(job))
-            calls.append((job, datasets[job.data], perception, ids[-1]))
+            calls.append((on_device(job, device), datasets[job.data], perception, ids[-1]))
 
         def file(k: int, checkpoint: bytes) -> None:
             with atomic_write(cache.path(ids[k])) as partial:
@@ -116,7 +129,15 @@ class RayCluster:
         def said(done: int) -> None:
             progress(done / len(todo), f"trained {done} of {len(todo)} models on {self.address}")
 
-        self.run(train_on_node, calls, file, said)
+        self.run(train_on_node, calls, file, said, gpus=1 if device == "cuda" else 0)
+
+
+def on_device(job: TrainJob, device: str) -> TrainJob:
+    """The job, and the perception job it reads, with device "auto" made `device`: what it
+    resolved to in the model's id, which a node without a GPU would resolve otherwise."""
+    config = job.config if job.config.device != "auto" else replace(job.config, device=device)
+    perception = on_device(job.perception, device) if job.perception is not None else None
+    return replace(job, config=config, perception=perception)
 
 
 def train_on_node(job: TrainJob, data: bytes, perception: bytes | None, model_id: str) -> bytes:

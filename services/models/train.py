@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import os
 import random
 import subprocess
 import sys
@@ -73,6 +74,8 @@ def pick_device(name: str = "auto") -> torch.device:
 
 
 def seed_everything(seed: int) -> None:
+    # cuBLAS gives the same sums twice only with a fixed workspace; read when cuda starts
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -572,7 +575,9 @@ def train(
         metrics["test_loss"] = evaluate(model, test_examples)
         metrics["test_frames"] = test_examples.size
     history.val_metrics = metrics
-    extra = {"perception": str(perception.path)} if perception is not None else {}
+    extra: dict[str, Any] = {"device": str(device)}  # where "auto" trained it
+    if perception is not None:
+        extra["perception"] = str(perception.path)
     extra |= extra_provenance or {}
     path = save_checkpoint(
         out,

@@ -268,3 +268,34 @@ def test_a_node_stopped_mid_training_has_its_task_run_again_elsewhere(
         assert all(
             torch.equal(a, b) for a, b in zip(weights(cache, job), weights(here, job), strict=True)
         )
+
+
+def test_a_cluster_with_a_gpu_trains_there_on_cuda_under_the_id_a_cuda_run_gives(
+    ray_cluster, planted, tmp_path
+):
+    # a node that says it has a GPU (Ray takes the count as given; this machine has none)
+    gpu_node = ray_node(f"--address={ray_cluster.address}", "--num-gpus=1")
+    try:
+        deadline = time.monotonic() + 120
+        while (cluster := RayCluster(ray_cluster.address)).device() != "cuda":
+            assert time.monotonic() < deadline, "the GPU node did not join"
+            time.sleep(0.5)
+        import ray
+
+        # a training's task asks for a GPU, so it runs on that node, with the GPU it was given
+        probe = lambda: (ray.get_runtime_context().get_node_id(), ray.get_gpu_ids())  # noqa: E731
+        ran = []
+        cluster.run(probe, [()], lambda k, value: ran.append(value), gpus=1)
+        [(node, gpu_ids)] = ran
+        gpu_nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"] and n["Resources"].get("GPU")}
+        assert gpu_nodes == {node} and gpu_ids == [0]
+        # "auto" is the cluster's cuda in a model's id, as a local run on cuda names it
+        data, _ = planted
+        auto, cuda = (TrainConfig(epochs=1, seed=1, device=d) for d in ("auto", "cuda"))
+        control = TrainJob("control", data, auto, perception=TrainJob("perception", data, auto))
+        on_cuda = TrainJob("control", data, cuda, perception=TrainJob("perception", data, cuda))
+        here = ModelCache(tmp_path / "here")
+        assert ModelCache(tmp_path / "gpu", cluster).model_id(control) == here.model_id(on_cuda)
+        assert here.model_id(control) != here.model_id(on_cuda)  # this machine trains on cpu
+    finally:
+        stop_node(gpu_node)

@@ -42,6 +42,22 @@ def test_same_seed_same_weights(tiny_dataset, tmp_path):
     sa, sb, sc = a.model.state_dict(), b.model.state_dict(), c.model.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert a.provenance["device"] == expected  # where "auto" trained it
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU on this machine")
+def test_a_model_trains_on_cuda_to_the_same_weights_twice_and_says_so(tiny_dataset, tmp_path):
+    config = TrainConfig(epochs=2, batch_size=16, seed=7, device="cuda")
+    runs = [
+        train(kind, tiny_dataset, tmp_path / f"{kind}-{k}.safetensors", config)[0]
+        for kind in ("steering-semantic", "perception")
+        for k in (0, 1)
+    ]
+    for a, b in (runs[:2], runs[2:]):
+        assert a.provenance["device"] == "cuda"
+        sa, sb = a.model.state_dict(), b.model.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
 def test_validation_and_test_splits_are_each_scored_on_their_own_frames(tiny_dataset, tmp_path):
