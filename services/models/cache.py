@@ -216,6 +216,9 @@ class ModelCache:
         path = self.path(self.model_id(job))
         if path.exists():
             return load_checkpoint(path)
+        if self.cluster is not None:  # trained there, on the device its id names
+            self.ensure([job], on_progress or (lambda fraction, what: None))
+            return load_checkpoint(path)
         with made_once(path) as missing:  # another process sharing the cache may train it
             if not missing:
                 return load_checkpoint(path)

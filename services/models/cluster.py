@@ -1,12 +1,12 @@
 """Work on a Ray cluster (`--cluster ADDRESS`, `SLR_CLUSTER`): each missing model trains, and
 each chunk of benchmark routes drives, as a Ray task of one CPU on whichever node has one free;
-where the cluster has GPUs, each training asks for one of them as well and trains on cuda (its
-model id says so, as a local run on cuda would).
+where the cluster has GPUs, each training asks for one of them as well and trains on cuda.
 The task gets the dataset (and a control model's perception checkpoint) through Ray's object
 store, so the nodes need no shared disk; it trains into a model cache of its own on that node
-and returns the checkpoint's bytes, which land in the local cache under the same id a local
-run gives it. A task whose node dies is run again elsewhere (Ray's retries). Ray is the
-optional `cluster` extra: this module imports it only when a cluster is used."""
+and returns the checkpoint's bytes, which land in the local cache under the id a local run on
+the same device gives it (a CPU cluster's models are a CPU run's, a GPU cluster's a cuda
+run's). A task whose node dies is run again elsewhere (Ray's retries). Ray is the optional
+`cluster` extra: this module imports it only when a cluster is used."""
 
 from __future__ import annotations
 
@@ -102,6 +102,11 @@ class RayCluster:
                     on_result(pending.pop(ref), ray.get(ref))
                     done += 1
                 on_wait(done)
+                if pending and gpus and ray.cluster_resources().get("GPU", 0) < gpus:
+                    raise ClusterError(  # Ray would wait for a GPU node for ever
+                        f"no node with a GPU is left in the cluster at {self.address}, and "
+                        f"{len(pending)} task(s) need one"
+                    )
         except BaseException:
             for ref in pending:
                 ray.cancel(ref, force=True)
@@ -150,6 +155,11 @@ def train_on_node(job: TrainJob, data: bytes, perception: bytes | None, model_id
 
     torch.set_num_threads(1)  # one CPU per task, as a local training worker
     node = ray.get_runtime_context().get_node_id()
+    if job.config.device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(
+            f"node {node} gave this training a GPU, but its torch has no CUDA: install a CUDA "
+            "build of torch there"
+        )
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         local = root / job.data.name

@@ -3,7 +3,8 @@ with `ray start`, one CPU each. A study trains on both nodes and gives the local
 so does a benchmark's driving, an interrupted training cancels its tasks, a node stopped
 mid-training has its task run again on the other, and an address where no cluster answers is
 refused within seconds, naming it. A comparison drives its pipelines there and gives the local
-run's result."""
+run's result. A third node that says it has a GPU takes the trainings, each with a GPU of its
+own under a cuda run's model id, and when it leaves, work that needs a GPU fails."""
 
 import contextlib
 import os
@@ -24,7 +25,7 @@ from services.core.labels import PAPER
 from services.driving import benchmark
 from services.driving.benchmark import BenchmarkSpec, run_benchmark
 from services.models.cache import ModelCache, TrainJob
-from services.models.cluster import RayCluster
+from services.models.cluster import ClusterError, RayCluster, on_device
 from services.models.store import SHIPPED
 from services.models.train import TrainConfig
 from services.stack.launcher import free_port
@@ -47,10 +48,12 @@ RAY_ENV = {
 }
 
 
-def ray_node(*args: str) -> subprocess.Popen:
-    """`ray start --block` in a session of its own: stopping it stops its node."""
+def ray_node(*args: str, gpus: int = 0) -> subprocess.Popen:
+    """`ray start --block` in a session of its own: stopping it stops its node. One CPU, and
+    `gpus` GPUs whatever the machine has (Ray takes the count as given)."""
     return subprocess.Popen(
-        [RAY, "start", "--block", "--num-cpus=1", "--node-ip-address=127.0.0.1", *args],
+        [RAY, "start", "--block", "--num-cpus=1", f"--num-gpus={gpus}"]
+        + ["--node-ip-address=127.0.0.1", *args],
         env=RAY_ENV,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -132,6 +135,15 @@ def test_a_study_trains_on_both_nodes_and_gives_the_local_result(ray_cluster, pl
             for a, b in zip(weights(on_cluster.models, job), weights(here.models, job), strict=True)
         )
     assert any(f"on {ray_cluster.address}" in m for m in said)
+
+
+def test_a_model_fetched_from_a_cluster_cache_that_lacks_it_trains_on_the_cluster(
+    ray_cluster, planted, tmp_path
+):
+    data, _ = planted
+    job = TrainJob("steering-semantic", data, TrainConfig(epochs=1, seed=9))
+    cache = ModelCache(tmp_path / "cluster", RayCluster(ray_cluster.address))
+    assert cache.fetch(job).provenance["node"] in ray_cluster.node_ids()
 
 
 def test_a_benchmark_drives_on_the_cluster_and_gives_the_local_result(
@@ -271,10 +283,9 @@ def test_a_node_stopped_mid_training_has_its_task_run_again_elsewhere(
 
 
 def test_a_cluster_with_a_gpu_trains_there_on_cuda_under_the_id_a_cuda_run_gives(
-    ray_cluster, planted, tmp_path
+    ray_cluster, planted, tmp_path, monkeypatch
 ):
-    # a node that says it has a GPU (Ray takes the count as given; this machine has none)
-    gpu_node = ray_node(f"--address={ray_cluster.address}", "--num-gpus=1")
+    gpu_node = ray_node(f"--address={ray_cluster.address}", gpus=1)  # this machine has none
     try:
         deadline = time.monotonic() + 120
         while (cluster := RayCluster(ray_cluster.address)).device() != "cuda":
@@ -282,20 +293,64 @@ def test_a_cluster_with_a_gpu_trains_there_on_cuda_under_the_id_a_cuda_run_gives
             time.sleep(0.5)
         import ray
 
-        # a training's task asks for a GPU, so it runs on that node, with the GPU it was given
+        [gpu_node_id] = [
+            n["NodeID"] for n in ray.nodes() if n["Alive"] and n["Resources"].get("GPU")
+        ]
+        # a task given a GPU runs on that node, with one GPU of its own
         probe = lambda: (ray.get_runtime_context().get_node_id(), ray.get_gpu_ids())  # noqa: E731
         ran = []
         cluster.run(probe, [()], lambda k, value: ran.append(value), gpus=1)
         [(node, gpu_ids)] = ran
-        gpu_nodes = {n["NodeID"] for n in ray.nodes() if n["Alive"] and n["Resources"].get("GPU")}
-        assert gpu_nodes == {node} and gpu_ids == [0]
-        # "auto" is the cluster's cuda in a model's id, as a local run on cuda names it
+        assert node == gpu_node_id and len(gpu_ids) == 1
+
+        # every training asks for one, and is sent written out for cuda under a cuda run's id
         data, _ = planted
-        auto, cuda = (TrainConfig(epochs=1, seed=1, device=d) for d in ("auto", "cuda"))
-        control = TrainJob("control", data, auto, perception=TrainJob("perception", data, auto))
-        on_cuda = TrainJob("control", data, cuda, perception=TrainJob("perception", data, cuda))
+        auto = TrainConfig(epochs=1, seed=1)
+        jobs = [TrainJob("perception", data, auto), TrainJob("steering-semantic", data, auto)]
+        sent = {}
+
+        def sent_to_ray(function, calls, on_result, on_wait, gpus) -> None:
+            sent.update(calls=calls, gpus=gpus)
+
+        monkeypatch.setattr(cluster, "run", sent_to_ray)
+        on_cluster = ModelCache(tmp_path / "gpu", cluster)
+        cluster.train(on_cluster, jobs, lambda p, m: None)
         here = ModelCache(tmp_path / "here")
-        assert ModelCache(tmp_path / "gpu", cluster).model_id(control) == here.model_id(on_cuda)
-        assert here.model_id(control) != here.model_id(on_cuda)  # this machine trains on cpu
-    finally:
+        assert sent["gpus"] == 1
+        for job, (shipped, _, _, model_id) in zip(jobs, sent["calls"], strict=True):
+            assert shipped.config.device == "cuda"
+            assert model_id == on_cluster.model_id(job) == here.model_id(shipped)
+            if not torch.cuda.is_available():  # here "auto" is the cpu: another model
+                assert here.model_id(job) != model_id
+        # a control model reads its perception model's latents: both are made cuda's
+        control = TrainJob("control", data, auto, perception=jobs[0])
+        assert on_device(control, "cuda").perception.config.device == "cuda"
+        assert on_cluster.model_id(control) == here.model_id(on_device(control, "cuda"))
+        monkeypatch.undo()
+
+        # with the GPU node gone, work that needs a GPU fails instead of waiting for one
+        failed = []
+
+        def wait_for_a_gpu() -> None:
+            try:
+                cluster.run(lambda: time.sleep(60), [()], lambda k, value: None, gpus=1)
+            except ClusterError as err:
+                failed.append(str(err))
+
+        waiting = threading.Thread(target=wait_for_a_gpu)
+        waiting.start()
+        deadline = time.monotonic() + 60
+        while ray.available_resources().get("GPU", 0) > 0:  # the task holds the GPU
+            assert time.monotonic() < deadline, "the task never took the GPU"
+            time.sleep(0.2)
         stop_node(gpu_node)
+        waiting.join(timeout=60)
+        assert not waiting.is_alive(), "still waiting for a GPU"
+        assert (
+            failed
+            and "no node with a GPU is left" in failed[0]
+            and ray_cluster.address in failed[0]
+        )
+    finally:
+        if gpu_node.poll() is None:
+            stop_node(gpu_node)
