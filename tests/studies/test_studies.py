@@ -242,8 +242,11 @@ def test_table_two_comparison_end_to_end(shared_cache_client):
     differences = {d["metric"]: d for d in job["result"]["differences"]}
     assert set(differences) >= {"test_mse", "time_in_lane"}
     test = differences["test_mse"]  # paired by frame: an interval even from one seed
+    remapped, all_labels = rows["remapped"]["test_mse"], rows["all_labels"]["test_mse"]
+    # the mean of per-frame differences and the difference of means, both summed in float32:
+    # they agree to float32's precision of the MSEs, not of their (smaller) difference
     assert test["difference"] == pytest.approx(
-        rows["remapped"]["test_mse"] - rows["all_labels"]["test_mse"]
+        remapped - all_labels, rel=0, abs=1e-5 * max(remapped, all_labels)
     )
     assert test["ci"][0] <= test["difference"] <= test["ci"][1] and test["verdict"]
     assert differences["time_in_lane"]["ci"] is None  # one seed: no interval
