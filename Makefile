@@ -13,8 +13,8 @@ STAMP := $(VENV)/.installed-stamp
 # step would compile every file installed, most of which nothing here imports.
 unexport PYTHONDONTWRITEBYTECODE
 
-# pip itself pinned first: the one a venv starts with (23.2 with Python 3.11.7) takes twice as
-# long to resolve the same pinned set
+# pip itself pinned first: older pips, such as the one a venv starts with, weigh every link of
+# PyPI's index pages far more slowly when resolving the same pinned set
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --disable-pip-version-check -q pip==26.3.1

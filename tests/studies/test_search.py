@@ -21,8 +21,8 @@ from tests.helpers.planted import STEERING_LABELS
 from tests.helpers.results import search_result
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
-# passes the planted net needs: with 20 the search holds on planted data seeds 1, 2 and 3;
-# with 12 (on wider frames) it left models unconverged
+# passes the planted net needs to converge, so that the search's ranking reflects the planted
+# dependency (it holds on planted data seeds 1, 2 and 3)
 SEARCH_EPOCHS = 20
 
 
