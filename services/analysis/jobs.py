@@ -23,12 +23,12 @@ from services.core.bus import Publisher
 from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
 from services.core.messages import JobStatus
+from services.runtime.process import SPAWN
 
 if TYPE_CHECKING:
     from services.analysis.api import RecordedDataset
     from services.models.cache import TrainingCost
 
-CONTEXT = multiprocessing.get_context("spawn")  # no inherited sessions or threads
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
 
 
@@ -254,7 +254,7 @@ class JobRunner:
         while self.waiting and len(self.processes) < self.max_running:
             job_id, kind, stored = self.waiting.popleft()
             db, data_dir = str(self.store.path), str(self.data_dir)
-            process = CONTEXT.Process(  # no daemon: a job may train in worker processes
+            process = SPAWN.Process(  # no daemon: a job may train in worker processes
                 target=work, args=(job_id, kind, stored, db, data_dir, self.settings)
             )
             process.start()

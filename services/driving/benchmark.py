@@ -17,7 +17,6 @@ import tempfile
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -32,6 +31,7 @@ from services.driving.closed_loop import (
     drive_route,
 )
 from services.models.store import ModelStore
+from services.runtime.process import SPAWN
 from services.simulator.collect import CORL2017_TEST_TOWN
 from services.simulator.town import load_town
 from services.simulator.weather import TEST_WEATHERS, WEATHERS
@@ -250,7 +250,7 @@ def run_benchmark(
             remote_calls.append((name, files, chunk))
         cluster.run(drive_chunk_on_node, remote_calls, collect)
     else:
-        with ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max(1, workers), mp_context=SPAWN) as pool:
             futures = {pool.submit(drive_chunk, *call): k for k, call in enumerate(calls)}
             for future in as_completed(futures):
                 collect(futures[future], future.result())

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import multiprocessing
 import os
 import queue
 import signal
@@ -31,6 +30,7 @@ from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 from services.models.ids import MODEL_ID_PATTERN, model_id_of
+from services.runtime.process import SPAWN, end_processes
 
 PACKAGE = Path(__file__).parents[1]
 TRAINING_CODE = tuple(  # the code that turns data into weights
@@ -47,8 +47,6 @@ TRAINING_CODE = tuple(  # the code that turns data into weights
         "core/labels.py",
     )
 )
-CONTEXT = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
-STOP_WAIT_S = 3.0  # a terminated worker that has not ended by then is killed
 
 
 class Cluster(Protocol):
@@ -383,9 +381,9 @@ class TrainingPool:
     def train(self, root: Path, todo: list[TrainJob], progress: Progress, workers: int) -> None:
         if self.executor is None or self.size < workers:
             self.close()
-            self.updates = CONTEXT.Queue()
+            self.updates = SPAWN.Queue()
             self.executor = ProcessPoolExecutor(
-                workers, mp_context=CONTEXT, initializer=start_worker, initargs=(self.updates,)
+                workers, mp_context=SPAWN, initializer=start_worker, initargs=(self.updates,)
             )
             self.size = workers
         self.rounds += 1
@@ -420,14 +418,9 @@ class TrainingPool:
         never became a cache entry (atomic writes), and its lock file is free again."""
         if self.executor is None:
             return
-        workers = list((self.executor._processes or {}).values())  # public only from 3.14
-        for worker in workers:
-            worker.terminate()
-        self.executor.shutdown(wait=False, cancel_futures=True)
-        for worker in workers:
-            worker.join(STOP_WAIT_S)
-            if worker.is_alive():
-                worker.kill()
+        executor = self.executor
+        workers = list((executor._processes or {}).values())  # public only from 3.14
+        end_processes(workers, lambda: executor.shutdown(wait=False, cancel_futures=True))
         self.executor = None
         self.size = 0
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import multiprocessing
 import os
 import signal
 import sys
 import threading
+from collections.abc import Callable, Sequence
+from multiprocessing.process import BaseProcess
 
 from services.core.settings import Settings
 
@@ -63,6 +66,27 @@ def raise_if_interrupted() -> None:
     work would go on. Called between steps of the work, where nothing drops it."""
     if INTERRUPTS:
         raise KeyboardInterrupt(f"signal {INTERRUPTS[-1]}")
+
+
+# child processes start as a fresh interpreter: no inherited torch threads, locks or sessions
+SPAWN = multiprocessing.get_context("spawn")
+STOP_WAIT_S = 3.0  # a terminated process that has not ended by then is killed
+
+
+def end_processes(
+    processes: Sequence[BaseProcess], once_asked: Callable[[], None] = lambda: None
+) -> None:
+    """SIGTERM to each process still running, so it can clean up; `once_asked` then runs
+    (while they end); whatever has not ended within STOP_WAIT_S is killed."""
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    once_asked()
+    for process in processes:
+        process.join(STOP_WAIT_S)
+        if process.is_alive():
+            process.kill()
+            process.join()
 
 
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # glibc's mallopt parameters

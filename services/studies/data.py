@@ -6,7 +6,6 @@ then taken from the dataset cache."""
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
 import signal
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -15,12 +14,14 @@ from pathlib import Path
 from services.core.camera import DEFAULT_PAINT
 from services.core.progress import Progress
 from services.models.cache import Cluster, ModelCache
-from services.runtime.process import raise_if_interrupted, stop_at_steps_on
+from services.runtime.process import (
+    SPAWN,
+    end_processes,
+    raise_if_interrupted,
+    stop_at_steps_on,
+)
 from services.simulator.collect import corl2017_specs, simulated_dataset
 from services.studies.presets import PRESETS, PresetName
-
-SPAWN = multiprocessing.get_context("spawn")  # no inherited torch threads or locks
-STOP_WAIT_S = 3.0  # a terminated simulation that has not ended by then is killed
 
 
 @dataclass(frozen=True)
@@ -94,12 +95,7 @@ def simulating_beside(preset: PresetName, seed: int, caches: Caches, paint: str)
     try:
         yield
     finally:
-        if process.is_alive():
-            process.terminate()
-        process.join(STOP_WAIT_S)
-        if process.is_alive():
-            process.kill()
-            process.join()
+        end_processes([process])
 
 
 def simulate_quietly(preset: PresetName, seed: int, datasets: Path, paint: str) -> None:

@@ -1,14 +1,22 @@
-"""Process plumbing: the allocator policy every service starts with."""
+"""Process plumbing: the allocator policy every service starts with, the signals that stop
+work, and how child processes are ended."""
 
 import os
 import platform
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
-from services.runtime.process import MALLOC_ENVIRONMENT, keep_freed_memory
+from services.runtime.process import (
+    MALLOC_ENVIRONMENT,
+    SPAWN,
+    STOP_WAIT_S,
+    end_processes,
+    keep_freed_memory,
+)
 from tests.conftest import REPO
 
 # perception forward passes in a fresh process, counting the page faults per frame of the later
@@ -114,3 +122,27 @@ def test_a_signal_told_to_stop_at_steps_ends_the_work_at_the_next_step_not_insid
     assert run.stdout.splitlines() == ["step 0 done", "step 1 done"]
     assert run.returncode == -signal.SIGINT  # how Python ends on a KeyboardInterrupt
     assert "KeyboardInterrupt: signal SIGTERM" in run.stderr
+
+
+def wait_forever(ready, ignore_sigterm: bool) -> None:
+    if ignore_sigterm:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    ready.set()
+    signal.pause()
+
+
+def test_ended_processes_get_sigterm_first_and_sigkill_only_when_they_ignore_it():
+    readies = [SPAWN.Event(), SPAWN.Event()]
+    ends, ignores = (
+        SPAWN.Process(target=wait_forever, args=(ready, ignore), daemon=True)
+        for ready, ignore in zip(readies, (False, True), strict=True)
+    )
+    for process, ready in zip((ends, ignores), readies, strict=True):
+        process.start()
+        assert ready.wait(60)
+    asked = []
+    started = time.monotonic()
+    end_processes([ends, ignores], lambda: asked.append(time.monotonic() - started))
+    assert len(asked) == 1 and asked[0] < 1.0  # while they end, not after the wait
+    assert (ends.exitcode, ignores.exitcode) == (-signal.SIGTERM, -signal.SIGKILL)
+    assert STOP_WAIT_S <= time.monotonic() - started < STOP_WAIT_S + 5
