@@ -2,8 +2,11 @@
 step `train` takes, built by services.models.rate), FLOP per sample (forward and backward,
 counted by torch.utils.flop_counter), the GFLOP/s that makes, and its share of a square float32
 matmul timed in the same run with the same threads; then where each kind's step spends its
-time. `python -m bench training --json PATH` also writes
-{kind: {samples_per_s, flop_per_sample, gflops, gemm_gflops, share}}.
+time, and two lower bounds on its step (bench/step_bounds.py): the roofline (each op at the copy
+bandwidth or the square matmul's rate) and the matmul at shape (each convolution at the rate the
+matmul reaches at its GEMM shapes), with the share the step would have at each. `python -m
+bench training --json PATH` also writes {kind: {samples_per_s, flop_per_sample, gflops,
+gemm_gflops, share, roofline_share, matmul_at_shape_share, of_matmul_at_shape}}.
 
 Goal: a share of at least 0.45 for perception and for the semantic steering CNN."""
 
@@ -18,6 +21,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench.harness import Verdict, table, time_per_call, verdict
+from bench.step_bounds import Machine, bounds, ops_of
 from services.models.rate import training_step
 from services.models.train import TrainConfig, train
 from services.simulator.collect import corl2017_specs, write_dataset
@@ -59,22 +63,28 @@ def measure(data: Path, root: Path) -> tuple[dict[str, dict[str, float]], dict[s
     perception, _ = train(
         "perception", data, root / "perception.safetensors", TrainConfig(epochs=1, max_train=32)
     )
-    record, profiles = {}, {}
+    runs, profiles = {}, {}
     for kind in KINDS:
         step, batch = training_step(kind, data, config, perception=perception)
         gemm = gemm_gflops()  # beside each kind: the machine's drift hits both alike
-        samples_per_s = batch / time_per_call(step, min_time_s=5.0)
+        step_s = time_per_call(step, min_time_s=5.0)
+        samples_per_s = batch / step_s
         flops = flop_per_sample(step, batch)
         gflops = samples_per_s * flops / 1e9
-        record[kind] = {
+        bound = bounds(ops_of(step), Machine(gemm * 1e9))
+        runs[kind] = {
             "samples_per_s": samples_per_s,
             "flop_per_sample": flops,
             "gflops": gflops,
             "gemm_gflops": gemm,
             "share": gflops / gemm,
+            "roofline_share": bound.flops / bound.roofline_s / 1e9 / gemm,
+            "matmul_at_shape_share": bound.flops / bound.matmul_at_shape_s / 1e9 / gemm,
+            # how near the step runs to the matmul at its shapes
+            "of_matmul_at_shape": bound.matmul_at_shape_s / step_s,
         }
         profiles[kind] = where_time_goes(step)
-    return record, profiles
+    return runs, profiles
 
 
 def run(json_path: Path | None = None) -> list[Verdict]:
@@ -96,6 +106,16 @@ def run(json_path: Path | None = None) -> list[Verdict]:
         [
             [kind, r["samples_per_s"], r["flop_per_sample"] / 1e6, r["gflops"]]
             + [r["gemm_gflops"], r["share"]]
+            for kind, r in record.items()
+        ],
+    )
+    table(
+        "the same steps against two lower bounds on their time (bench/step_bounds.py): the "
+        "share of the matmul each bound allows, and the bound's time over the step's",
+        ["model", "share", "roofline share", "matmul-at-shape share", "of matmul at shape"],
+        [
+            [kind, r["share"], r["roofline_share"], r["matmul_at_shape_share"]]
+            + [r["of_matmul_at_shape"]]
             for kind, r in record.items()
         ],
     )
