@@ -169,6 +169,9 @@ class TrainingPlan(BaseModel):
     models: int = Field(description="models to train")
     cached: int = Field(description="models it needs that the cache already has")
     seconds: float = Field(description="about how long their training takes here")
+    cluster: str | None = Field(
+        None, description="the address of the Ray cluster they train on instead (null: here)"
+    )
 
 
 class ReproductionJob(JobBase):

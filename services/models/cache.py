@@ -111,13 +111,19 @@ class TrainingCost:
 
     models: int
     cached: int
-    seconds: float
+    seconds: float  # at the rate training runs here, one model at a time per worker
+    cluster: str | None = None  # the address of the Ray cluster they train on instead
 
     def describe(self) -> str:
         return (
             f"{self.models} models to train ({self.cached} cached), about "
-            f"{self.seconds / 60:.0f} min of training here"
+            f"{self.seconds / 60:.0f} min of training {trained_where(self.cluster)}"
         )
+
+
+def trained_where(cluster: str | None) -> str:
+    """How a cost in minutes measured here reads where the trainings run."""
+    return "here" if cluster is None else f"at this machine's rate, on the Ray cluster at {cluster}"
 
 
 @dataclass(frozen=True)
@@ -272,7 +278,8 @@ class ModelCache:
         needed = {self.model_id(j) for job in jobs for j in (job, job.perception) if j}
         rates: dict[tuple, float] = {}
         seconds = sum(self.training_seconds(job, rates) for job in missing.values())
-        return TrainingCost(len(missing), len(needed) - len(missing), seconds)
+        cluster = None if self.cluster is None else self.cluster.address
+        return TrainingCost(len(missing), len(needed) - len(missing), seconds, cluster)
 
     def training_seconds(self, job: TrainJob, rates: dict[tuple, float] | None = None) -> float:
         """About how long `job` trains here, cached or not: its training frames times epochs

@@ -23,7 +23,7 @@ from services.core.datasets import require_split, source_version
 from services.core.files import atomic_write
 from services.core.labels import IDENTITY, PAPER, RemappingTable
 from services.core.progress import Progress, within
-from services.models.cache import ModelCache, TrainJob
+from services.models.cache import ModelCache, TrainJob, trained_where
 from services.models.train import TrainConfig, load_split, squared_errors
 from services.studies import label_removal
 from services.studies.comparisons import PipelineDrive, drive_pipelines, pipeline_job
@@ -274,7 +274,7 @@ def search_cost(request: SearchRequest, data: Path, cache: ModelCache) -> str:
     return (
         f"up to {models} steering CNNs ({steps} steps x {top_k} merges x {seeds} seeds, "
         f"all labels and the paper's table), at most {models * each / 60:.0f} min of training "
-        f"here{pipelines}"
+        f"{trained_where(cache.cluster and cache.cluster.address)}{pipelines}"
     )
 
 

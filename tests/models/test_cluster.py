@@ -135,6 +135,11 @@ def test_a_study_trains_on_both_nodes_and_gives_the_local_result(ray_cluster, pl
             for a, b in zip(weights(on_cluster.models, job), weights(here.models, job), strict=True)
         )
     assert any(f"on {ray_cluster.address}" in m for m in said)
+    # its cost said first, as timed here, and where the trainings go
+    on_the_cluster = (
+        f"min of training at this machine's rate, on the Ray cluster at {ray_cluster.address}"
+    )
+    assert any(m.endswith(on_the_cluster) for m in said)
 
 
 def test_a_model_fetched_from_a_cluster_cache_that_lacks_it_trains_on_the_cluster(
