@@ -139,12 +139,12 @@ def run_search(
         scored, all_labels = score(cache, jobs, None)
         record = workdir / "path.json"
         key = path_key(cache, jobs, top_k)
-        steps = recorded_steps(record, key)
+        steps, not_gone_on_from = recorded_steps(record, key)
         if steps:
             progress(0.1, f"resuming after step {len(steps) - 1} of {steps_total} from {record}")
         else:
-            if record.exists():
-                progress(0.1, f"{record} is another search's or unreadable: starting over")
+            if not_gone_on_from is not None:
+                progress(0.1, f"{record}: {not_gone_on_from}: starting over")
             steps = [step_record(IDENTITY, None, scored)]
         table = RemappingTable.from_mapping(steps[-1].name, steps[-1].mapping)
         for k in range(len(steps) - 1, steps_total):
@@ -240,20 +240,37 @@ def path_key(cache: ModelCache, all_label_jobs: list[TrainJob], top_k: int) -> d
     }
 
 
-def recorded_steps(record: Path, key: dict[str, Any]) -> list[StepRecord]:
-    """The steps an earlier run of the same search recorded in `record` (none when it is
-    missing, unreadable or from another search): an interrupted search goes on from its last
-    finished step instead of ranking and scoring again."""
+PATH_KEY_NAMES = {  # what each field of `path_key` stands for, as a reader is told
+    "models": "other all-label models (another dataset, seeds, training code or device)",
+    "top_k": "another number of merges trained a step",
+    "ranking_code": "other ranking code",
+}
+
+
+def recorded_steps(record: Path, key: dict[str, Any]) -> tuple[list[StepRecord], str | None]:
+    """The steps an earlier run of the same search recorded in `record`, and why a record that
+    is there is not gone on from (None: there is none, or it is used): an interrupted search
+    goes on from its last finished step instead of ranking and scoring again."""
     try:
         recorded = json.loads(record.read_text())
+    except FileNotFoundError:
+        return [], None
     except (OSError, ValueError):
-        return []
-    if not isinstance(recorded, dict) or recorded.get("key") != key:
-        return []
+        return [], "it is unreadable"
+    if not isinstance(recorded, dict):
+        return [], "it is unreadable"
+    theirs = recorded.get("key")
+    if theirs != key:
+        differs = [
+            PATH_KEY_NAMES[name]
+            for name in key
+            if not isinstance(theirs, dict) or theirs.get(name) != key[name]
+        ]
+        return [], f"it was recorded for {' and '.join(differs) or 'another search'}"
     try:
-        return [StepRecord.model_validate(step) for step in recorded.get("steps") or []]
+        return [StepRecord.model_validate(step) for step in recorded.get("steps") or []], None
     except ValidationError:
-        return []
+        return [], "its steps are in a shape this version does not read"
 
 
 def search_top_k(request: SearchRequest) -> int:

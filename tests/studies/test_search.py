@@ -101,20 +101,31 @@ def test_search_keeps_the_steering_labels_apart_to_the_end_and_goes_on_where_it_
             assert [t["name"] for t in put.json()["targets"]] == step.targets
 
 
-def test_a_record_of_another_search_or_an_unreadable_one_starts_over(tmp_path):
+def test_a_record_of_another_search_or_an_unreadable_one_starts_over_and_says_why(tmp_path):
     record = tmp_path / "path.json"
     key = {"models": ["a", "b"], "top_k": 2, "ranking_code": "c"}
     first = StepRecord.model_validate(search_result().steps[0].model_dump(exclude={"dead_seeds"}))
     steps = [first, first.model_copy(update={"classes": 12})]
-    assert search.recorded_steps(record, key) == []  # none yet
+    assert search.recorded_steps(record, key) == ([], None)  # none yet
     recorded = [step.model_dump(mode="json") for step in steps]
     record.write_text(json.dumps({"key": key, "steps": recorded}))
-    assert search.recorded_steps(record, key) == steps
-    assert search.recorded_steps(record, key | {"top_k": 3}) == []
-    assert search.recorded_steps(record, key | {"models": ["a", "x"]}) == []
+    assert search.recorded_steps(record, key) == (steps, None)
+    assert search.recorded_steps(record, key | {"top_k": 3}) == (
+        [],
+        "it was recorded for another number of merges trained a step",
+    )
+    # models trained on another device (a GPU cluster's after a CPU run) have other ids
+    assert search.recorded_steps(record, key | {"models": ["a", "x"]}) == (
+        [],
+        "it was recorded for other all-label models (another dataset, seeds, training code "
+        "or device)",
+    )
     record.write_text('{"key": ')  # cut short
-    assert search.recorded_steps(record, key) == []
+    assert search.recorded_steps(record, key) == ([], "it is unreadable")
     record.write_text("[1, 2]")
-    assert search.recorded_steps(record, key) == []
+    assert search.recorded_steps(record, key) == ([], "it is unreadable")
     record.write_text(json.dumps({"key": key, "steps": [{"classes": 13}]}))  # an older shape
-    assert search.recorded_steps(record, key) == []
+    assert search.recorded_steps(record, key) == (
+        [],
+        "its steps are in a shape this version does not read",
+    )
