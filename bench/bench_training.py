@@ -2,10 +2,10 @@
 step `train` takes, built by services.models.rate), FLOP per sample (forward and backward,
 counted by torch.utils.flop_counter), the GFLOP/s that makes, and its share of a square float32
 matmul timed in the same run with the same threads; then where each kind's step spends its
-time, and two lower bounds on its step (bench/step_bounds.py): the roofline (each op at the copy
-bandwidth or the square matmul's rate) and the matmul at shape (each convolution at the rate the
-matmul reaches at its GEMM shapes), with the share the step would have at each. `python -m
-bench training --json PATH` also writes {kind: {samples_per_s, flop_per_sample, gflops,
+time, and beside it the roofline (a lower bound: each op at the copy bandwidth or the square
+matmul's rate) and the matmul at shape (a reference: each convolution as long as the matmul
+takes for its im2col GEMMs), with the share the step would have at each (bench/step_bounds.py).
+`python -m bench training --json PATH` also writes {kind: {samples_per_s, flop_per_sample, gflops,
 gemm_gflops, share, roofline_share, matmul_at_shape_share, of_matmul_at_shape}}.
 
 Goal: a share of at least 0.45 for perception and for the semantic steering CNN."""
@@ -110,8 +110,9 @@ def run(json_path: Path | None = None) -> list[Verdict]:
         ],
     )
     table(
-        "the same steps against two lower bounds on their time (bench/step_bounds.py): the "
-        "share of the matmul each bound allows, and the bound's time over the step's",
+        "the same steps against the roofline (a lower bound) and the matmul at shape (a "
+        "reference; bench/step_bounds.py): the share each allows, and the reference's time "
+        "over the step's",
         ["model", "share", "roofline share", "matmul-at-shape share", "of matmul at shape"],
         [
             [kind, r["share"], r["roofline_share"], r["matmul_at_shape_share"]]

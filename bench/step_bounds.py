@@ -1,13 +1,13 @@
-"""Two lower bounds on a training step's time on this machine, op by op over the aten ops one
-step runs, each op taking at least:
+"""A lower bound on a training step's time on this machine and a reference beside it, op by
+op over the aten ops one step runs:
 
-- roofline: the bytes it reads and writes at the copy bandwidth measured at that footprint, or
-  its FLOP at the square matmul's rate, whichever is longer;
-- matmul at shape: the same, with each convolution at the rate this machine's matmul reaches
-  at the GEMM shapes the convolution amounts to (im2col: forward, input and weight gradients).
-
-Summed, a bound is the step that no kernel could beat without fusing ops (roofline) or without
-a faster GEMM for the model's skinny shapes (matmul at shape)."""
+- roofline (a lower bound): each op takes at least its bytes read and written at the copy
+  bandwidth measured at that footprint, or its FLOP at the square matmul's rate, whichever is
+  longer; summed, the step no kernel could beat without fusing ops;
+- matmul at shape (a reference, not a bound): the same, with each convolution taking what this
+  machine's matmul takes for the GEMMs of its im2col form (forward, input and weight
+  gradients). A direct convolution can beat it where those GEMMs are skinny (the steering CNNs'
+  do); a step near it runs its convolutions as fast as the matmul would."""
 
 from __future__ import annotations
 
