@@ -76,12 +76,13 @@ def sample(command: list[str]) -> tuple[int, list[dict]]:
         time.sleep(INTERVAL_S)
 
 
+PYTEST_PROCESSES = ("bin/pytest", "-m pytest", "exec(eval(sys.stdin")  # main, xdist workers
+
+
 def where(process: dict) -> str:
-    if process["test"] and "pytest" not in process["command"]:
-        return process["test"]
-    if "pytest" in process["command"] or "exec(eval(sys.stdin" in process["command"]:
+    if any(mark in process["command"] for mark in PYTEST_PROCESSES):
         return "(the pytest processes: tests run in them)"
-    return "(no test in its environment)"
+    return process["test"] or "(no test in its environment)"
 
 
 def main() -> int:

@@ -12,7 +12,11 @@ BUSY = "import time\nend = time.process_time() + 0.6\nwhile time.process_time() 
 
 def test_a_child_process_counts_for_the_test_its_environment_names(tmp_path):
     record = tmp_path / "cpu.json"
-    child = f"import subprocess, sys; subprocess.run([sys.executable, '-c', {BUSY!r}])"
+    # its arguments may name pytest's temporary folders: it is still the test's own process
+    child = (
+        f"import subprocess, sys; subprocess.run([sys.executable, '-c', {BUSY!r}, "
+        "'/tmp/pytest-of-root/x'])"
+    )
     run = subprocess.run(
         [sys.executable, "scripts/cpu_by_test.py", "--json", str(record), "--"]
         + [sys.executable, "-c", child],
