@@ -21,7 +21,7 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench.harness import Verdict, table, time_per_call, verdict
-from bench.step_bounds import Machine, bounds, ops_of
+from bench.step_bounds import Machine, ops_of, step_times
 from services.models.rate import training_step
 from services.models.train import TrainConfig, train
 from services.simulator.collect import corl2017_specs, write_dataset
@@ -71,17 +71,17 @@ def measure(data: Path, root: Path) -> tuple[dict[str, dict[str, float]], dict[s
         samples_per_s = batch / step_s
         flops = flop_per_sample(step, batch)
         gflops = samples_per_s * flops / 1e9
-        bound = bounds(ops_of(step), Machine(gemm * 1e9))
+        times = step_times(ops_of(step), Machine(gemm * 1e9))
         runs[kind] = {
             "samples_per_s": samples_per_s,
             "flop_per_sample": flops,
             "gflops": gflops,
             "gemm_gflops": gemm,
             "share": gflops / gemm,
-            "roofline_share": bound.flops / bound.roofline_s / 1e9 / gemm,
-            "matmul_at_shape_share": bound.flops / bound.matmul_at_shape_s / 1e9 / gemm,
+            "roofline_share": times.flops / times.roofline_s / 1e9 / gemm,
+            "matmul_at_shape_share": times.flops / times.matmul_at_shape_s / 1e9 / gemm,
             # how near the step runs to the matmul at its shapes
-            "of_matmul_at_shape": bound.matmul_at_shape_s / step_s,
+            "of_matmul_at_shape": times.matmul_at_shape_s / step_s,
         }
         profiles[kind] = where_time_goes(step)
     return runs, profiles

@@ -121,7 +121,9 @@ class Machine:
 
 
 @dataclass(frozen=True)
-class Bounds:
+class StepTimes:
+    """A step's time at the roofline (a bound) and at the matmul at shape (a reference)."""
+
     roofline_s: float
     matmul_at_shape_s: float
     flops: int
@@ -135,7 +137,8 @@ def ops_of(step: Callable[[], None]) -> list[Op]:
     return recorder.ops
 
 
-def bounds(ops: list[Op], machine: Machine) -> Bounds:
+def step_times(ops: list[Op], machine: Machine) -> StepTimes:
+    """The step's time at the roofline and at the matmul-at-shape reference."""
     roofline = at_shape = 0.0
     for op in ops:
         moving = op.nbytes / machine.bandwidth(op.nbytes)
@@ -146,4 +149,4 @@ def bounds(ops: list[Op], machine: Machine) -> Bounds:
             else op.flops / machine.square
         )
         at_shape += max(moving, computing)
-    return Bounds(roofline, at_shape, sum(op.flops for op in ops))
+    return StepTimes(roofline, at_shape, sum(op.flops for op in ops))

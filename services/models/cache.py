@@ -203,6 +203,11 @@ class ModelCache:
             key["perception"] = self.model_id(job.perception)
         return model_id_of(json.dumps(key, sort_keys=True, default=str))
 
+    @property
+    def cluster_address(self) -> str | None:
+        """Where missing models train: the Ray cluster's address, None for here."""
+        return None if self.cluster is None else self.cluster.address
+
     def training_device(self) -> str:
         """Where a model with device "auto" trains: the cluster's device, else this machine's."""
         if self.cluster is not None:
@@ -278,8 +283,7 @@ class ModelCache:
         needed = {self.model_id(j) for job in jobs for j in (job, job.perception) if j}
         rates: dict[tuple, float] = {}
         seconds = sum(self.training_seconds(job, rates) for job in missing.values())
-        cluster = None if self.cluster is None else self.cluster.address
-        return TrainingCost(len(missing), len(needed) - len(missing), seconds, cluster)
+        return TrainingCost(len(missing), len(needed) - len(missing), seconds, self.cluster_address)
 
     def training_seconds(self, job: TrainJob, rates: dict[tuple, float] | None = None) -> float:
         """About how long `job` trains here, cached or not: its training frames times epochs

@@ -291,7 +291,7 @@ def search_cost(request: SearchRequest, data: Path, cache: ModelCache) -> str:
     return (
         f"up to {models} steering CNNs ({steps} steps x {top_k} merges x {seeds} seeds, "
         f"all labels and the paper's table), at most {models * each / 60:.0f} min of training "
-        f"{trained_where(cache.cluster and cache.cluster.address)}{pipelines}"
+        f"{trained_where(cache.cluster_address)}{pipelines}"
     )
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from bench.step_bounds import Bounds, Machine, Op, bounds, ops_of
+from bench.step_bounds import Machine, Op, StepTimes, ops_of, step_times
 
 
 @pytest.mark.parametrize(
@@ -38,7 +38,7 @@ def test_an_op_is_bound_by_its_bytes_or_its_flop_whichever_takes_longer():
         Op("aten.convolution", [(4, 4, 4)], 1 << 16, 128),  # 128 FLOP at its shape's rate
     ]
     relu, mm = (1 << 20) / 2e9, 1.0
-    assert bounds(ops, machine) == Bounds(
+    assert step_times(ops, machine) == StepTimes(
         # the convolution's 128 FLOP at the square rate take less than its 64 KiB at 1 GB/s
         roofline_s=pytest.approx(relu + mm + (1 << 16) / 1e9),
         # at its own shape's rate they take longer
