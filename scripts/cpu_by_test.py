@@ -3,7 +3,8 @@ reads every process's CPU time from /proc as it runs, each process started after
 counted for the test whose name its environment carries (PYTEST_CURRENT_TEST, inherited by
 what a test starts). Prints CPU-s by test file and the costliest tests; `--json PATH` keeps
 every process's record. Linux only; a process that lives under one sampling interval is
-missed.
+missed. Pool workers fork from their process's worker server and carry its environment: those of
+a pool started inside a pytest process count for the test that first started that server.
 
     .venv/bin/python scripts/cpu_by_test.py --json cpu.json -- .venv/bin/pytest -n 2
 """

@@ -31,7 +31,7 @@ from services.driving.closed_loop import (
     drive_route,
 )
 from services.models.store import ModelStore
-from services.runtime.process import SPAWN
+from services.runtime.process import worker_server
 from services.simulator.collect import CORL2017_TEST_TOWN
 from services.simulator.town import load_town
 from services.simulator.weather import TEST_WEATHERS, WEATHERS
@@ -250,7 +250,7 @@ def run_benchmark(
             remote_calls.append((name, files, chunk))
         cluster.run(drive_chunk_on_node, remote_calls, collect)
     else:
-        with ProcessPoolExecutor(max(1, workers), mp_context=SPAWN) as pool:
+        with ProcessPoolExecutor(max(1, workers), mp_context=worker_server([__name__])) as pool:
             futures = {pool.submit(drive_chunk, *call): k for k, call in enumerate(calls)}
             for future in as_completed(futures):
                 collect(futures[future], future.result())

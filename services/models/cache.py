@@ -30,7 +30,7 @@ from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 from services.models.ids import MODEL_ID_PATTERN, model_id_of
-from services.runtime.process import SPAWN, end_processes
+from services.runtime.process import end_processes, worker_server
 
 PACKAGE = Path(__file__).parents[1]
 TRAINING_CODE = tuple(  # the code that turns data into weights
@@ -379,6 +379,11 @@ class ModelCache:
         return entry
 
 
+# what a training worker imports: this module, and torch._dynamo, which an optimiser's first
+# step imports
+WORKER_PRELOAD = [__name__, "torch._dynamo"]
+
+
 class TrainingPool:
     """Worker processes that train a cache's models, started when first needed; a round that
     needs more workers than are running starts a larger pool in their place."""
@@ -392,9 +397,13 @@ class TrainingPool:
     def train(self, root: Path, todo: list[TrainJob], progress: Progress, workers: int) -> None:
         if self.executor is None or self.size < workers:
             self.close()
-            self.updates = SPAWN.Queue()
+            context = worker_server(WORKER_PRELOAD)
+            self.updates = context.Queue()
             self.executor = ProcessPoolExecutor(
-                workers, mp_context=SPAWN, initializer=start_worker, initargs=(self.updates,)
+                workers,
+                mp_context=context,
+                initializer=start_worker,
+                initargs=(self.updates,),
             )
             self.size = workers
         self.rounds += 1

@@ -17,6 +17,7 @@ import pytest
 
 from services.models.cache import ModelCache
 from tests.conftest import REPO
+from tests.helpers.processes import training_workers
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
@@ -69,7 +70,11 @@ class Command:
             time.sleep(0.1)
 
     def workers(self) -> list[psutil.Process]:
+        """Every process the command started: its training workers and their server."""
         return psutil.Process(self.process.pid).children(recursive=True)
+
+    def training(self) -> int:
+        return len(training_workers(psutil.Process(self.process.pid)))
 
     def stop(self, signum: int) -> float:
         """Ctrl-C's SIGINT to the whole group, SIGTERM to the command alone; seconds it took."""
@@ -80,6 +85,15 @@ class Command:
             self.process.send_signal(signum)
         self.process.wait(timeout=30)
         return time.monotonic() - started
+
+
+def ended(process: psutil.Process) -> bool:
+    """Gone, or a zombie: ended, its exit status not yet collected by whoever inherited it (an
+    orphan's new parent reaps it in its own time)."""
+    try:
+        return process.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
 
 
 def cached(cache: ModelCache) -> list[str]:
@@ -107,13 +121,14 @@ def test_a_stopped_command_ends_with_its_workers_and_goes_on_from_its_models(
     run = Command(COMMANDS[command], data_dir, tmp_path / "out")
     if command in SAYS_WHAT_IS_CACHED:  # a model to find cached when it runs again
         run.wait_for(lambda: cache.root.is_dir() and cached(cache), "trained model")
-    run.wait_for(lambda: len(run.workers()) >= 2, "training workers")
+    run.wait_for(lambda: run.training() >= 2, "training workers")
     workers = run.workers()
     took = run.stop(signum)
     assert took <= STOP_WITHIN_S, f"{command} took {took:.1f} s to stop"
     assert run.process.returncode != 0
     _, alive = psutil.wait_procs(workers, timeout=2)
-    assert not alive, f"{[w.pid for w in alive]} of {command}'s processes still run"
+    running = [w for w in alive if not ended(w)]
+    assert not running, f"{[w.pid for w in running]} of {command}'s processes still run"
     assert "stopped. What finished is kept" in "\n".join(run.lines)
     # every model file in the cache a whole, readable one: a killed worker's write is none
     kept = cached(cache)

@@ -12,6 +12,8 @@ import time
 import urllib.request
 from collections.abc import Iterator
 
+import psutil
+
 from services.stack.launcher import StartupError, stop_process, tcp_endpoint, wait_for_port
 
 
@@ -96,3 +98,14 @@ class UpProcess:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         stop_process(self.process, timeout_s=timeout_s)
+
+
+def training_workers(parent: psutil.Process) -> set[int]:
+    """The pids of `parent`'s training workers: what its worker server (multiprocessing's
+    forkserver, among its children) has forked."""
+    return {
+        child.pid
+        for server in parent.children()
+        if "multiprocessing.forkserver" in " ".join(server.cmdline())
+        for child in server.children()
+    }

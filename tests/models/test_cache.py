@@ -19,6 +19,7 @@ from services.core.labels import IDENTITY, PAPER
 from services.models.cache import ModelCache, TrainJob
 from services.models.checkpoint import CheckpointError, load_checkpoint
 from services.models.train import TrainConfig
+from tests.helpers.processes import training_workers
 
 SIZE = 48  # the smallest square both Fig. 2's net and the perception net take, about
 CONFIG = TrainConfig(epochs=1, batch_size=8, max_train=16, seed=0)
@@ -179,19 +180,13 @@ def test_kept_workers_train_every_round_in_the_same_processes(tmp_path, data):
         for seeds in ((6, 7), (8, 9))
     ]
 
-    others = {p.pid for p in me.children()}  # the session's router, say
-
-    def children() -> set[int]:  # less multiprocessing's resource tracker, which stays
-        pids = {p.pid for p in me.children() if "resource_tracker" not in " ".join(p.cmdline())}
-        return pids - others
-
     workers = []
     with cache.kept_workers():
         for jobs in rounds:
             assert cache.ensure(jobs, no_progress, workers=2) == 2
-            workers.append(children())
+            workers.append(training_workers(me))
     assert len(workers[0]) == 2 and workers[1] == workers[0]  # started once, for both rounds
-    assert not children() & workers[0]  # and stopped with the block
+    assert not training_workers(me) & workers[0]  # and stopped with the block
     assert all(cache.has(job) for jobs in rounds for job in jobs)
 
 
