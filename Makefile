@@ -39,7 +39,8 @@ up: kernels
 	$(BIN)/slr up
 
 # two workers: most tests wait on routers, processes and HTTP; the three longest trainings
-# share one worker (xdist_group "training") so the other takes the rest
+# share one worker (xdist_group "training") so the other takes the rest, and the Ray tests one
+# cluster on one worker (xdist_group "ray")
 test: kernels lint
 	$(BIN)/pytest -n 2 --dist loadgroup
 

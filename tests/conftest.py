@@ -229,6 +229,7 @@ def planted(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The longest tests (the "training" group, on one pytest-xdist worker) first: started last,
-    they would keep that worker busy long after the other has run out of tests."""
+    """The grouped tests first, each group on one pytest-xdist worker (the "training" group's
+    longest trainings, the "ray" group's cluster): started last, they would keep that worker
+    busy long after the other has run out of tests."""
     items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)

@@ -12,7 +12,6 @@ from typing import Literal
 
 import numpy as np
 from matplotlib.figure import Figure
-from scipy.stats import kendalltau
 
 from services.core.labels import CARLA_LABELS, IDENTITY, RemappingTable
 from services.models.cache import TrainJob
@@ -27,7 +26,7 @@ from services.studies.results import (
     RetrainRow,
     StudyRun,
 )
-from services.studies.stats import increase_summary
+from services.studies.stats import increase_summary, kendall_tau
 
 
 def fold_targets(perturbation: str, camouflage: dict[str, str] | None) -> dict[str, str]:
@@ -100,7 +99,7 @@ def retrain_study(
             labels=[r for r in removal.labels if r.label in folds],
         ),
         rank_agreement=RankAgreement(
-            kendall_tau=float(kendalltau(retrained, removed).statistic),
+            kendall_tau=kendall_tau(retrained, removed),
             disagree=[
                 row.label
                 for row in rows

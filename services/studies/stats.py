@@ -10,7 +10,6 @@ from itertools import combinations
 from typing import TypeVar
 
 import numpy as np
-from scipy.stats import kendalltau
 
 from services.studies.results import (
     IncreaseSummary,
@@ -60,9 +59,16 @@ def ranks(values: np.ndarray) -> np.ndarray:
     return out
 
 
+def kendall_tau(a: np.ndarray, b: np.ndarray) -> float:
+    """Kendall's tau of two sets of values for the same items."""
+    from scipy.stats import kendalltau  # here: scipy.stats is slow to import, and few runs rank
+
+    return float(kendalltau(a, b).statistic)
+
+
 def mean_kendall_tau(per_seed: np.ndarray) -> float | None:
     """Mean Kendall's tau over every pair of seeds' values (S, K); None with one seed."""
-    taus = [kendalltau(a, b).statistic for a, b in combinations(per_seed, 2)]
+    taus = [kendall_tau(a, b) for a, b in combinations(per_seed, 2)]
     return float(np.mean(taus)) if taus else None
 
 

@@ -36,7 +36,8 @@ from services.studies.requests import ComparisonRequest, StudyRequest
 from services.studies.studies import run_study, study_jobs
 from tests.conftest import share_caches
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+# one cluster for the module: its tests share one pytest-xdist worker
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600), pytest.mark.xdist_group("ray")]
 
 RAY = str(Path(sys.executable).parent / "ray")
 # a node whose raylet is gone is marked dead within seconds, not Ray's default half-minute
