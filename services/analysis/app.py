@@ -58,7 +58,9 @@ def create_app(settings: Settings, bus: Bus | None = None, waits_for_bus: bool =
         static_url=DOCS_ASSETS,
         redoc_url=None,
     )
-    runner = JobRunner(store, settings.data_dir, None, settings.api_max_running_jobs)
+    runner = JobRunner(
+        store, settings.data_dir, None, settings.api_max_running_jobs, settings.cluster
+    )
     app.state.analysis = state = AnalysisState(settings, store, runner)
     state.live = LiveFeed(
         settings.dashboard_hz,

@@ -10,7 +10,6 @@ import multiprocessing
 import os
 import signal
 import threading
-import time
 import traceback
 from collections import deque
 from pathlib import Path
@@ -23,13 +22,16 @@ from services.core.bus import Publisher
 from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
 from services.core.messages import JobStatus
-from services.runtime.process import SPAWN
+from services.runtime.process import worker_server
 
 if TYPE_CHECKING:
     from services.analysis.api import RecordedDataset
     from services.models.cache import TrainingCost
 
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
+# what a job imports: this module, the studies, and torch._dynamo, which the training cost's
+# first optimiser step imports
+JOB_PRELOAD = [__name__, "services.studies.reproduce", "torch._dynamo"]
 
 
 def artifacts(data_dir: Path, job_id: str) -> Path:
@@ -37,9 +39,15 @@ def artifacts(data_dir: Path, job_id: str) -> Path:
 
 
 def work(
-    job_id: str, kind: str, request: dict, db_path: str, data_dir: str, settings: dict | None
+    job_id: str,
+    kind: str,
+    request: dict,
+    db_path: str,
+    data_dir: str,
+    settings: dict | None,
+    cluster: str | None,
 ) -> None:
-    """The worker process's body."""
+    """The worker process's body; `cluster`: the service's Ray cluster address, if any."""
     from services.core.messages import JobEvent
     from services.runtime.process import keep_freed_memory
 
@@ -102,7 +110,7 @@ def work(
     try:
         report(0.0, "starting")
         bus = opening.bus if opening is not None else None
-        result = run_job(kind, request, Path(data_dir), job_id, bus, report)
+        result = run_job(kind, request, Path(data_dir), job_id, bus, report, cluster)
         report(1.0, "done", JobStatus.DONE, result.model_dump(mode="json"))
     except Exception as err:  # the job failed: say why, keep the traceback for the log
         report(0.0, f"{type(err).__name__}: {err}", JobStatus.FAILED)
@@ -113,23 +121,22 @@ def work(
             opening.bus.close()
 
 
-PARENT_CHECK_S = 1.0
-
-
 def die_with_service() -> None:
     """Stop this job's whole group once the service that started it is gone (killed, say): a
-    job left running would write over the `interrupted` its restarted service records."""
-    service = os.getppid()
+    job left running would write over the `interrupted` its restarted service records. The
+    service is the job's parent to multiprocessing, whose worker server forked it."""
+    service = multiprocessing.parent_process()
 
     def watch() -> None:
-        while os.getppid() == service:
-            time.sleep(PARENT_CHECK_S)
+        service.join()  # returns once the service has gone
         os.killpg(0, signal.SIGKILL)
 
     threading.Thread(target=watch, name="watch-service", daemon=True).start()
 
 
-def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) -> BaseModel:
+def run_job(
+    kind: str, request: dict, data_dir: Path, job_id: str, bus, report, cluster: str | None
+) -> BaseModel:
     """One job's work, from the request as stored: the typed request, and what the service
     resolved for it (a stored dataset's path, a comparison's table as it was then)."""
     from services.analysis.api import DatasetCreate
@@ -139,12 +146,10 @@ def run_job(kind: str, request: dict, data_dir: Path, job_id: str, bus, report) 
     fields = dict(request)
     data = fields.pop("dataset_path", None)
     data = Path(data) if data else None
-    from services.core.settings import Settings
     from services.models.cluster import RayCluster
 
     workdir = artifacts(data_dir, job_id)
-    address = Settings().cluster  # SLR_CLUSTER: the service's environment
-    caches = Caches.of(data_dir, RayCluster(address) if address else None)
+    caches = Caches.of(data_dir, RayCluster(cluster) if cluster else None)
     if kind == "dataset":
         return record_dataset(job_id, DatasetCreate.model_validate(fields), data_dir, bus, report)
     if kind == "comparison":
@@ -206,12 +211,20 @@ class JobRunner:
 
     POLL_S = 0.5  # how soon a finished job's slot goes to the next one
 
-    def __init__(self, store: Store, data_dir: Path, settings: dict | None, max_running: int = 1):
+    def __init__(
+        self,
+        store: Store,
+        data_dir: Path,
+        settings: dict | None,
+        max_running: int = 1,
+        cluster: str | None = None,
+    ):
         if max_running < 1:
             raise ValueError(f"max_running must be at least 1, not {max_running}")
         self.store = store
         self.data_dir = data_dir
         self.settings = settings
+        self.cluster = cluster
         self.max_running = max_running
         self.processes: dict[str, Any] = {}
         self.waiting: deque[tuple[str, str, dict]] = deque()
@@ -254,8 +267,8 @@ class JobRunner:
         while self.waiting and len(self.processes) < self.max_running:
             job_id, kind, stored = self.waiting.popleft()
             db, data_dir = str(self.store.path), str(self.data_dir)
-            process = SPAWN.Process(  # no daemon: a job may train in worker processes
-                target=work, args=(job_id, kind, stored, db, data_dir, self.settings)
+            process = worker_server(JOB_PRELOAD).Process(  # no daemon: a job trains in workers
+                target=work, args=(job_id, kind, stored, db, data_dir, self.settings, self.cluster)
             )
             process.start()
             self.processes[job_id] = process

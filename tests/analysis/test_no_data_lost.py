@@ -1,13 +1,14 @@
 """No data lost: a service killed mid-study keeps every finished result, its running job reads
 `interrupted` after the restart, and the job's processes go with it."""
 
+import contextlib
 import os
 import signal
 import sqlite3
 import time
-from pathlib import Path
 
 import httpx
+import psutil
 import pytest
 
 from services.analysis.store import BUSY_TIMEOUT_S, Store
@@ -26,17 +27,15 @@ def test_the_store_writes_ahead_and_waits_for_a_busy_writer(tmp_path):
         store.close()
 
 
-def children_of(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry.name))
-    return found
+def job_groups(pid: int) -> list[int]:
+    """The process groups of the jobs the service `pid` runs: each job leads a group of its own
+    (its training workers in it), forked by the service's worker server."""
+    groups = []
+    for process in psutil.Process(pid).children(recursive=True):
+        with contextlib.suppress(psutil.NoSuchProcess):
+            if os.getpgid(process.pid) == process.pid:
+                groups.append(process.pid)
+    return groups
 
 
 def group_alive(pgid: int) -> bool:
@@ -69,7 +68,7 @@ def test_sigkill_during_a_study_keeps_finished_results_and_interrupts_the_runnin
         while httpx.get(f"{api}/studies/{job_id}").json()["progress"] == 0:
             assert time.monotonic() < deadline, "the study made no progress"
             time.sleep(0.2)
-        workers = children_of(service.pid)
+        workers = job_groups(service.pid)
         assert workers, "the study runs in a process of its own"
         service.send_signal(signal.SIGKILL)  # while the job writes its progress
         service.wait(10)
