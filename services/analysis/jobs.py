@@ -22,16 +22,13 @@ from services.core.bus import Publisher
 from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
 from services.core.messages import JobStatus
-from services.runtime.process import worker_server
+from services.runtime.process import SPAWN
 
 if TYPE_CHECKING:
     from services.analysis.api import RecordedDataset
     from services.models.cache import TrainingCost
 
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
-# what a job imports: this module, the studies, and torch._dynamo, which the training cost's
-# first optimiser step imports
-JOB_PRELOAD = [__name__, "services.studies.reproduce", "torch._dynamo"]
 
 
 def artifacts(data_dir: Path, job_id: str) -> Path:
@@ -123,8 +120,7 @@ def work(
 
 def die_with_service() -> None:
     """Stop this job's whole group once the service that started it is gone (killed, say): a
-    job left running would write over the `interrupted` its restarted service records. The
-    service is the job's parent to multiprocessing, whose worker server forked it."""
+    job left running would write over the `interrupted` its restarted service records."""
     service = multiprocessing.parent_process()
 
     def watch() -> None:
@@ -267,7 +263,9 @@ class JobRunner:
         while self.waiting and len(self.processes) < self.max_running:
             job_id, kind, stored = self.waiting.popleft()
             db, data_dir = str(self.store.path), str(self.data_dir)
-            process = worker_server(JOB_PRELOAD).Process(  # no daemon: a job trains in workers
+            # spawned: a worker server would hold the caller (a request) until it had imported
+            # the studies; no daemon: a job trains in worker processes
+            process = SPAWN.Process(
                 target=work, args=(job_id, kind, stored, db, data_dir, self.settings, self.cluster)
             )
             process.start()

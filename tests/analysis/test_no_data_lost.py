@@ -28,8 +28,8 @@ def test_the_store_writes_ahead_and_waits_for_a_busy_writer(tmp_path):
 
 
 def job_groups(pid: int) -> list[int]:
-    """The process groups of the jobs the service `pid` runs: each job leads a group of its own
-    (its training workers in it), forked by the service's worker server."""
+    """The process groups of the jobs the service `pid` runs: each job leads a group of its own,
+    its training workers in it."""
     groups = []
     for process in psutil.Process(pid).children(recursive=True):
         with contextlib.suppress(psutil.NoSuchProcess):
