@@ -70,19 +70,18 @@ def raise_if_interrupted() -> None:
 
 # child processes start as a fresh interpreter: no inherited torch threads, locks or sessions
 SPAWN = multiprocessing.get_context("spawn")
-# Worker pools fork from a server process (multiprocessing's forkserver) that imported what
-# their work needs once, so a worker starts in a fraction of a second where a fresh interpreter
-# takes seconds. The server is itself a fresh interpreter that runs nothing: no worker inherits
-# a torch thread, lock or session. A worker has the environment the server started with:
-# what it needs is passed to it.
-WORKER_SERVER = multiprocessing.get_context("forkserver")
 
 
 def worker_server(preload: list[str]) -> multiprocessing.context.BaseContext:
-    """WORKER_SERVER, its server to import the modules `preload` names when it first starts
-    (one already running keeps what it imported; a worker imports the rest itself)."""
-    WORKER_SERVER.set_forkserver_preload(preload)
-    return WORKER_SERVER
+    """The context worker pools start from: multiprocessing's forkserver, one per process,
+    whose server imports the modules `preload` names when it first starts (one already running
+    keeps what it imported; a worker imports the rest itself), so that workers do not each
+    import torch anew. The server is a fresh interpreter that runs nothing: no worker inherits a
+    torch thread, lock or session. A worker has the environment the server started with: what
+    it needs is passed to it."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(preload)
+    return context
 
 
 STOP_WAIT_S = 3.0  # a terminated process that has not ended by then is killed
