@@ -12,6 +12,7 @@ import signal
 import threading
 import traceback
 from collections import deque
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,13 +23,22 @@ from services.core.bus import Publisher
 from services.core.collect_spec import CollectSpec
 from services.core.labels import RemappingTable
 from services.core.messages import JobStatus
-from services.runtime.process import SPAWN
+from services.runtime.process import worker_server
 
 if TYPE_CHECKING:
     from services.analysis.api import RecordedDataset
     from services.models.cache import TrainingCost
 
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
+# what every job imports, once, in the worker server: this module, the request models and the
+# studies, the recorder, and torch._dynamo, which an optimiser's first step imports
+JOB_PRELOAD = [
+    __name__,
+    "services.analysis.api",
+    "services.studies.reproduce",
+    "services.simulator.record",
+    "torch._dynamo",
+]
 
 
 def artifacts(data_dir: Path, job_id: str) -> Path:
@@ -203,7 +213,9 @@ def record_dataset(job_id: str, body, data_dir: Path, bus, report) -> RecordedDa
 
 class JobRunner:
     """Runs each job in a worker process of its own, at most `max_running` at a time: a job
-    started beyond that waits `queued` (in the order they came) until one ends."""
+    started beyond that waits `queued` (in the order they came) until one ends. The processes
+    fork from a worker server that imports the studies once, when the first job starts; a
+    dispatcher thread starts them, so that no request waits on the server."""
 
     POLL_S = 0.5  # how soon a finished job's slot goes to the next one
 
@@ -222,11 +234,19 @@ class JobRunner:
         self.settings = settings
         self.cluster = cluster
         self.max_running = max_running
-        self.processes: dict[str, Any] = {}
-        self.waiting: deque[tuple[str, str, dict]] = deque()
+        self.context = worker_server(JOB_PRELOAD)
+        # a slot's job and its process; None while the dispatcher starts it
+        self.processes: dict[str, BaseProcess | None] = {}
+        self.waiting: deque[tuple[str, str, dict]] = deque()  # queued, no slot yet
+        self.starting: deque[tuple[str, str, dict]] = deque()  # a slot, no process yet
+        # jobs cancelled or interrupted while their process started: their status, written
+        # again once it is stopped (it may have said `running` meanwhile)
+        self.ended_while_starting: dict[str, tuple[JobStatus, str]] = {}
         self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
         self._stopping = threading.Event()
-        self._dispatcher: threading.Thread | None = None
+        self._dispatcher = threading.Thread(target=self._dispatch, name="jobs", daemon=True)
+        self._dispatcher.start()
 
     def start(
         self,
@@ -236,7 +256,7 @@ class JobRunner:
         table: RemappingTable | None = None,
     ) -> str:
         """Store the job (its request, the dataset it reads, a comparison's table as it is
-        now) and start its worker, or queue it while `max_running` jobs run."""
+        now) and give it a slot, or queue it while `max_running` jobs run."""
         # a collection spec keeps only its set fields: the simulator fills in the rest
         stored = request.model_dump(mode="json", exclude_unset=isinstance(request, CollectSpec))
         if data is not None:
@@ -246,68 +266,91 @@ class JobRunner:
         job_id = self.store.create_job(kind, stored)
         with self._lock:
             self.waiting.append((job_id, kind, stored))
-            self._launch_waiting()
-            if self.waiting and self._dispatcher is None:
-                self._dispatcher = threading.Thread(
-                    target=self._dispatch, name="job-dispatcher", daemon=True
-                )
-                self._dispatcher.start()
+            self._fill_slots()
         return job_id
 
     def running(self) -> list[str]:
-        return [job_id for job_id, p in self.processes.items() if p.is_alive()]
+        """The jobs holding a slot: running, or their process starting."""
+        with self._lock:
+            return [j for j, p in self.processes.items() if p is None or p.is_alive()]
 
-    def _launch_waiting(self) -> None:
-        """Start queued jobs while there are free slots (the caller holds the lock)."""
-        self.processes = {j: p for j, p in self.processes.items() if p.is_alive()}  # reaped
+    def _fill_slots(self) -> None:
+        """Give queued jobs the free slots and wake the dispatcher to start them (the caller
+        holds the lock)."""
+        self.processes = {j: p for j, p in self.processes.items() if p is None or p.is_alive()}
         while self.waiting and len(self.processes) < self.max_running:
-            job_id, kind, stored = self.waiting.popleft()
+            job = self.waiting.popleft()
+            self.processes[job[0]] = None
+            self.starting.append(job)
+        if self.starting:
+            self._wake.notify()
+
+    def _dispatch(self) -> None:
+        """Start the processes of the jobs given a slot, outside the lock: the first waits
+        for the worker server to start and import the studies."""
+        while True:
+            with self._lock:
+                self._wake.wait_for(lambda: self.starting or self._stopping.is_set(), self.POLL_S)
+                if self._stopping.is_set():
+                    return
+                self._fill_slots()
+                if not self.starting:
+                    continue
+                job_id, kind, stored = self.starting.popleft()
             db, data_dir = str(self.store.path), str(self.data_dir)
-            # spawned: a worker server would hold the caller (a request) until it had imported
-            # the studies; no daemon: a job trains in worker processes
-            process = SPAWN.Process(
+            # no daemon: a job trains in worker processes
+            process = self.context.Process(
                 target=work, args=(job_id, kind, stored, db, data_dir, self.settings, self.cluster)
             )
             process.start()
-            self.processes[job_id] = process
-
-    def _dispatch(self) -> None:
-        while not self._stopping.wait(self.POLL_S):
             with self._lock:
-                if not self._stopping.is_set():
-                    self._launch_waiting()
+                if job_id in self.processes:
+                    self.processes[job_id] = process
+                    continue
+                status, message = self.ended_while_starting.pop(job_id)
+            stop(process)
+            self.store.update_job(job_id, status=status, message=message)
+
+    def _end(self, job_id: str, status: JobStatus, message: str) -> None:
+        """Stop a job holding a slot and record why (the caller holds the lock)."""
+        process = self.processes.pop(job_id)
+        if process is None:  # the dispatcher stops it once started
+            self.ended_while_starting[job_id] = (status, message)
+        elif process.is_alive():
+            stop(process)
+        self.store.update_job(job_id, status=status, message=message)
 
     def cancel(self, job_id: str) -> bool:
         with self._lock:
             job = self.store.job(job_id)
             if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
                 return False
+            message = "cancelled on request"
+            unstarted = any(w[0] == job_id for w in (*self.waiting, *self.starting))
             self.waiting = deque(w for w in self.waiting if w[0] != job_id)
-            process = self.processes.get(job_id)
-            if process is not None and process.is_alive():
-                stop(process)
-            self.store.update_job(
-                job_id, status=JobStatus.CANCELLED, message="cancelled on request"
-            )
+            self.starting = deque(w for w in self.starting if w[0] != job_id)
+            if job_id in self.processes and not unstarted:  # its process runs or starts
+                self._end(job_id, JobStatus.CANCELLED, message)
+            else:
+                self.processes.pop(job_id, None)
+                self.store.update_job(job_id, status=JobStatus.CANCELLED, message=message)
+            self._fill_slots()
         return True
 
     def shutdown(self) -> None:
         """Stop every running job and leave the queued ones: both read `interrupted`."""
         self._stopping.set()
+        message = "the service stopped"
         with self._lock:
-            for job_id, _, _ in self.waiting:
-                self.store.update_job(
-                    job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
-                )
+            self._wake.notify()
+            for job_id, _, _ in (*self.waiting, *self.starting):
+                self.processes.pop(job_id, None)
+                self.store.update_job(job_id, status=JobStatus.INTERRUPTED, message=message)
             self.waiting.clear()
-            for job_id, process in self.processes.items():
-                if process.is_alive():
-                    stop(process)
-                    self.store.update_job(
-                        job_id, status=JobStatus.INTERRUPTED, message="the service stopped"
-                    )
-        if self._dispatcher is not None:
-            self._dispatcher.join()
+            self.starting.clear()
+            for job_id in list(self.processes):
+                self._end(job_id, JobStatus.INTERRUPTED, message)
+        self._dispatcher.join()
 
 
 def stop(process: multiprocessing.process.BaseProcess) -> None:
