@@ -149,8 +149,11 @@ def live(tmp_path_factory) -> Iterator[tuple[ServedApi, Publisher]]:
             publisher.close()
 
 
-def live_events(url: str, count: int, until=lambda event: True) -> list[dict]:
-    """`count` live events, read as a browser's EventSource would, once `until` holds."""
+def live_events(
+    url: str, count: int, until=lambda event: True, while_watching=lambda: None
+) -> list[dict]:
+    """`count` live events, read as a browser's EventSource would, once `until` holds;
+    `while_watching` runs on each event until then (the feed is subscribed while one views)."""
     events: list[dict] = []
     with httpx.stream("GET", f"{url}/live", timeout=30) as response:
         assert response.status_code == 200
@@ -162,6 +165,8 @@ def live_events(url: str, count: int, until=lambda event: True) -> list[dict]:
             elif line.startswith("data: "):
                 assert kind == "live"
                 event = json.loads(line[len("data: ") :])
+                if not events and not until(event):
+                    while_watching()
                 if events or until(event):
                     events.append(event)
                 if len(events) >= count:
@@ -263,8 +268,13 @@ def test_job_events_reach_the_viewers(live):
     event = JobEvent(
         job="0123456789abcdef", kind="label_removal", status=JobStatus.RUNNING, progress=0.25
     )
-    publisher.job(event)
-    seen = live_events(api.url, 1, until=lambda e: any(j["job"] == event.job for j in e["jobs"]))
+    # published while a viewer watches: the feed subscribes to job events only then
+    seen = live_events(
+        api.url,
+        1,
+        until=lambda e: any(j["job"] == event.job for j in e["jobs"]),
+        while_watching=lambda: publisher.job(event),
+    )
     job = next(j for j in seen[0]["jobs"] if j["job"] == event.job)
     assert (job["kind"], job["status"], job["progress"]) == ("label_removal", "running", 0.25)
 
