@@ -60,6 +60,7 @@ def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compi
     counts = np.empty(height, np.int64)
     steps = np.zeros((1 + groups, wo + 1, channels), np.float64)  # zeroed again once read
     row_out = np.empty((wo, channels), np.float64)
+    total = np.empty(channels, np.float64)  # each channel's running sum along the row
     touched = np.empty(groups, np.bool_)  # a label of rows i to i + kh - 1: its group differs
     for n in range(n_frames):
         _runs(ids[n], starts, counts)
@@ -82,22 +83,24 @@ def _forward(ids, table, changes, kh, kw, bias, out):  # pragma: no cover (compi
                                 for o in range(channels):
                                     steps[1 + label, lo, o] += changes[row, o]
                                     steps[1 + label, hi, o] -= changes[row, o]
+            # along the row, every channel at once: the writes run along memory
             for o in range(channels):
-                total = np.float64(bias[o])
-                for j in range(wo):
-                    total += steps[0, j, o]
-                    row_out[j, o] = total
-                    out[0, n, i, j, o] = total
+                total[o] = bias[o]
+            for j in range(wo):
+                for o in range(channels):
+                    total[o] += steps[0, j, o]
+                    row_out[j, o] = total[o]
+                    out[0, n, i, j, o] = total[o]
             steps[0] = 0.0
             for c in range(groups):
                 if not touched[c]:
                     out[1 + c, n, i] = out[0, n, i]
                     continue
-                for o in range(channels):
-                    total = 0.0
-                    for j in range(wo):
-                        total += steps[1 + c, j, o]
-                        out[1 + c, n, i, j, o] = row_out[j, o] + total
+                total[:] = 0.0
+                for j in range(wo):
+                    for o in range(channels):
+                        total[o] += steps[1 + c, j, o]
+                        out[1 + c, n, i, j, o] = row_out[j, o] + total[o]
                 steps[1 + c] = 0.0
 
 
