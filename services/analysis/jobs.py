@@ -326,13 +326,13 @@ class JobRunner:
             if job is None or job["status"] not in (JobStatus.QUEUED, JobStatus.RUNNING):
                 return False
             message = "cancelled on request"
-            unstarted = any(w[0] == job_id for w in (*self.waiting, *self.starting))
             self.waiting = deque(w for w in self.waiting if w[0] != job_id)
-            self.starting = deque(w for w in self.starting if w[0] != job_id)
-            if job_id in self.processes and not unstarted:  # its process runs or starts
+            if any(w[0] == job_id for w in self.starting):  # a slot, its process not begun
+                self.starting = deque(w for w in self.starting if w[0] != job_id)
+                del self.processes[job_id]
+            if job_id in self.processes:  # its process runs, or the dispatcher starts it
                 self._end(job_id, JobStatus.CANCELLED, message)
             else:
-                self.processes.pop(job_id, None)
                 self.store.update_job(job_id, status=JobStatus.CANCELLED, message=message)
             self._fill_slots()
         return True
