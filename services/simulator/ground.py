@@ -48,6 +48,15 @@ GROUND_LABEL[[Material.ASPHALT, Material.GUTTER]] = CARLA_LABELS.by_name("Roads"
 GROUND_LABEL[[Material.PAINT_YELLOW, Material.PAINT_WHITE]] = CARLA_LABELS.by_name("RoadLines").id
 GROUND_LABEL[[Material.SIDEWALK, Material.CURB]] = CARLA_LABELS.by_name("Sidewalks").id
 
+
+def material_in(material: np.ndarray, members: list[Material]) -> np.ndarray:
+    """(rows, cols) bool: the cells whose material is one of `members`, by a lookup per code
+    (np.isin sorts the whole raster)."""
+    lookup = np.zeros(256, dtype=bool)
+    lookup[members] = True
+    return lookup[material]
+
+
 LANE_MATERIAL = {
     "driving": Material.ASPHALT,
     "shoulder": Material.GUTTER,
@@ -141,6 +150,7 @@ def rasterise(network: OpenDrive) -> tuple[np.ndarray, tuple[float, float]]:
     for material in (Material.SIDEWALK, Material.CURB, Material.GUTTER, Material.ASPHALT):
         polygons = layers[material]
         if polygons:
-            pixels = [np.round(((p - origin) / RES_M) * 16).astype(np.int32) for p in polygons]
+            # the quads at once, in sixteenths of a cell (fillPoly's shift)
+            pixels = list(np.round((np.stack(polygons) - origin) / RES_M * 16).astype(np.int32))
             cv2.fillPoly(raster, pixels, int(material), lineType=cv2.LINE_8, shift=4)
     return raster, origin

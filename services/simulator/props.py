@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from services.core.labels import CARLA_LABELS
-from services.simulator.ground import RES_M, Material
+from services.simulator.ground import RES_M, Material, material_in
 from services.simulator.lanes import sample_s, section_range
 from services.simulator.opendrive import OpenDrive
 
@@ -169,7 +169,7 @@ class Dresser:
         self.origin = origin
         self.rng = np.random.default_rng(seed)
         self.paved = material != Material.GRASS  # nothing is built on roads and sidewalks
-        self.road = ~np.isin(material, [Material.GRASS, Material.SIDEWALK, Material.CURB])
+        self.road = ~material_in(material, [Material.GRASS, Material.SIDEWALK, Material.CURB])
         self.taken = np.zeros(material.shape, bool)  # footprints of placed props
         self.rows: list[PropRow] = []
 

@@ -14,7 +14,14 @@ import numpy as np
 
 from services.core.camera import DEFAULT_PAINT
 from services.core.collect_spec import CARLA_TOWNS, check_town_name
-from services.simulator.ground import GROUND_LABEL, PAINT_FLAG, RES_M, Material, rasterise
+from services.simulator.ground import (
+    GROUND_LABEL,
+    PAINT_FLAG,
+    RES_M,
+    Material,
+    material_in,
+    rasterise,
+)
 from services.simulator.lanes import LaneGraph
 from services.simulator.opendrive import OpenDrive, read_opendrive
 from services.simulator.paint import PaintField, build_paint_field, paint_lines
@@ -56,7 +63,7 @@ class Town:
     @cached_property
     def on_road(self) -> np.ndarray:
         """(rows, cols) bool: cells a car may drive on."""
-        return np.isin(
+        return material_in(
             self.material,
             [Material.ASPHALT, Material.GUTTER, Material.PAINT_YELLOW, Material.PAINT_WHITE],
         )
