@@ -16,10 +16,10 @@ import queue
 import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, as_completed, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import safetensors
 import torch
@@ -31,6 +31,8 @@ from services.core.progress import Progress
 from services.models.checkpoint import FORMAT, Checkpoint, CheckpointError, load_checkpoint
 from services.models.ids import MODEL_ID_PATTERN, model_id_of
 from services.runtime.process import end_processes, worker_server
+
+T = TypeVar("T")
 
 PACKAGE = Path(__file__).parents[1]
 TRAINING_CODE = tuple(  # the code that turns data into weights
@@ -337,6 +339,15 @@ class ModelCache:
         with self.kept_workers():  # for this round alone, unless a caller keeps them longer
             self._pool.train(self.root, todo, progress, workers)
 
+    def in_workers(
+        self, work: Callable[..., T], calls: Sequence[tuple], done: Callable[[int], None]
+    ) -> list[T]:
+        """`work(*call)` for every call in the training workers, one thread each, as many at
+        once as there are cores (the workers a block keeps, or started for this); the results
+        in order, `done(count)` each time one finishes. Stopped, it stops as training does."""
+        with self.kept_workers():
+            return self._pool.run(work, calls, done)
+
     def entries(self) -> list[ModelEntry]:
         out = []
         for path in sorted(self.root.glob("*.safetensors")):
@@ -394,7 +405,8 @@ class TrainingPool:
         self.size = 0
         self.rounds = 0  # tags the progress updates, so a round never reads an earlier one's
 
-    def train(self, root: Path, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+    def start(self, workers: int) -> ProcessPoolExecutor:
+        """The pool, at least `workers` large."""
         if self.executor is None or self.size < workers:
             self.close()
             context = worker_server(WORKER_PRELOAD)
@@ -406,6 +418,10 @@ class TrainingPool:
                 initargs=(self.updates,),
             )
             self.size = workers
+        return self.executor
+
+    def train(self, root: Path, todo: list[TrainJob], progress: Progress, workers: int) -> None:
+        self.start(workers)
         self.rounds += 1
         done = [0.0] * len(todo)
         running: dict[Future, int] = {
@@ -426,6 +442,18 @@ class TrainingPool:
                 if round_number == self.rounds:
                     done[k], message = max(done[k], fraction), what
             progress(sum(done) / len(todo), message or f"training {len(todo)} models")
+
+    def run(
+        self, work: Callable[..., T], calls: Sequence[tuple], done: Callable[[int], None]
+    ) -> list[T]:
+        """`work(*call)` for every call, one per worker at a time, the results in order;
+        `done(count)` each time one finishes."""
+        executor = self.start(min(os.cpu_count() or 1, len(calls)))
+        futures = [executor.submit(work, *call) for call in calls]
+        for count, future in enumerate(as_completed(futures), 1):
+            future.result()  # a failed call fails the whole request, loudly
+            done(count)
+        return [future.result() for future in futures]
 
     def close(self) -> None:
         if self.executor is not None:

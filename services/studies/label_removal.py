@@ -22,6 +22,7 @@ from services.studies.results import MergeCandidate
 if TYPE_CHECKING:
     from services.core.labels import RemappingTable
     from services.core.progress import Progress
+    from services.models.cache import ModelCache
     from services.models.checkpoint import Checkpoint
     from services.models.train import Split
 
@@ -173,30 +174,48 @@ def label_removal(
     return RemovalResult(baseline, results)
 
 
+def merge_errors(
+    nets: list[nn.Module], labels: LabelSet, semantic: np.ndarray, steer: np.ndarray, into: str
+) -> np.ndarray:
+    """(1 + classes,) steering MSE over `nets` and frames: row 0 unperturbed, row 1 + c with
+    class c's pixels folded into `into`'s channel."""
+    camouflage = {source: into for source in labels.names if source != into}
+    return np.mean(
+        [removal_errors(net, semantic, steer, labels, camouflage) for net in nets], axis=0
+    ).mean(axis=1, dtype=np.float64)
+
+
 def merge_candidates(
     models: list[Checkpoint],
     table: RemappingTable,
     val: Split,
     progress: Progress = lambda p, m: None,
+    workers: ModelCache | None = None,
 ) -> list[MergeCandidate]:
     """Every merge of one class of `table` into another, with the validation-MSE increase
     label removal predicts for it: the class's pixels folded into the other class's channel
-    of the current models, mean over seeds. Least increase first."""
+    of the current models, mean over seeds. Least increase first. `workers`: a cache whose
+    training workers take the classes to fold into side by side, one thread each; without it
+    they are taken here in turn."""
     labels = table.target_labels
     semantic = table.apply(val.semantic)
-    candidates = []
-    for k, into in enumerate(labels.names):
-        progress(k / len(labels), f"merges into {into}")
-        camouflage = {source: into for source in labels.names if source != into}
-        errors = np.mean(
-            [removal_errors(m.model, semantic, val.steer, labels, camouflage) for m in models],
-            axis=0,
-        ).mean(axis=1, dtype=np.float64)  # (1 + classes,)
-        candidates += [
-            MergeCandidate(
-                merge=(source, into), predicted_increase=float(errors[1 + c] - errors[0])
-            )
-            for c, source in enumerate(labels.names)
-            if source != into
-        ]
+    nets = [m.model for m in models]
+    calls = [(nets, labels, semantic, val.steer, into) for into in labels.names]
+    if workers is None:
+        errors = []
+        for k, call in enumerate(calls):
+            progress(k / len(calls), f"merges into {call[-1]}")
+            errors.append(merge_errors(*call))
+    else:
+        errors = workers.in_workers(
+            merge_errors,
+            calls,
+            lambda done: progress(done / len(calls), f"{done} of {len(calls)} classes done"),
+        )
+    candidates = [
+        MergeCandidate(merge=(source, into), predicted_increase=float(row[1 + c] - row[0]))
+        for into, row in zip(labels.names, errors, strict=True)
+        for c, source in enumerate(labels.names)
+        if source != into
+    ]
     return sorted(candidates, key=lambda c: c.predicted_increase)

@@ -155,7 +155,9 @@ def run_search(
             started = time.monotonic()
             models = [cache.fetch(job) for job in search_jobs(request, data, table)]
             ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
-            candidates = merge_candidates(models, table, val, within(progress, lo, ranked, ranking))
+            candidates = merge_candidates(
+                models, table, val, within(progress, lo, ranked, ranking), workers=cache
+            )
             ranked_s = time.monotonic() - started
             tried = candidates[:top_k]
             tables = [table.merged(*c.merge) for c in tried]

@@ -8,6 +8,7 @@ from captum.attr import FeatureAblation
 from services.core.camera import Camera
 from services.core.datasets import DatasetWriter
 from services.core.labels import CARLA_LABELS, PAPER
+from services.models.cache import ModelCache
 from services.models.one_hot_conv import one_hot
 from services.models.steering_cnn import SteeringCNN, SteeringCNNConfig
 from services.models.train import TrainConfig, load_split, train
@@ -139,17 +140,20 @@ def test_a_planted_road_line_dependency_ranks_road_lines_first(tmp_path):
     assert result.labels[0].increase > 5 * result.labels[1].increase, result.to_dict()
 
 
-def test_ranking_the_merges_says_which_class_it_folds_into():
+def test_ranking_the_merges_says_which_class_it_folds_into(tmp_path):
     torch.manual_seed(0)
     classes = PAPER.target_labels.names
-    model = SteeringCNN(SteeringCNNConfig.semantic(len(classes)))
+    models = [SimpleNamespace(model=SteeringCNN(SteeringCNNConfig.semantic(len(classes))))]
     rng = np.random.default_rng(0)
     val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
     said = []
-    candidates = merge_candidates(
-        [SimpleNamespace(model=model)], PAPER, val, lambda p, m: said.append((p, m))
-    )
+    candidates = merge_candidates(models, PAPER, val, lambda p, m: said.append((p, m)))
     assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
     assert len(candidates) == len(classes) * (len(classes) - 1)
     increases = [c.predicted_increase for c in candidates]
     assert increases == sorted(increases)
+    # in a cache's training workers, side by side, one thread each: the same ranking
+    said.clear()
+    workers = ModelCache(tmp_path / "models")
+    assert merge_candidates(models, PAPER, val, lambda p, m: said.append(p), workers) == candidates
+    assert said == [k / len(classes) for k in range(1, len(classes) + 1)]
