@@ -396,8 +396,9 @@ WORKER_PRELOAD = [__name__, "torch._dynamo"]
 
 
 class TrainingPool:
-    """Worker processes that train a cache's models, started when first needed; a round that
-    needs more workers than are running starts a larger pool in their place."""
+    """Worker processes that train a cache's models, and run other work of one thread each
+    between rounds (`run`: a search's ranking), started when first needed; a round that needs
+    more workers than are running starts a larger pool in their place."""
 
     def __init__(self) -> None:
         self.updates: Any = None
