@@ -1,8 +1,8 @@
-"""The search's ranking step at a preset's size, where it runs: every merge of the 13 classes
-ranked for the preset's seeds on its validation split, in this process (its torch threads)
-and in the model cache's training workers (one thread each, side by side), in turn. The data
-and the all-label steering CNNs come from the data folder's caches, simulated and trained
-first when missing.
+"""The search's ranking step at a preset's size: every merge of the 13 classes ranked for the
+preset's seeds on its validation split, in the model cache's training workers (one thread
+each, side by side, already running as a search keeps them), and whether each run ranks the
+same. The data and the all-label steering CNNs come from the data folder's caches, simulated
+and trained first when missing.
 
     .venv/bin/python scripts/search_ranking.py --preset default --runs 2 --json ranking.json
 """
@@ -15,8 +15,6 @@ import os
 import platform
 import time
 from pathlib import Path
-
-import torch
 
 from services.core.labels import IDENTITY
 from services.core.settings import Settings
@@ -50,23 +48,21 @@ def main() -> None:
         val = load_split(data, "val", needs_semantic=True)
         # the workers running, as a search's first round of training leaves them
         caches.models.in_workers(abs, [(0,)] * (os.cpu_count() or 1), lambda done: None)
-        runs = []
+        runs, rankings = [], []
         for run in range(args.runs):
-            timed = {}
-            for where, workers in (("here", None), ("workers", caches.models)):
-                started = time.perf_counter()
-                ranked = merge_candidates(models, IDENTITY, val, workers=workers)
-                timed[where] = (time.perf_counter() - started, ranked)
-            same = timed["here"][1] == timed["workers"][1]
-            seconds = {where: round(s, 1) for where, (s, _) in timed.items()}
-            print(f"run {run + 1}: {seconds}, the same ranking: {same}", flush=True)
+            started = time.perf_counter()
+            ranked = merge_candidates(models, IDENTITY, val, caches.models)
+            seconds = round(time.perf_counter() - started, 1)
+            rankings.append(ranked)
+            same = ranked == rankings[0]
+            print(f"run {run + 1}: {seconds} s, the same ranking as run 1: {same}", flush=True)
             runs.append({"seconds": seconds, "same_ranking": same})
     record = {
         "what": (
             f"merge_candidates at the {args.preset} preset: {len(models)} all-label steering "
             f"CNNs, {len(val.steer)} validation frames, {len(IDENTITY.target_labels)} classes; "
-            f"here with {torch.get_num_threads()} torch threads, in {os.cpu_count()} training "
-            "workers of one thread each, already started (a search keeps them)"
+            f"in {os.cpu_count()} training workers of one thread each, already started (a search "
+            "keeps them)"
         ),
         "machine": f"{processor()}, {os.cpu_count()} cores",
         "runs": runs,

@@ -189,29 +189,22 @@ def merge_candidates(
     models: list[Checkpoint],
     table: RemappingTable,
     val: Split,
+    workers: ModelCache,
     progress: Progress = lambda p, m: None,
-    workers: ModelCache | None = None,
 ) -> list[MergeCandidate]:
     """Every merge of one class of `table` into another, with the validation-MSE increase
     label removal predicts for it: the class's pixels folded into the other class's channel
-    of the current models, mean over seeds. Least increase first. `workers`: a cache whose
-    training workers take the classes to fold into side by side, one thread each; without it
-    they are taken here in turn."""
+    of the current models, mean over seeds. Least increase first. The classes to fold into are
+    taken side by side in the training workers of `workers`, one thread each."""
     labels = table.target_labels
     semantic = table.apply(val.semantic)
     nets = [m.model for m in models]
     calls = [(nets, labels, semantic, val.steer, into) for into in labels.names]
-    if workers is None:
-        errors = []
-        for k, call in enumerate(calls):
-            progress(k / len(calls), f"merges into {call[-1]}")
-            errors.append(merge_errors(*call))
-    else:
-        errors = workers.in_workers(
-            merge_errors,
-            calls,
-            lambda done: progress(done / len(calls), f"{done} of {len(calls)} classes done"),
-        )
+    errors = workers.in_workers(
+        merge_errors,
+        calls,
+        lambda done: progress(done / len(calls), f"{done} of {len(calls)} classes done"),
+    )
     candidates = [
         MergeCandidate(merge=(source, into), predicted_increase=float(row[1 + c] - row[0]))
         for into, row in zip(labels.names, errors, strict=True)

@@ -156,7 +156,7 @@ def run_search(
             models = [cache.fetch(job) for job in search_jobs(request, data, table)]
             ranked = lo + 0.2 * (hi - lo)  # the part of the step's bar that ranking moves
             candidates = merge_candidates(
-                models, table, val, within(progress, lo, ranked, ranking), workers=cache
+                models, table, val, cache, within(progress, lo, ranked, ranking)
             )
             ranked_s = time.monotonic() - started
             tried = candidates[:top_k]

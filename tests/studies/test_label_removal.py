@@ -140,20 +140,17 @@ def test_a_planted_road_line_dependency_ranks_road_lines_first(tmp_path):
     assert result.labels[0].increase > 5 * result.labels[1].increase, result.to_dict()
 
 
-def test_ranking_the_merges_says_which_class_it_folds_into(tmp_path):
+def test_ranking_the_merges_counts_the_classes_done_and_puts_the_least_increase_first(tmp_path):
     torch.manual_seed(0)
     classes = PAPER.target_labels.names
     models = [SimpleNamespace(model=SteeringCNN(SteeringCNNConfig.semantic(len(classes))))]
     rng = np.random.default_rng(0)
     val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
     said = []
-    candidates = merge_candidates(models, PAPER, val, lambda p, m: said.append((p, m)))
-    assert said == [(k / len(classes), f"merges into {c}") for k, c in enumerate(classes)]
+    workers = ModelCache(tmp_path / "models")
+    candidates = merge_candidates(models, PAPER, val, workers, lambda p, m: said.append((p, m)))
+    total = len(classes)
+    assert said == [(k / total, f"{k} of {total} classes done") for k in range(1, total + 1)]
     assert len(candidates) == len(classes) * (len(classes) - 1)
     increases = [c.predicted_increase for c in candidates]
     assert increases == sorted(increases)
-    # in a cache's training workers, side by side, one thread each: the same ranking
-    said.clear()
-    workers = ModelCache(tmp_path / "models")
-    assert merge_candidates(models, PAPER, val, lambda p, m: said.append(p), workers) == candidates
-    assert said == [k / len(classes) for k in range(1, len(classes) + 1)]
