@@ -50,9 +50,8 @@ USER slr
 WORKDIR /home/slr
 # compile the numba kernels (the renderer's, the one-hot convolution's, the pooling's) once,
 # here, instead of in every process that starts
-RUN python -c "from services.simulator.world import compile_kernels as renderer; \
-from services.models.one_hot_conv import compile_kernels as one_hot; \
-from services.models.relu_max_pool import compile_kernels as pool; renderer(); one_hot(); pool()"
+RUN python -c "from services.simulator.world import compile_kernels; compile_kernels(); \
+import services.models.kernels"
 VOLUME ["/data"]
 EXPOSE 7447 8000
 CMD ["slr", "--help"]

@@ -32,8 +32,7 @@ kernels: install
 	  $(BIN)/python -c "$$COMPILE_MODEL_KERNELS"; models=$$?; wait $$! && exit $$models
 
 export COMPILE_RENDERER := from services.simulator.world import compile_kernels; compile_kernels()
-export COMPILE_MODEL_KERNELS := from services.models.one_hot_conv import compile_kernels as one_hot; \
-  from services.models.relu_max_pool import compile_kernels as pool; one_hot(); pool()
+export COMPILE_MODEL_KERNELS := import services.models.kernels
 
 up: kernels
 	$(BIN)/slr up

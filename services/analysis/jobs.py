@@ -31,13 +31,15 @@ if TYPE_CHECKING:
 
 BUS_GRACE_S = 5.0  # a job's session opens in milliseconds while the router answers
 # what every job imports, once, in the worker server: this module, the request models and the
-# studies, the recorder, and torch._dynamo, which an optimiser's first step imports
+# studies, the recorder, torch._dynamo, which an optimiser's first step imports, and the
+# models' kernels, loaded
 JOB_PRELOAD = [
     __name__,
     "services.analysis.api",
     "services.studies.reproduce",
     "services.simulator.record",
     "torch._dynamo",
+    "services.models.kernels",
 ]
 
 

@@ -390,9 +390,9 @@ class ModelCache:
         return entry
 
 
-# what a training worker imports: this module, and torch._dynamo, which an optimiser's first
-# step imports
-WORKER_PRELOAD = [__name__, "torch._dynamo"]
+# what a training worker imports: this module, torch._dynamo, which an optimiser's first step
+# imports, and the models' kernels, loaded
+WORKER_PRELOAD = [__name__, "torch._dynamo", "services.models.kernels"]
 
 
 class TrainingPool:

@@ -103,9 +103,11 @@ class UpProcess:
 def training_workers(parent: psutil.Process) -> set[int]:
     """The pids of `parent`'s training workers: what its worker server (multiprocessing's
     forkserver, among its children) has forked."""
-    return {
-        child.pid
-        for server in parent.children()
-        if "multiprocessing.forkserver" in " ".join(server.cmdline())
-        for child in server.children()
-    }
+    workers = set()
+    for server in parent.children():
+        try:  # a short-lived child may end, or be a zombie, between the listing and the read
+            if "multiprocessing.forkserver" in " ".join(server.cmdline()):
+                workers.update(child.pid for child in server.children())
+        except psutil.NoSuchProcess:
+            continue
+    return workers
