@@ -111,3 +111,17 @@ def training_workers(parent: psutil.Process) -> set[int]:
         except psutil.NoSuchProcess:
             continue
     return workers
+
+
+def kernel_signatures() -> dict[str, int]:
+    """Run in a pool worker before anything else: how many compiled signatures each of the
+    models' numba kernels holds there (none where the worker has yet to load them)."""
+    from services.models import one_hot_conv, relu_max_pool
+
+    kernels = {
+        "one_hot_conv._forward": one_hot_conv._forward,
+        "one_hot_conv._weight_grad": one_hot_conv._weight_grad,
+        "relu_max_pool._forward": relu_max_pool._forward,
+        "relu_max_pool._backward": relu_max_pool._backward,
+    }
+    return {name: len(kernel.signatures) for name, kernel in kernels.items()}

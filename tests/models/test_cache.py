@@ -4,7 +4,10 @@ train in worker processes."""
 
 from __future__ import annotations
 
+import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import psutil
@@ -19,6 +22,7 @@ from services.core.labels import IDENTITY, PAPER
 from services.models.cache import ModelCache, TrainJob
 from services.models.checkpoint import CheckpointError, load_checkpoint
 from services.models.train import TrainConfig
+from tests.conftest import REPO
 from tests.helpers.processes import training_workers
 
 SIZE = 48  # the smallest square both Fig. 2's net and the perception net take, about
@@ -188,6 +192,23 @@ def test_kept_workers_train_every_round_in_the_same_processes(tmp_path, data):
     assert len(workers[0]) == 2 and workers[1] == workers[0]  # started once, for both rounds
     assert not training_workers(me) & workers[0]  # and stopped with the block
     assert all(cache.has(job) for jobs in rounds for job in jobs)
+
+
+def test_pool_workers_start_with_the_models_kernels_loaded():
+    # in a process of its own: the pytest process's worker server may have started earlier,
+    # with another pool's preload
+    code = (
+        "import json; from services.models.cache import TrainingPool; "
+        "from tests.helpers.processes import kernel_signatures; pool = TrainingPool(); "
+        "print(json.dumps(pool.run(kernel_signatures, [()], lambda count: None)[0])); "
+        "pool.close()"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    signatures = json.loads(run.stdout.splitlines()[-1])
+    assert len(signatures) == 4 and all(n >= 1 for n in signatures.values()), signatures
 
 
 def test_an_entry_says_what_trained_the_model(cached, data):
