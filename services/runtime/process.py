@@ -77,8 +77,8 @@ def worker_server(preload: list[str]) -> multiprocessing.context.BaseContext:
     whose server imports the modules `preload` names when it first starts (one already running
     keeps what it imported; a worker imports the rest itself), so that workers do not each
     import torch anew. The server is a fresh interpreter that runs nothing but its imports: no
-    worker inherits a torch thread, lock or session. A worker has the environment the server started with: what
-    it needs is passed to it."""
+    worker inherits a torch thread, lock or session. A worker has the environment the server
+    started with: what it needs is passed to it."""
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(preload)
     return context
