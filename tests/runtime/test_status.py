@@ -62,6 +62,9 @@ def test_a_service_answers_with_its_malformed_counts_and_subscriptions(bus_setti
 def test_a_status_query_that_carries_garbage_is_answered_all_the_same(bus_settings: Settings):
     with Bus.connect(bus_settings, "perception") as service, Bus.connect(bus_settings) as asker:
         announce(service, "perception")
+        # the queryable answers once its declaration has reached the router: a query sent
+        # before then gets no reply, whatever it carries
+        assert wait_until(lambda: "perception" in {s.service for s in statuses(bus_settings, 1.0)})
         namespace, instance = bus_settings.namespace, bus_settings.instance
         key = STATUS.key(namespace, service="perception", instance=instance)
         answers = []
