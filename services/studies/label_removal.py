@@ -189,18 +189,18 @@ def merge_candidates(
     models: list[Checkpoint],
     table: RemappingTable,
     val: Split,
-    workers: ModelCache,
+    cache: ModelCache,
     progress: Progress = lambda p, m: None,
 ) -> list[MergeCandidate]:
     """Every merge of one class of `table` into another, with the validation-MSE increase
     label removal predicts for it: the class's pixels folded into the other class's channel
     of the current models, mean over seeds. Least increase first. The classes to fold into are
-    taken side by side in the training workers of `workers`, one thread each."""
+    taken side by side in `cache`'s training workers, one thread each."""
     labels = table.target_labels
     semantic = table.apply(val.semantic)
     nets = [m.model for m in models]
     calls = [(nets, labels, semantic, val.steer, into) for into in labels.names]
-    errors = workers.in_workers(
+    errors = cache.in_workers(
         merge_errors,
         calls,
         lambda done: progress(done / len(calls), f"{done} of {len(calls)} classes done"),

@@ -147,8 +147,8 @@ def test_ranking_the_merges_counts_the_classes_done_and_puts_the_least_increase_
     rng = np.random.default_rng(0)
     val = SimpleNamespace(semantic=rng.integers(0, 13, (4, 88, 200)), steer=rng.uniform(-1, 1, 4))
     said = []
-    workers = ModelCache(tmp_path / "models")
-    candidates = merge_candidates(models, PAPER, val, workers, lambda p, m: said.append((p, m)))
+    cache = ModelCache(tmp_path / "models")
+    candidates = merge_candidates(models, PAPER, val, cache, lambda p, m: said.append((p, m)))
     total = len(classes)
     assert said == [(k / total, f"{k} of {total} classes done") for k in range(1, total + 1)]
     assert len(candidates) == len(classes) * (len(classes) - 1)
