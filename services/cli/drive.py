@@ -93,8 +93,21 @@ def benchmark(
             help="a model folder, one per training seed (repeatable; default: the model store)"
         ),
     ] = None,
-    routes: Annotated[int, typer.Option(help="routes per weather", min=1)] = 25,
-    distance: Annotated[float, typer.Option(help="metres per route")] = 300.0,
+    suite: Annotated[
+        str,
+        typer.Option(
+            help="routes (seeded drives of --distance m, a route failed by a lane departure) or "
+            "corl2017 (CoRL2017's straight, one-turn and navigation tasks: start and goal pairs, "
+            "time limits and CARLA's infraction rules)"
+        ),
+    ] = "routes",
+    routes: Annotated[
+        int,
+        typer.Option(help="routes per weather (corl2017: start and goal pairs per task)", min=1),
+    ] = 25,
+    distance: Annotated[
+        float | None, typer.Option(help="metres per route (routes suite; default 300)")
+    ] = None,
     town: Annotated[str, typer.Option(help="town (CoRL2017 tests on Town02)")] = "Town02",
     weather: Annotated[str, typer.Option(help="weather ids or names")] = "4,14",
     seed: Annotated[int, typer.Option(help="route seed: same seed, same routes")] = 0,
@@ -105,7 +118,8 @@ def benchmark(
     ),
 ) -> None:
     """CoRL2017-style benchmark: every policy drives the same seeded routes closed loop."""
-    from services.driving.benchmark import BenchmarkSpec, run_benchmark, write_report
+    from services.driving import benchmark as routes_suite
+    from services.driving import corl2017
     from services.models.checkpoint import CheckpointError
     from services.models.store import SHIPPED
     from services.simulator.town import check_town_name
@@ -115,7 +129,19 @@ def benchmark(
     try:
         check_town_name(town)
         weathers = tuple(weather_by(w.strip()).id for w in weather.split(",") if w.strip())
-        spec = BenchmarkSpec(routes, distance, town, weathers, seed)
+        if suite == "routes":
+            spec = routes_suite.BenchmarkSpec(routes, distance or 300.0, town, weathers, seed)
+            run, write_report = routes_suite.run_benchmark, routes_suite.write_report
+        elif suite == "corl2017":
+            if distance is not None:
+                raise ValueError(
+                    "--distance is the routes suite's: corl2017's routes run from a start to a "
+                    "goal the planner joins"
+                )
+            spec = corl2017.Corl2017Spec(routes=routes, town=town, weathers=weathers, seed=seed)
+            run, write_report = corl2017.run_corl2017, corl2017.write_report
+        else:
+            raise ValueError(f"unknown suite {suite!r}; known: routes, corl2017")
     except ValueError as err:
         raise fail(str(err), 2) from None
     if models:
@@ -130,7 +156,7 @@ def benchmark(
     remote = connected_cluster(cluster)
     with progress_bar("benchmark", None) as (bar, task):
         try:
-            result = run_benchmark(
+            result = run(
                 spec,
                 names,
                 roots,

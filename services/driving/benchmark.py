@@ -33,7 +33,7 @@ from services.driving.closed_loop import (
 from services.models.store import ModelStore
 from services.runtime.process import worker_server
 from services.simulator.collect import CORL2017_TEST_TOWN
-from services.simulator.town import load_town
+from services.simulator.town import Town, load_town
 from services.simulator.weather import TEST_WEATHERS, WEATHERS
 from services.simulator.world import DriveMetrics
 
@@ -126,18 +126,30 @@ def route_result(route: RouteSpec, metrics: DriveMetrics) -> dict[str, Any]:
     return {**asdict(route), **metrics.summary(), "counts": counts}
 
 
-def drive_chunk(name: str, roots: list[str], routes: list[RouteSpec]) -> list[dict[str, Any]]:
-    """One worker's task: `routes` driven by policy `name` from the model folders `roots`."""
+def drive_route_result(policy: Policy, route: RouteSpec, town: Town) -> dict[str, Any]:
+    return route_result(route, drive_route(policy, route, town=town).metrics)
+
+
+DriveOne = Callable[[Policy, Any, Town], dict[str, Any]]  # one route driven, its result
+
+
+def drive_chunk(
+    name: str, roots: list[str], routes: list[Any], drive_one: DriveOne = drive_route_result
+) -> list[dict[str, Any]]:
+    """One worker's task: `routes` (of one town) driven by policy `name` from the model
+    folders `roots`."""
     import torch
 
     torch.set_num_threads(1)  # the workers share the cores
     store = ModelStore(roots[0], tuple(Path(r) for r in roots[1:]))
     policy = make_policy(name, store)
     town = load_town(routes[0].town)
-    return [route_result(route, drive_route(policy, route, town=town).metrics) for route in routes]
+    return [drive_one(policy, route, town) for route in routes]
 
 
-def drive_chunk_on_node(name: str, files: dict[str, Any], routes: list[RouteSpec]) -> list:
+def drive_chunk_on_node(
+    name: str, files: dict[str, Any], routes: list[Any], drive_one: DriveOne = drive_route_result
+) -> list[dict[str, Any]]:
     """A Ray task: `drive_chunk` with the policy's checkpoints (file name -> object
     reference) written into a model folder of the task's own."""
     import ray
@@ -145,7 +157,66 @@ def drive_chunk_on_node(name: str, files: dict[str, Any], routes: list[RouteSpec
     with tempfile.TemporaryDirectory() as folder:
         for file_name, ref in files.items():
             (Path(folder) / file_name).write_bytes(ray.get(ref))
-        return drive_chunk(name, [folder], routes)
+        return drive_chunk(name, [folder], routes, drive_one)
+
+
+def run_drives(
+    policies: Sequence[str],
+    model_roots: Sequence[Sequence[Path]],
+    routes: Sequence[Any],
+    drive_one: DriveOne = drive_route_result,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+    cluster: RayCluster | None = None,
+) -> dict[tuple[str, int], list[dict[str, Any]]]:
+    """Every route driven by every policy, the trained ones once per model folder (each entry
+    of `model_roots` is one store: its folders in the order they are searched), in chunks:
+    with `cluster`, as Ray tasks there, else in `workers` local processes. The results by
+    (policy, model folder index), in the order of `routes`."""
+    stores = [ModelStore(roots[0], tuple(roots[1:])) for roots in model_roots]
+    check_policies(policies, stores)
+    tasks = []
+    for name in policies:
+        folders = [[]] if name == "expert" else [[str(p) for p in roots] for roots in model_roots]
+        for k, roots in enumerate(folders):
+            for start in range(0, len(routes), CHUNK_ROUTES):
+                tasks.append((name, k, roots, list(routes[start : start + CHUNK_ROUTES])))
+    total = sum(len(chunk) for *_, chunk in tasks)  # routes to drive, every seed's
+    chunks: dict[int, list[dict[str, Any]]] = {}
+    done = 0
+
+    def collect(k: int, chunk_results: list[dict[str, Any]]) -> None:
+        nonlocal done
+        chunks[k] = chunk_results
+        done += len(chunk_results)
+        if progress is not None:
+            progress(done, total)
+
+    calls = [(name, roots or [str(stores[0].root)], chunk) for name, _, roots, chunk in tasks]
+    if cluster is not None:
+        shipped: dict[Path, Any] = {}  # each checkpoint through the object store once
+        remote_calls = []
+        for name, roots, chunk in calls:
+            store = ModelStore(roots[0], tuple(Path(r) for r in roots[1:]))
+            files = {}
+            for path in policy_files(name, store):
+                if path not in shipped:
+                    shipped[path] = cluster.put(path.read_bytes())
+                files[path.name] = shipped[path]
+            remote_calls.append((name, files, chunk, drive_one))
+        cluster.run(drive_chunk_on_node, remote_calls, collect)
+    else:
+        preload = [__name__, drive_one.__module__]
+        with ProcessPoolExecutor(max(1, workers), mp_context=worker_server(preload)) as pool:
+            futures = {
+                pool.submit(drive_chunk, *call, drive_one): k for k, call in enumerate(calls)
+            }
+            for future in as_completed(futures):
+                collect(futures[future], future.result())
+    results: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for k, (name, seed_index, _, _) in enumerate(tasks):
+        results.setdefault((name, seed_index), []).extend(chunks[k])
+    return results
 
 
 def pooled(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -215,45 +286,10 @@ def run_benchmark(
     """Drive every route with every policy, the trained ones once per model folder (each
     entry of `model_roots` is one store: its folders in the order they are searched); with
     `cluster`, as Ray tasks there instead of in `workers` local processes."""
-    stores = [ModelStore(roots[0], tuple(roots[1:])) for roots in model_roots]
-    check_policies(policies, stores)
     routes = spec.route_list()
-    tasks = []
-    for name in policies:
-        folders = [[]] if name == "expert" else [[str(p) for p in roots] for roots in model_roots]
-        for k, roots in enumerate(folders):
-            for start in range(0, len(routes), CHUNK_ROUTES):
-                tasks.append((name, k, roots, routes[start : start + CHUNK_ROUTES]))
-    total = sum(len(chunk) for *_, chunk in tasks)  # routes to drive, every seed's
-    results: dict[tuple[str, int], list[dict[str, Any]]] = {}
-    done = 0
-
-    def collect(k: int, chunk_results: list[dict[str, Any]]) -> None:
-        nonlocal done
-        name, seed_index = tasks[k][:2]
-        results.setdefault((name, seed_index), []).extend(chunk_results)
-        done += len(chunk_results)
-        if progress is not None:
-            progress(done, total)
-
-    calls = [(name, roots or [str(stores[0].root)], chunk) for name, _, roots, chunk in tasks]
-    if cluster is not None:
-        shipped: dict[Path, Any] = {}  # each checkpoint through the object store once
-        remote_calls = []
-        for name, roots, chunk in calls:
-            store = ModelStore(roots[0], tuple(Path(r) for r in roots[1:]))
-            files = {}
-            for path in policy_files(name, store):
-                if path not in shipped:
-                    shipped[path] = cluster.put(path.read_bytes())
-                files[path.name] = shipped[path]
-            remote_calls.append((name, files, chunk))
-        cluster.run(drive_chunk_on_node, remote_calls, collect)
-    else:
-        with ProcessPoolExecutor(max(1, workers), mp_context=worker_server([__name__])) as pool:
-            futures = {pool.submit(drive_chunk, *call): k for k, call in enumerate(calls)}
-            for future in as_completed(futures):
-                collect(futures[future], future.result())
+    results = run_drives(
+        policies, model_roots, routes, workers=workers, progress=progress, cluster=cluster
+    )
     out = BenchmarkResult(spec, models=[":".join(map(str, roots)) for roots in model_roots])
     for name in policies:
         per_seed = [

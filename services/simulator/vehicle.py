@@ -8,12 +8,13 @@ frame is right-handed (yaw counter-clockwise), so a positive steer lowers the ya
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from services.core.camera import GO_STRAIGHT, LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
-from services.simulator.lanes import LaneGraph
+from services.simulator.lanes import LaneGraph, LanePath
 
 WHEELBASE_M = 2.65
 MAX_STEER_DEG = 70.0  # steer 1.0 of CARLA 0.8's default vehicle
@@ -59,11 +60,23 @@ def bicycle_step(pose: Pose, speed_mps: float, steer: float, dt: float) -> Pose:
 
 
 class Route:
-    """A path through the lane graph, extended lane by lane; at each fork a seeded choice."""
+    """A path through the lane graph, extended lane by lane: the lanes of `plan` (the lanes
+    after the first, in order) while it lasts, then at each fork a seeded choice."""
 
-    def __init__(self, graph: LaneGraph, lane: int, start_index: int, rng: np.random.Generator):
+    def __init__(
+        self,
+        graph: LaneGraph,
+        lane: int,
+        start_index: int,
+        rng: np.random.Generator,
+        plan: Sequence[int] = (),
+    ):
         self.graph = graph
         self.rng = rng
+        self.plan = list(plan)
+        for before, after in zip([lane, *self.plan], self.plan, strict=False):
+            if after not in graph.lanes[before].successors:
+                raise ValueError(f"lane {after} of the plan does not follow lane {before}")
         self.lanes = [lane]
         pts = graph.lanes[lane].points[start_index:]
         self.points = pts if len(pts) >= 2 else graph.lanes[lane].points[-2:]
@@ -81,7 +94,11 @@ class Route:
                 break
             if len(options) > 1:
                 self.turns += 1
-            nxt = int(options[self.rng.integers(len(options))])
+            planned = len(self.lanes) - 1
+            if planned < len(self.plan):
+                nxt = self.plan[planned]
+            else:
+                nxt = int(options[self.rng.integers(len(options))])
             lane = self.graph.lanes[nxt]
             self.lanes.append(nxt)
             self.points = np.concatenate([self.points, lane.points[1:]])
@@ -132,6 +149,15 @@ COMMAND_AHEAD_M = 15.0  # a junction this near ahead sets the command, as CARLA'
 TURN_RAD = math.radians(30.0)  # a junction lane turning less than this goes straight
 
 
+def junction_command(lane: LanePath) -> int:
+    """The command a junction lane gives: its turn from entry to exit."""
+    turn = lane.headings[-1] - lane.headings[0]
+    turn = math.atan2(math.sin(turn), math.cos(turn))  # left is positive
+    if turn > TURN_RAD:
+        return TURN_LEFT
+    return TURN_RIGHT if turn < -TURN_RAD else GO_STRAIGHT
+
+
 def route_command(route: Route, i: int) -> int:
     """The CoRL2017 high-level command at route point `i`: the turn of the first junction lane
     of the route within COMMAND_AHEAD_M ahead (or the one the car is in), else lane following."""
@@ -140,11 +166,7 @@ def route_command(route: Route, i: int) -> int:
     for lane_id in dict.fromkeys(route.lane_of_point[i : i + reach].tolist()):
         lane = route.graph.lanes[lane_id]
         if lane.in_junction:
-            turn = lane.headings[-1] - lane.headings[0]
-            turn = math.atan2(math.sin(turn), math.cos(turn))  # left is positive
-            if turn > TURN_RAD:
-                return TURN_LEFT
-            return TURN_RIGHT if turn < -TURN_RAD else GO_STRAIGHT
+            return junction_command(lane)
     return LANE_FOLLOW
 
 

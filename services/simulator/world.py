@@ -9,6 +9,7 @@ camera, ticked in synchronous mode (every output of a tick shows the same instan
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,9 @@ from services.simulator.vehicle import (
 from services.simulator.weather import WEATHERS, Weather
 
 LOST_M = 8.0  # farther than this from the route, the car is put back on it (and it counts)
+# the car's rectangle sampled at the centres of a 10 x 10 grid (shares in steps of 1%)
+FOOTPRINT_ALONG = (np.arange(10) + 0.5) / 10 * CAR_LENGTH_M - CAR_LENGTH_M / 2
+FOOTPRINT_ACROSS = (np.arange(10) + 0.5) / 10 * CAR_WIDTH_M - CAR_WIDTH_M / 2
 
 
 @dataclass
@@ -182,18 +186,27 @@ class World:
 
     # ------------------------------------------------------------ episodes
 
-    def start_episode(self, weather: Weather, noisy: bool, episode: int | None = None) -> None:
-        """Spawn the ego on a random lane (outside junctions) and populate the town."""
+    def start_episode(
+        self,
+        weather: Weather,
+        noisy: bool,
+        episode: int | None = None,
+        start: tuple[int, int] | None = None,
+        plan: Sequence[int] = (),
+    ) -> None:
+        """Spawn the ego at `start` (lane, point index), by default on a random lane outside
+        junctions, to follow the lanes of `plan` after it, and populate the town."""
         rng = self.rng
         graph = self.town.lanes
-        candidates = [
-            i
-            for i in graph.driving
-            if not graph.lanes[i].in_junction and len(graph.lanes[i].points) > 20
-        ]
-        lane = int(candidates[rng.integers(len(candidates))])
-        start = int(rng.integers(2, len(graph.lanes[lane].points) - 10))
-        self.route = Route(graph, lane, start, rng)
+        if start is None:
+            candidates = [
+                i
+                for i in graph.driving
+                if not graph.lanes[i].in_junction and len(graph.lanes[i].points) > 20
+            ]
+            lane = int(candidates[rng.integers(len(candidates))])
+            start = lane, int(rng.integers(2, len(graph.lanes[lane].points) - 10))
+        self.route = Route(graph, *start, rng, plan)
         p0, p1 = self.route.points[0], self.route.points[1]
         self.pose = Pose(float(p0[0]), float(p0[1]), math.atan2(p1[1] - p0[1], p1[0] - p0[0]))
         self.weather = weather
@@ -377,6 +390,28 @@ class World:
             in_lane_samples=m.in_lane_samples,
             resets=m.resets,
         )
+
+    def footprint_shares(self) -> tuple[float, float]:
+        """(share on the opposite lane, share off the road) of the car's footprint, as CARLA
+        0.8 measures `intersection_otherlane` and `intersection_offroad`: points over the car's
+        rectangle, on the road but left of the route's lane (right-hand traffic; not inside a
+        junction, where no lane is opposite), and off the road."""
+        assert self.route is not None
+        j, _ = self._lateral_at_centre(self.route.cursor)
+        pts = self.route.points
+        k = min(j + 1, len(pts) - 1)
+        a, b = pts[max(0, k - 1)], pts[k]
+        tx, ty = (b - a) / (math.hypot(*(b - a)) or 1.0)
+        heading = np.array([math.cos(self.pose.yaw), math.sin(self.pose.yaw)])
+        left = np.array([-heading[1], heading[0]])
+        x = self.pose.x + FOOTPRINT_ALONG[:, None] * heading[0] + FOOTPRINT_ACROSS * left[0]
+        y = self.pose.y + FOOTPRINT_ALONG[:, None] * heading[1] + FOOTPRINT_ACROSS * left[1]
+        on_road = self.town.on_road[self.town.cell(x.ravel(), y.ravel())]
+        lateral = (x.ravel() - a[0]) * -ty + (y.ravel() - a[1]) * tx
+        width = float(self.route.widths[min(j, len(self.route.widths) - 1)])
+        junction = self.town.lanes.lanes[int(self.route.lane_of_point[j])].in_junction
+        opposite = on_road & (lateral > width / 2) & (not junction)
+        return float(opposite.mean()), float(1.0 - on_road.mean())
 
     def _lateral_at_centre(self, i: int) -> tuple[int, float]:
         pts = self.route.points
