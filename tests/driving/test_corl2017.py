@@ -15,14 +15,13 @@ from services.driving.corl2017 import (
     SIDEWALK_RULE,
     TASK_LENGTHS_M,
     TASKS,
+    Corl2017Result,
     Corl2017Spec,
     carla_infractions,
     drive_episode,
     episodes,
     path_points,
-    run_corl2017,
     shortest_plan,
-    write_report,
 )
 from services.simulator.town import load_town
 from services.simulator.vehicle import CAR_WIDTH_M, Pose, Route, junction_command
@@ -94,12 +93,14 @@ def test_the_planner_takes_the_shortest_way_and_loops_back_to_a_goal_behind(town
             assert start[0] == goal[0] and goal[1] > start[1]
             continue
         sooner = {nxt: 0.0 for nxt in graph.lanes[start[0]].successors}
-        for _ in graph.lanes:
+        changed = True
+        while changed:
+            changed = False
             for before, distance in list(sooner.items()):
                 for nxt in graph.lanes[before].successors:
                     through = distance + graph.lanes[before].length_m
                     if through < sooner.get(nxt, math.inf):
-                        sooner[nxt] = through
+                        sooner[nxt], changed = through, True
         via = sum(graph.lanes[i].length_m for i in plan[1:-1])
         assert via == pytest.approx(sooner[goal[0]], abs=1e-9), (start, goal, plan)
 
@@ -175,48 +176,45 @@ def test_carla_counts_a_rise_within_ten_frames_once_then_skips_twenty():
     assert threshold == 0.3 and skip == 10 and OPPOSITE_LANE_RULE[0] == 0.4
 
 
-def test_the_suite_scores_each_task_and_weather_and_writes_its_report(tmp_path):
-    spec = Corl2017Spec(routes=2)
-    result = run_corl2017(spec, ["expert"], [[tmp_path]], workers=2)
-    entry = result.policies["expert"]
-    assert len(entry.per_seed) == 1 and len(entry.per_seed[0]) == 2 * len(TASKS) * 2
-    for task in TASKS:
-        scores = entry.tasks[task]
-        assert (scores.episodes, scores.seeds, scores.success_rate) == (4, 1, 1.0)
-        assert scores.km_per_opposite_lane is None and scores.km_per_sidewalk is None
-        assert scores.time_in_lane == 1.0 and scores.distance_km > 0.1
-        assert sum(entry.by_weather[w][task].episodes for w in ("4", "14")) == 4
-    paths = write_report(result, tmp_path / "report")
-    saved = json.loads(paths["json"].read_text())
-    assert saved["suite"] == "corl2017"
-    for task in TASKS:
-        assert {"success_rate", "time_in_lane", "km_per_opposite_lane", "km_per_sidewalk"} <= set(
-            saved["policies"]["expert"]["tasks"][task]
-        )
-    assert len(saved["episodes"]) == 12
-    table = paths["markdown"].read_text()
-    assert "| expert | one_turn | 1 | 100.0% | 100.0% | more than" in table
-    assert paths["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
 def test_too_few_pairs_in_a_town_is_said(town02, monkeypatch):
     monkeypatch.setattr(corl2017, "MAX_DRAWS", 3)
     with pytest.raises(ValueError, match=r"Town02 gave \d straight pairs .* not the 25 asked for"):
         episodes(Corl2017Spec(), town02)
 
 
-def test_slr_benchmark_runs_the_corl2017_suite_and_refuses_what_it_does_not_take(tmp_path):
+def test_slr_benchmark_runs_the_corl2017_suite_scores_each_task_and_weather(tmp_path):
     out = tmp_path / "bench"
-    args = ["benchmark", "--suite", "corl2017", "--policy", "expert", "--routes", "1"]
-    run = slr_in_process(*args, "--weather", "4", "--out", str(out))
+    args = ["benchmark", "--suite", "corl2017", "--policy", "expert", "--routes", "2"]
+    run = slr_in_process(*args, "--out", str(out))
     assert run.exit_code == 0, run.output
     saved = json.loads((out / "benchmark.json").read_text())
-    assert saved["policies"]["expert"]["tasks"]["navigation"]["success_rate"] == 1.0
-    assert "CoRL2017 tasks on Town02" in (out / "benchmark.md").read_text()
+    result = Corl2017Result.model_validate(saved)
+    assert result.suite == "corl2017" and len(result.episodes) == 2 * len(TASKS) * 2
+    entry = result.policies["expert"]
+    assert len(entry.per_seed) == 1 and len(entry.per_seed[0]) == len(result.episodes)
+    for task in TASKS:
+        assert {"success_rate", "time_in_lane", "km_per_opposite_lane", "km_per_sidewalk"} <= set(
+            saved["policies"]["expert"]["tasks"][task]
+        )
+        scores = entry.tasks[task]
+        assert (scores.episodes, scores.seeds, scores.success_rate) == (4, 1, 1.0)
+        assert scores.km_per_opposite_lane is None and scores.km_per_sidewalk is None
+        assert scores.time_in_lane == 1.0 and scores.distance_km > 0.1
+        assert [entry.by_weather[w][task].episodes for w in ("4", "14")] == [2, 2]
+    table = (out / "benchmark.md").read_text()
+    assert "CoRL2017 tasks on Town02" in table
+    assert "| expert | one_turn | 1 | 100.0% | 100.0% | more than" in table
+    assert (out / "benchmark.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_slr_benchmark_refuses_what_the_corl2017_suite_does_not_take(tmp_path):
+    out = tmp_path / "bench"
+    args = ["benchmark", "--suite", "corl2017", "--policy", "expert", "--routes", "1"]
     run = slr_in_process(*args, "--distance", "100", "--out", str(out))
     assert run.exit_code == 2 and "--distance is the routes suite's" in run.output
     run = slr_in_process("benchmark", "--suite", "carla", "--out", str(out))
     assert run.exit_code == 2 and "unknown suite 'carla'; known: routes, corl2017" in run.output
+    assert not out.exists()
     for bad, message in (
         (dict(routes=0), "routes must be in 1..1000, not 0"),
         (dict(weathers=()), "name at least one weather"),
