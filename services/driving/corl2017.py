@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pydantic import BaseModel
 
-from services.core.camera import TURN_LEFT, TURN_RIGHT
+from services.core.camera import LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
 from services.driving.benchmark import run_drives
 from services.driving.closed_loop import Policy
 from services.simulator.collect import CORL2017_TEST_TOWN
@@ -36,7 +36,7 @@ from services.simulator.lanes import LaneGraph
 from services.simulator.town import Town, load_town
 from services.simulator.vehicle import junction_command
 from services.simulator.weather import TEST_WEATHERS, WEATHERS
-from services.simulator.world import World
+from services.simulator.world import LOST_M, World
 
 if TYPE_CHECKING:
     from services.models.cluster import RayCluster
@@ -101,6 +101,7 @@ class EpisodeResult(BaseModel):
     weather: int
     success: bool
     ended: str  # goal | time limit | lost
+    last_command: int  # the route's command at the last tick: where a lost car left its route
     time_s: float
     distance_km: float
     opposite_lane: int  # CARLA-rule infractions
@@ -124,6 +125,7 @@ class TaskScores(BaseModel):
     km_per_opposite_lane: float | None  # None: no infraction in distance_km
     km_per_sidewalk: float | None
     km_per_departure: float | None
+    ended: dict[str, int]  # episodes by how they ended (ENDINGS)
 
 
 class PolicyScores(BaseModel):
@@ -305,6 +307,7 @@ def drive_episode(policy: Policy, episode: Episode, town: Town) -> EpisodeResult
         weather=episode.weather,
         success=ended == "goal",
         ended=ended,
+        last_command=world.command,
         time_s=round(world.sim_time_s, 6),
         distance_km=m.distance_m / 1000.0,
         opposite_lane=len(carla_infractions(np.array(opposite), OPPOSITE_LANE_RULE)),
@@ -316,6 +319,16 @@ def drive_episode(policy: Policy, episode: Episode, town: Town) -> EpisodeResult
 
 
 # ---------------------------------------------------------------- scores
+
+
+ENDINGS = ("goal", "time limit", "lost at a junction", "lost following the lane")
+
+
+def ending(result: EpisodeResult) -> str:
+    """How an episode ended, a lost car's by the command it had: a junction's or the lane's."""
+    if result.ended != "lost":
+        return result.ended
+    return ENDINGS[3] if result.last_command == LANE_FOLLOW else ENDINGS[2]
 
 
 def per_km(km: float, count: int) -> float | None:
@@ -348,6 +361,7 @@ def task_scores(per_seed: list[list[EpisodeResult]]) -> TaskScores:
         km_per_opposite_lane=per_km(km, counts["opposite_lane"]),
         km_per_sidewalk=per_km(km, counts["sidewalk"]),
         km_per_departure=per_km(km, counts["lane_departures"]),
+        ended={e: sum(ending(r) == e for r in every) for e in ENDINGS},
     )
 
 
@@ -412,8 +426,10 @@ def markdown(result: Corl2017Result) -> str:
         f"Success: within {SUCCESS_M:g} m of the goal before the route's time at 10 km/h plus "
         f"{TIME_EXTRA_S:g} s. Infractions by CARLA's rule (the footprint's share rising by more "
         "than 0.4 on the opposite lane, 0.3 off the road, within 10 frames); lane departures by "
-        "slr's strict rule. Trained policies: mean ± std over the model folders (training "
-        "seeds); km per event pooled over them.",
+        f"slr's strict rule. A car more than {LOST_M:g} m from its route is lost (its episode "
+        "failed), counted by the command it had: a junction's or the lane's. Trained "
+        "policies: mean ± std over the model folders (training seeds); km per event and "
+        "episodes pooled.",
     ]
     scopes = [("over the weathers", None), *((f"weather {w}", str(w)) for w in spec.weathers)]
     for title, weather in scopes:
@@ -422,8 +438,9 @@ def markdown(result: Corl2017Result) -> str:
             f"## {title}",
             "",
             "| policy | task | seeds | success | time in lane | km per opposite lane "
-            "| km per sidewalk | km per lane departure | km driven |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| km per sidewalk | km per lane departure | km driven | lost at a junction "
+            "| lost following the lane |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, entry in result.policies.items():
             for task in TASKS:
@@ -434,7 +451,8 @@ def markdown(result: Corl2017Result) -> str:
                     f"| {fmt_share(s.time_in_lane, s.time_in_lane_std)} "
                     f"| {fmt_km(s.km_per_opposite_lane, s.distance_km)} "
                     f"| {fmt_km(s.km_per_sidewalk, s.distance_km)} "
-                    f"| {fmt_km(s.km_per_departure, s.distance_km)} | {s.distance_km:.2f} |"
+                    f"| {fmt_km(s.km_per_departure, s.distance_km)} | {s.distance_km:.2f} "
+                    f"| {s.ended[ENDINGS[2]]} | {s.ended[ENDINGS[3]]} |"
                 )
     return "\n".join(lines) + "\n"
 

@@ -11,6 +11,7 @@ from services.core.camera import TURN_LEFT, TURN_RIGHT
 from services.driving import corl2017
 from services.driving.closed_loop import ExpertPolicy
 from services.driving.corl2017 import (
+    ENDINGS,
     OPPOSITE_LANE_RULE,
     SIDEWALK_RULE,
     TASK_LENGTHS_M,
@@ -19,6 +20,7 @@ from services.driving.corl2017 import (
     Corl2017Spec,
     carla_infractions,
     drive_episode,
+    ending,
     episodes,
     path_points,
     shortest_plan,
@@ -130,6 +132,7 @@ def test_a_weaving_car_fails_its_task_and_its_departures_count(town02):
     [episode] = [e for e in episodes(Corl2017Spec(routes=1, weathers=(4,)), town02)][2:]
     result = drive_episode(WeavingPolicy(), episode, town02)
     assert not result.success and result.ended in ("lost", "time limit")
+    assert ending(result) in ENDINGS[1:]
     assert result.lane_departures > 0 and result.in_lane_samples < result.samples
 
 
@@ -200,6 +203,7 @@ def test_slr_benchmark_runs_the_corl2017_suite_scores_each_task_and_weather(tmp_
         assert (scores.episodes, scores.seeds, scores.success_rate) == (4, 1, 1.0)
         assert scores.km_per_opposite_lane is None and scores.km_per_sidewalk is None
         assert scores.time_in_lane == 1.0 and scores.distance_km > 0.1
+        assert scores.ended == dict.fromkeys(ENDINGS, 0) | {"goal": 4}
         assert [entry.by_weather[w][task].episodes for w in ("4", "14")] == [2, 2]
     table = (out / "benchmark.md").read_text()
     assert "CoRL2017 tasks on Town02" in table
