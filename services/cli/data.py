@@ -22,6 +22,13 @@ def simulate(
     out: Annotated[Path, typer.Option(help="HDF5 file to write")] = Path("dataset.h5"),
     preview: Annotated[Path | None, typer.Option(help="also write a Fig. 1 style PNG")] = None,
     noise: Annotated[float, typer.Option(help="fraction of episodes with steering noise")] = 0.2,
+    offset_share: Annotated[
+        float,
+        typer.Option(
+            help="fraction of frames seen from beside the car (up to 1 m and 15 degrees off), "
+            "labelled with the expert's steer from there"
+        ),
+    ] = 0.5,
     episode_frames: Annotated[int, typer.Option(help="frames per episode")] = 200,
     size: Annotated[str, typer.Option(help="camera WIDTHxHEIGHT, 200x88 .. 800x600")] = "200x88",
     speed: Annotated[float, typer.Option(help="ego speed, m/s")] = 6.0,
@@ -46,6 +53,7 @@ def simulate(
 
     common = dict(
         noise=noise,
+        offset_share=offset_share,
         episode_frames=episode_frames,
         size=size,
         speed_mps=speed,

@@ -121,6 +121,9 @@ class CollectSpec(BaseModel):
     weathers: tuple[WeatherId, ...] = Field(default=(1,), min_length=1, max_length=64)
     # fraction of episodes with steering noise (CARLA's collector: ~20%)
     noise: Real = Field(default=0.2, ge=0.0, le=1.0)
+    # fraction of frames the camera sees from beside the car's pose (shifted up to 1 m, turned
+    # up to 15 degrees), labelled with the expert's steer from there
+    offset_share: Real = Field(default=0.5, ge=0.0, le=1.0)
     episode_frames: Count = Field(default=200, ge=1, le=100_000)
     width: Count = Field(default=200, ge=MIN_WIDTH, le=MAX_WIDTH)
     height: Count = Field(default=88, ge=MIN_HEIGHT, le=MAX_HEIGHT)

@@ -4,7 +4,8 @@ Layers are numbered as in the figure, so layer 7 (the third convolution, Grad-CA
 `model.layer(7)`: conv F1 (1), relu (2), pool (3), conv F2 (4), relu (5), pool (6), conv F3 (7),
 relu (8), pool (9), fully connected F4 (10), relu (11), fully connected 1 (12). Convolutions have
 kernel 5, stride 1 and no padding; pools kernel 2, stride 2. Conditioned on the CoRL2017 command
-(`commands=4`), layer 10 also reads the command one-hot beside the features (as control does).
+(`commands=4`), layers 10 to 12 are a head per command, CIL's branches: layer 10 holds F4 units
+for each command and layer 12 one output for each, and a frame runs through its command's head.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from services.models.control import with_command
 from services.models.one_hot_conv import one_hot_conv2d
 from services.models.relu_max_pool import relu_max_pool2d
 
@@ -30,7 +30,7 @@ class SteeringCNNConfig:
     f4: int
     height: int = 88
     width: int = 200
-    commands: int = 0  # the CoRL2017 command one-hot beside layer 10's input (0: no command)
+    commands: int = 0  # a head (layers 10 to 12) per CoRL2017 command (0: Fig. 2's one head)
 
     @classmethod
     def rgb(cls, height: int = 88, width: int = 200, commands: int = 0) -> SteeringCNNConfig:
@@ -56,17 +56,27 @@ class SteeringCNN(nn.Module):
     def __init__(self, config: SteeringCNNConfig):
         super().__init__()
         self.config = config
+        self.heads = max(1, config.commands)
         c, h, w = config.feature_shape()
         self.layers = nn.ModuleDict({
             "1": nn.Conv2d(config.in_channels, config.f1, 5), "2": nn.ReLU(), "3": nn.MaxPool2d(2),
             "4": nn.Conv2d(config.f1, config.f2, 5), "5": nn.ReLU(), "6": nn.MaxPool2d(2),
             "7": nn.Conv2d(config.f2, config.f3, 5), "8": nn.ReLU(), "9": nn.MaxPool2d(2),
-            "10": nn.Linear(c * h * w + config.commands, config.f4), "11": nn.ReLU(),
-            "12": nn.Linear(config.f4, 1),
+            "10": nn.Linear(c * h * w, config.f4 * self.heads), "11": nn.ReLU(),
+            "12": nn.Linear(config.f4, self.heads),
         })  # fmt: skip
 
     def layer(self, number: int) -> nn.Module:
         return self.layers[str(number)]
+
+    def _head_output(self, x: torch.Tensor, branch: torch.Tensor | None) -> torch.Tensor:
+        """Layer 12 of each row's own head: (N, F4 x heads) layer-11 outputs -> (N, 1)."""
+        if branch is None:
+            raise ValueError("this model is conditioned on the command: give each row's command")
+        rows = torch.arange(len(x), device=x.device)
+        units = x.view(len(x), self.heads, self.config.f4)[rows, branch]
+        fc = self.layers["12"]
+        return ((units * fc.weight[branch]).sum(1) + fc.bias[branch])[:, None]
 
     def forward(self, x: torch.Tensor, branch: torch.Tensor | None = None) -> torch.Tensor:
         """(N, C, H, W) float, or for a semantic model (N, H, W) integer label ids -> (N,)
@@ -84,8 +94,10 @@ class SteeringCNN(nn.Module):
         number = first
         while number <= last:
             if number == 10:
-                x = with_command(x.flatten(1), branch, self.config.commands)
-            if number == 1 and not x.is_floating_point():
+                x = x.flatten(1)
+            if number == 12 and self.config.commands:
+                x = self._head_output(x, branch)
+            elif number == 1 and not x.is_floating_point():
                 conv = self.layers["1"]
                 x = one_hot_conv2d(x, conv.weight, conv.bias)  # label ids: no one-hot map
             elif number in RELU_BEFORE_POOL and number < last and x.dtype == torch.float32:

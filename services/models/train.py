@@ -484,6 +484,7 @@ def provenance(
         "dataset_seed": str(attrs.get("seed", "")),
         "dataset_source": str(attrs.get("source", "")),
         "dataset_paint": paint,  # the frames a model learned from: feed it the same kind
+        "dataset_labelling": str(attrs.get("labelling", "")),  # the expert and command behind it
         "dataset_camera": camera.json_text,
         "split_frames": counts,
         "train_config": asdict(config),

@@ -18,6 +18,7 @@ from services.core.files import made_once
 from services.core.messages import Frame
 from services.simulator.props import Props
 from services.simulator.town import load_town
+from services.simulator.vehicle import COMMAND_AHEAD_M, LOOKAHEAD_S
 from services.simulator.weather import TEST_WEATHERS, TRAIN_WEATHERS, WEATHERS
 from services.simulator.world import World
 
@@ -43,6 +44,14 @@ class CollectResult:
 
 
 CORL2017_TRAIN_TOWN, CORL2017_TEST_TOWN = "Town01", "Town02"
+# an off-centre frame sees from the car's pose shifted by up to this much and turned by up to
+# this much, labelled with the expert's steer from there (what CIL's side cameras approximate)
+OFFSET_M, OFFSET_DEG = 1.0, 15.0
+# how the labels were made, in every dataset's attributes
+LABELLING = {
+    "expert": f"pure pursuit, look-ahead {LOOKAHEAD_S:g} s of travel (3 to 20 m)",
+    "command": f"a junction lane's turn from {COMMAND_AHEAD_M:g} m before it and inside it",
+}
 
 
 def corl2017_split(town: str, episode: int) -> str:
@@ -99,7 +108,13 @@ def collect(
         for _ in range(min(spec.episode_frames, spec.frames - done)):
             if stop is not None and stop.is_set():
                 return result
-            frame = world.observe()
+            offset = None
+            if spec.offset_share and rng.random() < spec.offset_share:
+                offset = (
+                    float(rng.uniform(-OFFSET_M, OFFSET_M)),
+                    float(np.radians(rng.uniform(-OFFSET_DEG, OFFSET_DEG))),
+                )
+            frame = world.observe(offset=offset)
             if snapshot_every and done % snapshot_every == 0:
                 result.snapshots.append(
                     Snapshot(
@@ -134,6 +149,7 @@ def write_dataset(
     attrs: dict[str, Any] = {
         "specs": [spec.model_dump(mode="json") for spec in specs],
         "split_rule": split_rule,
+        "labelling": LABELLING,
     }
     results = []
     with DatasetWriter(

@@ -145,7 +145,7 @@ class Route:
         return math.atan2(d[1], d[0])
 
 
-COMMAND_AHEAD_M = 15.0  # a junction this near ahead sets the command, as CARLA's planner does
+COMMAND_AHEAD_M = 15.0  # a junction this near ahead sets the command
 TURN_RAD = math.radians(30.0)  # a junction lane turning less than this goes straight
 
 
@@ -160,7 +160,9 @@ def junction_command(lane: LanePath) -> int:
 
 def route_command(route: Route, i: int) -> int:
     """The CoRL2017 high-level command at route point `i`: the turn of the first junction lane
-    of the route within COMMAND_AHEAD_M ahead (or the one the car is in), else lane following."""
+    of the route within COMMAND_AHEAD_M ahead (or the one the car is in), else lane following.
+    CARLA 0.8's planner gives it from about 33 m of the junction's centre: measured on the
+    CoRL2017 tasks, that timing drove no better here (docs/results.md)."""
     seg = np.hypot(*np.diff(route.points[i:], axis=0).T)
     reach = int(np.searchsorted(np.cumsum(seg), COMMAND_AHEAD_M)) + 2
     for lane_id in dict.fromkeys(route.lane_of_point[i : i + reach].tolist()):
@@ -170,11 +172,15 @@ def route_command(route: Route, i: int) -> int:
     return LANE_FOLLOW
 
 
+LOOKAHEAD_S = 1.2  # of travel: a turn begins where a camera sees it coming
+
+
 def pure_pursuit(pose: Pose, route: Route, speed_mps: float) -> float:
-    """Expert steer in [-1, 1]: delta = atan(2 L sin(alpha) / l_d), l_d = clip(0.4 v, 3, 20)."""
+    """Expert steer in [-1, 1]: delta = atan(2 L sin(alpha) / l_d), l_d = clip(1.2 s x v, 3,
+    20 m)."""
     rx, ry = pose.rear_axle()
     i, _ = route.locate(rx, ry)
-    lookahead = float(np.clip(0.4 * speed_mps, 3.0, 20.0))
+    lookahead = float(np.clip(LOOKAHEAD_S * speed_mps, 3.0, 20.0))
     target = route.point_ahead(i, lookahead)
     alpha = math.atan2(target[1] - ry, target[0] - rx) - pose.yaw
     alpha = math.atan2(math.sin(alpha), math.cos(alpha))  # target to the left is positive

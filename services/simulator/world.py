@@ -285,17 +285,33 @@ class World:
 
     # ------------------------------------------------------------ ticking
 
-    def observe(self, render: bool = True) -> Frame | None:
+    def observe(
+        self, render: bool = True, offset: tuple[float, float] | None = None
+    ) -> Frame | None:
         """Render the current instant; the label is the clean expert steer for this pose.
-        With render=False only the expert's steer is computed (fast expert drives)."""
+        With render=False only the expert's steer is computed (fast expert drives). With
+        `offset` (metres to the left, radians to the left), the camera sees from the car's
+        pose shifted and turned by it, and the frame carries that pose and the expert's steer
+        from it; the car drives on from its own."""
         assert self.route is not None, "start_episode first"
         self._expert = pure_pursuit(self.pose, self.route, self.speed_mps)
         self._command = route_command(self.route, self.route.cursor)
         self._noise = self.noiser.noise(self.sim_time_s, self.speed_mps) if self.noiser else 0.0
         if not render:
             return None
+        pose, label = self.pose, self._expert
+        if offset is not None:
+            shift, turn = offset
+            cursor = self.route.cursor
+            pose = Pose(
+                pose.x - shift * math.sin(pose.yaw),
+                pose.y + shift * math.cos(pose.yaw),
+                math.atan2(math.sin(pose.yaw + turn), math.cos(pose.yaw + turn)),
+            )
+            label = pure_pursuit(pose, self.route, self.speed_mps)
+            self.route.cursor = cursor
         rgb, semantic = self.renderer.render(
-            self.pose.x, self.pose.y, self.pose.yaw, self.weather, self.dynamic_props(), self.seq
+            pose.x, pose.y, pose.yaw, self.weather, self.dynamic_props(), self.seq
         )
         return Frame(
             rgb=rgb,
@@ -303,14 +319,14 @@ class World:
             sim=self.sim_id,
             seq=self.seq,
             sim_time_s=round(self.sim_time_s, 6),
-            steer_expert=self._expert,
+            steer_expert=label,
             steer_applied=self.noisy_expert,
             speed_mps=self.speed_mps,
             weather=self.weather.id,
             town=self.town.name,
-            pose_x_m=self.pose.x,
-            pose_y_m=self.pose.y,
-            pose_yaw_rad=self.pose.yaw,
+            pose_x_m=pose.x,
+            pose_y_m=pose.y,
+            pose_yaw_rad=pose.yaw,
             camera=self.camera,
             episode=max(0, self.episode),
             paint=self.town.paint.profile,

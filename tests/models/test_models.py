@@ -88,10 +88,13 @@ def test_a_command_conditioned_model_steers_by_its_command():
     cnn = SteeringCNN(SteeringCNNConfig.semantic(13, commands=4)).eval()
     x = torch.rand(1, 13, 88, 200).repeat(4, 1, 1, 1)
     assert len(set(cnn(x, branch).tolist())) == 4
-    assert (
-        cnn.layer(10).in_features
-        == SteeringCNN(cnn.config.__class__.semantic(13)).layer(10).in_features + 4
-    )
+    one_head = SteeringCNN(cnn.config.__class__.semantic(13))
+    assert cnn.layer(10).out_features == 4 * one_head.layer(10).out_features  # a head each
+    # a row runs through its command's head alone: the other heads get no gradient
+    cnn.train()
+    cnn(x[:2], torch.tensor([1, 3])).sum().backward()
+    moved = cnn.layer(12).weight.grad.abs().sum(1)
+    assert moved[1] > 0 and moved[3] > 0 and moved[0] == 0 and moved[2] == 0
     with pytest.raises(ValueError, match="conditioned on the command"):
         cnn(x)
     assert SteeringCNN(SteeringCNNConfig.semantic(13))(x).shape == (4,)  # Fig. 2 as it is

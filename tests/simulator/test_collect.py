@@ -81,3 +81,37 @@ def test_spec_parsing():
     assert spec.episodes == 3 and spec.render_camera.width == 200
     assert spec.render_camera.kind == "corl2017" and spec.paint == "carla08"
     assert CollectSpec(frames=1, width=400, height=300).render_camera.kind == "pinhole"
+
+
+def test_off_centre_frames_see_from_beside_the_car_and_the_dataset_says_how_it_was_labelled(
+    tmp_path,
+):
+    import json
+
+    from services.models.train import TrainConfig, train
+    from services.simulator.collect import LABELLING, OFFSET_DEG, OFFSET_M, write_dataset
+
+    def collected(share):
+        spec = CollectSpec(
+            frames=30, episode_frames=6, seed=5, noise=0.0, offset_share=share, vehicles=0
+        )
+        out = tmp_path / f"{share}.h5"
+        write_dataset([spec], out, source="test", split_rule="corl2017")  # fifth episode: val
+        return out
+
+    centred, beside = collected(0.0), collected(1.0)
+    with Dataset(centred) as a, Dataset(beside) as b:
+        pose_a = np.stack([a.column("pose_x"), a.column("pose_y")], 1)
+        pose_b = np.stack([b.column("pose_x"), b.column("pose_y")], 1)
+        shift = np.hypot(*(pose_b - pose_a).T)
+        yaw = b.column("pose_yaw") - a.column("pose_yaw")
+        turn = np.degrees(np.abs(np.angle(np.exp(1j * yaw))))
+        # the same drive, every frame of it seen from up to 1 m and 15 degrees beside the car
+        assert (shift <= OFFSET_M + 1e-6).all() and shift.mean() > 0.2
+        assert (turn <= OFFSET_DEG + 1e-6).all() and turn.mean() > 2.0
+        assert not np.allclose(a.column("steer"), b.column("steer"))
+        assert json.loads(b.attrs["labelling"]) == LABELLING
+    checkpoint, _ = train(
+        "steering-semantic", beside, tmp_path / "m.safetensors", TrainConfig(epochs=1)
+    )
+    assert json.loads(checkpoint.provenance["dataset_labelling"]) == LABELLING
