@@ -395,15 +395,23 @@ def figure(result: BenchmarkResult, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
-def write_report(result: BenchmarkResult, out: Path) -> dict[str, Path]:
-    """benchmark.json, benchmark.md and benchmark.png in `out`."""
+def write_files(
+    out: Path, data: dict[str, Any], text: str, draw: Callable[[Path], None]
+) -> dict[str, Path]:
+    """A suite's report in `out`: benchmark.json (`data`), benchmark.md (`text`) and the
+    figure `draw` makes, benchmark.png."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {
         "json": out / "benchmark.json",
         "markdown": out / "benchmark.md",
         "figure": out / "benchmark.png",
     }
-    paths["json"].write_text(json.dumps(result.to_json(), indent=1) + "\n")
-    paths["markdown"].write_text(markdown(result))
-    figure(result, paths["figure"])
+    paths["json"].write_text(json.dumps(data, indent=1) + "\n")
+    paths["markdown"].write_text(text)
+    draw(paths["figure"])
     return paths
+
+
+def write_report(result: BenchmarkResult, out: Path) -> dict[str, Path]:
+    """benchmark.json, benchmark.md and benchmark.png in `out`."""
+    return write_files(out, result.to_json(), markdown(result), lambda p: figure(result, p))

@@ -20,7 +20,6 @@ std over their model folders (training seeds), km per infraction pooled."""
 from __future__ import annotations
 
 import heapq
-import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -29,7 +28,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from services.core.camera import LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
-from services.driving.benchmark import run_drives
+from services.driving.benchmark import fmt_km, fmt_share, run_drives, write_files
 from services.driving.closed_loop import Policy
 from services.simulator.collect import CORL2017_TEST_TOWN
 from services.simulator.lanes import LaneGraph
@@ -408,14 +407,6 @@ def run_corl2017(
 # ---------------------------------------------------------------- report
 
 
-def fmt_km(value: float | None, distance_km: float) -> str:
-    return f"more than {distance_km:.2f}" if value is None else f"{value:.2f}"
-
-
-def fmt_share(mean: float, std: float | None) -> str:
-    return f"{mean:.1%}" + (f" ± {std:.1%}" if std is not None else "")
-
-
 def markdown(result: Corl2017Result) -> str:
     """A table per scope (over the weathers, then each weather): a row per policy and task."""
     spec = result.spec
@@ -494,13 +485,5 @@ def figure(result: Corl2017Result, path: Path) -> None:
 
 def write_report(result: Corl2017Result, out: Path) -> dict[str, Path]:
     """benchmark.json, benchmark.md and benchmark.png in `out`."""
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "json": out / "benchmark.json",
-        "markdown": out / "benchmark.md",
-        "figure": out / "benchmark.png",
-    }
-    paths["json"].write_text(json.dumps(result.model_dump(mode="json"), indent=1) + "\n")
-    paths["markdown"].write_text(markdown(result))
-    figure(result, paths["figure"])
-    return paths
+    data = result.model_dump(mode="json")
+    return write_files(out, data, markdown(result), lambda p: figure(result, p))

@@ -9,17 +9,7 @@ from services.models.checkpoint import CheckpointError
 from services.models.store import ModelStore
 from services.models.train import TrainConfig, train
 from services.simulator.town import load_town
-
-
-class WeavingPolicy:
-    name, renders = "weaving", False
-
-    def __init__(self):
-        self.tick = 0
-
-    def steer(self, frame):
-        self.tick += 1
-        return 0.25 if (self.tick // 15) % 2 else -0.25
+from tests.helpers.policies import WeavingPolicy
 
 
 def test_the_routes_are_fixed_by_the_seed_and_the_same_under_each_weather():

@@ -30,22 +30,12 @@ from services.simulator.vehicle import CAR_WIDTH_M, Pose, Route, junction_comman
 from services.simulator.weather import WEATHERS
 from services.simulator.world import World
 from tests.conftest import slr_in_process
+from tests.helpers.policies import WeavingPolicy
 
 
 @pytest.fixture(scope="module")
 def town02():
     return load_town("Town02")
-
-
-class WeavingPolicy:
-    name, renders = "weaving", False
-
-    def __init__(self):
-        self.tick = 0
-
-    def steer(self, frame):
-        self.tick += 1
-        return 0.3 if (self.tick // 20) % 2 else -0.3
 
 
 def test_the_pairs_are_fixed_by_the_seed_the_same_under_each_weather_and_of_their_task(town02):
@@ -130,7 +120,7 @@ def test_the_expert_completes_every_task_without_an_infraction(town02):
 
 def test_a_weaving_car_fails_its_task_and_its_departures_count(town02):
     [episode] = [e for e in episodes(Corl2017Spec(routes=1, weathers=(4,)), town02)][2:]
-    result = drive_episode(WeavingPolicy(), episode, town02)
+    result = drive_episode(WeavingPolicy(steer=0.3, ticks=20), episode, town02)
     assert not result.success and result.ended in ("lost", "time limit")
     assert ending(result) in ENDINGS[1:]
     assert result.lane_departures > 0 and result.in_lane_samples < result.samples
@@ -207,7 +197,7 @@ def test_slr_benchmark_runs_the_corl2017_suite_scores_each_task_and_weather(tmp_
         assert [entry.by_weather[w][task].episodes for w in ("4", "14")] == [2, 2]
     table = (out / "benchmark.md").read_text()
     assert "CoRL2017 tasks on Town02" in table
-    assert "| expert | one_turn | 1 | 100.0% | 100.0% | more than" in table
+    assert "| expert | one_turn | 1 | 100.0% | 100.0% | none in" in table
     assert (out / "benchmark.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
