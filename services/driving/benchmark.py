@@ -45,6 +45,17 @@ CHUNK_ROUTES = 5  # routes a worker drives per task (the town loads once per tas
 SCORES = ("success_rate", "km_per_departure", "km_per_offroad", "time_in_lane", "rms_lateral_m")
 
 
+def check_routes_and_weathers(routes: int, weathers: Sequence[int]) -> None:
+    """A suite's routes (per weather, or per task) and weathers, or a ValueError naming them."""
+    if not 1 <= routes <= ROUTE_SEED_STRIDE:
+        raise ValueError(f"routes must be in 1..{ROUTE_SEED_STRIDE}, not {routes}")
+    if not weathers:
+        raise ValueError("name at least one weather")
+    for weather in weathers:
+        if weather not in WEATHERS:
+            raise ValueError(f"unknown weather {weather}")
+
+
 @dataclass(frozen=True)
 class BenchmarkSpec:
     routes: int = 25
@@ -55,15 +66,9 @@ class BenchmarkSpec:
     speed_mps: float = 6.0
 
     def __post_init__(self) -> None:
-        if not 1 <= self.routes <= ROUTE_SEED_STRIDE:
-            raise ValueError(f"routes must be in 1..{ROUTE_SEED_STRIDE}, not {self.routes}")
+        check_routes_and_weathers(self.routes, self.weathers)
         if not 0 < self.distance_m <= 100_000:
             raise ValueError(f"a route's distance must be in (0, 100000] m, not {self.distance_m}")
-        if not self.weathers:
-            raise ValueError("name at least one weather")
-        for weather in self.weathers:
-            if weather not in WEATHERS:
-                raise ValueError(f"unknown weather {weather}")
 
     def route_list(self) -> list[RouteSpec]:
         """Every route under every weather: route k has the same start, forks and traffic

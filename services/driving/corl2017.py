@@ -28,7 +28,13 @@ import numpy as np
 from pydantic import BaseModel
 
 from services.core.camera import LANE_FOLLOW, TURN_LEFT, TURN_RIGHT
-from services.driving.benchmark import fmt_km, fmt_share, run_drives, write_files
+from services.driving.benchmark import (
+    check_routes_and_weathers,
+    fmt_km,
+    fmt_share,
+    run_drives,
+    write_files,
+)
 from services.driving.closed_loop import Policy
 from services.simulator.collect import CORL2017_TEST_TOWN
 from services.simulator.lanes import LaneGraph
@@ -63,13 +69,7 @@ class Corl2017Spec(BaseModel, frozen=True):
     speed_mps: float = 6.0
 
     def model_post_init(self, _context: object) -> None:
-        if not 1 <= self.routes <= 1000:
-            raise ValueError(f"routes must be in 1..1000, not {self.routes}")
-        if not self.weathers:
-            raise ValueError("name at least one weather")
-        for weather in self.weathers:
-            if weather not in WEATHERS:
-                raise ValueError(f"unknown weather {weather}")
+        check_routes_and_weathers(self.routes, self.weathers)
         if self.speed_mps <= 0:
             raise ValueError(f"the speed must be above 0 m/s, not {self.speed_mps}")
 
@@ -165,10 +165,9 @@ def shortest_plan(
     if start_lane == goal_lane and goal_point > start_point:
         return [start_lane]
     lanes = graph.lanes
-    first = lanes[start_lane]
-    ahead = first.length_m * (1 - start_point / max(1, len(first.points) - 1))
     reached: dict[int, int] = {}  # lane -> the lane before it (-1: the start's)
-    queue = [(ahead, lane, -1) for lane in first.successors]
+    # metres from the end of the start's lane: every way out of it leaves from there
+    queue = [(0.0, lane, -1) for lane in lanes[start_lane].successors]
     heapq.heapify(queue)
     while queue and goal_lane not in reached:
         cost, lane, before = heapq.heappop(queue)
@@ -220,7 +219,10 @@ def plan_pairs(spec: Corl2017Spec, town: Town) -> dict[str, list[dict]]:
                 ends.append((lane, int(rng.integers(2, len(graph.lanes[lane].points) - 2))))
             start, goal = ends
             plan = shortest_plan(graph, start, goal)
-            if plan is None or (start, goal) in seen or task_of(turns_of(graph, plan)) != task:
+            if plan is None or (start, goal) in seen:
+                continue
+            turns = turns_of(graph, plan)
+            if task_of(turns) != task:
                 continue
             points = path_points(graph, start, plan, goal[1])
             length = float(np.hypot(*np.diff(points, axis=0).T).sum())
@@ -235,7 +237,7 @@ def plan_pairs(spec: Corl2017Spec, town: Town) -> dict[str, list[dict]]:
                     plan=tuple(plan),
                     goal_xy=(float(xy[0]), float(xy[1])),
                     length_m=length,
-                    turns=turns_of(graph, plan),
+                    turns=turns,
                 )
             )
         if len(found) < spec.routes:

@@ -162,7 +162,7 @@ def route_command(route: Route, i: int) -> int:
     """The CoRL2017 high-level command at route point `i`: the turn of the first junction lane
     of the route within COMMAND_AHEAD_M ahead (or the one the car is in), else lane following.
     CARLA 0.8's planner gives it from about 33 m of the junction's centre: measured on the
-    CoRL2017 tasks, that timing drove no better here (docs/results.md)."""
+    CoRL2017 tasks, that timing drove worse here (docs/results.md)."""
     seg = np.hypot(*np.diff(route.points[i:], axis=0).T)
     reach = int(np.searchsorted(np.cumsum(seg), COMMAND_AHEAD_M)) + 2
     for lane_id in dict.fromkeys(route.lane_of_point[i : i + reach].tolist()):
