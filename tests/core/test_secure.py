@@ -288,9 +288,23 @@ def test_only_control_puts_steering(login):
     deadline = time.monotonic() + 10  # every writer knows of the subscription: no put is lost
     while not all(p.has_subscribers for p in writers.values()) and time.monotonic() < deadline:
         time.sleep(0.05)
+    assert control_reaches(steering, writers[3])  # the route through the router is up
     for seq, publisher in writers.items():
         publisher.put(Steering(sim=SIM, seq=seq, steer=0.5, model="pytest"))
     assert received_seqs(steering, until_seq=3) == [3]
+
+
+def control_reaches(subscription, publisher, timeout_s: float = 15.0) -> bool:
+    """Whether a probe (seq 0) put again and again arrives within `timeout_s`; the probes
+    still on their way are drained."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        publisher.put(Steering(sim=SIM, seq=0, steer=0.0, model="pytest"))
+        if subscription.recv(timeout=0.2) is not None:
+            while subscription.recv(timeout=0.5) is not None:
+                pass
+            return True
+    return False
 
 
 def alive_within(bus: Bus, wanted: set[str], timeout_s: float = 10.0) -> set[str]:
