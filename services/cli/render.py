@@ -175,7 +175,10 @@ def study(name: str, preset: str, result: StudyResult) -> list[RenderableType]:
         f"{name}, preset {preset}, seeds {result.seeds}, {result.split} split "
         f"({result.trained} models trained)"
     )
-    shown: list[RenderableType] = [rich_table(ranking, title)]
+    shown: list[RenderableType] = [
+        rich_table(ranking, title),
+        tables.labelling_line(result.labelling),
+    ]
     if line := dead_line(result.dead_seeds):
         shown.append(line)
     if isinstance(result, RetrainResult):
@@ -192,6 +195,8 @@ def study(name: str, preset: str, result: StudyResult) -> list[RenderableType]:
 def comparison(remapping: str, preset: str, result: ComparisonResult) -> list[RenderableType]:
     """`slr compare`: Table II (each model's MSEs, mIoU, time in lane and IoU per class) and
     each difference's verdict."""
+    from services.studies import tables
+
     table = Table(title=f"Table II: all labels vs {remapping} ({preset}, seeds {result.seeds})")
     for column in ("model", "train MSE", "val MSE", "test MSE", "mIoU", "in lane", "IoU"):
         table.add_column(column)
@@ -208,6 +213,7 @@ def comparison(remapping: str, preset: str, result: ComparisonResult) -> list[Re
         )
     return [
         table,
+        tables.labelling_line(result.labelling),
         *(
             f"{d.metric}: remapped - all labels {d.difference:+.3g}: {d.verdict}"
             for d in result.differences

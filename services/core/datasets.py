@@ -287,6 +287,11 @@ class Dataset:
             raise DatasetError(f"{self.path}: camera attribute is not a camera ({err})") from None
         self.paint = str(f.attrs.get("paint", LEGACY_PAINT))
         self.has_semantic = "semantic" in f
+        # how the labels were made: the expert and the command's timing (None: not recorded,
+        # a file from before slr recorded it or imported from CARLA)
+        self.labelling: dict[str, str] | None = (
+            json.loads(f.attrs["labelling"]) if "labelling" in f.attrs else None
+        )
 
     def __len__(self) -> int:
         return int(self.file["rgb"].shape[0])
@@ -326,6 +331,7 @@ class Dataset:
             "has_semantic": self.has_semantic,
             "source": str(attrs.get("source", "")),
             "seed": int(attrs["seed"]) if "seed" in attrs else None,
+            "labelling": self.labelling,
         }
         if len(self):
             out["towns"] = sorted({str(t) for t in self.column("town")})
@@ -349,6 +355,12 @@ class Dataset:
             out[name] = f[name][i] if name in f else SCALAR_DEFAULTS[name]
         out["town"] = f["town"][i].decode() if isinstance(f["town"][i], bytes) else f["town"][i]
         return out
+
+
+def dataset_labelling(data: Path) -> dict[str, str] | None:
+    """How `data`'s labels were made (None: not recorded)."""
+    with Dataset(data) as ds:
+        return ds.labelling
 
 
 def require_split(data: Path, split: str) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from services.core.datasets import require_split
+from services.core.datasets import dataset_labelling, require_split
 from services.core.labels import IDENTITY, RemappingTable
 from services.core.progress import Progress, within
 from services.driving.closed_loop import PipelinePolicy
@@ -257,6 +257,7 @@ def run_comparison(
             ],
             models=models,
             trained=trained,
+            labelling=dataset_labelling(data),
         )
         if weighting is not None:
             result.importance_weighting = weighting

@@ -405,6 +405,8 @@ def report(r: Reproduction) -> str:
         f"Took {r.timings_s['total']:.0f} s "
         f"({', '.join(f'{k} {v:.0f} s' for k, v in r.timings_s.items() if k != 'total')}).",
         "",
+        tables.labelling_line(r.data.get("labelling")),
+        "",
         "Every ranking is the mean over the training seeds, with a 95% interval from a "
         "bootstrap over evaluation frames and seeds (1,000 resamples) and each label's 95% "
         "rank range.",

@@ -94,6 +94,7 @@ class StudyRun(BaseModel):
     models: list[str]  # model ids in the cache
     trained: int
     model: StudyModels
+    labelling: dict[str, str] | None = None  # how the dataset's labels were made
 
 
 class SeedIncrease(BaseModel):
@@ -282,6 +283,7 @@ class ComparisonResult(BaseModel):
     differences: list[DifferenceFromAllLabels]
     models: list[str]
     trained: int
+    labelling: dict[str, str] | None = None  # how the dataset's labels were made
     importance_weighting: ImportanceWeighting | None = None
     differences_importance: list[DifferenceFromUniform] | None = None
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from services.core.datasets import require_split
+from services.core.datasets import dataset_labelling, require_split
 from services.core.labels import CARLA_LABELS
 from services.core.progress import Progress, within
 from services.models.cache import TrainingCost, TrainJob
@@ -124,6 +124,7 @@ def run_study(
                 train=models[0].provenance["split_frames"]["train"], eval=len(evaluation)
             ),
         ),
+        labelling=dataset_labelling(data),
     )
     result: StudyResult
     if request.kind == "gradcam":

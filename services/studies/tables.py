@@ -18,6 +18,13 @@ if TYPE_CHECKING:
 Interval = tuple[float, float]
 
 
+def labelling_line(labelling: dict[str, str] | None) -> str:
+    """How the labels the models learned from were made (a dataset's `labelling`)."""
+    if labelling is None:
+        return "Labels: how they were made is not recorded in the dataset."
+    return "Labels: " + "; ".join(f"{key} {value}" for key, value in labelling.items()) + "."
+
+
 @dataclass(frozen=True)
 class TextTable:
     """A table as text: its column names and, per row, one cell per column."""

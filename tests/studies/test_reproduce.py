@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from services.analysis.app import create_app
 from services.core.settings import Settings
+from services.simulator.collect import LABELLING
 from services.studies.dead import dead_line
 from tests.conftest import REPO, share_caches
 
@@ -76,6 +77,9 @@ def test_smoke_reproduction_writes_report_results_and_figures(
     assert {"label_removal", "camouflage", "gradcam", "table2", "timings_s"} <= set(results)
     assert {"retrain", "search"} <= set(results)
     assert results["data"]["paint"] == "carla08" and results["paint_fidelity"]["datasets"]
+    # every study says how the labels it learned from were made
+    for study in ("data", "label_removal", "camouflage", "gradcam", "table2", "retrain"):
+        assert results[study]["labelling"] == LABELLING, study
     assert {r["label"] for r in results["label_removal_carla09"]["labels"]} == {
         r["label"] for r in results["label_removal"]["labels"]
     }
