@@ -30,6 +30,9 @@ def simulate(
         ),
     ] = 0.5,
     episode_frames: Annotated[int, typer.Option(help="frames per episode")] = 200,
+    frame_stride: Annotated[
+        int, typer.Option(help="simulation ticks from one recorded frame to the next")
+    ] = 3,
     size: Annotated[str, typer.Option(help="camera WIDTHxHEIGHT, 200x88 .. 800x600")] = "200x88",
     speed: Annotated[float, typer.Option(help="ego speed, m/s")] = 6.0,
     paint: Annotated[
@@ -55,6 +58,7 @@ def simulate(
         noise=noise,
         offset_share=offset_share,
         episode_frames=episode_frames,
+        frame_stride=frame_stride,
         size=size,
         speed_mps=speed,
         paint=paint,
@@ -109,6 +113,9 @@ def record_command(
     weather: Annotated[str | None, typer.Option(help="with --collect: weathers")] = None,
     noise: Annotated[float | None, typer.Option(help="with --collect: noisy fraction")] = None,
     episode_frames: Annotated[int | None, typer.Option(help="with --collect")] = None,
+    frame_stride: Annotated[
+        int | None, typer.Option(help="with --collect: ticks from one recorded frame to the next")
+    ] = None,
     size: Annotated[str | None, typer.Option(help="with --collect: WIDTHxHEIGHT")] = None,
     paint: Annotated[str | None, typer.Option(help="with --collect: carla08 | carla09")] = None,
     camera: Annotated[
@@ -128,6 +135,7 @@ def record_command(
         weathers=weather,
         noise=noise,
         episode_frames=episode_frames,
+        frame_stride=frame_stride,
         size=size,
         paint=paint,
         camera=camera,

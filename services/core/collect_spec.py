@@ -125,6 +125,9 @@ class CollectSpec(BaseModel):
     # up to 15 degrees), labelled with the expert's steer from there
     offset_share: Real = Field(default=0.5, ge=0.0, le=1.0)
     episode_frames: Count = Field(default=200, ge=1, le=100_000)
+    # simulation ticks from one recorded frame to the next: three times the road, and the
+    # junctions, for the same frames (the car drives every tick; every third is recorded)
+    frame_stride: Count = Field(default=3, ge=1, le=100)
     width: Count = Field(default=200, ge=MIN_WIDTH, le=MAX_WIDTH)
     height: Count = Field(default=88, ge=MIN_HEIGHT, le=MAX_HEIGHT)
     speed_mps: Real = Field(default=6.0, ge=0.5, le=30.0)

@@ -122,7 +122,8 @@ def collect(
                     )
                 )
             on_frame(frame, episode)
-            world.advance()
+            for _ in range(spec.frame_stride):
+                world.advance()
             done += 1
             result.frames = done
             if progress is not None:

@@ -68,6 +68,8 @@ def record(
         first_seq = request_collection(bus, sim, collect_spec).first_seq
     writer: DatasetWriter | None = None
     expected = first_seq
+    # a collection publishes every frame_stride-th tick; the live stream every tick
+    step = collect_spec.frame_stride if collect_spec is not None else 1
     count = 0
     try:
         while count < frames:
@@ -82,7 +84,7 @@ def record(
             if expected is not None and frame.seq != expected:
                 raise RecordError(
                     f"sequence gap: expected frame {expected}, got {frame.seq} "
-                    f"({frame.seq - expected} lost)"
+                    f"({(frame.seq - expected) // step} lost)"
                 )
             if writer is None:
                 asked = (
@@ -98,7 +100,7 @@ def record(
                     keep_partial=True,
                 )
             writer.append_frame(frame, frame.episode)
-            expected = frame.seq + 1
+            expected = frame.seq + step
             count += 1
             if progress is not None:
                 progress(count)

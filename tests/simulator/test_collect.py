@@ -63,6 +63,7 @@ def test_simulate_is_deterministic_from_the_seed_and_previews(tmp_path):
         (["--size", "big"], "not WIDTHxHEIGHT"),
         (["--town", "Atlantis"], "unknown town"),
         (["--noise", "2"], "noise: Input should be less than or equal to 1"),
+        (["--frame-stride", "0"], "frame_stride: Input should be greater than or equal to 1"),
         (["--paint", "carla10"], "unknown paint profile 'carla10'; known: carla08, carla09"),
         (["--camera", "fisheye"], "unknown camera 'fisheye'; known: auto, corl2017, pinhole"),
     ],
@@ -115,3 +116,30 @@ def test_off_centre_frames_see_from_beside_the_car_and_the_dataset_says_how_it_w
         "steering-semantic", beside, tmp_path / "m.safetensors", TrainConfig(epochs=1)
     )
     assert json.loads(checkpoint.provenance["dataset_labelling"]) == LABELLING
+
+
+def test_a_frame_stride_records_every_nth_tick_of_the_same_drive(tmp_path):
+    from services.simulator.collect import write_dataset
+
+    def collected(stride: int, frames: int) -> Dataset:
+        spec = CollectSpec(
+            frames=frames,
+            episode_frames=frames,
+            frame_stride=stride,
+            seed=3,
+            noise=0.0,
+            offset_share=0.0,
+            vehicles=0,
+            pedestrians=0,
+        )
+        out = tmp_path / f"stride{stride}.h5"
+        write_dataset([spec], out, source="test")
+        return Dataset(out)
+
+    with collected(1, 30) as every, collected(3, 10) as third:
+        assert len(third) == 10
+        for name in ("pose_x", "pose_y", "pose_yaw", "semantic"):
+            assert np.array_equal(third.column(name), every.column(name)[::3]), name
+        # the expert's steer to rounding: where it locates the car on the route depends on
+        # where it looked last
+        assert np.allclose(third.column("steer"), every.column("steer")[::3], atol=1e-9)

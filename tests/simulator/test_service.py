@@ -125,8 +125,8 @@ def test_collection_is_recorded_without_a_gap(bus_settings, open_loop, tmp_path)
     assert result.frames == 45 and out.exists()
     with Dataset(out) as ds:
         assert ds.paint == "carla09"  # the spec's paint, not the live world's
-        seq = ds.column("seq")
-        assert seq[0] == result.first_seq and (np.diff(seq) == 1).all()
+        seq = ds.column("seq")  # every third tick, across episodes too (the default stride)
+        assert seq[0] == result.first_seq and (np.diff(seq) == 3).all()
         assert ds.info()["episodes"] == 3 and ds.info()["weathers"] == [3, 8]
 
 
