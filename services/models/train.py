@@ -177,8 +177,15 @@ def concatenate(splits: Sequence[Split]) -> Split:
     )
 
 
-def batches(n: int, batch_size: int, rng: np.random.Generator | None) -> Iterator[np.ndarray]:
-    order = rng.permutation(n) if rng is not None else np.arange(n)
+def batches(
+    n: int, batch_size: int, rng: np.random.Generator | None, draw: np.ndarray | None = None
+) -> Iterator[np.ndarray]:
+    """Row indices batch by batch: a permutation of the n rows, or with `draw` (a probability per
+    row) n rows drawn with replacement; in order without `rng`."""
+    if draw is not None and rng is not None:
+        order = rng.choice(n, n, replace=True, p=draw)
+    else:
+        order = rng.permutation(n) if rng is not None else np.arange(n)
     for start in range(0, n, batch_size):
         yield order[start : start + batch_size]
 
@@ -251,6 +258,7 @@ class Examples:
     inputs: ByRow
     targets: ByRow
     criterion: Callable[[Any, torch.Tensor], torch.Tensor]  # (model output, target) -> loss
+    draw: np.ndarray | None = None  # training rows drawn with these probabilities (None: each once)
 
     def loss(self, model: nn.Module, rows: Rows) -> torch.Tensor:
         return self.criterion(self.predict(model, rows), self.targets(rows))
@@ -281,7 +289,17 @@ class Recipe:
         criterion = self.criterion
         if context.class_weights is not None:
             criterion = functools.partial(reconstruction_loss, weight=context.class_weights)
-        return Examples(len(split), inputs, self.targets(context, split), criterion)
+        # a command-conditioned model trains on every command equally often: turns are a few
+        # frames in ten, and the layers the heads share would learn lane following alone
+        draw = command_balanced(split.command) if context.commands else None
+        return Examples(len(split), inputs, self.targets(context, split), criterion, draw)
+
+
+def command_balanced(commands: np.ndarray) -> np.ndarray:
+    """A probability per row that gives each command the same share of the draws."""
+    _, index, counts = np.unique(commands, return_inverse=True, return_counts=True)
+    weight = 1.0 / counts[index]
+    return weight / weight.sum()
 
 
 def with_branches(inputs: ByRow, context: Context, split: Split) -> ByRow:
@@ -438,7 +456,7 @@ def fit(
         model.train()
         rng = np.random.default_rng(config.seed + epoch)
         total = 0.0
-        for k, rows in enumerate(batches(train.size, config.batch_size, rng)):
+        for k, rows in enumerate(batches(train.size, config.batch_size, rng, train.draw)):
             optimiser.zero_grad()
             loss = train.loss(model, rows)
             loss.backward()

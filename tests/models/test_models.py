@@ -85,6 +85,11 @@ def test_a_command_conditioned_model_steers_by_its_command():
     assert len(set(same_latent.tolist())) == 4  # the command alone changes the steer
     with pytest.raises(ValueError, match="conditioned on the command"):
         control(latent)
+    control.train()
+    control(latent[:2], torch.tensor([2, 0])).sum().backward()
+    head_moved = [sum(p.grad.abs().sum() for p in head.parameters() if p.grad is not None)
+                  for head in control.heads]  # fmt: skip
+    assert head_moved[0] > 0 and head_moved[2] > 0 and head_moved[1] == 0 == head_moved[3]
     cnn = SteeringCNN(SteeringCNNConfig.semantic(13, commands=4)).eval()
     x = torch.rand(1, 13, 88, 200).repeat(4, 1, 1, 1)
     assert len(set(cnn(x, branch).tolist())) == 4

@@ -31,6 +31,8 @@ def test_shipped_checkpoints_record_how_they_were_made(path):
     assert provenance["dataset_seed"] and provenance["code_version"]
     assert provenance["split_frames"]["train"] > 1000
     assert checkpoint.metrics["val_loss"] > 0
+    if checkpoint.kind in ("control", "steering-semantic"):  # they steer by the command
+        assert checkpoint.config.commands == 4 and "--commands" in command
 
 
 @pytest.mark.bus

@@ -193,3 +193,18 @@ def test_class_weights_weight_perception_loss_and_are_checked(tiny_dataset, tmp_
         )
     with pytest.raises(ValueError, match="finite and > 0"):
         TrainConfig(class_weights=(1.0, 0.0))
+
+
+def test_a_command_conditioned_model_trains_on_every_command_equally_often():
+    from services.models.train import batches, command_balanced
+
+    commands = np.array([2] * 90 + [3] * 4 + [4] * 6)  # lane following outnumbers the turns
+    draw = command_balanced(commands)
+    assert draw.sum() == pytest.approx(1.0)
+    for command in (2, 3, 4):
+        assert draw[commands == command].sum() == pytest.approx(1 / 3)
+    rows = np.concatenate(list(batches(100, 16, np.random.default_rng(0), draw)))
+    assert len(rows) == 100  # an epoch is as long as without the draw
+    drawn = np.array([(commands[rows] == c).mean() for c in (2, 3, 4)])
+    assert np.abs(drawn - 1 / 3).max() < 0.15 and drawn.min() > 0.2
+    assert sorted(np.concatenate(list(batches(5, 2, np.random.default_rng(0))))) == [0, 1, 2, 3, 4]
