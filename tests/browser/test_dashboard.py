@@ -56,6 +56,16 @@ def click_when_it_stays(driver: WebDriver, selector: str, timeout_s: float = 20)
     ).until(lambda d: d.find_element(By.CSS_SELECTOR, selector).click() or True)
 
 
+def attribute_when_it_stays(
+    driver: WebDriver, selector: str, name: str, timeout_s: float = 20
+) -> str:
+    """Attribute `name` of the first element `selector` finds, found again while the table it
+    is in is drawn anew under it (see `click_when_it_stays`)."""
+    return WebDriverWait(
+        driver, timeout_s, poll_frequency=0.2, ignored_exceptions=[StaleElementReferenceException]
+    ).until(lambda d: d.find_element(By.CSS_SELECTOR, selector).get_attribute(name))
+
+
 def by_id(driver: WebDriver, element_id: str) -> WebElement:
     return driver.find_element(By.ID, element_id)
 
@@ -343,10 +353,7 @@ def test_a_study_cancelled_from_its_row_reads_cancelled(browser: WebDriver, stac
     choose(by_id(browser, "study-preset"), "default")  # minutes of work: time to cancel it
     by_id(browser, "study-start").click()
     shown_message(browser, "study-form-message", "ok")
-    cancel = wait_until(
-        browser, lambda d: d.find_elements(By.CSS_SELECTOR, '#studies-table [data-action="cancel"]')
-    )[0]
-    job_id = cancel.get_attribute("data-id")
+    job_id = attribute_when_it_stays(browser, '#studies-table [data-action="cancel"]', "data-id")
     click_when_it_stays(browser, f'#studies-table [data-action="cancel"][data-id="{job_id}"]')
     box = shown_message(browser, "studies-message", "ok")
     assert f"Cancelled study {job_id[:8]}" in box.text
